@@ -1,0 +1,117 @@
+"""The reference DDPM (diffusers DDPMScheduler: squaredcos_cap_v2, clip_sample, epsilon, fixed_small)
+and DDIM sampling, with every reverse step inside one `lax.scan`.
+
+Noise is an input: `sample(eps_fn, init_noise, step_noise)` is a pure function of its arguments, so a
+result is reproducible, testable and exportable. `step_noise[i]` is the z of the i-th reverse step, in
+the order the timesteps run (K-1, ..., 0); the last step (t = 0) adds none.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+EpsFn = Callable[[jax.Array, jax.Array], jax.Array]  # (x_t (B, T, A), t scalar int32) -> eps (B, T, A)
+
+
+def squaredcos_cap_v2_betas(num_steps: int, max_beta: float = 0.999) -> np.ndarray:
+    """betas_i = min(1 - abar((i+1)/K) / abar(i/K), 0.999), abar(t) = cos^2((t + 0.008)/1.008 * pi/2);
+    computed in float64 and cast to float32, as diffusers does."""
+    abar = lambda t: math.cos((t + 0.008) / 1.008 * math.pi / 2) ** 2  # noqa: E731
+    b = [min(1 - abar((i + 1) / num_steps) / abar(i / num_steps), max_beta) for i in range(num_steps)]
+    return np.asarray(b, np.float64).astype(np.float32)
+
+
+@dataclasses.dataclass(frozen=True)
+class DDPM:
+    """Discrete diffusion over normalised action deltas, K = `num_train_steps`."""
+
+    num_train_steps: int = 10
+    clip_sample: bool = True
+    clip_range: float = 1.0
+
+    @property
+    def betas(self) -> np.ndarray:
+        return squaredcos_cap_v2_betas(self.num_train_steps)
+
+    @property
+    def alphas_cumprod(self) -> np.ndarray:
+        return np.cumprod(1.0 - self.betas, dtype=np.float32)
+
+    # ---- training ---------------------------------------------------------------------------------
+    def add_noise(self, x0: jax.Array, noise: jax.Array, t: jax.Array) -> jax.Array:
+        """q(x_t | x_0): sqrt(abar_t) x0 + sqrt(1 - abar_t) noise; x0 (B, ...), t (B,) int."""
+        abar = jnp.asarray(self.alphas_cumprod)[t].reshape((-1,) + (1,) * (x0.ndim - 1))
+        return jnp.sqrt(abar) * x0 + jnp.sqrt(1.0 - abar) * noise
+
+    # ---- sampling ---------------------------------------------------------------------------------
+    def timesteps(self, num_inference_steps: int | None = None) -> np.ndarray:
+        """The reverse timesteps, descending: K-1 ... 0 for full DDPM, else evenly 'leading' spaced."""
+        n = num_inference_steps or self.num_train_steps
+        if not 1 <= n <= self.num_train_steps:
+            raise ValueError(f"num_inference_steps={n} must be in [1, num_train_steps={self.num_train_steps}]: "
+                             "the model was trained on that many noise levels only")
+        return (np.arange(n) * (self.num_train_steps // n))[::-1].astype(np.int32)
+
+    def _coefficients(self, ts: np.ndarray, method: str, eta: float) -> np.ndarray:
+        """Per reverse step (n, 5): sqrt(abar_t), sqrt(1-abar_t), coef on x0, coef on x_t|eps, sigma."""
+        abar = self.alphas_cumprod.astype(np.float32)
+        stride = self.num_train_steps // len(ts)
+        rows = []
+        for t in ts:
+            a_t = abar[t]
+            a_prev = abar[t - stride] if t - stride >= 0 else np.float32(1.0)
+            beta_cur = np.float32(1.0) - a_t / a_prev
+            var = max((1 - a_prev) / (1 - a_t) * beta_cur, np.float32(1e-20))
+            if method == "ddpm":
+                c0 = np.sqrt(a_prev) * beta_cur / (1 - a_t)
+                ct = np.sqrt(a_t / a_prev) * (1 - a_prev) / (1 - a_t)
+                sigma = np.sqrt(var) if t > 0 else np.float32(0.0)
+            else:  # ddim: x_prev = sqrt(a_prev) x0 + sqrt(1 - a_prev - sigma^2) eps + sigma z
+                sigma = np.float32(eta) * np.sqrt(var)
+                c0, ct = np.sqrt(a_prev), np.sqrt(max(1 - a_prev - sigma ** 2, 0.0))
+            rows.append([np.sqrt(a_t), np.sqrt(1 - a_t), c0, ct, sigma])
+        return np.asarray(rows, np.float32)
+
+    def sample(self, eps_fn: EpsFn, init_noise: jax.Array, step_noise: jax.Array | None = None, *,
+               num_inference_steps: int | None = None, method: str = "ddpm", eta: float = 0.0) -> jax.Array:
+        """Runs the reverse chain from x_K = init_noise (B, T, A) and returns x_0 (normalised deltas).
+
+        step_noise: (n, B, T, A), z for each reverse step in order (ignored where sigma = 0; may be None
+        for DDIM with eta = 0). `method="ddim"` uses DDIM updates, which stay accurate with fewer steps
+        than training steps (`num_inference_steps < num_train_steps`); DDPM with fewer steps uses the
+        strided posterior of diffusers' DDPMScheduler.
+        """
+        if method not in ("ddpm", "ddim"):
+            raise ValueError(f"unknown sampling method {method!r}")
+        ts = self.timesteps(num_inference_steps)
+        coefs = jnp.asarray(self._coefficients(ts, method, eta))
+        stochastic = method == "ddpm" or eta > 0
+        if step_noise is None:
+            if stochastic:
+                raise ValueError(f"{method} sampling needs step_noise of shape ({len(ts)},) + x.shape")
+            step_noise = jnp.zeros((len(ts),) + init_noise.shape, init_noise.dtype)
+        if step_noise.shape != (len(ts),) + tuple(init_noise.shape):
+            raise ValueError(f"step_noise has shape {step_noise.shape}, expected {(len(ts),) + init_noise.shape}")
+
+        def body(x, inp):
+            t, c, z = inp
+            sa, s1a, c0, ct, sigma = c[0], c[1], c[2], c[3], c[4]
+            eps = eps_fn(x, t)
+            x0 = (x - s1a * eps) / sa
+            if self.clip_sample:
+                x0 = jnp.clip(x0, -self.clip_range, self.clip_range)
+            if method == "ddim":  # re-derive eps from the clipped x0, as diffusers does
+                eps = (x - sa * x0) / s1a
+                x = c0 * x0 + ct * eps + sigma * z
+            else:
+                x = c0 * x0 + ct * x + sigma * z
+            return x, None
+
+        x, _ = jax.lax.scan(body, init_noise, (jnp.asarray(ts), coefs, step_noise))
+        return x

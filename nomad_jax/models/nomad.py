@@ -1,0 +1,111 @@
+"""NoMaD: the vision encoder, the diffusion noise network and the distance head under one parameter tree.
+
+Like the reference there is no end-to-end forward: call `encode`, `predict_noise` and `predict_distance`
+through `model.apply(variables, ..., method=...)`. `__call__` exists only so that `init` creates every
+parameter.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import flax.linen as nn
+import numpy as np
+
+from nomad_jax.config import ModelConfig
+from nomad_jax.models.unet1d import ConditionalUnet1D
+from nomad_jax.models.vision_encoder import VisionEncoder
+
+
+class DistanceHead(nn.Module):
+    """`dist_pred_net`: Linear(D, D/4) ReLU Linear(D/4, D/16) ReLU Linear(D/16, 1); (B, D) -> (B,)."""
+
+    encoding_size: int
+
+    @nn.compact
+    def __call__(self, c: jax.Array) -> jax.Array:
+        d = self.encoding_size
+        x = c.reshape(-1, d)
+        for i, f in ((0, d // 4), (2, d // 16)):
+            x = jax.nn.relu(nn.Dense(f, name=f"network_{i}")(x))
+        return nn.Dense(1, name="network_4")(x)[:, 0]
+
+
+class NoMaD(nn.Module):
+    config: ModelConfig
+
+    def setup(self):
+        self.vision_encoder = VisionEncoder(self.config)
+        self.noise_pred_net = ConditionalUnet1D(self.config)
+        self.dist_pred_net = DistanceHead(self.config.encoding_size)
+
+    def encode(self, obs: jax.Array, goal: jax.Array, goal_mask: jax.Array, train: bool = False) -> jax.Array:
+        """obs (B, T, H, W, 3), goal (B, H, W, 3): ImageNet-normalised float; goal_mask (B,) bool,
+        True hides the goal (the paper's m = 1). Returns c_t (B, D). `train` enables dropout and
+        drop-connect (needs a 'dropout' rng)."""
+        return self.vision_encoder(obs, goal, goal_mask, train)
+
+    def predict_noise(self, noisy_actions: jax.Array, timesteps: jax.Array, context: jax.Array) -> jax.Array:
+        """noisy_actions (B, T, 2) normalised deltas, timesteps (B,) or scalar int, context (B, D) -> eps (B, T, 2)."""
+        return self.noise_pred_net(noisy_actions, timesteps, context)
+
+    def predict_distance(self, context: jax.Array) -> jax.Array:
+        """context (B, D) -> predicted temporal distance (B,), in frames of the training data."""
+        return self.dist_pred_net(context)
+
+    def __call__(self, obs, goal, goal_mask, noisy_actions, timesteps, train: bool = False):
+        c = self.encode(obs, goal, goal_mask, train)
+        return self.predict_noise(noisy_actions, timesteps, c), self.predict_distance(c)
+
+
+def dummy_inputs(config: ModelConfig, batch: int = 1) -> tuple[jax.Array, ...]:
+    """Zero inputs of the right shapes, for `init` and `eval_shape`."""
+    h, w = config.image_size
+    return (jnp.zeros((batch, config.num_frames, h, w, 3)), jnp.zeros((batch, h, w, 3)),
+            jnp.zeros((batch,), bool), jnp.zeros((batch, config.len_traj_pred, config.action_dim)),
+            jnp.zeros((batch,), jnp.int32))
+
+
+def param_shapes(config: ModelConfig) -> dict:
+    """{'params': ShapeDtypeStruct tree} without allocating anything."""
+    return jax.eval_shape(lambda: NoMaD(config).init(jax.random.key(0), *dummy_inputs(config)))
+
+
+def init_variables(config: ModelConfig, seed: int | jax.Array = 0) -> dict:
+    """{'params': NumPy tree} with PyTorch's default initialisation, as the reference trains from.
+
+    Conv / Linear / ConvTranspose kernels and their biases U(+-1/sqrt(fan_in)) (kaiming_uniform, a=sqrt(5));
+    attention in_proj xavier_uniform, attention biases 0; norm scales 1, biases 0. Drawn on the host with
+    NumPy: identical on every process of a multi-host job, and free of the ~20 s XLA:CPU compile that
+    `jit(model.init)` costs. `seed` may be an int or a JAX key.
+    """
+    if not isinstance(seed, int):
+        seed = int(jax.random.randint(seed, (), 0, 2**31 - 1))
+    rng = np.random.default_rng(seed)
+    shapes = param_shapes(config)["params"]
+
+    def init(path, leaf):
+        names = [p.key for p in path]
+        shape, parent, leafname = tuple(leaf.shape), names[-2], names[-1]
+        siblings = _node(shapes, names[:-1])
+        if "kernel" not in siblings:  # a norm layer
+            return (np.ones if leafname == "scale" else np.zeros)(shape, np.float32)
+        if "self_attn" in names and leafname == "bias":
+            return np.zeros(shape, np.float32)
+        if parent == "in_proj":  # torch xavier_uniform on the (3D, D) in_proj_weight
+            bound = np.sqrt(6.0 / (shape[0] + shape[1]))
+        else:
+            bound = 1.0 / np.sqrt(max(int(np.prod(siblings["kernel"].shape[:-1])), 1))
+        return rng.uniform(-bound, bound, shape).astype(np.float32)
+
+    return {"params": jax.tree_util.tree_map_with_path(init, shapes)}
+
+
+def _node(tree: dict, names: list[str]) -> dict:
+    for n in names:
+        tree = tree[n]
+    return tree
+
+
+def count_params(variables) -> int:
+    return sum(int(x.size) for x in jax.tree.leaves(variables))

@@ -1,0 +1,65 @@
+"""The goal-masked observation encoder (reference `NoMaD_ViNT`)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import flax.linen as nn
+
+from nomad_jax.config import ModelConfig
+from nomad_jax.models.efficientnet import EfficientNet
+from nomad_jax.models.transformer import EncoderLayer, sinusoidal_table
+
+
+class Layers(nn.Module):
+    """`sa_encoder`: a stack of pre-LN layers, no final norm (torch nn.TransformerEncoder, norm=None)."""
+
+    config: ModelConfig
+
+    @nn.compact
+    def __call__(self, x: jax.Array, key_valid: jax.Array, train: bool = False) -> jax.Array:
+        cfg = self.config
+        for i in range(cfg.num_layers):
+            x = EncoderLayer(cfg.num_heads, cfg.ff_dim_factor * cfg.encoding_size, cfg.transformer_dropout,
+                             name=f"layers_{i}")(x, key_valid, train)
+        return x
+
+
+class VisionEncoder(nn.Module):
+    """obs (B, T, H, W, 3) + goal (B, H, W, 3) + goal_mask (B,) -> context c_t (B, D).
+
+    Tokens are [o_{t-T+1}, ..., o_t, g] plus a sinusoidal position table. `goal_mask=True` hides the goal
+    token as a key in every layer and from the mean pool, so c_t then does not depend on the goal image.
+    """
+
+    config: ModelConfig
+
+    def setup(self):
+        cfg = self.config
+        enc = dict(width=cfg.width_coefficient, depth=cfg.depth_coefficient,
+                   drop_connect_rate=cfg.drop_connect_rate, dropout_rate=cfg.efficientnet_dropout,
+                   depthwise_impl=cfg.depthwise_impl)
+        self.obs_encoder = EfficientNet(**enc)
+        self.goal_encoder = EfficientNet(**enc)
+        dense = lambda: nn.Dense(cfg.encoding_size)  # noqa: E731
+        self.compress_obs_enc = dense()
+        self.compress_goal_enc = dense()
+        self.sa_encoder = Layers(cfg)
+
+    def __call__(self, obs: jax.Array, goal: jax.Array, goal_mask: jax.Array, train: bool = False) -> jax.Array:
+        cfg = self.config
+        b, t = obs.shape[:2]
+        if t != cfg.num_frames:
+            raise ValueError(f"obs has {t} frames, the model expects context_size + 1 = {cfg.num_frames}")
+        # Goal-fusion token: current frame and goal stacked on channels (current first).
+        obsgoal = jnp.concatenate([obs[:, -1], goal], axis=-1)
+        goal_tok = self.compress_goal_enc(self.goal_encoder(obsgoal, train))[:, None]
+        obs_tok = self.compress_obs_enc(self.obs_encoder(obs.reshape((b * t,) + obs.shape[2:]), train))
+        tokens = jnp.concatenate([obs_tok.reshape(b, t, -1), goal_tok], axis=1)
+        tokens = tokens + sinusoidal_table(t + 1, cfg.encoding_size)[None].astype(tokens.dtype)
+        goal_mask = jnp.asarray(goal_mask, bool).reshape(b)
+        key_valid = jnp.concatenate([jnp.ones((b, t), bool), ~goal_mask[:, None]], axis=1)
+        tokens = self.sa_encoder(tokens, key_valid, train)
+        # Masked mean pool (the reference's 5/4-rescaled mean is exactly this).
+        w = key_valid.astype(tokens.dtype)[..., None]
+        return jnp.sum(tokens * w, axis=1) / jnp.sum(w, axis=1)

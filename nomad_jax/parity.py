@@ -1,0 +1,50 @@
+"""Numerical parity against golden outputs of the reference PyTorch model (`model_cases.npz` layout).
+
+PyTorch layouts in, ours out: obs (B, 3T, H, W) with frames stacked on channels oldest first ->
+(B, T, H, W, 3); goal (B, 3, H, W) -> (B, H, W, 3).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from nomad_jax.config import ModelConfig
+from nomad_jax.diffusion import DDPM
+from nomad_jax.models.nomad import NoMaD
+
+
+def obs_from_torch(obs_nchw: np.ndarray) -> np.ndarray:
+    """(B, 3T, H, W) -> (B, T, H, W, 3)."""
+    b, c, h, w = obs_nchw.shape
+    return np.ascontiguousarray(obs_nchw.reshape(b, c // 3, 3, h, w).transpose(0, 1, 3, 4, 2))
+
+
+def image_from_torch(img_nchw: np.ndarray) -> np.ndarray:
+    """(B, 3, H, W) -> (B, H, W, 3)."""
+    return np.ascontiguousarray(img_nchw.transpose(0, 2, 3, 1))
+
+
+def reference_outputs(config: ModelConfig, variables: dict, cases: dict) -> dict[str, np.ndarray]:
+    """Our outputs for the inputs of a golden case file, keyed like the file's outputs."""
+    model = NoMaD(config)
+    obs, goal = obs_from_torch(cases["obs_img"]), image_from_torch(cases["goal_img"])
+    encode = jax.jit(lambda v, o, g, m: model.apply(v, o, g, m, method=NoMaD.encode))
+    c_ref = jnp.asarray(cases["encoder_out"])  # each head is checked on the reference's own input
+    eps_fn = lambda x, t: model.apply(variables, x, t, c_ref, method=NoMaD.predict_noise)  # noqa: E731
+    return {
+        "encoder_out": np.asarray(encode(variables, obs, goal, cases["goal_hidden"])),
+        "distance_out": np.asarray(model.apply(variables, c_ref, method=NoMaD.predict_distance))[:, None],
+        "unet_out": np.asarray(model.apply(variables, cases["unet_sample"], cases["unet_timestep"], c_ref,
+                                           method=NoMaD.predict_noise)),
+        "sampling_out": np.asarray(jax.jit(lambda a, b: DDPM(config.num_diffusion_iters).sample(eps_fn, a, b))(
+            cases["sampling_init_noise"], cases["sampling_step_noise"])),
+    }
+
+
+def parity_report(config: ModelConfig, variables: dict, npz_path: str) -> dict[str, float]:
+    """{output name: max abs error} against a golden file."""
+    cases = dict(np.load(npz_path))
+    ours = reference_outputs(config, variables, cases)
+    return {k: float(np.max(np.abs(v - cases[k]))) for k, v in ours.items()}

@@ -1,0 +1,51 @@
+"""Shared fixtures. The golden reference data lives beside the checkout in ../shared/reference (or
+$NOMAD_REFERENCE_DIR); it is read in place, never copied into the project."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+REFERENCE = Path(os.environ.get("NOMAD_REFERENCE_DIR", REPO.parent / "shared" / "reference"))
+
+
+@pytest.fixture(scope="session")
+def reference_dir() -> Path:
+    if not (REFERENCE / "nomad_random.pth").is_file():
+        pytest.fail(f"reference fixtures not found at {REFERENCE} (set NOMAD_REFERENCE_DIR)")
+    return REFERENCE
+
+
+@pytest.fixture(scope="session")
+def reference_state_dict(reference_dir):
+    from nomad_jax.convert import read_state_dict
+
+    return read_state_dict(reference_dir / "nomad_random.pth")
+
+
+@pytest.fixture(scope="session")
+def reference_model(reference_dir):
+    """(config, variables) converted from the reference random-weight checkpoint."""
+    from nomad_jax.convert import load_torch_checkpoint
+
+    return load_torch_checkpoint(reference_dir / "nomad_random.pth")
+
+
+@pytest.fixture(scope="session")
+def model_cases(reference_dir) -> dict[str, np.ndarray]:
+    return dict(np.load(reference_dir / "model_cases.npz"))
+
+
+@pytest.fixture(scope="session")
+def tiny_model():
+    """(config, variables) of the `tiny` preset, randomly initialised (seed 0)."""
+    import jax
+
+    from nomad_jax.models import get_model_config, init_variables
+
+    cfg = get_model_config("tiny")
+    return cfg, init_variables(cfg, 0)

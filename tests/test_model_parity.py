@@ -1,0 +1,114 @@
+"""Numerical parity with the reference PyTorch NoMaD on its golden random-weight checkpoint."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from nomad_jax.diffusion import DDPM
+from nomad_jax.models import NoMaD, count_params, get_model_config, init_variables, param_shapes
+from nomad_jax.parity import image_from_torch, obs_from_torch, reference_outputs
+
+
+@pytest.fixture(scope="module")
+def ours(reference_model, model_cases):
+    cfg, variables = reference_model
+    return reference_outputs(cfg, variables, model_cases)
+
+
+@pytest.mark.parametrize("name,tol", [("encoder_out", 1e-4), ("distance_out", 1e-4), ("unet_out", 1e-4),
+                                      ("sampling_out", 1e-3)])
+def test_matches_reference(ours, model_cases, name, tol):
+    assert ours[name].shape == model_cases[name].shape
+    err = np.abs(ours[name] - model_cases[name]).max()
+    assert err < tol, f"{name}: max abs error {err:.3g} >= {tol}"
+
+
+def test_fixture_covers_both_mask_values(model_cases):
+    assert set(model_cases["goal_hidden"].tolist()) == {True, False}
+
+
+def test_chained_heads_match_reference(reference_model, model_cases):
+    """Distance and sampling fed with *our* encoder output, not the reference's: the chain holds too."""
+    cfg, v = reference_model
+    model = NoMaD(cfg)
+
+    @jax.jit
+    def chain(obs, goal, mask, init, z):
+        c = model.apply(v, obs, goal, mask, method=NoMaD.encode)
+        eps_fn = lambda x, t: model.apply(v, x, t, c, method=NoMaD.predict_noise)  # noqa: E731
+        return model.apply(v, c, method=NoMaD.predict_distance), DDPM(10).sample(eps_fn, init, z)
+
+    d, x0 = chain(obs_from_torch(model_cases["obs_img"]), image_from_torch(model_cases["goal_img"]),
+                  model_cases["goal_hidden"], model_cases["sampling_init_noise"], model_cases["sampling_step_noise"])
+    np.testing.assert_allclose(d, model_cases["distance_out"][:, 0], atol=1e-4)
+    np.testing.assert_allclose(x0, model_cases["sampling_out"], atol=1e-3)
+
+
+def test_goal_hidden_context_ignores_goal(reference_model, model_cases):
+    cfg, v = reference_model
+    model = NoMaD(cfg)
+    obs = obs_from_torch(model_cases["obs_img"])
+    goal = image_from_torch(model_cases["goal_img"])
+    other = np.random.default_rng(0).normal(size=goal.shape).astype(np.float32) * 3
+    enc = jax.jit(lambda g, m: model.apply(v, obs, g, m, method=NoMaD.encode))
+    hidden = jnp.ones(3, bool)
+    np.testing.assert_array_equal(enc(goal, hidden), enc(other, hidden))
+    shown = jnp.zeros(3, bool)
+    assert (np.abs(enc(goal, shown) - enc(other, shown)).max(axis=1) > 1e-3).all()  # used when shown
+
+
+def test_nomad_preset_parameter_count():
+    cfg = get_model_config("nomad")
+    shapes = param_shapes(cfg)
+    assert count_params(shapes) == 15_697_915
+
+
+def test_train_mode_is_stochastic_and_eval_deterministic(tiny_model):
+    cfg, v = tiny_model
+    model = NoMaD(cfg)
+    h, w = cfg.image_size
+    rng = np.random.default_rng(1)
+    obs = rng.normal(size=(2, cfg.num_frames, h, w, 3)).astype(np.float32)
+    goal = rng.normal(size=(2, h, w, 3)).astype(np.float32)
+    mask = np.array([False, True])
+    enc = jax.jit(lambda: model.apply(v, obs, goal, mask, method=NoMaD.encode))
+    e1, e2 = enc(), enc()
+    np.testing.assert_array_equal(e1, e2)
+    train = jax.jit(lambda k: model.apply(v, obs, goal, mask, True, method=NoMaD.encode, rngs={"dropout": k}))
+    t1, t2 = train(jax.random.key(1)), train(jax.random.key(2))
+    assert np.abs(t1 - t2).max() > 1e-4 and np.abs(t1 - e1).max() > 1e-4
+
+
+def test_wrong_frame_count_is_refused(tiny_model):
+    cfg, v = tiny_model
+    h, w = cfg.image_size
+    with pytest.raises(ValueError, match="frames"):
+        NoMaD(cfg).apply(v, np.zeros((1, 2, h, w, 3)), np.zeros((1, h, w, 3)), np.zeros(1, bool),
+                         method=NoMaD.encode)
+
+
+def test_depthwise_implementations_agree():
+    from nomad_jax.models.layers import DepthwiseConv2D
+
+    x = jax.random.normal(jax.random.key(0), (2, 12, 12, 8))
+    for k, s in ((3, 1), (3, 2), (5, 2), (5, 1)):
+        shift, conv = DepthwiseConv2D(k, s, "shift"), DepthwiseConv2D(k, s, "conv")
+        p = shift.init(jax.random.key(1), x)
+        np.testing.assert_allclose(shift.apply(p, x), conv.apply(p, x), atol=1e-5)
+
+
+def test_init_follows_pytorch_defaults():
+    cfg = get_model_config("tiny")
+    p = init_variables(cfg, 0)["params"]
+    enc = p["vision_encoder"]
+    np.testing.assert_array_equal(enc["obs_encoder"]["_bn0"]["scale"], 1.0)
+    np.testing.assert_array_equal(enc["sa_encoder"]["layers_0"]["self_attn"]["in_proj"]["bias"], 0.0)
+    k = enc["compress_obs_enc"]["kernel"]  # U(+-1/sqrt(fan_in))
+    bound = 1 / np.sqrt(k.shape[0])
+    assert np.abs(k).max() <= bound and np.abs(k).max() > 0.9 * bound
+    b = p["noise_pred_net"]["final_conv_1"]["bias"]
+    assert 0 < np.abs(b).max() <= 1 / np.sqrt(p["noise_pred_net"]["final_conv_1"]["kernel"].shape[1])
+    q = init_variables(cfg, 0)["params"]
+    np.testing.assert_array_equal(k, q["vision_encoder"]["compress_obs_enc"]["kernel"])  # deterministic
+    assert jax.tree.structure(p) == jax.tree.structure(param_shapes(cfg)["params"])
