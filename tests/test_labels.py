@@ -1,0 +1,110 @@
+"""Labels and preprocessing against the reference sampler's golden outputs (gnm_tiny)."""
+
+import json
+import pickle
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from nomad_jax.config import ActionStats
+from nomad_jax.data.labels import compute_labels, context_times, sample_times
+from nomad_jax.data.preprocess import crop_and_resize, decode_jpeg, preprocess_image
+
+
+@pytest.fixture(scope="module")
+def cases(reference_dir):
+    meta = json.loads((reference_dir / "data_cases.json").read_text())
+    return meta, dict(np.load(reference_dir / "data_cases.npz"))
+
+
+def _traj(reference_dir, name):
+    with open(reference_dir / "gnm_tiny" / "data" / name / "traj_data.pkl", "rb") as f:
+        return pickle.load(f)
+
+
+def test_labels_match_reference(cases, reference_dir):
+    meta, ref = cases
+    stats = ActionStats(min=tuple(meta["action_stats"]["min"]), max=tuple(meta["action_stats"]["max"]))
+    for i, q in enumerate(meta["queries"]):
+        traj = _traj(reference_dir, q["trajectory"])
+        out = compute_labels(traj["position"], traj["yaw"], q["time"], q["goal_time"], q["goal_is_negative"],
+                             metric_waypoint_spacing=meta["metric_waypoint_spacing"],
+                             waypoint_spacing=meta["waypoint_spacing"], len_traj_pred=meta["len_traj_pred"],
+                             max_goal_distance=meta["distance_range"][1],
+                             action_distance_range=tuple(meta["action_distance_range"]), action_stats=stats)
+        np.testing.assert_allclose(out["actions"], ref["actions"][i], atol=1e-5)
+        np.testing.assert_allclose(out["normalized_deltas"], ref["normalized_deltas"][i], atol=1e-5)
+        np.testing.assert_allclose(out["goal_pos"], ref["goal_pos"][i], atol=1e-5)
+        assert out["distance"] == ref["distance"][i]
+        assert out["action_mask"] == bool(ref["action_mask"][i])
+
+
+def test_sample_index_size_matches_reference(cases, reference_dir):
+    meta, _ = cases
+    names = (reference_dir / "gnm_tiny" / "split" / "traj_names.txt").read_text().split()
+    total = sum(len(sample_times(len(_traj(reference_dir, n)["position"]), context_size=meta["context_size"],
+                                 len_traj_pred=meta["len_traj_pred"], end_slack=meta["end_slack"]))
+                for n in names)
+    assert total == meta["samples_index_size"]
+    assert context_times(10).tolist() == [7, 8, 9, 10]
+
+
+def test_labels_invariant_to_world_rotation():
+    rng = np.random.default_rng(0)
+    pos = np.cumsum(rng.normal(size=(30, 2)), axis=0)
+    yaw = rng.uniform(-np.pi, np.pi, 30)
+    a = compute_labels(pos, yaw, 5, 12, False, metric_waypoint_spacing=0.3)
+    r = np.array([[0, -1], [1, 0]])  # rotate the world by +90 degrees
+    b = compute_labels(pos @ r.T + 7.0, yaw + np.pi / 2, 5, 12, False, metric_waypoint_spacing=0.3)
+    np.testing.assert_allclose(a["actions"], b["actions"], atol=1e-5)
+
+
+def test_images_match_reference(cases, reference_dir):
+    meta, ref = cases
+    frames = lambda traj, t: decode_jpeg((reference_dir / "gnm_tiny" / "data" / traj / f"{t}.jpg").read_bytes())  # noqa: E731
+    for i, q in enumerate(meta["queries"]):
+        for j, t in enumerate(context_times(q["time"])):
+            got = preprocess_image(frames(q["trajectory"], t))
+            want = ref["obs_image"][i, 3 * j: 3 * j + 3].transpose(1, 2, 0)
+            assert np.abs(got - want).mean() < 0.01
+        goal = preprocess_image(frames(q["goal_trajectory"], q["goal_time"]))
+        assert np.abs(goal - ref["goal_image"][i].transpose(1, 2, 0)).mean() < 0.01
+
+
+@pytest.mark.parametrize("h,w,keep", [
+    (120, 160, (0, 0, 120, 160)),   # 4:3: untouched
+    (100, 200, (0, 34, 100, 167)),  # wider than 4:3: 133 centre columns, offset round(33.5) = 34
+    (200, 100, (62, 0, 137, 100)),  # portrait: centre rows (w * 3/4 = 75 high)
+])
+def test_crop_geometry(h, w, keep):
+    """A frame that is white exactly inside the expected crop window resizes to all white."""
+    frame = np.zeros((h, w, 3), np.uint8)
+    t, l, b, r = keep
+    frame[t:b, l:r] = 255
+    out = crop_and_resize(frame, (32, 32))
+    assert out.shape == (32, 32, 3) and out.min() >= 250
+
+
+def test_crop_between_1_and_4_3_zero_pads():
+    """torchvision centre_crop pads with zeros when the crop is larger than the frame (1 < w/h < 4/3)."""
+    frame = np.full((120, 130, 3), 255, np.uint8)  # h * 4/3 = 160 > 130: pads 15 px each side
+    out = crop_and_resize(frame, (120, 160))
+    assert out[:, :10].max() < 5 and out[:, -10:].max() < 5 and out[:, 20:-20].min() > 250
+
+
+def test_bad_frames():
+    with pytest.raises(ValueError, match="uint8"):
+        preprocess_image(np.zeros((10, 10, 3), np.float32))
+    with pytest.raises(ValueError, match="RGB"):
+        preprocess_image(np.zeros((10, 10), np.uint8))
+    with pytest.raises(ValueError, match="cannot decode"):
+        decode_jpeg(b"\xff\xd8\xff garbage")
+
+
+def test_robot_path_imports_without_tensorflow():
+    code = ("import sys, nomad_jax.data.labels, nomad_jax.data.preprocess; "
+            "bad = [m for m in ('tensorflow', 'torch', 'jax') if m in sys.modules]; assert not bad, bad")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
