@@ -49,3 +49,13 @@ def tiny_model():
 
     cfg = get_model_config("tiny")
     return cfg, init_variables(cfg, 0)
+
+
+@pytest.fixture(scope="session")
+def gnm_tiny_rlds(reference_dir, tmp_path_factory) -> Path:
+    """../shared/reference/gnm_tiny converted to RLDS (as dataset 'recon', split seed 0)."""
+    from nomad_jax.data.convert import convert_gnm
+
+    out = tmp_path_factory.mktemp("rlds") / "gnm_tiny"
+    convert_gnm(reference_dir / "gnm_tiny" / "data", out, dataset_name="recon", split_seed=0, progress=False)
+    return out

@@ -1,0 +1,1 @@
+"""Benchmarks: `python -m nomad_jax.bench {data,inference,train,sim} ...`, each printing one JSON object."""

@@ -1,0 +1,71 @@
+"""Reading datasets in the GNM processed layout: `<traj>/0.jpg ... N-1.jpg` + `traj_data.pkl`."""
+
+from __future__ import annotations
+
+import pickle
+from pathlib import Path
+
+import numpy as np
+
+from nomad_jax.data.preprocess import decode_jpeg
+
+
+class TrajectoryError(ValueError):
+    """One trajectory cannot be used; the message says why."""
+
+
+def list_trajectories(root: str | Path) -> list[str]:
+    """Every sub-directory holding a `traj_data.pkl`, sorted by name."""
+    root = Path(root)
+    if not root.is_dir():
+        raise FileNotFoundError(f"GNM dataset directory not found: {root}")
+    return sorted(p.parent.name for p in root.glob("*/traj_data.pkl"))
+
+
+def split_trajectories(names: list[str], seed: int, train_fraction: float = 0.8) -> dict[str, list[str]]:
+    """Reproducible version of the reference's `data_split.py` (which shuffles without a seed)."""
+    order = np.random.default_rng(seed).permutation(len(names))
+    shuffled = [names[i] for i in order]
+    n_train = int(train_fraction * len(names))
+    return {"train": sorted(shuffled[:n_train]), "test": sorted(shuffled[n_train:])}
+
+
+def read_trajectory(traj_dir: str | Path, verify_frames: bool = True) -> dict:
+    """{jpegs: [bytes], position (N, 2) float64, yaw (N,) float64}; with `verify_frames` every frame is
+    decoded once to check it.
+
+    Raises TrajectoryError naming the problem: unreadable pickle, missing keys, NaN / Inf pose, shape or
+    length mismatch between frames and poses, missing or corrupt frame.
+    """
+    traj_dir = Path(traj_dir)
+    try:
+        with open(traj_dir / "traj_data.pkl", "rb") as f:
+            data = pickle.load(f)
+    except Exception as e:
+        raise TrajectoryError(f"unreadable traj_data.pkl ({e})") from e
+    if not isinstance(data, dict) or "position" not in data or "yaw" not in data:
+        raise TrajectoryError("traj_data.pkl lacks 'position' or 'yaw'")
+    pos, yaw = np.asarray(data["position"], np.float64), np.asarray(data["yaw"], np.float64)
+    if yaw.ndim == 2 and yaw.shape[1] == 1:
+        yaw = yaw[:, 0]
+    if pos.ndim != 2 or pos.shape[1] < 2 or yaw.ndim != 1 or len(yaw) != len(pos):
+        raise TrajectoryError(f"pose shapes position {pos.shape} / yaw {np.shape(data['yaw'])} do not match")
+    pos = pos[:, :2]
+    if not (np.isfinite(pos).all() and np.isfinite(yaw).all()):
+        raise TrajectoryError("NaN or Inf in position / yaw")
+    frames = sorted((int(p.stem) for p in traj_dir.glob("*.jpg") if p.stem.isdigit()))
+    if frames != list(range(len(pos))):
+        missing = sorted(set(range(len(pos))) - set(frames))
+        extra = sorted(set(frames) - set(range(len(pos))))
+        raise TrajectoryError(f"{len(pos)} poses but frames do not match: missing {missing[:5]}"
+                              f"{'...' if len(missing) > 5 else ''}, extra {extra[:5]}")
+    jpegs = []
+    for i in range(len(pos)):
+        b = (traj_dir / f"{i}.jpg").read_bytes()
+        try:
+            if verify_frames:
+                decode_jpeg(b)
+        except ValueError as e:
+            raise TrajectoryError(f"frame {i}.jpg: {e}") from e
+        jpegs.append(b)
+    return {"jpegs": jpegs, "position": pos, "yaw": yaw}

@@ -1,0 +1,216 @@
+"""The training / evaluation input pipeline: RLDS episodes -> sampled, labelled, decoded batches.
+
+Layered like Octo's data layer:
+  1. trajectory level: read this process's shard of episodes (frames stay JPEG bytes), and for each
+     episode draw the reference sampler's (current time, goal) pairs and labels with `compute_labels`;
+  2. sample level: shuffle the small encoded samples, pair negatives (goal offset 0) with frames drawn from
+     a shuffled stream of the split's frames (any trajectory, as the reference's goals_index), mix datasets;
+  3. frame level: decode only the 5 frames a sample needs, 4:3 centre crop and resize (`crop_and_resize`,
+     the same function the robot uses), batch, prefetch.
+
+Determinism: for a given seed and process count every process sees the same batches on every run
+(seeded shuffles, deterministic parallel maps, goals drawn from NumPy generators keyed by
+(seed, dataset, episode visit)). Processes read disjoint episode shards (`tfds.even_splits`).
+
+Memory knobs (DataConfig): `shuffle_buffer` encoded samples (~5 JPEGs each), `negative_buffer` frames,
+`prefetch` decoded batches, `num_parallel_calls` decode threads, `ram_budget_gb` for tf.data autotuning.
+
+Batch layout (B = host-local batch size, T = context_size + 1, (H, W) = image_size):
+  obs uint8 (B, T, H, W, 3) oldest first; goal uint8 (B, H, W, 3)   -- `to_model_input` on device
+  actions float32 (B, L, 2); normalized_deltas float32 (B, L, 2); distance int32 (B,);
+  action_mask bool (B,); goal_pos float32 (B, 2); goal_is_negative bool (B,); dataset_index int32 (B,)
+  provenance: episode_id int64, time int32, goal_episode_id int64, goal_time int32 (B,)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Sequence
+
+import numpy as np
+
+from nomad_jax.config import ActionStats
+from nomad_jax.data.labels import compute_labels, context_times, sample_goal_offsets, sample_times
+from nomad_jax.data.preprocess import crop_and_resize, decode_jpeg
+from nomad_jax.data.registry import DatasetSpec, resolve
+from nomad_jax.data.tf_setup import import_tf
+
+
+@dataclasses.dataclass(frozen=True)
+class DataConfig:
+    datasets: tuple[str, ...] = ("minisim",)  # registry names or TFDS directories
+    weights: tuple[float, ...] = ()  # sampling weights; empty: proportional to episode counts
+    image_size: tuple[int, int] = (96, 96)  # (height, width)
+    context_size: int = 3
+    len_traj_pred: int = 8
+    waypoint_spacing: int = 1
+    max_goal_distance: int = 20
+    action_distance_range: tuple[int, int] = (3, 20)
+    action_stats: ActionStats = ActionStats()
+    shuffle_buffer: int = 5000
+    negative_buffer: int = 1000
+    num_parallel_calls: int = -1  # -1: tf.data.AUTOTUNE
+    prefetch: int = 2
+    ram_budget_gb: float = 4.0
+
+
+def _get(tree, key: str):
+    for k in key.split("/"):
+        tree = tree[k]
+    return tree
+
+
+def _nested(key: str, leaf):
+    out = leaf
+    for k in reversed(key.split("/")):
+        out = {k: out}
+    return out
+
+
+def _label_arrays(cfg: DataConfig, spec: DatasetSpec, seed: int, dataset_index: int):
+    """NumPy: one episode's (position, yaw, visit) -> per-sample times, goal times and labels."""
+
+    def fn(position, yaw, visit):
+        n = len(position)
+        times = sample_times(n, context_size=cfg.context_size, waypoint_spacing=cfg.waypoint_spacing,
+                             len_traj_pred=cfg.len_traj_pred, end_slack=spec.end_slack)
+        rng = np.random.default_rng([seed, dataset_index, int(visit)])
+        offsets = sample_goal_offsets(rng, n, times, waypoint_spacing=cfg.waypoint_spacing,
+                                      max_goal_distance=cfg.max_goal_distance)
+        negative = offsets == 0
+        goal_times = times + offsets * cfg.waypoint_spacing  # = time for negatives (goal comes later)
+        labels = [compute_labels(position, yaw, int(t), int(g), bool(neg),
+                                 metric_waypoint_spacing=spec.metric_waypoint_spacing,
+                                 waypoint_spacing=cfg.waypoint_spacing, len_traj_pred=cfg.len_traj_pred,
+                                 max_goal_distance=cfg.max_goal_distance,
+                                 action_distance_range=cfg.action_distance_range, action_stats=cfg.action_stats)
+                  for t, g, neg in zip(times, goal_times, negative)]
+        ctx = np.stack([context_times(int(t), context_size=cfg.context_size,
+                                      waypoint_spacing=cfg.waypoint_spacing) for t in times]) if len(times) \
+            else np.zeros((0, cfg.context_size + 1), np.int64)
+        stack = lambda k, dt, shape: (np.stack([l[k] for l in labels]).astype(dt) if labels  # noqa: E731
+                                      else np.zeros((0,) + shape, dt))
+        return (times.astype(np.int32), goal_times.astype(np.int32), negative, ctx.astype(np.int32),
+                stack("actions", np.float32, (cfg.len_traj_pred, 2)),
+                stack("normalized_deltas", np.float32, (cfg.len_traj_pred, 2)),
+                np.array([l["distance"] for l in labels], np.int32),
+                np.array([l["action_mask"] for l in labels], bool),
+                stack("goal_pos", np.float32, (2,)))
+
+    return fn
+
+
+def _trajectories(spec: DatasetSpec, split: str, process_index: int, process_count: int):
+    tf, tfds = import_tf()
+    builder = tfds.builder_from_directory(spec.path)
+    expr = spec.split(split)
+    base = expr.split("[")[0]
+    if base not in builder.info.splits:
+        raise ValueError(f"dataset {spec.name!r} at {spec.path} has no split {base!r} "
+                         f"(it has {sorted(builder.info.splits)})")
+    sub = tfds.even_splits(expr, n=process_count)[process_index]
+    ds = builder.as_dataset(split=sub, shuffle_files=False,
+                            decoders={"steps": _nested(spec.image_key, tfds.decode.SkipDecoding())},
+                            read_config=tfds.ReadConfig(add_tfds_id=True, shuffle_seed=0))
+    has_id = "episode_metadata" in builder.info.features and \
+        "episode_id" in builder.info.features["episode_metadata"]
+
+    def to_traj(ep):
+        steps = ep["steps"].batch(1 << 30).get_single_element()
+        eid = ep["episode_metadata"]["episode_id"] if has_id else \
+            tf.strings.to_hash_bucket_fast(ep["tfds_id"], 1 << 62)
+        return {"images": _get(steps, spec.image_key),
+                "position": tf.cast(_get(steps, spec.position_key), tf.float64)[:, :2],
+                "yaw": tf.reshape(tf.cast(_get(steps, spec.yaw_key), tf.float64), [-1]),
+                "episode_id": tf.cast(eid, tf.int64)}
+
+    return ds.map(to_traj), builder.info.splits[sub].num_examples
+
+
+def _samples(cfg: DataConfig, spec: DatasetSpec, dataset_index: int, split: str, seed: int, train: bool,
+             process_index: int, process_count: int):
+    """One dataset's stream of encoded, labelled samples with negatives resolved."""
+    tf, _ = import_tf()
+    trajs, n_eps = _trajectories(spec, split, process_index, process_count)
+    label_fn = _label_arrays(cfg, spec, seed * 1000 + process_index, dataset_index)
+    out_types = (tf.int32, tf.int32, tf.bool, tf.int32, tf.float32, tf.float32, tf.int32, tf.bool, tf.float32)
+    names = ("time", "goal_time", "goal_is_negative", "ctx", "actions", "normalized_deltas", "distance",
+             "action_mask", "goal_pos")
+
+    def expand(visit, tr):
+        arrays = dict(zip(names, tf.numpy_function(label_fn, [tr["position"], tr["yaw"], visit], out_types)))
+        s = tf.shape(arrays["time"])[0]
+        return tf.data.Dataset.from_tensor_slices({
+            **{k: v for k, v in arrays.items() if k != "ctx"},
+            "obs_jpeg": tf.gather(tr["images"], arrays["ctx"]),
+            "goal_jpeg": tf.gather(tr["images"], arrays["goal_time"]),
+            "episode_id": tf.fill([s], tr["episode_id"]), "goal_episode_id": tf.fill([s], tr["episode_id"]),
+            "dataset_index": tf.fill([s], dataset_index)})
+
+    samples = (trajs.repeat() if train else trajs).enumerate().flat_map(expand)
+    frames = trajs.repeat().flat_map(lambda tr: tf.data.Dataset.from_tensor_slices({
+        "jpeg": tr["images"], "time": tf.range(tf.shape(tr["images"])[0], dtype=tf.int32),
+        "episode_id": tf.fill(tf.shape(tr["images"]), tr["episode_id"])}))
+    if train:
+        samples = samples.shuffle(cfg.shuffle_buffer, seed=seed)
+        frames = frames.shuffle(cfg.negative_buffer, seed=seed + 1)
+
+    def resolve_negative(s, f):
+        neg = s["goal_is_negative"]
+        return {**s, "goal_jpeg": tf.where(neg, f["jpeg"], s["goal_jpeg"]),
+                "goal_time": tf.where(neg, f["time"], s["goal_time"]),
+                "goal_episode_id": tf.where(neg, f["episode_id"], s["goal_episode_id"])}
+
+    return tf.data.Dataset.zip(samples, frames).map(resolve_negative), n_eps
+
+
+def make_dataset(cfg: DataConfig, split: str, batch_size: int, *, seed: int = 0, train: bool = True,
+                 process_index: int = 0, process_count: int = 1, drop_remainder: bool = True):
+    """A tf.data.Dataset of host-local batches (layout in the module docstring).
+
+    train=True: infinite, shuffled, fresh goals on every pass. train=False: one deterministic pass.
+    """
+    tf, _ = import_tf()
+    specs = [resolve(d) for d in cfg.datasets]
+    streams, sizes = zip(*[_samples(cfg, s, i, split, seed, train, process_index, process_count)
+                           for i, s in enumerate(specs)])
+    if len(streams) == 1:
+        ds = streams[0]
+    else:
+        weights = list(cfg.weights) or [float(n) for n in sizes]
+        if len(weights) != len(streams):
+            raise ValueError(f"{len(weights)} weights for {len(streams)} datasets")
+        ds = tf.data.Dataset.sample_from_datasets(list(streams), weights=weights, seed=seed,
+                                                  stop_on_empty_dataset=not train)
+    size = tuple(cfg.image_size)
+
+    def decode(obs_jpegs, goal_jpeg):
+        obs = np.stack([crop_and_resize(decode_jpeg(b), size) for b in obs_jpegs])
+        return obs, crop_and_resize(decode_jpeg(goal_jpeg), size)
+
+    def frame_transform(s):
+        obs, goal = tf.numpy_function(decode, [s["obs_jpeg"], s["goal_jpeg"]], (tf.uint8, tf.uint8))
+        out = {k: v for k, v in s.items() if not k.endswith("_jpeg")}
+        out["obs"] = tf.ensure_shape(obs, (cfg.context_size + 1,) + size + (3,))
+        out["goal"] = tf.ensure_shape(goal, size + (3,))
+        for k, shape in (("actions", (cfg.len_traj_pred, 2)), ("normalized_deltas", (cfg.len_traj_pred, 2)),
+                         ("goal_pos", (2,))):
+            out[k] = tf.ensure_shape(out[k], shape)
+        return out
+
+    par = tf.data.AUTOTUNE if cfg.num_parallel_calls < 0 else cfg.num_parallel_calls
+    ds = ds.map(frame_transform, num_parallel_calls=par, deterministic=True)
+    ds = ds.batch(batch_size, drop_remainder=drop_remainder).prefetch(cfg.prefetch)
+    opts = tf.data.Options()
+    opts.deterministic = True
+    opts.autotune.ram_budget = int(cfg.ram_budget_gb * 2**30)
+    return ds.with_options(opts)
+
+
+def iterate(cfg: DataConfig, split: str, batch_size: int, **kw):
+    """NumPy batches (dicts of np.ndarray)."""
+    return make_dataset(cfg, split, batch_size, **kw).as_numpy_iterator()
+
+
+def dataset_specs(names: Sequence[str]) -> list[DatasetSpec]:
+    return [resolve(n) for n in names]

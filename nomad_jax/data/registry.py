@@ -1,0 +1,82 @@
+"""The dataset registry (`data/datasets.json` at the repository root) and name / path resolution."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from pathlib import Path
+
+REGISTRY_FILE = Path(os.environ.get("NOMAD_DATA_REGISTRY",
+                                    Path(__file__).resolve().parents[2] / "data" / "datasets.json"))
+CONVERSION_FILE = "nomad_conversion.json"  # written beside dataset_info.json by our converters
+
+
+@dataclasses.dataclass(frozen=True)
+class DatasetSpec:
+    name: str
+    path: str
+    metric_waypoint_spacing: float
+    end_slack: int = 0
+    format: str = "rlds"
+    image_key: str = "observation/image"
+    position_key: str = "observation/position"
+    yaw_key: str = "observation/yaw"
+    splits: tuple[tuple[str, str], ...] = (("train", "train"), ("test", "test"))
+
+    def split(self, name: str) -> str:
+        """The TFDS split expression for 'train' / 'test' (or any expression passed through)."""
+        return dict(self.splits).get(name, name)
+
+
+def load_registry(path: Path = REGISTRY_FILE) -> dict[str, dict]:
+    return {k: v for k, v in json.loads(Path(path).read_text()).items() if not k.startswith("_")}
+
+
+def _is_tfds_dir(path: str) -> bool:
+    if path.startswith("gs://"):
+        return True
+    return (Path(path) / "dataset_info.json").is_file()
+
+
+def _spec(name: str, path: str, entry: dict) -> DatasetSpec:
+    fields = {f.name for f in dataclasses.fields(DatasetSpec)}
+    kw = {k: v for k, v in entry.items() if k in fields and k not in ("name", "path")}
+    if "splits" in kw:
+        kw["splits"] = tuple(sorted(kw["splits"].items()))
+    return DatasetSpec(name=name, path=path, **kw)
+
+
+def resolve(name_or_path: str) -> DatasetSpec:
+    """A registry name (located at $NOMAD_DATA_DIR/<name>, else its registered path) or a TFDS directory.
+
+    A directory written by our converters carries its own spacing in `nomad_conversion.json`; any other
+    directory must be named like a registry entry (its dataset_info name) to get its spacing.
+    """
+    reg = load_registry()
+    if name_or_path in reg:
+        entry = reg[name_or_path]
+        path = None
+        if os.environ.get("NOMAD_DATA_DIR"):
+            path = str(Path(os.environ["NOMAD_DATA_DIR"]) / name_or_path)
+        path = path if path and _is_tfds_dir(path) else entry.get("path")
+        if not path or not _is_tfds_dir(path):
+            raise FileNotFoundError(
+                f"dataset {name_or_path!r} is registered but not found (looked in $NOMAD_DATA_DIR/{name_or_path} "
+                f"and {entry.get('path')!r}); convert it with `python -m nomad_jax.data.convert` or pass --data PATH")
+        return _spec(name_or_path, path, entry)
+    if _is_tfds_dir(name_or_path):
+        conv = Path(name_or_path) / CONVERSION_FILE
+        if conv.is_file():
+            meta = json.loads(conv.read_text())
+            entry = dict(reg.get(meta["dataset_name"], {}))
+            entry.update(metric_waypoint_spacing=meta["metric_waypoint_spacing"],
+                         end_slack=meta.get("end_slack", entry.get("end_slack", 0)))
+            return _spec(meta["dataset_name"], str(name_or_path), entry)
+        info = json.loads((Path(name_or_path) / "dataset_info.json").read_text())
+        if info.get("name") in reg:
+            return _spec(info["name"], str(name_or_path), reg[info["name"]])
+        raise ValueError(f"{name_or_path}: dataset {info.get('name')!r} is not in the registry "
+                         f"({REGISTRY_FILE}); add an entry with its metric_waypoint_spacing")
+    raise ValueError(f"unknown dataset {name_or_path!r}: not a registry name ({', '.join(sorted(reg))}) "
+                     "and not a TFDS dataset directory (no dataset_info.json)")

@@ -1,0 +1,96 @@
+"""The RLDS episode schema our converters write, and an atomic writer.
+
+Each episode: `steps` with `observation/{image (JPEG, original size), position (2,) m, yaw (1,) rad}`,
+`is_first`, `is_last`; `episode_metadata` with `trajectory`, `dataset_name`, `metric_waypoint_spacing`,
+`episode_id`. The same observation keys as Open X-Embodiment's `berkeley_gnm_*`, so one reader serves both.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Iterable, Iterator
+
+import numpy as np
+
+from nomad_jax.data.registry import CONVERSION_FILE
+from nomad_jax.data.tf_setup import import_tf
+
+VERSION = "1.0.0"
+
+
+def episode_features():
+    _, tfds = import_tf()
+    enc = tfds.features.Encoding.BYTES
+    return tfds.features.FeaturesDict({
+        "steps": tfds.features.Dataset({
+            "observation": tfds.features.FeaturesDict({
+                "image": tfds.features.Image(shape=(None, None, 3), encoding_format="jpeg"),
+                # BYTES encoding keeps float64 exact (a tf.train float_list is float32).
+                "position": tfds.features.Tensor(shape=(2,), dtype=np.float64, encoding=enc),
+                "yaw": tfds.features.Tensor(shape=(1,), dtype=np.float64, encoding=enc),
+            }),
+            "is_first": np.bool_,
+            "is_last": np.bool_,
+        }),
+        "episode_metadata": tfds.features.FeaturesDict({
+            "trajectory": tfds.features.Text(),
+            "dataset_name": tfds.features.Text(),
+            "metric_waypoint_spacing": np.float32,
+            "episode_id": np.int64,
+        }),
+    })
+
+
+def make_episode(jpegs: list[bytes], positions: np.ndarray, yaws: np.ndarray, *, trajectory: str,
+                 dataset_name: str, metric_waypoint_spacing: float, episode_id: int) -> dict:
+    n = len(jpegs)
+    yaws = np.asarray(yaws, np.float64).reshape(n, 1)
+    steps = [{"observation": {"image": jpegs[i], "position": np.asarray(positions[i], np.float64),
+                              "yaw": yaws[i]}, "is_first": i == 0, "is_last": i == n - 1} for i in range(n)]
+    return {"steps": steps, "episode_metadata": {"trajectory": trajectory, "dataset_name": dataset_name,
+                                                 "metric_waypoint_spacing": metric_waypoint_spacing,
+                                                 "episode_id": episode_id}}
+
+
+def write_rlds(out_dir: str | Path, dataset_name: str, splits: dict[str, Iterable[dict]], *, description: str,
+               conversion_meta: dict, overwrite: bool = False) -> Path:
+    """Writes the episodes of each split as a TFDS dataset directory at `out_dir`.
+
+    Written into a staging directory beside `out_dir` and moved into place only when complete, so an
+    interrupted conversion never leaves a dataset that looks complete. `conversion_meta` (split seed,
+    skipped trajectories, spacing, ...) is stored as `nomad_conversion.json` next to `dataset_info.json`;
+    it is filled in by the generators while they run, so it is written last.
+    """
+    _, tfds = import_tf()
+
+    out_dir = Path(out_dir).absolute()
+    if out_dir.exists() and any(out_dir.iterdir()):
+        if not overwrite:
+            raise FileExistsError(f"{out_dir} is not empty; pass --overwrite to replace it")
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    staging = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
+    try:
+        keyed = {split: _keyed(eps) for split, eps in splits.items()}
+        tfds.dataset_builders.store_as_tfds_dataset(
+            name=_builder_name(dataset_name), version=VERSION, features=episode_features(), split_datasets=keyed,
+            data_dir=str(staging), description=description, disable_shuffling=True)
+        built = staging / _builder_name(dataset_name) / VERSION
+        (built / CONVERSION_FILE).write_text(json.dumps(conversion_meta, indent=2))
+        if out_dir.exists():
+            shutil.rmtree(out_dir)
+        built.rename(out_dir)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    return out_dir
+
+
+def _keyed(episodes: Iterable[dict]) -> Iterator[tuple[int, dict]]:
+    for i, ep in enumerate(episodes):
+        yield i, ep
+
+
+def _builder_name(dataset_name: str) -> str:
+    return "".join(c if c.isalnum() else "_" for c in dataset_name.lower())

@@ -1,0 +1,208 @@
+"""GNM -> RLDS conversion and the tf.data pipeline on the reference's gnm_tiny."""
+
+import json
+import pickle
+import shutil
+
+import numpy as np
+import pytest
+
+from nomad_jax.data.convert import convert_gnm
+from nomad_jax.data.labels import compute_labels, context_times
+from nomad_jax.data.pipeline import DataConfig, iterate
+from nomad_jax.data.preprocess import crop_and_resize, decode_jpeg
+from nomad_jax.data.registry import resolve
+
+SMALL = dict(shuffle_buffer=64, negative_buffer=32)
+
+
+def _pickle(reference_dir, name):
+    with open(reference_dir / "gnm_tiny" / "data" / name / "traj_data.pkl", "rb") as f:
+        return pickle.load(f)
+
+
+def _names(rlds_dir):
+    meta = json.loads((rlds_dir / "nomad_conversion.json").read_text())
+    return sorted(meta["splits"]["train"] + meta["splits"]["test"]), meta
+
+
+def test_conversion_roundtrip(gnm_tiny_rlds, reference_dir):
+    import tensorflow_datasets as tfds
+
+    names, meta = _names(gnm_tiny_rlds)
+    assert names == sorted((reference_dir / "gnm_tiny" / "split" / "traj_names.txt").read_text().split())
+    assert meta["split_seed"] == 0 and meta["metric_waypoint_spacing"] == 0.25 and not meta["skipped"]
+    builder = tfds.builder_from_directory(str(gnm_tiny_rlds))
+    seen = {}
+    for split in ("train", "test"):
+        for ep in tfds.as_numpy(builder.as_dataset(split=split)):
+            name = ep["episode_metadata"]["trajectory"].decode()
+            steps = list(ep["steps"])
+            ref = _pickle(reference_dir, name)
+            pos = np.stack([s["observation"]["position"] for s in steps])
+            yaw = np.stack([s["observation"]["yaw"][0] for s in steps])
+            np.testing.assert_array_equal(pos, ref["position"])
+            np.testing.assert_array_equal(yaw, ref["yaw"])
+            frame0 = decode_jpeg((reference_dir / "gnm_tiny" / "data" / name / "0.jpg").read_bytes())
+            assert steps[0]["observation"]["image"].shape == frame0.shape  # original size kept
+            assert steps[0]["is_first"] and steps[-1]["is_last"]
+            seen[name] = split
+    assert sorted(seen) == names and sorted(k for k, v in seen.items() if v == "train") == meta["splits"]["train"]
+
+
+def test_split_is_reproducible(gnm_tiny_rlds, reference_dir, tmp_path):
+    a = convert_gnm(reference_dir / "gnm_tiny" / "data", tmp_path / "a", dataset_name="recon", split_seed=0,
+                    progress=False)
+    assert a["splits"] == _names(gnm_tiny_rlds)[1]["splits"]
+
+
+def test_batch_layout_labels_and_provenance(gnm_tiny_rlds, reference_dir):
+    cfg = DataConfig(datasets=(str(gnm_tiny_rlds),), **SMALL)
+    names, _ = _names(gnm_tiny_rlds)
+    it = iterate(cfg, "train", 8, seed=3)
+    batches = [next(it) for _ in range(12)]
+    b = batches[0]
+    want = {"obs": (np.uint8, (8, 4, 96, 96, 3)), "goal": (np.uint8, (8, 96, 96, 3)),
+            "actions": (np.float32, (8, 8, 2)), "normalized_deltas": (np.float32, (8, 8, 2)),
+            "distance": (np.int32, (8,)), "action_mask": (np.bool_, (8,)), "goal_pos": (np.float32, (8, 2)),
+            "goal_is_negative": (np.bool_, (8,)), "dataset_index": (np.int32, (8,)),
+            "episode_id": (np.int64, (8,)), "time": (np.int32, (8,)), "goal_episode_id": (np.int64, (8,)),
+            "goal_time": (np.int32, (8,))}
+    assert set(b) == set(want)
+    for k, (dt, shape) in want.items():
+        assert b[k].dtype == dt and b[k].shape == shape, k
+    frames = {}
+    def frame(ep, t):
+        key = (int(ep), int(t))
+        if key not in frames:
+            frames[key] = crop_and_resize(decode_jpeg(
+                (reference_dir / "gnm_tiny" / "data" / names[key[0]] / f"{key[1]}.jpg").read_bytes()))
+        return frames[key]
+    n_neg = 0
+    for b in batches:
+        for i in range(8):
+            traj = _pickle(reference_dir, names[b["episode_id"][i]])
+            lab = compute_labels(traj["position"], traj["yaw"], int(b["time"][i]),
+                                 int(b["goal_time"][i]) if not b["goal_is_negative"][i] else int(b["time"][i]),
+                                 bool(b["goal_is_negative"][i]), metric_waypoint_spacing=0.25)
+            np.testing.assert_allclose(b["actions"][i], lab["actions"], atol=1e-6)
+            np.testing.assert_allclose(b["normalized_deltas"][i], lab["normalized_deltas"], atol=1e-6)
+            assert b["distance"][i] == lab["distance"] and b["action_mask"][i] == lab["action_mask"]
+            for j, t in enumerate(context_times(int(b["time"][i]))):
+                np.testing.assert_array_equal(b["obs"][i, j], frame(b["episode_id"][i], t))
+            np.testing.assert_array_equal(b["goal"][i], frame(b["goal_episode_id"][i], b["goal_time"][i]))
+            if b["goal_is_negative"][i]:
+                n_neg += 1
+                assert b["distance"][i] == 20 and not b["action_mask"][i]
+            else:
+                assert b["goal_episode_id"][i] == b["episode_id"][i]
+                assert 1 <= b["goal_time"][i] - b["time"][i] <= 20
+    assert 0 < n_neg < 40  # ~5% negatives over 96 samples
+
+
+def test_same_seed_same_batches_other_seed_differs(gnm_tiny_rlds):
+    cfg = DataConfig(datasets=(str(gnm_tiny_rlds),), **SMALL)
+    take = lambda seed: [next(it) for it in [iterate(cfg, "train", 4, seed=seed)] for _ in range(6)]  # noqa: E731
+    a, b, c = take(0), take(0), take(1)
+    for x, y in zip(a, b):
+        for k in x:
+            np.testing.assert_array_equal(x[k], y[k])
+    assert any(not np.array_equal(x["time"], y["time"]) for x, y in zip(a, c))
+
+
+def test_processes_get_disjoint_shards(gnm_tiny_rlds):
+    cfg = DataConfig(datasets=(str(gnm_tiny_rlds),), **SMALL)
+    seen = []
+    for p in range(2):
+        it = iterate(cfg, "train", 4, seed=0, process_index=p, process_count=2)
+        seen.append({int(e) for _ in range(5) for e in next(it)["episode_id"]})
+    assert seen[0] and seen[1] and not seen[0] & seen[1]
+
+
+def test_eval_pass_covers_the_split_once(gnm_tiny_rlds):
+    cfg = DataConfig(datasets=(str(gnm_tiny_rlds),), **SMALL)
+    got = [(int(e), int(t)) for b in iterate(cfg, "test", 5, train=False, drop_remainder=False)
+           for e, t in zip(b["episode_id"], b["time"])]
+    spec = resolve(str(gnm_tiny_rlds))
+    assert spec.end_slack == 3 and len(got) == len(set(got)) == 48 - 3 - 8 - 3  # the 48-frame test trajectory
+
+
+def test_mixture_weights(gnm_tiny_rlds, tmp_path):
+    other = tmp_path / "copy"
+    shutil.copytree(gnm_tiny_rlds, other)
+    cfg = DataConfig(datasets=(str(gnm_tiny_rlds), str(other)), weights=(0.8, 0.2), **SMALL)
+    it = iterate(cfg, "train", 50, seed=0)
+    idx = np.concatenate([next(it)["dataset_index"] for _ in range(8)])
+    assert 0.7 < (idx == 0).mean() < 0.9
+
+
+def _broken_copy(reference_dir, tmp_path):
+    src = reference_dir / "gnm_tiny" / "data"
+    dst = tmp_path / "gnm"
+    shutil.copytree(src, dst)
+    return dst
+
+
+@pytest.mark.parametrize("damage,reason", [
+    (lambda d: (d / "traj_0_1" / "5.jpg").write_bytes(b"\xff\xd8\xff\xe0 corrupt"), "frame 5.jpg"),
+    (lambda d: (d / "traj_0_1" / "7.jpg").unlink(), "missing [7]"),
+    (lambda d: _nan_pose(d / "traj_0_1"), "NaN"),
+])
+def test_bad_trajectory_is_skipped_and_named(reference_dir, tmp_path, damage, reason):
+    d = _broken_copy(reference_dir, tmp_path)
+    damage(d)
+    rep = convert_gnm(d, tmp_path / "out", dataset_name="recon", progress=False)
+    assert list(rep["skipped"]) == ["traj_0_1"] and reason in rep["skipped"]["traj_0_1"]
+    kept = rep["splits"]["train"] + rep["splits"]["test"]
+    assert sorted(kept) == ["traj_0_0", "traj_0_2"]
+    assert json.loads((tmp_path / "out" / "nomad_conversion.json").read_text())["skipped"] == rep["skipped"]
+
+
+def _nan_pose(traj_dir):
+    with open(traj_dir / "traj_data.pkl", "rb") as f:
+        d = pickle.load(f)
+    d["position"] = d["position"].copy()
+    d["position"][3, 0] = np.nan
+    with open(traj_dir / "traj_data.pkl", "wb") as f:
+        pickle.dump(d, f)
+
+
+def test_short_trajectory_is_kept_as_goals_only(reference_dir, tmp_path):
+    d = _broken_copy(reference_dir, tmp_path)
+    t = d / "traj_0_2"
+    with open(t / "traj_data.pkl", "rb") as f:
+        data = pickle.load(f)
+    with open(t / "traj_data.pkl", "wb") as f:
+        pickle.dump({"position": data["position"][:3], "yaw": data["yaw"][:3]}, f)
+    for p in t.glob("*.jpg"):
+        if int(p.stem) >= 3:
+            p.unlink()
+    rep = convert_gnm(d, tmp_path / "out", dataset_name="recon", split_seed=1, progress=False)
+    assert "too short" in rep["warnings"]["traj_0_2"]
+    split = next(s for s, names in rep["splits"].items() if "traj_0_2" in names)
+    cfg = DataConfig(datasets=(str(tmp_path / "out"),), **SMALL)
+    eps = {int(e) for b in iterate(cfg, split, 2, train=False, drop_remainder=False) for e in b["episode_id"]}
+    assert 2 not in eps  # yields no samples, breaks nothing
+
+
+def test_existing_output_is_not_overwritten(gnm_tiny_rlds, reference_dir):
+    with pytest.raises(FileExistsError, match="not empty"):
+        convert_gnm(reference_dir / "gnm_tiny" / "data", gnm_tiny_rlds, dataset_name="recon", progress=False)
+    assert (gnm_tiny_rlds / "dataset_info.json").is_file()
+
+
+def test_unknown_dataset_name():
+    with pytest.raises(ValueError, match="unknown dataset 'no_such_set'.*recon"):
+        resolve("no_such_set")
+    with pytest.raises(ValueError, match="not in the registry"):
+        convert_gnm("/nonexistent", "/tmp/x", dataset_name="no_such_set", progress=False)
+
+
+def test_registry_lists_reference_and_oxe_datasets():
+    from nomad_jax.data.registry import load_registry
+
+    reg = load_registry()
+    for name in ("recon", "go_stanford", "cory_hall", "tartan_drive", "sacson", "scand", "seattle",
+                 "berkeley_gnm_recon", "berkeley_gnm_cory_hall", "berkeley_gnm_sac_son"):
+        assert reg[name]["metric_waypoint_spacing"] > 0
+    assert reg["berkeley_gnm_recon"]["path"].startswith("gs://")
