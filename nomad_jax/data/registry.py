@@ -64,15 +64,12 @@ def resolve(name_or_path: str) -> DatasetSpec:
             raise FileNotFoundError(
                 f"dataset {name_or_path!r} is registered but not found (looked in $NOMAD_DATA_DIR/{name_or_path} "
                 f"and {entry.get('path')!r}); convert it with `python -m nomad_jax.data.convert` or pass --data PATH")
-        return _spec(name_or_path, path, entry)
+        return _spec(name_or_path, path, _with_conversion_meta(path, entry))
     if _is_tfds_dir(name_or_path):
         conv = Path(name_or_path) / CONVERSION_FILE
         if conv.is_file():
-            meta = json.loads(conv.read_text())
-            entry = dict(reg.get(meta["dataset_name"], {}))
-            entry.update(metric_waypoint_spacing=meta["metric_waypoint_spacing"],
-                         end_slack=meta.get("end_slack", entry.get("end_slack", 0)))
-            return _spec(meta["dataset_name"], str(name_or_path), entry)
+            name = json.loads(conv.read_text())["dataset_name"]
+            return _spec(name, str(name_or_path), _with_conversion_meta(name_or_path, reg.get(name, {})))
         info = json.loads((Path(name_or_path) / "dataset_info.json").read_text())
         if info.get("name") in reg:
             return _spec(info["name"], str(name_or_path), reg[info["name"]])
@@ -80,3 +77,13 @@ def resolve(name_or_path: str) -> DatasetSpec:
                          f"({REGISTRY_FILE}); add an entry with its metric_waypoint_spacing")
     raise ValueError(f"unknown dataset {name_or_path!r}: not a registry name ({', '.join(sorted(reg))}) "
                      "and not a TFDS dataset directory (no dataset_info.json)")
+
+
+def _with_conversion_meta(path: str, entry: dict) -> dict:
+    """Our converters measure the spacing and record the end slack: they win over registry defaults."""
+    conv = Path(path) / CONVERSION_FILE
+    if path.startswith("gs://") or not conv.is_file():
+        return entry
+    meta = json.loads(conv.read_text())
+    return {**entry, "metric_waypoint_spacing": meta["metric_waypoint_spacing"],
+            "end_slack": meta.get("end_slack", entry.get("end_slack", 0))}

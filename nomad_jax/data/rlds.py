@@ -11,7 +11,7 @@ import json
 import shutil
 import tempfile
 from pathlib import Path
-from typing import Iterable, Iterator
+from typing import Callable, Iterable, Iterator
 
 import numpy as np
 
@@ -56,13 +56,14 @@ def make_episode(jpegs: list[bytes], positions: np.ndarray, yaws: np.ndarray, *,
 
 
 def write_rlds(out_dir: str | Path, dataset_name: str, splits: dict[str, Iterable[dict]], *, description: str,
-               conversion_meta: dict, overwrite: bool = False) -> Path:
+               conversion_meta: dict | Callable[[], dict], overwrite: bool = False) -> Path:
     """Writes the episodes of each split as a TFDS dataset directory at `out_dir`.
 
     Written into a staging directory beside `out_dir` and moved into place only when complete, so an
     interrupted conversion never leaves a dataset that looks complete. `conversion_meta` (split seed,
     skipped trajectories, spacing, ...) is stored as `nomad_conversion.json` next to `dataset_info.json`;
-    it is filled in by the generators while they run, so it is written last.
+    it may be filled in by the generators while they run (or be a callable evaluated then), so it is
+    written last.
     """
     _, tfds = import_tf()
 
@@ -78,7 +79,8 @@ def write_rlds(out_dir: str | Path, dataset_name: str, splits: dict[str, Iterabl
             name=_builder_name(dataset_name), version=VERSION, features=episode_features(), split_datasets=keyed,
             data_dir=str(staging), description=description, disable_shuffling=True)
         built = staging / _builder_name(dataset_name) / VERSION
-        (built / CONVERSION_FILE).write_text(json.dumps(conversion_meta, indent=2))
+        meta = conversion_meta() if callable(conversion_meta) else conversion_meta
+        (built / CONVERSION_FILE).write_text(json.dumps(meta, indent=2))
         if out_dir.exists():
             shutil.rmtree(out_dir)
         built.rename(out_dir)

@@ -1,0 +1,188 @@
+"""Closed-loop benchmarks in unseen simulated floors.
+
+    python -m nomad_jax.sim.benchmark NAME --policy expert|random|CHECKPOINT --out DIR [--episodes N]
+
+- navigation: an expert traversal from start to goal records a topological map (a node image every
+  `node_every` ticks); the robot restarts at the start and must reach the goal. Success: within
+  `success_radius` of the goal before the budget ends. SPL = success * shortest / max(shortest, driven).
+- exploration: the robot starts in an unseen floor and must find the place shown by a goal image (in
+  another room) within the budget; success when it comes within `success_radius` (the given detector).
+Episodes, seeds and budgets are fixed per benchmark. Writes DIR/report.json and DIR/episode_XXX.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from nomad_jax.sim import TEST_SEEDS
+from nomad_jax.sim.layout import make_layout
+from nomad_jax.sim.planner import PathFollower, Planner
+from nomad_jax.sim.policies import Task, builtin_policy
+from nomad_jax.sim.topdown import TopDown
+from nomad_jax.sim.world import Pose, World
+
+
+@dataclasses.dataclass(frozen=True)
+class BenchmarkSpec:
+    kind: str
+    episodes: int
+    rows: int = 2
+    cols: int = 3
+    min_path_m: float = 4.0
+    budget_factor: float = 2.5  # navigation: budget = factor * expert ticks + 20
+    budget_ticks: int = 400  # exploration
+    success_radius: float = 0.5
+    node_every: int = 4  # ticks between map nodes (1 s)
+    image_size: tuple[int, int] = (120, 160)
+    seed_offset: int = 0
+
+
+BENCHMARKS = {
+    "navigation": BenchmarkSpec("navigation", episodes=20),
+    "exploration": BenchmarkSpec("exploration", episodes=20, success_radius=1.0, seed_offset=10_000),
+    "navigation-tiny": BenchmarkSpec("navigation", episodes=3, rows=1, cols=2, min_path_m=2.5),
+    "exploration-tiny": BenchmarkSpec("exploration", episodes=2, rows=1, cols=2, budget_ticks=80,
+                                      success_radius=1.0, seed_offset=10_000),
+}
+
+
+def _episode_setup(spec: BenchmarkSpec, k: int):
+    ws = TEST_SEEDS[spec.seed_offset + k]
+    layout = make_layout(ws, spec.rows, spec.cols)
+    planner = Planner(layout)
+    rng = np.random.default_rng([ws, k])
+    while True:
+        start, goal = planner.random_free_point(rng), planner.random_free_point(rng)
+        if spec.kind == "exploration" and layout.room_at(start) == layout.room_at(goal):
+            continue
+        if planner.path_length(start, goal) >= spec.min_path_m:
+            break
+    return ws, layout, planner, Pose(float(start[0]), float(start[1]), float(rng.uniform(-math.pi, math.pi))), goal
+
+
+def _prior_traversal(world: World, planner: Planner, start: Pose, goal, spec: BenchmarkSpec):
+    """Expert drive start -> goal; map nodes every `node_every` ticks plus the goal view."""
+    world.set_pose(start)
+    follower = PathFollower(planner.plan(start.xy, goal), max_v=0.4)
+    images, poses, ticks = [], [], 0
+    while not follower.done(world.pose, spec.success_radius / 2) and ticks < 2000:
+        if ticks % spec.node_every == 0:
+            images.append(world.render())
+            poses.append(world.pose)
+        world.step(*follower.command(world.pose))
+        ticks += 1
+    images.append(world.render())
+    poses.append(world.pose)
+    return images, poses, ticks
+
+
+def run_episode(spec: BenchmarkSpec, k: int, policy, out_dir: Path | None = None) -> dict:
+    ws, layout, planner, start, goal = _episode_setup(spec, k)
+    world = World(layout, spec.image_size)
+    try:
+        if spec.kind == "navigation":
+            map_images, map_poses, expert_ticks = _prior_traversal(world, planner, start, goal, spec)
+            budget = int(spec.budget_factor * expert_ticks) + 20
+            goal_image = map_images[-1]
+        else:
+            yaw = float(np.random.default_rng(ws).uniform(-math.pi, math.pi))
+            map_images, map_poses, budget = [], [], spec.budget_ticks
+            goal_image = world.render_at(Pose(float(goal[0]), float(goal[1]), yaw))
+        policy.reset(Task(spec.kind, goal_image, map_images, world.dt, layout, np.asarray(goal)))
+        world.set_pose(start)
+        world.reset_counters()
+        trail, success, t0 = [start.xy], False, time.perf_counter()
+        for tick in range(budget):
+            pose = world.pose
+            if np.linalg.norm(pose.xy - goal) < spec.success_radius:
+                success = True
+                break
+            v, w = policy.act(world.render(), pose)
+            world.step(float(v), float(w))
+            trail.append(world.pose.xy)
+        shortest = planner.path_length(start.xy, goal)
+        driven = world.path_length
+        result = {"episode": k, "world_seed": ws, "success": success, "collisions": world.collisions,
+                  "ticks": tick + (0 if success else 1), "time_s": round((tick + (0 if success else 1)) * world.dt, 2),
+                  "path_length_m": round(driven, 3), "shortest_m": round(shortest, 3),
+                  "spl": round(float(success) * shortest / max(shortest, driven, 1e-9), 4),
+                  "wall_s": round(time.perf_counter() - t0, 2)}
+        if out_dir is not None:
+            td = TopDown(layout)
+            if map_poses:
+                td.nodes([p.xy for p in map_poses])
+            td.path(trail).marker(start.xy, (0, 150, 0), "start").marker(goal, (200, 0, 0), "goal")
+            td.save(out_dir / f"episode_{k:03d}.png")
+        return result
+    finally:
+        world.close()
+
+
+def summarize(results: list[dict]) -> dict:
+    n = len(results)
+    return {"episodes": n, "success_rate": sum(r["success"] for r in results) / n,
+            "spl": float(np.mean([r["spl"] for r in results])),
+            "collisions_per_episode": float(np.mean([r["collisions"] for r in results])),
+            "mean_time_s": float(np.mean([r["time_s"] for r in results])),
+            "mean_path_length_m": float(np.mean([r["path_length_m"] for r in results]))}
+
+
+def run_benchmark(name: str, policy, out_dir: str | Path | None = None, episodes: int | None = None,
+                  progress: bool = True) -> dict:
+    from tqdm import tqdm
+
+    if name not in BENCHMARKS:
+        raise KeyError(f"unknown benchmark {name!r}; choose from {sorted(BENCHMARKS)}")
+    spec = BENCHMARKS[name]
+    out = Path(out_dir) if out_dir is not None else None
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+    results = [run_episode(spec, k, policy, out) for k in tqdm(range(episodes or spec.episodes),
+                                                                desc=name, unit="ep", disable=not progress)]
+    report = {"benchmark": name, "spec": dataclasses.asdict(spec), "summary": summarize(results),
+              "episodes": results}
+    if out is not None:
+        (out / "report.json").write_text(json.dumps(report, indent=2))
+    return report
+
+
+def load_policy(name: str, seed: int = 0):
+    try:
+        return builtin_policy(name, seed)
+    except KeyError:
+        pass
+    if not Path(name).exists():
+        raise FileNotFoundError(f"--policy {name!r} is neither 'expert', 'random' nor a checkpoint directory")
+    from nomad_jax.runtime.sim_policy import NoMaDSimPolicy  # the robot runtime's policy
+
+    return NoMaDSimPolicy.from_checkpoint(name)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m nomad_jax.sim.benchmark", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("name", choices=sorted(BENCHMARKS))
+    ap.add_argument("--policy", default="expert", help="expert | random | CHECKPOINT_DIR")
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--episodes", type=int, help="override the episode count (numbers then not comparable)")
+    args = ap.parse_args(argv)
+    try:
+        policy = load_policy(args.policy)
+    except (FileNotFoundError, ImportError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    rep = run_benchmark(args.name, policy, args.out, args.episodes)
+    print(json.dumps({"benchmark": args.name, "policy": args.policy, **rep["summary"]}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

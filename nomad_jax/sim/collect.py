@@ -1,0 +1,93 @@
+"""python -m nomad_jax.sim.collect OUT_DIR --episodes N --seed S [--test-episodes M] [--frames F]
+
+Records expert episodes in simulated floors as an RLDS dataset in the schema the data pipeline reads
+(the project's bundled default dataset, `minisim`). Train episodes use worlds from the training seed
+range, test episodes worlds from the unseen range (disjoint from the benchmark worlds too).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import numpy as np
+
+from nomad_jax.sim import TEST_SEEDS, TRAIN_SEEDS
+
+DATASET_NAME = "minisim"
+TEST_DATA_SEED_OFFSET = 50_000  # dataset test worlds: TEST_SEEDS[50_000:], benchmarks use TEST_SEEDS[:50_000]
+
+
+def collect(out_dir, *, episodes: int, seed: int = 0, test_episodes: int | None = None, frames: int = 100,
+            image_size=(120, 160), overwrite: bool = False, progress: bool = True) -> dict:
+    from tqdm import tqdm
+
+    from nomad_jax.data.rlds import make_episode, write_rlds
+    from nomad_jax.sim.expert import encode_jpeg, expert_episode
+
+    test_episodes = max(1, episodes // 5) if test_episodes is None else test_episodes
+    plan = {"train": [TRAIN_SEEDS[(seed * 7919 + i) % len(TRAIN_SEEDS)] for i in range(episodes)],
+            "test": [TEST_SEEDS[TEST_DATA_SEED_OFFSET + (seed * 7919 + i) % 50_000] for i in range(test_episodes)]}
+    report = {"dataset_name": DATASET_NAME, "seed": seed, "frames_per_episode": frames, "end_slack": 0,
+              "image_size": list(image_size), "world_seeds": plan, "collisions": 0, "num_steps": {},
+              "metric_waypoint_spacing": None, "render_s": 0.0}
+    steps = []
+    bar = tqdm(total=episodes + test_episodes, desc="collecting minisim", unit="ep", disable=not progress)
+    nominal = 0.1  # m per frame at the mean commanded speed (0.4 m/s at 4 Hz); per-episode actual below
+
+    def gen(split):
+        report["num_steps"][split] = 0
+        for k, ws in enumerate(plan[split]):
+            t = time.perf_counter()
+            ep = expert_episode(ws, seed * 100_003 + k + (0 if split == "train" else 10**6), frames, image_size)
+            report["render_s"] += time.perf_counter() - t
+            d = np.linalg.norm(np.diff(ep["position"], axis=0), axis=1)
+            steps.extend(d.tolist())
+            report["collisions"] += ep["collisions"]
+            report["num_steps"][split] += len(ep["frames"])
+            bar.update(1)
+            yield make_episode([encode_jpeg(f) for f in ep["frames"]], ep["position"], ep["yaw"],
+                               trajectory=f"{split}_{k:05d}_world{ws}", dataset_name=DATASET_NAME,
+                               metric_waypoint_spacing=float(d.mean()) if len(d) else nominal,
+                               episode_id=k + (0 if split == "train" else 10**6))
+
+    def finish():  # after the generators ran: the measured mean step is the dataset's spacing
+        report["metric_waypoint_spacing"] = float(np.mean(steps))
+
+    t0 = time.perf_counter()
+    try:
+        write_rlds(out_dir, DATASET_NAME, {s: gen(s) for s in ("train", "test")}, overwrite=overwrite,
+                   description="Expert episodes in procedural MiniWorld floors (nomad_jax.sim)",
+                   conversion_meta=lambda: (finish(), report)[1])
+    finally:
+        bar.close()
+    report["total_s"] = round(time.perf_counter() - t0, 2)
+    return report
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m nomad_jax.sim.collect", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("out_dir")
+    ap.add_argument("--episodes", type=int, default=40, help="train episodes")
+    ap.add_argument("--test-episodes", type=int, help="test episodes (default: episodes / 5)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--frames", type=int, default=100, help="frames per episode (4 Hz)")
+    ap.add_argument("--image-size", type=int, nargs=2, default=(120, 160), metavar=("H", "W"))
+    ap.add_argument("--overwrite", action="store_true")
+    args = ap.parse_args(argv)
+    try:
+        rep = collect(args.out_dir, episodes=args.episodes, seed=args.seed, test_episodes=args.test_episodes,
+                      frames=args.frames, image_size=tuple(args.image_size), overwrite=args.overwrite)
+    except FileExistsError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(json.dumps({k: rep[k] for k in ("num_steps", "metric_waypoint_spacing", "collisions", "total_s")}
+                     | {"output": args.out_dir}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,52 @@
+"""Expert driving for data collection: tours through random points of a floor with the known-map planner,
+with per-episode speed and steering noise so the data covers a spread of behaviours."""
+
+from __future__ import annotations
+
+import io
+import math
+
+import numpy as np
+from PIL import Image
+
+from nomad_jax.sim.layout import make_layout
+from nomad_jax.sim.planner import PathFollower, Planner
+from nomad_jax.sim.world import Pose, World
+
+
+def encode_jpeg(frame: np.ndarray, quality: int = 95) -> bytes:
+    buf = io.BytesIO()
+    Image.fromarray(frame).save(buf, format="JPEG", quality=quality)
+    return buf.getvalue()
+
+
+def expert_episode(world_seed: int, episode_seed: int, num_frames: int, image_size=(120, 160),
+                   rows: int = 2, cols: int = 3) -> dict:
+    """Drives `num_frames` control ticks (4 Hz) through a tour of random goals in world `world_seed`.
+
+    Returns {frames: [uint8 (H, W, 3)], position (N, 2), yaw (N,), collisions, world_seed}. One frame and
+    one exact pose per tick, before the tick's command is applied.
+    """
+    rng = np.random.default_rng([episode_seed, world_seed])
+    layout = make_layout(world_seed, rows, cols)
+    world, planner = World(layout, image_size), Planner(layout)
+    try:
+        start = planner.random_free_point(rng)
+        world.set_pose(Pose(float(start[0]), float(start[1]), float(rng.uniform(-math.pi, math.pi))))
+        speed, noise = float(rng.uniform(0.3, 0.5)), float(rng.uniform(0.05, 0.3))
+        frames, pos, yaw, follower = [], [], [], None
+        while len(frames) < num_frames:
+            if follower is None or follower.done(world.pose):
+                path = planner.plan(world.pose.xy, planner.random_free_point(rng))
+                follower = PathFollower(path, max_v=speed, noise=noise, rng=rng) if path is not None else None
+                if follower is None:
+                    continue
+            p = world.pose
+            frames.append(world.render())
+            pos.append(p.xy)
+            yaw.append(p.yaw)
+            world.step(*follower.command(p))
+        return {"frames": frames, "position": np.array(pos), "yaw": np.array(yaw),
+                "collisions": world.collisions, "world_seed": world_seed}
+    finally:
+        world.close()

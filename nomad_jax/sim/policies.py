@@ -1,0 +1,80 @@
+"""The interface between the closed-loop benchmarks and a policy, and the built-in reference policies.
+
+A policy sees what a robot sees (camera frame, odometry pose) plus the task (goal image or topological
+map); `expert` additionally reads the privileged floor plan. The robot runtime implements the same
+interface for trained checkpoints.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Protocol
+
+import numpy as np
+
+from nomad_jax.sim.layout import Layout
+from nomad_jax.sim.planner import PathFollower, Planner
+from nomad_jax.sim.world import Pose
+
+
+@dataclasses.dataclass
+class Task:
+    kind: str  # "navigation" | "exploration"
+    goal_image: np.ndarray  # uint8 (H, W, 3): the goal view (navigation: the last map node)
+    map_images: list[np.ndarray]  # navigation: topological map nodes, start to goal; exploration: []
+    dt: float  # control period, s
+    # Privileged, for the expert and for scoring only:
+    layout: Layout | None = None
+    goal_xy: np.ndarray | None = None
+
+
+class Policy(Protocol):
+    def reset(self, task: Task) -> None: ...
+
+    def act(self, frame: np.ndarray, pose: Pose) -> tuple[float, float]:
+        """One control tick: (v m/s, omega rad/s)."""
+        ...
+
+
+class ExpertPolicy:
+    """Plans on the known map to the goal and follows the path without noise."""
+
+    def __init__(self, max_v: float = 0.4):
+        self.max_v, self.follower = max_v, None
+
+    def reset(self, task: Task) -> None:
+        self.task, self.follower, self.planner = task, None, Planner(task.layout)
+
+    def act(self, frame, pose: Pose) -> tuple[float, float]:
+        if self.follower is None:
+            path = self.planner.plan(pose.xy, self.task.goal_xy)
+            if path is None:
+                return 0.0, 0.5
+            self.follower = PathFollower(path, max_v=self.max_v)
+        return self.follower.command(pose)
+
+
+class RandomWalkPolicy:
+    """Drives straight at a random speed and turns by a random amount every couple of seconds."""
+
+    def __init__(self, seed: int = 0, max_v: float = 0.4):
+        self.rng, self.max_v = np.random.default_rng(seed), max_v
+
+    def reset(self, task: Task) -> None:
+        self.left, self.cmd = 0, (0.0, 0.0)
+
+    def act(self, frame, pose: Pose) -> tuple[float, float]:
+        if self.left <= 0:
+            self.left = int(self.rng.integers(4, 12))
+            self.cmd = (float(self.rng.uniform(0.1, self.max_v)), float(self.rng.uniform(-math.pi / 4, math.pi / 4)))
+        self.left -= 1
+        return self.cmd
+
+
+def builtin_policy(name: str, seed: int = 0):
+    if name == "expert":
+        return ExpertPolicy()
+    if name == "random":
+        return RandomWalkPolicy(seed)
+    raise KeyError(name)

@@ -1,0 +1,186 @@
+"""A MiniWorld world built from a `Layout`, and the differential-drive robot that lives in it.
+
+Robot: radius 0.2 m; forward camera 0.5 m above the floor, 60 deg vertical field of view (about 75 deg
+horizontal at 4:3), 160 x 120 RGB by default; unicycle (v, omega) control held for one control period
+(`dt`, 0.25 s = 4 Hz) and integrated in 5 sub-steps; a sub-step that would intersect a wall or an object is
+rejected (the robot stops there) and each new contact counts as one collision. Odometry is exact.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import math
+import os
+
+import numpy as np
+
+from nomad_jax.sim.layout import Layout
+
+ROBOT_RADIUS = 0.2
+CAMERA_HEIGHT = 0.5
+CAMERA_FOV_Y = 60.0
+SUBSTEPS = 5
+
+
+def _headless():
+    os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+    import pyglet
+
+    pyglet.options["headless"] = True
+    return pyglet
+
+
+@contextlib.contextmanager
+def _fast_texture_loading(pyglet):
+    """Decode textures with PIL: stock pyglet converts pixels with a pure-Python regex (~0.3 s each)."""
+    from PIL import Image
+
+    original = pyglet.image.load
+
+    def load(path, *a, **kw):
+        with Image.open(path) as im:
+            im = im.convert("RGBA")
+            w, h = im.size
+            return pyglet.image.ImageData(w, h, "RGBA", im.tobytes(), pitch=-w * 4)
+
+    pyglet.image.load = load
+    try:
+        yield
+    finally:
+        pyglet.image.load = original
+
+
+def _env_class():
+    pyglet = _headless()
+    with _fast_texture_loading(pyglet):
+        import miniworld  # noqa: F401
+    from miniworld.entity import Box, ImageFrame, MeshEnt
+    from miniworld.miniworld import MiniWorldEnv
+    from miniworld.opengl import Texture
+
+    portraits_dir = os.path.join(os.path.dirname(miniworld.__file__), "textures", "portraits")
+    portraits = sorted(f[:-4] for f in os.listdir(portraits_dir) if f.endswith(".png"))
+    for p in portraits:
+        Texture.tex_paths.setdefault(f"portraits/{p}", [os.path.join(portraits_dir, p + ".png")])
+
+    class LayoutEnv(MiniWorldEnv):
+        def __init__(self, layout: Layout, width: int, height: int):
+            self.layout = layout
+            super().__init__(max_episode_steps=10**9, obs_width=width, obs_height=height,
+                             window_width=width, window_height=height, domain_rand=False)
+
+        def _gen_world(self):
+            made = []
+            for r in self.layout.rooms:
+                made.append(self.add_rect_room(r.x0, r.x1, -r.y1, -r.y0, wall_tex=r.wall_tex,
+                                               floor_tex=r.floor_tex, ceil_tex="ceiling_tile_noborder"))
+            for d in self.layout.doors:
+                if d.b == d.a + 1:
+                    self.connect_rooms(made[d.a], made[d.b], min_z=-d.y1, max_z=-d.y0)
+                else:
+                    self.connect_rooms(made[d.a], made[d.b], min_x=d.x0, max_x=d.x1)
+            for r in self.layout.rooms:
+                for idx, wall, off in r.paintings:
+                    pos, yaw = _wall_point(r, wall, off)
+                    self.entities.append(ImageFrame(np.array([pos[0], 1.0, -pos[1]]), yaw,
+                                                    f"portraits/{portraits[idx % len(portraits)]}", 0.9))
+                if r.obstacle:
+                    kind, ox, oy = r.obstacle
+                    ent = Box(color="red", size=0.5) if kind == "box" else MeshEnt(kind, height=0.8)
+                    self.place_entity(ent, pos=np.array([ox, 0, -oy]), dir=0)
+            self.place_agent(pos=np.array([*self.layout.rooms[0].center[:1], 0, -self.layout.rooms[0].center[1]]),
+                             dir=0)
+
+    return LayoutEnv, pyglet
+
+
+def _wall_point(room, wall: int, offset: float) -> tuple[np.ndarray, float]:
+    """A point on wall 0..3 (E, N, W, S) of a room and the MiniWorld dir facing into the room."""
+    x0, y0, x1, y1 = room.x0, room.y0, room.x1, room.y1
+    eps = 0.06
+    if wall == 0:
+        return np.array([x1 - eps, y0 + offset]), math.pi  # faces west
+    if wall == 1:
+        return np.array([x0 + offset, y1 - eps]), -math.pi / 2  # faces south
+    if wall == 2:
+        return np.array([x0 + eps, y0 + offset]), 0.0
+    return np.array([x0 + offset, y0 + eps]), math.pi / 2
+
+
+@dataclasses.dataclass
+class Pose:
+    x: float
+    y: float
+    yaw: float
+
+    @property
+    def xy(self) -> np.ndarray:
+        return np.array([self.x, self.y])
+
+
+class World:
+    """One simulated floor with a robot. Frames are uint8 (H, W, 3); poses in the world frame."""
+
+    def __init__(self, layout: Layout, image_size: tuple[int, int] = (120, 160), dt: float = 0.25):
+        env_cls, pyglet = _env_class()
+        with _fast_texture_loading(pyglet):
+            self.env = env_cls(layout, width=image_size[1], height=image_size[0])
+            self.env.reset(seed=layout.seed)
+        a = self.env.agent
+        a.radius, a.cam_height, a.cam_fov_y = ROBOT_RADIUS, CAMERA_HEIGHT, CAMERA_FOV_Y
+        self.layout, self.dt = layout, dt
+        self.collisions, self._in_contact = 0, False
+        self.path_length = 0.0
+
+    # -- state ------------------------------------------------------------------------------------
+    @property
+    def pose(self) -> Pose:
+        p = self.env.agent.pos
+        return Pose(float(p[0]), float(-p[2]), float(self.env.agent.dir))
+
+    def set_pose(self, pose: Pose) -> None:
+        self.env.agent.pos = np.array([pose.x, 0.0, -pose.y])
+        self.env.agent.dir = float(pose.yaw)
+        self._in_contact = False
+
+    def reset_counters(self) -> None:
+        self.collisions, self._in_contact, self.path_length = 0, False, 0.0
+
+    def is_free(self, xy) -> bool:
+        return not self.env.intersect(self.env.agent, np.array([xy[0], 0.0, -xy[1]]), ROBOT_RADIUS)
+
+    # -- acting and seeing -----------------------------------------------------------------------
+    def step(self, v: float, omega: float) -> bool:
+        """Applies (v m/s, omega rad/s) for one control period. Returns True if the robot hit something."""
+        h = self.dt / SUBSTEPS
+        pose, hit = self.pose, False
+        for _ in range(SUBSTEPS):
+            yaw = pose.yaw + omega * h
+            nx, ny = pose.x + v * h * math.cos(yaw), pose.y + v * h * math.sin(yaw)
+            if v != 0 and not self.is_free((nx, ny)):
+                hit = True
+                pose = Pose(pose.x, pose.y, yaw)
+                break
+            self.path_length += abs(v) * h
+            pose = Pose(nx, ny, yaw)
+        if hit and not self._in_contact:
+            self.collisions += 1
+        self._in_contact = hit
+        self.env.agent.pos = np.array([pose.x, 0.0, -pose.y])
+        self.env.agent.dir = (pose.yaw + math.pi) % (2 * math.pi) - math.pi
+        return hit
+
+    def render(self) -> np.ndarray:
+        return np.ascontiguousarray(self.env.render_obs())
+
+    def render_at(self, pose: Pose) -> np.ndarray:
+        """The camera image at another pose (goal images, topological map nodes)."""
+        saved = self.pose
+        self.set_pose(pose)
+        img = self.render()
+        self.set_pose(saved)
+        return img
+
+    def close(self) -> None:
+        self.env.close()

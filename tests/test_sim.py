@@ -1,0 +1,86 @@
+"""Simulator: determinism, seed ranges, the expert, benchmarks that tell good from bad, collected data."""
+
+import json
+
+import numpy as np
+import pytest
+
+from nomad_jax.sim import TEST_SEEDS, TRAIN_SEEDS
+
+
+def test_seed_ranges_disjoint():
+    from nomad_jax.sim.collect import TEST_DATA_SEED_OFFSET
+
+    assert not set(TRAIN_SEEDS) & set(TEST_SEEDS)
+    assert TEST_DATA_SEED_OFFSET >= 20_000  # dataset test worlds never overlap benchmark worlds (< 20k)
+
+
+def test_same_seed_same_frames_and_poses():
+    from nomad_jax.sim.expert import expert_episode
+
+    a = expert_episode(5, 1, 12, image_size=(48, 64), rows=1, cols=2)
+    b = expert_episode(5, 1, 12, image_size=(48, 64), rows=1, cols=2)
+    np.testing.assert_array_equal(a["position"], b["position"])
+    np.testing.assert_array_equal(a["yaw"], b["yaw"])
+    for x, y in zip(a["frames"], b["frames"]):
+        np.testing.assert_array_equal(x, y)
+    c = expert_episode(6, 1, 12, image_size=(48, 64), rows=1, cols=2)
+    assert not np.array_equal(a["frames"][0], c["frames"][0])
+
+
+def test_unicycle_odometry_and_collisions():
+    from nomad_jax.sim.layout import make_layout
+    from nomad_jax.sim.world import Pose, World
+
+    layout = make_layout(3, 1, 2)
+    w = World(layout, (32, 32))
+    c = layout.rooms[0].center
+    w.set_pose(Pose(c[0], c[1], 0.0))
+    w.step(0.4, 0.0)  # 0.25 s at 0.4 m/s straight ahead (+x)
+    assert np.allclose(w.pose.xy, [c[0] + 0.1, c[1]]) and w.collisions == 0
+    w.set_pose(Pose(c[0], c[1], np.pi / 2))
+    for _ in range(40):  # drive north into the wall: one contact, counted once
+        w.step(0.4, 0.0)
+    assert w.collisions == 1 and w.pose.y < layout.rooms[0].y1
+    w.close()
+
+
+@pytest.mark.parametrize("name", ["navigation-tiny", "exploration-tiny"])
+def test_benchmark_tells_expert_from_random(name, tmp_path):
+    from nomad_jax.sim.benchmark import run_benchmark
+    from nomad_jax.sim.policies import builtin_policy
+
+    good = run_benchmark(name, builtin_policy("expert"), tmp_path / "e", progress=False)["summary"]
+    bad = run_benchmark(name, builtin_policy("random"), tmp_path / "r", progress=False)["summary"]
+    assert good["success_rate"] == 1.0 and good["collisions_per_episode"] == 0
+    assert bad["success_rate"] <= 0.5
+    assert (tmp_path / "e" / "report.json").is_file() and (tmp_path / "e" / "episode_000.png").is_file()
+
+
+def test_collected_dataset_loads_with_correct_labels(tmp_path):
+    import tensorflow_datasets as tfds
+
+    from nomad_jax.data.labels import compute_labels
+    from nomad_jax.data.pipeline import DataConfig, iterate
+    from nomad_jax.sim.collect import collect
+
+    rep = collect(tmp_path / "sim", episodes=2, test_episodes=1, frames=30, image_size=(48, 64), progress=False)
+    meta = json.loads((tmp_path / "sim" / "nomad_conversion.json").read_text())
+    assert meta["metric_waypoint_spacing"] == rep["metric_waypoint_spacing"] > 0
+    builder = tfds.builder_from_directory(str(tmp_path / "sim"))
+    poses = {}
+    for ep in tfds.as_numpy(builder.as_dataset(split="train")):
+        steps = list(ep["steps"])
+        poses[int(ep["episode_metadata"]["episode_id"])] = (
+            np.stack([s["observation"]["position"] for s in steps]),
+            np.stack([s["observation"]["yaw"][0] for s in steps]))
+    cfg = DataConfig(datasets=(str(tmp_path / "sim"),), image_size=(32, 32), shuffle_buffer=32, negative_buffer=16)
+    b = next(iterate(cfg, "train", 6, seed=0))
+    assert b["obs"].shape == (6, 4, 32, 32, 3)
+    for i in range(6):
+        pos, yaw = poses[int(b["episode_id"][i])]
+        neg = bool(b["goal_is_negative"][i])
+        lab = compute_labels(pos, yaw, int(b["time"][i]), int(b["time"][i] if neg else b["goal_time"][i]), neg,
+                             metric_waypoint_spacing=meta["metric_waypoint_spacing"])
+        np.testing.assert_allclose(b["actions"][i], lab["actions"], atol=1e-5)
+        assert b["distance"][i] == lab["distance"]
