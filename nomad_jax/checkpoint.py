@@ -69,11 +69,20 @@ def read_model_json(directory: str | Path) -> tuple[ModelConfig, Normalization, 
     return ModelConfig.from_dict(meta["model"]), Normalization(**meta.get("normalization", {})), meta
 
 
-def load_model(directory: str | Path) -> tuple[ModelConfig, dict, Normalization]:
-    """Returns (config, {'params': numpy tree}, normalization) for a model directory."""
+def load_model(directory: str | Path, use_ema: bool = True) -> tuple[ModelConfig, dict, Normalization]:
+    """Returns (config, {'params': numpy tree}, normalization) for a model directory or a training
+    workdir (its latest checkpoint; the EMA weights unless `use_ema=False`)."""
     import orbax.checkpoint as ocp
 
     directory = Path(directory).absolute()
+    if not (directory / MODEL_JSON).is_file() and (directory / "checkpoints").is_dir():
+        from nomad_jax.training.checkpoints import restore_numpy
+
+        state, meta = restore_numpy(directory)
+        config = ModelConfig.from_dict(meta["model"])
+        params = state["ema_params" if use_ema else "params"]["params"]
+        _check_shapes(config, params, directory)
+        return config, {"params": params}, Normalization(**meta["normalization"])
     config, norm, _ = read_model_json(directory)
     tree = ocp.StandardCheckpointer().restore(directory / "params")
     params = jax.tree.map(np.asarray, tree["params"])

@@ -59,3 +59,20 @@ def gnm_tiny_rlds(reference_dir, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("rlds") / "gnm_tiny"
     convert_gnm(reference_dir / "gnm_tiny" / "data", out, dataset_name="recon", split_seed=0, progress=False)
     return out
+
+
+def pytest_configure(config):
+    """XLA:CPU compiles of the train step take tens of seconds: share them across tests and processes."""
+    cache = REPO / ".jax_cache"
+    os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(cache))
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
+
+
+@pytest.fixture(scope="session")
+def minisim_tiny(tmp_path_factory) -> Path:
+    """A small simulator dataset (3 train + 1 test episodes of 40 frames at 48x64)."""
+    from nomad_jax.sim.collect import collect
+
+    out = tmp_path_factory.mktemp("sim") / "minisim"
+    collect(out, episodes=3, test_episodes=1, frames=40, image_size=(48, 64), progress=False)
+    return out

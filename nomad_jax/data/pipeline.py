@@ -165,10 +165,13 @@ def _samples(cfg: DataConfig, spec: DatasetSpec, dataset_index: int, split: str,
 
 
 def make_dataset(cfg: DataConfig, split: str, batch_size: int, *, seed: int = 0, train: bool = True,
-                 process_index: int = 0, process_count: int = 1, drop_remainder: bool = True):
+                 process_index: int = 0, process_count: int = 1, drop_remainder: bool = True,
+                 skip_batches: int = 0):
     """A tf.data.Dataset of host-local batches (layout in the module docstring).
 
     train=True: infinite, shuffled, fresh goals on every pass. train=False: one deterministic pass.
+    skip_batches: resume point; skipped before decoding, so the stream continues exactly where a run
+    with the same seed stopped, at the cost of reading (not decoding) the skipped samples.
     """
     tf, _ = import_tf()
     specs = [resolve(d) for d in cfg.datasets]
@@ -199,6 +202,8 @@ def make_dataset(cfg: DataConfig, split: str, batch_size: int, *, seed: int = 0,
         return out
 
     par = tf.data.AUTOTUNE if cfg.num_parallel_calls < 0 else cfg.num_parallel_calls
+    if skip_batches:
+        ds = ds.skip(skip_batches * batch_size)
     ds = ds.map(frame_transform, num_parallel_calls=par, deterministic=True)
     ds = ds.batch(batch_size, drop_remainder=drop_remainder).prefetch(cfg.prefetch)
     opts = tf.data.Options()

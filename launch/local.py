@@ -1,0 +1,37 @@
+"""Run N training processes on this machine over loopback (jax.distributed), e.g. to test multi-host code:
+
+    python launch/local.py --num-processes 2 -- --config tiny --workdir runs/mp
+
+Each process gets --coordinator-address 127.0.0.1:PORT --num-processes N --process-id i; CPU collectives
+use gloo. Exits with the first non-zero return code.
+"""
+
+import argparse
+import socket
+import subprocess
+import sys
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--num-processes", type=int, default=2)
+    ap.add_argument("--module", default="nomad_jax.train")
+    ap.add_argument("args", nargs=argparse.REMAINDER)
+    a = ap.parse_args()
+    rest = a.args[1:] if a.args[:1] == ["--"] else a.args
+    addr = f"127.0.0.1:{free_port()}"
+    procs = [subprocess.Popen([sys.executable, "-m", a.module, *rest, "--coordinator-address", addr,
+                               "--num-processes", str(a.num_processes), "--process-id", str(i)])
+             for i in range(a.num_processes)]
+    codes = [p.wait() for p in procs]
+    return next((c for c in codes if c), 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,45 @@
+"""One device mesh for the whole job, and the shardings of batches and train state."""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+from jax.sharding import NamedSharding, PartitionSpec as P
+
+DATA, FSDP = "data", "fsdp"
+
+
+def make_mesh(fsdp: int = 1) -> jax.sharding.Mesh:
+    """(data, fsdp) over all devices of all processes; batches split over both axes."""
+    n = jax.device_count()
+    if n % fsdp:
+        raise ValueError(f"fsdp={fsdp} does not divide the {n} devices")
+    devices = np.asarray(jax.devices()).reshape(n // fsdp, fsdp)
+    auto = getattr(jax.sharding, "AxisType", None)
+    if auto is not None:
+        return jax.sharding.Mesh(devices, (DATA, FSDP), axis_types=(auto.Auto, auto.Auto))
+    return jax.sharding.Mesh(devices, (DATA, FSDP))
+
+
+def batch_sharding(mesh) -> NamedSharding:
+    return NamedSharding(mesh, P((DATA, FSDP)))
+
+
+def replicated(mesh) -> NamedSharding:
+    return NamedSharding(mesh, P())
+
+
+def param_sharding(mesh, shapes, min_size: int = 2**16):
+    """FSDP: shard each large leaf along its largest dimension divisible by the fsdp axis; else replicate."""
+    n = mesh.shape[FSDP]
+
+    def spec(x):
+        if n == 1 or x.size < min_size:
+            return replicated(mesh)
+        dims = sorted(range(len(x.shape)), key=lambda d: -x.shape[d])
+        for d in dims:
+            if x.shape[d] % n == 0:
+                return NamedSharding(mesh, P(*([None] * d + [FSDP])))
+        return replicated(mesh)
+
+    return jax.tree.map(spec, shapes)

@@ -1,0 +1,68 @@
+"""The loss and the compiled train step.
+
+Loss (reference `train_nomad`, section 5 of the spec), with every mean over the *global* batch so the
+value does not depend on how many devices or processes share it:
+  goal_mask_b ~ Bernoulli(goal_mask_prob); c = encode(obs, goal, goal_mask) in train mode;
+  diffusion = sum_b(action_mask_b * mse_b(eps_hat, eps)) / (sum_b action_mask_b + 0.01 B);
+  distance  = sum_b(shown_b * (d_hat_b - d_b)^2) / (sum_b shown_b + 0.01 B), shown = ~goal_mask
+  (per-sample masking: the reference's mask multiplies an already-reduced scalar, a no-op we fix);
+  loss = alpha * distance + (1 - alpha) * diffusion.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from nomad_jax.data.preprocess import to_model_input
+from nomad_jax.diffusion import DDPM
+from nomad_jax.models.nomad import NoMaD
+from nomad_jax.training.config import TrainConfig
+from nomad_jax.training.state import TrainState, ema_decay, ema_update
+
+
+def masked_mean(values: jax.Array, mask: jax.Array) -> jax.Array:
+    """The reference's reduction: mean(v * m) / (mean(m) + 0.01)."""
+    m = mask.astype(values.dtype)
+    return jnp.sum(values * m) / (jnp.sum(m) + 0.01 * values.shape[0])
+
+
+def losses(params, batch: dict, rng: jax.Array, cfg: TrainConfig, train: bool = True,
+           goal_mask: jax.Array | None = None) -> dict[str, jax.Array]:
+    model, ddpm = NoMaD(cfg.model), DDPM(cfg.model.num_diffusion_iters)
+    b = batch["obs"].shape[0]
+    k_mask, k_noise, k_t, k_drop = jax.random.split(rng, 4)
+    if goal_mask is None:
+        goal_mask = jax.random.uniform(k_mask, (b,)) < cfg.goal_mask_prob
+    obs, goal = to_model_input(batch["obs"]), to_model_input(batch["goal"])
+    c = model.apply(params, obs, goal, goal_mask, train, method=NoMaD.encode, rngs={"dropout": k_drop})
+    d_hat = model.apply(params, c, method=NoMaD.predict_distance)
+    x0 = batch["normalized_deltas"]
+    noise = jax.random.normal(k_noise, x0.shape, x0.dtype)
+    t = jax.random.randint(k_t, (b,), 0, cfg.model.num_diffusion_iters)
+    eps_hat = model.apply(params, ddpm.add_noise(x0, noise, t), t, c, method=NoMaD.predict_noise)
+    per_sample = jnp.mean((eps_hat - noise) ** 2, axis=(1, 2))
+    diffusion = masked_mean(per_sample, batch["action_mask"])
+    dist_sq = (d_hat - batch["distance"].astype(d_hat.dtype)) ** 2
+    distance = masked_mean(dist_sq, ~goal_mask)
+    return {"loss": cfg.alpha * distance + (1 - cfg.alpha) * diffusion, "diffusion_loss": diffusion,
+            "dist_loss": distance, "diffusion_mse_unmasked": jnp.mean(per_sample), "dist_sq": dist_sq}
+
+
+def train_step(state: TrainState, batch: dict, cfg: TrainConfig, tx) -> tuple[TrainState, dict]:
+    rng = jax.random.wrap_key_data(state.rng)
+    rng, step_rng = jax.random.split(rng)
+    step_rng = jax.random.fold_in(step_rng, state.step)
+
+    def loss_fn(params):
+        out = losses(params, batch, step_rng, cfg)
+        return out["loss"], out
+
+    grads, metrics = jax.grad(loss_fn, has_aux=True)(state.params)
+    metrics = {k: v for k, v in metrics.items() if k != "dist_sq"}
+    updates, opt_state = tx.update(grads, state.opt_state, state.params)
+    params = optax.apply_updates(state.params, updates)
+    ema = ema_update(state.ema_params, params, ema_decay(state.step, cfg.ema_power, cfg.ema_max_decay))
+    metrics = {**metrics, "grad_norm": optax.global_norm(grads)}
+    return TrainState(state.step + 1, params, ema, opt_state, jax.random.key_data(rng)), metrics

@@ -1,0 +1,98 @@
+"""Training: the loss, exact resume, device-count invariance, refusals."""
+
+import json
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+from nomad_jax.training.config import get_train_config
+from nomad_jax.training.state import ema_decay, lr_schedule
+
+
+def _cfg(data_dir, **kw):
+    return get_train_config("tiny", **{"data.datasets": (str(data_dir),), **kw})
+
+
+def _losses(workdir):
+    return {r["step"]: r["loss"] for r in map(json.loads, (workdir / "metrics.jsonl").read_text().splitlines())}
+
+
+def test_ema_schedule_matches_reference():
+    import jax.numpy as jnp
+
+    got = [float(ema_decay(jnp.array(n))) for n in (0, 1, 2, 100, 1000, 10_000, 300_000)]
+    np.testing.assert_allclose(got, [0, 0, 0.405, 0.968, 0.9944, 0.999, 0.9999], atol=6e-4)
+
+
+def test_lr_schedule_per_step():
+    cfg = get_train_config("tiny", steps=100, warmup_steps=10, lr=1e-3)
+    s = lr_schedule(cfg)
+    assert float(s(0)) == 0 and abs(float(s(10)) - 1e-3) < 1e-9 and float(s(100)) < 1e-9
+
+
+def test_resume_reproduces_uninterrupted_run(minisim_tiny, tmp_path):
+    from nomad_jax.train import train
+
+    full, part = tmp_path / "full", tmp_path / "part"
+    for d in (full, part):
+        d.mkdir()
+    train(_cfg(minisim_tiny), full, resume=False)
+    train(_cfg(minisim_tiny, steps=3, checkpoint_every=3), part, resume=False)  # "killed" after step 3
+    train(_cfg(minisim_tiny), part, resume=True)
+    a, b = _losses(full), _losses(part)
+    assert sorted(a) == list(range(1, 7)) and sorted(b) == list(range(1, 7))
+    for step in range(1, 7):
+        assert a[step] == pytest.approx(b[step], rel=1e-5), step
+    assert (part / "checkpoints" / "6").is_dir()
+
+
+def test_refuses_non_empty_workdir(tmp_path):
+    from nomad_jax.train import main
+
+    (tmp_path / "something").write_text("x")
+    with pytest.raises(SystemExit, match="not empty"):
+        main(["--config", "tiny", "--workdir", str(tmp_path)])
+
+
+def test_nan_loss_stops_with_message(minisim_tiny, tmp_path):
+    from nomad_jax.train import train
+
+    with pytest.raises(FloatingPointError, match="loss is nan at step 1"):
+        train(_cfg(minisim_tiny, lr=float("nan"), warmup_steps=0, steps=3, alpha=float("nan")), tmp_path, False)
+    assert not (tmp_path / "checkpoints" / "1").exists()
+
+
+def test_one_and_eight_devices_agree(minisim_tiny):
+    """Loss and gradients of one global batch on 1 device and on 8 simulated CPU devices."""
+    code = textwrap.dedent(f"""
+        import os
+        os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=8"
+        import jax, numpy as np
+        from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+        from nomad_jax.training.config import get_train_config
+        from nomad_jax.training.step import losses
+        from nomad_jax.models.nomad import init_variables
+        from nomad_jax.data.pipeline import iterate
+        cfg = get_train_config("tiny", **{{"data.datasets": ("{minisim_tiny}",)}})
+        batch = next(iterate(cfg.data, "train", 8, seed=0))
+        batch = {{k: batch[k] for k in ("obs", "goal", "normalized_deltas", "action_mask", "distance")}}
+        params = init_variables(cfg.model, 0)
+        f = lambda p, b: losses(p, b, jax.random.key(1), cfg)["loss"]
+        out = []
+        for n in (1, 8):
+            mesh = Mesh(np.array(jax.devices()[:n]), ("data",))
+            b = jax.device_put(batch, NamedSharding(mesh, P("data")))
+            p = jax.device_put(params, NamedSharding(mesh, P()))
+            loss, g = jax.jit(jax.value_and_grad(f))(p, b)
+            out.append((float(loss), np.concatenate([np.ravel(x) for x in jax.tree.leaves(g)])))
+        (l1, g1), (l8, g8) = out
+        assert abs(l1 - l8) < 1e-5 * abs(l1), (l1, l8)
+        err = np.abs(g1 - g8).max() / np.abs(g1).max()
+        assert err < 1e-4, err
+        print("ok", l1, l8, err)
+    """)
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert r.returncode == 0 and "ok" in r.stdout, r.stderr[-3000:]
