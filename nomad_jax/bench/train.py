@@ -23,7 +23,7 @@ def main(argv=None) -> None:
     import numpy as np
 
     from nomad_jax.config import get_model_config
-    from nomad_jax.train import create_state, state_shardings  # noqa: F401
+    from nomad_jax.train import create_state
     from nomad_jax.training.config import get_train_config
     from nomad_jax.training.mesh import batch_sharding, make_mesh, replicated
     from nomad_jax.training.state import make_optimizer

@@ -25,8 +25,6 @@ Batch layout (B = host-local batch size, T = context_size + 1, (H, W) = image_si
 from __future__ import annotations
 
 import dataclasses
-from typing import Sequence
-
 import numpy as np
 
 from nomad_jax.config import ActionStats
@@ -216,6 +214,3 @@ def iterate(cfg: DataConfig, split: str, batch_size: int, **kw):
     """NumPy batches (dicts of np.ndarray)."""
     return make_dataset(cfg, split, batch_size, **kw).as_numpy_iterator()
 
-
-def dataset_specs(names: Sequence[str]) -> list[DatasetSpec]:
-    return [resolve(n) for n in names]
