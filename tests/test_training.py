@@ -96,3 +96,47 @@ def test_one_and_eight_devices_agree(minisim_tiny):
     """)
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert r.returncode == 0 and "ok" in r.stdout, r.stderr[-3000:]
+
+
+def test_two_processes_agree_with_one(tmp_path):
+    """Two CPU processes (jax.distributed over loopback) train on one global batch like one process."""
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[1]
+    one, two = tmp_path / "one.json", tmp_path / "two.json"
+    r1 = subprocess.run([sys.executable, "-m", "nomad_jax.training.distributed_check", "--out", str(one)],
+                        capture_output=True, text=True, cwd=repo)
+    assert r1.returncode == 0, r1.stderr[-3000:]
+    r2 = subprocess.run([sys.executable, str(repo / "launch" / "local.py"), "--num-processes", "2",
+                         "--module", "nomad_jax.training.distributed_check", "--", "--out", str(two)],
+                        capture_output=True, text=True, cwd=repo, timeout=600)
+    assert r2.returncode == 0, r2.stderr[-3000:]
+    a, b = json.loads(one.read_text()), json.loads(two.read_text())
+    assert (a["processes"], b["processes"]) == (1, 2)
+    np.testing.assert_allclose(a["loss"], b["loss"], rtol=1e-5)
+    np.testing.assert_allclose(a["grad_norm"], b["grad_norm"], rtol=1e-4)
+
+
+def test_sigterm_saves_and_exits(minisim_tiny, tmp_path):
+    """Preemption: SIGTERM mid-run saves the current step and exits cleanly; --resume continues from it."""
+    import signal
+    import time
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[1]
+    wd = tmp_path / "run"
+    cmd = [sys.executable, "-m", "nomad_jax.train", "--config", "tiny", "--workdir", str(wd), "--data",
+           str(minisim_tiny), "--steps", "100000", "checkpoint_every=1000", "log_every=1", "eval_every=1000"]
+    p = subprocess.Popen(cmd, cwd=repo, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 400
+    while time.time() < deadline and p.poll() is None:
+        m = wd / "metrics.jsonl"
+        if m.exists() and len(m.read_text().splitlines()) >= 3:
+            break
+        time.sleep(0.5)
+    p.send_signal(signal.SIGTERM)
+    _, err = p.communicate(timeout=300)
+    assert p.returncode == 0, err[-2000:]
+    assert "received signal" in err
+    saved = sorted(int(d.name) for d in (wd / "checkpoints").iterdir() if d.name.isdigit())
+    assert saved and saved[-1] >= 3

@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import flax.linen as nn
 
-from nomad_jax.models.layers import DepthwiseConv2D, group_count, swish
+from nomad_jax.models.layers import DepthwiseConv2D, MatmulConv2D, group_count, swish
 
 # (repeats, kernel, stride, expand, in, out) of the seven B0 stages; SE ratio 0.25 everywhere.
 B0_STAGES = (
@@ -80,8 +80,8 @@ def _gn(channels: int, name: str) -> nn.GroupNorm:
     return nn.GroupNorm(num_groups=group_count(channels), epsilon=1e-5, name=name)
 
 
-def _conv1x1(features: int, name: str, bias: bool = False) -> nn.Conv:
-    return nn.Conv(features, (1, 1), use_bias=bias, name=name)
+def _conv1x1(features: int, name: str, bias: bool = False) -> MatmulConv2D:
+    return MatmulConv2D(features, 1, use_bias=bias, name=name)
 
 
 class MBConvBlock(nn.Module):
@@ -125,7 +125,7 @@ class EfficientNet(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
         stem = round_filters(STEM_CHANNELS, self.width)
-        x = nn.Conv(stem, (3, 3), strides=(2, 2), padding="SAME", use_bias=False, name="_conv_stem")(x)
+        x = MatmulConv2D(stem, 3, strides=2, name="_conv_stem")(x)
         x = swish(_gn(stem, "_bn0")(x))
         for i, spec in enumerate(block_specs(self.width, self.depth, self.drop_connect_rate)):
             x = MBConvBlock(spec, self.depthwise_impl, name=f"_blocks_{i}")(x, train)

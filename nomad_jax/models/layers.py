@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import jax
 import jax.numpy as jnp
 import flax.linen as nn
@@ -51,21 +52,118 @@ class DepthwiseConv2D(nn.Module):
                 dimension_numbers=("NHWC", "HWIO", "NHWC"), feature_group_count=c)
         if impl != "shift":
             raise ValueError(f"unknown depthwise_impl {impl!r}")
-        h, w = x.shape[1], x.shape[2]
-        pads = []
-        for n in (h, w):  # TF SAME: extra pixel at the bottom / right
-            out = -(-n // s)
-            total = max((out - 1) * s + k - n, 0)
-            pads.append((total // 2, total - total // 2, out))
-        (ph0, ph1, oh), (pw0, pw1, ow) = pads
-        xp = jnp.pad(x, ((0, 0), (ph0, ph1), (pw0, pw1), (0, 0)))
-        kernel = kernel.astype(x.dtype)
-        y = None
-        for i in range(k):
-            for j in range(k):
-                patch = jax.lax.slice(
-                    xp, (0, i, j, 0), (xp.shape[0], i + (oh - 1) * s + 1, j + (ow - 1) * s + 1, c),
-                    (1, s, s, 1))
-                term = patch * kernel[i, j, 0]
-                y = term if y is None else y + term
+        return depthwise_shift(x, kernel[:, :, 0, :].astype(x.dtype), s)
+
+
+def _same_pads(n: int, k: int, s: int) -> tuple[int, int, int]:
+    """TF-SAME padding (lo, hi) and output size for one spatial dimension."""
+    out = -(-n // s)
+    total = max((out - 1) * s + k - n, 0)
+    return total // 2, total - total // 2, out
+
+
+def _patches(x: jax.Array, k: int, s: int) -> list[jax.Array]:
+    """The k*k strided windows of a TF-SAME padded NHWC input, row-major over (i, j)."""
+    (ph0, ph1, oh), (pw0, pw1, ow) = _same_pads(x.shape[1], k, s), _same_pads(x.shape[2], k, s)
+    xp = jnp.pad(x, ((0, 0), (ph0, ph1), (pw0, pw1), (0, 0)))
+    return [jax.lax.slice(xp, (0, i, j, 0), (xp.shape[0], i + (oh - 1) * s + 1, j + (ow - 1) * s + 1, x.shape[3]),
+                          (1, s, s, 1)) for i in range(k) for j in range(k)]
+
+
+class MatmulConv2D(nn.Module):
+    """k x k conv, TF-SAME, as one matmul over k*k stacked windows (1x1: a plain matmul).
+
+    Same parameters as flax.linen.Conv (kernel (k, k, C_in, C_out), optional bias) and the same result;
+    on XLA:CPU its backward pass is 4-5x faster than the convolution's (the weight gradient of a conv runs
+    through a slow path there).
+    """
+
+    features: int
+    kernel_size: int = 1
+    strides: int = 1
+    use_bias: bool = False
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        k, c = self.kernel_size, x.shape[-1]
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (k, k, c, self.features))
+        cols = x if k == 1 and self.strides == 1 else jnp.concatenate(_patches(x, k, self.strides), axis=-1)
+        y = matmul(cols.reshape(-1, k * k * c), kernel.reshape(k * k * c, self.features).astype(x.dtype))
+        y = y.reshape(cols.shape[:-1] + (self.features,))
+        if self.use_bias:
+            y = y + self.param("bias", nn.initializers.zeros, (self.features,)).astype(x.dtype)
         return y
+
+
+def _tap_sum(xp: jax.Array, kernel: jax.Array, s: int, oh: int, ow: int) -> jax.Array:
+    """sum_ij xp[:, i + s*h, j + s*w, :] * kernel[i, j]  ->  (N, oh, ow, C)."""
+    k, y = kernel.shape[0], None
+    for i in range(k):
+        for j in range(k):
+            patch = jax.lax.slice(xp, (0, i, j, 0), (xp.shape[0], i + (oh - 1) * s + 1, j + (ow - 1) * s + 1,
+                                                     xp.shape[3]), (1, s, s, 1))
+            y = patch * kernel[i, j] if y is None else y + patch * kernel[i, j]
+    return y
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
+def depthwise_shift(x: jax.Array, kernel: jax.Array, s: int) -> jax.Array:
+    """Depthwise k x k conv, TF-SAME, stride s: x (N, H, W, C), kernel (k, k, C) -> (N, H/s, W/s, C).
+
+    A hand-written backward pass: the input gradient is the same tap sum over the (dilated) output
+    gradient with the flipped kernel, the kernel gradient one reduction per tap. Autodiff of the tap sum
+    keeps and transposes every strided slice, which is 2-3x slower on XLA:CPU for large feature maps.
+    """
+    return _depthwise_fwd(x, kernel, s)[0]
+
+
+def _depthwise_fwd(x, kernel, s):
+    k = kernel.shape[0]
+    (a0, a1, oh), (b0, b1, ow) = _same_pads(x.shape[1], k, s), _same_pads(x.shape[2], k, s)
+    xp = jnp.pad(x, ((0, 0), (a0, a1), (b0, b1), (0, 0)))
+    return _tap_sum(xp, kernel, s, oh, ow), (x, kernel)
+
+
+def _depthwise_bwd(s, res, g):
+    x, kernel = res
+    k, (n, h, w, c) = kernel.shape[0], x.shape
+    (a0, a1, oh), (b0, b1, ow) = _same_pads(h, k, s), _same_pads(w, k, s)
+    xp = jnp.pad(x, ((0, 0), (a0, a1), (b0, b1), (0, 0)))
+    dk = jnp.stack([jnp.stack([
+        jnp.sum(jax.lax.slice(xp, (0, i, j, 0), (n, i + (oh - 1) * s + 1, j + (ow - 1) * s + 1, c), (1, s, s, 1)) * g,
+                axis=(0, 1, 2)) for j in range(k)]) for i in range(k)])
+    if s > 1:  # dilate: the output gradient back on the input grid
+        g = jnp.zeros((n, (oh - 1) * s + 1, (ow - 1) * s + 1, c), g.dtype).at[:, ::s, ::s].set(g)
+    hp, wp = h + a0 + a1, w + b0 + b1
+    gp = jnp.pad(g, ((0, 0), (k - 1, hp - g.shape[1]), (k - 1, wp - g.shape[2]), (0, 0)))
+    dxp = _tap_sum(gp, kernel[::-1, ::-1], 1, hp, wp)
+    return dxp[:, a0:a0 + h, b0:b0 + w], dk
+
+
+depthwise_shift.defvjp(_depthwise_fwd, _depthwise_bwd)
+
+
+@jax.custom_vjp
+def matmul(x: jax.Array, w: jax.Array) -> jax.Array:
+    """(M, K) @ (K, N) whose weight gradient x^T g is computed as a sum of 64 row-block products.
+
+    XLA:CPU runs one x^T g with a contraction over M ~ 10^5 rows (a conv's weight gradient) 2-3x slower
+    than the same work split into a batch of blocks.
+    """
+    return x @ w
+
+
+def _matmul_fwd(x, w):
+    return x @ w, (x, w)
+
+
+def _matmul_bwd(res, g):
+    x, w = res
+    m, blocks = x.shape[0], 64 if x.shape[0] >= 64 * 256 else 1
+    pad = (-m) % blocks
+    xb = jnp.pad(x, ((0, pad), (0, 0))).reshape(blocks, -1, x.shape[1])
+    gb = jnp.pad(g, ((0, pad), (0, 0))).reshape(blocks, -1, g.shape[1])
+    return g @ w.T, jnp.einsum("bmk,bmn->bkn", xb, gb).sum(0)
+
+
+matmul.defvjp(_matmul_fwd, _matmul_bwd)
