@@ -167,3 +167,57 @@ def _matmul_bwd(res, g):
 
 
 matmul.defvjp(_matmul_fwd, _matmul_bwd)
+
+
+def _taps_1d(xp: jax.Array, k: int, s: int, out_len: int) -> jax.Array:
+    """(B, L, C) padded -> (B, out_len, k * C): the k strided windows stacked on channels."""
+    return jnp.concatenate([jax.lax.slice_in_dim(xp, j, j + (out_len - 1) * s + 1, s, axis=1) for j in range(k)],
+                           axis=-1)
+
+
+class MatmulConv1D(nn.Module):
+    """torch Conv1d(k, stride, padding) in (B, L, C) as one matmul; kernel (k, C_in, C_out) + bias.
+
+    XLA:CPU's convolution costs ~10x a matmul on these tiny (L <= 8) sequences.
+    """
+
+    features: int
+    kernel_size: int
+    strides: int = 1
+    padding: tuple[int, int] = (0, 0)
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        k, c = self.kernel_size, x.shape[-1]
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (k, c, self.features))
+        bias = self.param("bias", nn.initializers.zeros, (self.features,))
+        xp = jnp.pad(x, ((0, 0), self.padding, (0, 0)))
+        out_len = (xp.shape[1] - k) // self.strides + 1
+        cols = _taps_1d(xp, k, self.strides, out_len)
+        y = matmul(cols.reshape(-1, k * c), kernel.reshape(k * c, self.features).astype(x.dtype))
+        return y.reshape(x.shape[0], out_len, self.features) + bias.astype(x.dtype)
+
+
+class MatmulConvTranspose1D(nn.Module):
+    """torch ConvTranspose1d(k, stride, padding) in (B, L, C); kernel (k, C_out, C_in) (torch's weight
+    permuted (2, 1, 0), flax's `transpose_kernel=True` layout) + bias. Dilate, pad k-1-p, correlate with
+    the flipped kernel, as one matmul."""
+
+    features: int
+    kernel_size: int = 4
+    strides: int = 2
+    padding: int = 1
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        k, s, c = self.kernel_size, self.strides, x.shape[-1]
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (k, self.features, c))
+        bias = self.param("bias", nn.initializers.zeros, (self.features,))
+        b, length = x.shape[:2]
+        xd = jnp.zeros((b, (length - 1) * s + 1, c), x.dtype).at[:, ::s].set(x)
+        pad = k - 1 - self.padding
+        xp = jnp.pad(xd, ((0, 0), (pad, pad), (0, 0)))
+        out_len = xp.shape[1] - k + 1
+        w = jnp.transpose(kernel[::-1], (0, 2, 1)).reshape(k * c, self.features)
+        y = matmul(_taps_1d(xp, k, 1, out_len).reshape(-1, k * c), w.astype(x.dtype))
+        return y.reshape(b, out_len, self.features) + bias.astype(x.dtype)

@@ -12,11 +12,11 @@ import jax.numpy as jnp
 import flax.linen as nn
 
 from nomad_jax.config import ModelConfig
-from nomad_jax.models.layers import mish
+from nomad_jax.models.layers import MatmulConv1D, MatmulConvTranspose1D, mish
 
 
-def _conv(features: int, k: int, name: str, strides: int = 1, padding=None) -> nn.Conv:
-    return nn.Conv(features, (k,), strides=(strides,), padding=padding or [(k // 2, k // 2)], name=name)
+def _conv(features: int, k: int, name: str, strides: int = 1, padding=None) -> MatmulConv1D:
+    return MatmulConv1D(features, k, strides, padding or (k // 2, k // 2), name=name)
 
 
 def _dense(features: int, name: str) -> nn.Dense:
@@ -101,7 +101,7 @@ class Downsample1d(nn.Module):
 
     @nn.compact
     def __call__(self, x):
-        return _conv(self.features, 3, "conv", strides=2, padding=[(1, 1)])(x)
+        return _conv(self.features, 3, "conv", strides=2, padding=(1, 1))(x)
 
 
 class Upsample1d(nn.Module):
@@ -111,4 +111,4 @@ class Upsample1d(nn.Module):
 
     @nn.compact
     def __call__(self, x):
-        return nn.ConvTranspose(self.features, (4,), strides=(2,), padding=[(2, 2)], transpose_kernel=True, name="conv")(x)
+        return MatmulConvTranspose1D(self.features, 4, 2, 1, name="conv")(x)

@@ -47,15 +47,25 @@ class VisionEncoder(nn.Module):
         self.sa_encoder = Layers(cfg)
 
     def __call__(self, obs: jax.Array, goal: jax.Array, goal_mask: jax.Array, train: bool = False) -> jax.Array:
-        cfg = self.config
         b, t = obs.shape[:2]
-        if t != cfg.num_frames:
-            raise ValueError(f"obs has {t} frames, the model expects context_size + 1 = {cfg.num_frames}")
+        if t != self.config.num_frames:
+            raise ValueError(f"obs has {t} frames, the model expects context_size + 1 = {self.config.num_frames}")
+        return self.fuse(self.obs_tokens(obs, train), obs[:, -1], goal, goal_mask, train)
+
+    def obs_tokens(self, obs: jax.Array, train: bool = False) -> jax.Array:
+        """(B, T, H, W, 3) -> (B, T, D): one token per frame."""
+        b, t = obs.shape[:2]
+        tok = self.compress_obs_enc(self.obs_encoder(obs.reshape((b * t,) + obs.shape[2:]), train))
+        return tok.reshape(b, t, -1)
+
+    def fuse(self, obs_tok: jax.Array, current: jax.Array, goal: jax.Array, goal_mask: jax.Array,
+             train: bool = False) -> jax.Array:
+        """Observation tokens (B, T, D) + current frame and goal (B, H, W, 3) -> c_t (B, D)."""
+        cfg = self.config
+        b, t = obs_tok.shape[:2]
         # Goal-fusion token: current frame and goal stacked on channels (current first).
-        obsgoal = jnp.concatenate([obs[:, -1], goal], axis=-1)
-        goal_tok = self.compress_goal_enc(self.goal_encoder(obsgoal, train))[:, None]
-        obs_tok = self.compress_obs_enc(self.obs_encoder(obs.reshape((b * t,) + obs.shape[2:]), train))
-        tokens = jnp.concatenate([obs_tok.reshape(b, t, -1), goal_tok], axis=1)
+        goal_tok = self.compress_goal_enc(self.goal_encoder(jnp.concatenate([current, goal], axis=-1), train))[:, None]
+        tokens = jnp.concatenate([obs_tok, goal_tok], axis=1)
         tokens = tokens + sinusoidal_table(t + 1, cfg.encoding_size)[None].astype(tokens.dtype)
         goal_mask = jnp.asarray(goal_mask, bool).reshape(b)
         key_valid = jnp.concatenate([jnp.ones((b, t), bool), ~goal_mask[:, None]], axis=1)

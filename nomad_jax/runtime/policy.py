@@ -1,0 +1,182 @@
+"""`Policy`: NoMaD on a robot. Raw uint8 camera frames in; trajectories, waypoints and temporal distances
+out, in metres in the robot frame (x forward, y left).
+
+Context frames are kept `context_spacing_s` apart (default: the checkpoint's training spacing, 0.25 s for
+4 Hz data) whatever the camera rate; the reference instead keeps the last 4 camera frames (~0.11 s apart
+at 9 fps), a train/deploy mismatch (docs/runtime.md). Each tick encodes the frames once; the same context
+serves the distance head and every sample. Compiled once per input shape.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from nomad_jax.actions import normalized_to_positions, to_metres
+from nomad_jax.checkpoint import Normalization, load_model
+from nomad_jax.config import ModelConfig
+from nomad_jax.data.preprocess import crop_and_resize, to_model_input
+from nomad_jax.diffusion import DDPM
+from nomad_jax.models.nomad import NoMaD
+
+
+def check_frame(frame) -> np.ndarray:
+    frame = np.asarray(frame)
+    if frame.dtype != np.uint8:
+        raise ValueError(f"camera frames must be uint8 RGB, got dtype {frame.dtype}")
+    if frame.ndim != 3 or frame.shape[-1] != 3 or min(frame.shape[:2]) < 2:
+        raise ValueError(f"camera frames must be (H, W, 3) RGB, got shape {frame.shape}")
+    return frame
+
+
+class ContextQueue:
+    """The last frames, `spacing_s` apart: at each push, the frames nearest to t, t - s, ..., t - (T-1) s."""
+
+    def __init__(self, num_frames: int, spacing_s: float, image_size: tuple[int, int]):
+        self.num_frames, self.spacing, self.size = num_frames, spacing_s, tuple(image_size)
+        self.buf: collections.deque = collections.deque()
+
+    def reset(self) -> None:
+        self.buf.clear()
+
+    def push(self, frame: np.ndarray, t: float) -> None:
+        if self.buf and t <= self.buf[-1][0]:
+            raise ValueError(f"frame time {t} is not after the previous one ({self.buf[-1][0]})")
+        self.buf.append((float(t), crop_and_resize(check_frame(frame), self.size)))
+        horizon = (self.num_frames - 1) * self.spacing + self.spacing
+        while len(self.buf) > 1 and self.buf[1][0] <= t - horizon:
+            self.buf.popleft()
+
+    @property
+    def ready(self) -> bool:
+        """Whether the oldest context frame is covered (else `frames` repeats the oldest frame held)."""
+        return bool(self.buf) and self.buf[0][0] <= self.buf[-1][0] - (self.num_frames - 1) * self.spacing + 1e-6
+
+    def frames(self) -> np.ndarray:
+        """uint8 (T, H, W, 3), oldest first."""
+        if not self.buf:
+            raise RuntimeError("empty context: push at least one camera frame first")
+        times = np.array([t for t, _ in self.buf])
+        now = times[-1]
+        picks = [int(np.argmin(np.abs(times - (now - k * self.spacing)))) for k in range(self.num_frames - 1, -1, -1)]
+        return np.stack([self.buf[i][1] for i in picks])
+
+    def times(self) -> np.ndarray:
+        times = np.array([t for t, _ in self.buf])
+        now = times[-1]
+        return np.array([times[int(np.argmin(np.abs(times - (now - k * self.spacing))))]
+                         for k in range(self.num_frames - 1, -1, -1)])
+
+
+def choose_sample(trajectories: np.ndarray) -> int:
+    """The medoid of the K sampled trajectories (smallest summed distance to the others): the consensus
+    mode, robust to a stray sample; the reference always takes sample 0, an arbitrary one."""
+    flat = trajectories.reshape(len(trajectories), -1)
+    d = np.linalg.norm(flat[:, None] - flat[None], axis=-1).sum(1)
+    return int(np.argmin(d))
+
+
+@dataclasses.dataclass
+class PolicyOutput:
+    trajectories: np.ndarray  # (K, L, 2) m, robot frame
+    chosen: int
+    waypoint: np.ndarray  # (2,) m: trajectories[chosen, waypoint_index]
+    distances: np.ndarray | None = None  # (M,) predicted temporal distances to the goal candidates
+    subgoal: int | None = None  # index into the goal candidates
+
+
+class Policy:
+    """NoMaD policy over raw frames. `explore` (goal hidden) and `navigate` (goal candidates)."""
+
+    def __init__(self, config: ModelConfig, variables: dict, normalization: Normalization = Normalization(), *,
+                 num_samples: int = 8, waypoint_index: int = 2, context_spacing_s: float | None = None,
+                 num_inference_steps: int | None = None, seed: int = 0):
+        self.config, self.norm = config, normalization
+        self.params = jax.device_put(variables)
+        self.k, self.waypoint_index = num_samples, waypoint_index
+        self.queue = ContextQueue(config.num_frames, context_spacing_s or normalization.context_spacing_s,
+                                  config.image_size)
+        self.ddpm, self.steps = DDPM(config.num_diffusion_iters), num_inference_steps
+        self.n_steps = len(self.ddpm.timesteps(num_inference_steps))
+        self.rng, self._t = np.random.default_rng(seed), 0.0
+        model = NoMaD(config)
+
+        def sample(params, c, init, z):
+            c = jnp.broadcast_to(c, (init.shape[0], c.shape[-1]))
+            eps = lambda x, t: model.apply(params, x, t, c, method=NoMaD.predict_noise)  # noqa: E731
+            return self.ddpm.sample(eps, init, z, num_inference_steps=num_inference_steps)
+
+        def explore(params, obs, init, z):
+            h, w = config.image_size
+            c = model.apply(params, to_model_input(obs), jnp.zeros((1, h, w, 3)), jnp.ones((1,), bool),
+                            method=NoMaD.encode)
+            return sample(params, c, init, z)
+
+        def goals(params, obs, goal_imgs):
+            c = model.apply(params, to_model_input(obs), to_model_input(goal_imgs), method=NoMaD.encode_goals)
+            return c, model.apply(params, c, method=NoMaD.predict_distance)
+
+        self._explore, self._goals, self._sample = jax.jit(explore), jax.jit(goals), jax.jit(sample)
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, **kw) -> "Policy":
+        """A model directory (e.g. converted from nomad.pth) or a training workdir (EMA weights)."""
+        config, variables, norm = load_model(path)
+        return cls(config, variables, norm, **kw)
+
+    # -- context ----------------------------------------------------------------------------------
+    def reset(self) -> None:
+        self.queue.reset()
+        self._t = 0.0
+
+    def observe(self, frame: np.ndarray, t: float | None = None) -> None:
+        """Adds a camera frame taken at time t (s); without t, frames are taken to come at 4 Hz."""
+        self._t = self._t + 0.25 if t is None else float(t)
+        self.queue.push(frame, self._t)
+
+    def _obs(self) -> jnp.ndarray:
+        return jnp.asarray(self.queue.frames()[None])
+
+    def _noise(self):
+        shape = (self.k, self.config.len_traj_pred, self.config.action_dim)
+        return (self.rng.standard_normal(shape).astype(np.float32),
+                self.rng.standard_normal((self.n_steps,) + shape).astype(np.float32))
+
+    def _output(self, normalized, **extra) -> PolicyOutput:
+        pos = normalized_to_positions(np.asarray(normalized, np.float64), self.config.action_stats)
+        traj = to_metres(pos, self.norm.metric_waypoint_spacing, self.norm.waypoint_spacing).astype(np.float32)
+        i = choose_sample(traj)
+        return PolicyOutput(traj, i, traj[i, self.waypoint_index], **extra)
+
+    # -- modes --------------------------------------------------------------------------------------
+    def explore(self, frame: np.ndarray | None = None, t: float | None = None) -> PolicyOutput:
+        """Undirected mode (goal hidden): K sampled trajectories and the chosen waypoint, in metres."""
+        if frame is not None:
+            self.observe(frame, t)
+        return self._output(self._explore(self.params, self._obs(), *self._noise()))
+
+    def distances(self, goal_frames) -> tuple[jax.Array, np.ndarray]:
+        """Contexts (M, D) and predicted temporal distances (M,) from the current context to each goal."""
+        goals = [crop_and_resize(check_frame(g), self.config.image_size) for g in goal_frames]
+        if not goals:
+            raise ValueError("navigate needs at least one goal image")
+        c, d = self._goals(self.params, self._obs(), jnp.asarray(np.stack(goals)))
+        return c, np.asarray(d)
+
+    def navigate(self, goal_frames, frame: np.ndarray | None = None, t: float | None = None,
+                 subgoal: int | None = None, close_threshold: float = 3.0) -> PolicyOutput:
+        """Goal-conditioned mode: distances to the candidates, then trajectories toward the subgoal
+        (given, or the closest candidate, or the next one once within `close_threshold` steps)."""
+        from nomad_jax.runtime.topomap import subgoal as pick
+
+        if frame is not None:
+            self.observe(frame, t)
+        c, d = self.distances(goal_frames)
+        sg = pick(d, 0, close_threshold) if subgoal is None else int(subgoal)
+        out = self._sample(self.params, c[sg:sg + 1], *self._noise())
+        return self._output(out, distances=d, subgoal=sg)

@@ -1,0 +1,48 @@
+"""The robot runtime behind the simulator's policy interface (`nomad_jax.sim.policies.Policy`), so the
+closed-loop benchmarks exercise exactly the code a robot runs.
+
+- navigation: the task's topological map; each tick localise in a window around the last node
+  (`TopoNavigator`), sample toward the subgoal, drive to the chosen waypoint.
+- exploration: undirected samples; the distance head watches the goal image, and once the predicted
+  distance drops under `detect_threshold` the robot samples toward the goal instead.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from nomad_jax.runtime.controller import PROFILES, RobotProfile, waypoint_to_command
+from nomad_jax.runtime.policy import Policy
+from nomad_jax.runtime.topomap import TopoNavigator
+
+
+class NoMaDSimPolicy:
+    def __init__(self, policy: Policy, profile: RobotProfile = PROFILES["sim"], radius: int = 4,
+                 close_threshold: float = 3.0, detect_threshold: float = 4.0):
+        self.policy, self.profile = policy, profile
+        self.radius, self.close, self.detect = radius, close_threshold, detect_threshold
+
+    @classmethod
+    def from_checkpoint(cls, path, **kw) -> "NoMaDSimPolicy":
+        return cls(Policy.from_checkpoint(path), **kw)
+
+    def reset(self, task) -> None:
+        self.task, self.tick = task, 0
+        self.policy.reset()
+        self.nav = TopoNavigator(len(task.map_images), self.radius, self.close) if task.map_images else None
+
+    def act(self, frame: np.ndarray, pose) -> tuple[float, float]:
+        self.tick += 1
+        self.policy.observe(frame, self.tick * self.task.dt)
+        if self.nav is not None:
+            nodes = list(self.nav.nodes())
+            window = [self.task.map_images[i] for i in nodes]
+            pad = 2 * self.radius + 2 - len(window)  # one compiled shape for every window
+            _, d = self.policy.distances(window + [window[-1]] * pad)
+            _, sg, _ = self.nav.update(d[:len(window)])
+            out = self.policy.navigate(window + [window[-1]] * pad, subgoal=sg - nodes[0])
+        else:
+            _, d = self.policy.distances([self.task.goal_image])
+            out = self.policy.navigate([self.task.goal_image], subgoal=0) if d[0] < self.detect \
+                else self.policy.explore()
+        return waypoint_to_command(float(out.waypoint[0]), float(out.waypoint[1]), self.profile)

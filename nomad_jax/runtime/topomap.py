@@ -1,0 +1,64 @@
+"""Topological-map navigation logic (the paper's graph; the reference `navigate.py`, NoMaD branch).
+
+Pure functions over predicted temporal distances, so they are tested on constructed sequences:
+  window(closest, radius, goal)     -> nodes [start, end] (inclusive) to compare against
+  localize(dists, start)            -> closest node index in the *map* (start + argmin: the window offset
+                                       is the classic off-by-one to get right)
+  subgoal(dists, start, threshold)  -> the node to head for: the closest, or the next one once within
+                                       `threshold` predicted steps of it
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+
+def window(closest: int, radius: int, goal: int) -> tuple[int, int]:
+    """Inclusive node range around the last localisation: [max(c - r, 0), min(c + r + 1, goal)]."""
+    return max(closest - radius, 0), min(closest + radius + 1, goal)
+
+
+def localize(dists: np.ndarray, start: int) -> int:
+    """Map index of the node with the smallest predicted distance (dists[i] belongs to node start + i)."""
+    return start + int(np.argmin(dists))
+
+
+def subgoal(dists: np.ndarray, start: int, threshold: float) -> int:
+    """Map index of the subgoal: the closest node, or the one after it when it is within `threshold`."""
+    i = int(np.argmin(dists))
+    if dists[i] < threshold:
+        i = min(i + 1, len(dists) - 1)
+    return start + i
+
+
+@dataclasses.dataclass
+class TopoNavigator:
+    """Keeps the localisation state over ticks. `step(distance_fn)` asks for the predicted distances to
+    the window's nodes and returns (closest, subgoal, window start, reached_goal)."""
+
+    num_nodes: int
+    radius: int = 4
+    close_threshold: float = 3.0
+    goal: int | None = None
+    closest: int = 0
+
+    def __post_init__(self):
+        if self.num_nodes < 1:
+            raise ValueError("a topological map needs at least one node")
+        self.goal = self.num_nodes - 1 if self.goal is None or self.goal < 0 else self.goal
+
+    def nodes(self) -> range:
+        start, end = window(self.closest, self.radius, self.goal)
+        return range(start, end + 1)
+
+    def update(self, dists: np.ndarray) -> tuple[int, int, bool]:
+        """dists: predicted distances to `self.nodes()`, in order. Returns (closest, subgoal, reached)."""
+        nodes = self.nodes()
+        dists = np.asarray(dists, np.float64).reshape(-1)
+        if len(dists) != len(nodes):
+            raise ValueError(f"expected {len(nodes)} distances (nodes {nodes.start}..{nodes.stop - 1}), got {len(dists)}")
+        self.closest = localize(dists, nodes.start)
+        sg = subgoal(dists, nodes.start, self.close_threshold)
+        return self.closest, sg, self.closest == self.goal
