@@ -1,0 +1,151 @@
+"""Robot runtime: topological navigation logic, the context queue, bad input, units end to end."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from nomad_jax.runtime.controller import RobotProfile, waypoint_to_command
+from nomad_jax.runtime.policy import ContextQueue, Policy, choose_sample
+from nomad_jax.runtime.topomap import TopoNavigator, localize, subgoal, window
+
+
+def test_window_and_localisation_offset():
+    assert window(0, 4, 20) == (0, 5) and window(10, 4, 20) == (6, 15) and window(18, 4, 20) == (14, 20)
+    # distances of the window starting at node 6: the minimum at position 3 is map node 9, not node 3
+    d = np.array([9.0, 7.0, 5.0, 1.0, 4.0, 6.0])
+    assert localize(d, 6) == 9
+    assert subgoal(d, 6, threshold=3.0) == 10  # within 3 steps of node 9: head for node 10
+    assert subgoal(d, 6, threshold=0.5) == 9
+    assert subgoal(np.array([5.0, 2.0]), 3, threshold=3.0) == 4  # never past the window's last node
+
+
+def test_navigator_advances_along_a_constructed_traversal():
+    """The robot moves along a 12-node map; predicted distances = |node - true position| (+ noise)."""
+    nav = TopoNavigator(12, radius=4, close_threshold=1.5)
+    rng = np.random.default_rng(0)
+    reached_at = None
+    for tick, true_pos in enumerate(np.linspace(0, 11, 40)):
+        nodes = nav.nodes()
+        d = np.abs(np.array(nodes) - true_pos) + rng.uniform(0, 0.2, len(nodes))
+        closest, sg, reached = nav.update(d)
+        assert abs(closest - true_pos) <= 1.0
+        assert sg in (closest, closest + 1)
+        if reached and reached_at is None:
+            reached_at = tick
+    assert reached_at is not None and nav.closest == 11
+    with pytest.raises(ValueError, match="expected"):
+        nav.update(np.zeros(2))
+
+
+def test_controller_reference_rule_and_limits():
+    prof = RobotProfile(max_v=0.2, max_w=0.4, rate=4.0)
+    assert waypoint_to_command(0.15, 0.0, prof) == (0.2, 0.0)  # 0.6 m/s clipped
+    v, w = waypoint_to_command(0.02, 0.005, RobotProfile(max_v=0.2, max_w=2.0, rate=4.0))
+    assert v == pytest.approx(0.08) and w == pytest.approx(np.arctan(0.25) * 4)
+    assert waypoint_to_command(0.02, 0.005, prof)[1] == 0.4
+    assert waypoint_to_command(0.0, 0.1, prof) == (0.0, 0.4)  # sideways: turn in place, clipped
+    assert waypoint_to_command(-0.1, 0.0, prof)[0] == 0.0  # never backwards
+
+
+def test_context_queue_keeps_training_spacing_at_camera_rate():
+    """Frames at 9 Hz (the reference camera) give context frames ~0.25 s apart (the 4 Hz training data),
+    not the last four camera frames 0.11 s apart as the reference deploys."""
+    q = ContextQueue(4, 0.25, (16, 16))
+    frame = np.zeros((120, 160, 3), np.uint8)
+    for i in range(20):
+        q.push(frame, i / 9)
+        if i == 2:
+            assert not q.ready
+    assert q.ready
+    targets = 19 / 9 - 0.25 * np.arange(3, -1, -1)  # each context frame is the camera frame nearest its slot
+    np.testing.assert_allclose(q.times(), targets, atol=1 / 18 + 1e-9)
+    assert np.diff(q.times()).min() > 0.2  # not the last four camera frames
+    with pytest.raises(ValueError, match="not after"):
+        q.push(frame, 0.5)
+
+
+@pytest.fixture(scope="module")
+def tiny_policy(tiny_model):
+    cfg, v = tiny_model
+    return Policy(cfg, v, num_samples=4)
+
+
+def test_bad_input_is_refused(tiny_policy):
+    p = tiny_policy
+    p.reset()
+    with pytest.raises(RuntimeError, match="empty context"):
+        p.explore()
+    with pytest.raises(ValueError, match="uint8"):
+        p.observe(np.zeros((120, 160, 3), np.float32))
+    with pytest.raises(ValueError, match="shape"):
+        p.observe(np.zeros((120, 160), np.uint8))
+    p.observe(np.zeros((120, 160, 3), np.uint8))
+    with pytest.raises(ValueError, match="at least one goal"):
+        p.navigate([])
+
+
+def test_explore_and_navigate_outputs(tiny_policy):
+    p = tiny_policy
+    p.reset()
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        p.observe(rng.integers(0, 255, (90, 200, 3), np.uint8))  # any frame size: the shared crop applies
+    out = p.explore()
+    assert out.trajectories.shape == (4, 8, 2) and out.waypoint.shape == (2,)
+    np.testing.assert_array_equal(out.waypoint, out.trajectories[out.chosen, 2])
+    goals = [rng.integers(0, 255, (120, 160, 3), np.uint8) for _ in range(3)]
+    nav = p.navigate(goals)
+    assert nav.distances.shape == (3,) and 0 <= nav.subgoal < 3
+    _, d = p.distances(goals)
+    np.testing.assert_allclose(d, nav.distances, rtol=1e-5)
+
+
+def test_medoid_choice_ignores_an_outlier():
+    t = np.zeros((6, 8, 2))
+    t[:, :, 0] = np.linspace(0.1, 0.8, 8)
+    t[0, :, 0] += 5.0  # sample 0 (the reference's pick) is a stray
+    t[1:, :, 1] += np.array([-0.02, 0.01, 0.0, 0.02, -0.01])[:, None]
+    assert choose_sample(t) == 3
+
+
+def test_units_from_dataset_poses_to_command(reference_dir):
+    """Dataset poses -> labels (dataset units) -> the model's target space -> back to metres -> command:
+    a policy that outputs the label exactly drives toward where the robot really went."""
+    import pickle
+
+    from nomad_jax.actions import normalized_to_positions, to_metres
+    from nomad_jax.actions import to_robot_frame
+    from nomad_jax.data.labels import compute_labels
+
+    with open(reference_dir / "gnm_tiny" / "data" / "traj_0_0" / "traj_data.pkl", "rb") as f:
+        traj = pickle.load(f)
+    t = 10
+    lab = compute_labels(traj["position"], traj["yaw"], t, t + 5, False, metric_waypoint_spacing=0.25)
+    metres = to_metres(normalized_to_positions(lab["normalized_deltas"].astype(np.float64)), 0.25)
+    truth = to_robot_frame(traj["position"][t + 1:t + 9], traj["position"][t], traj["yaw"][t])
+    np.testing.assert_allclose(metres, truth, atol=1e-4)
+    v, w = waypoint_to_command(*metres[2], RobotProfile(max_v=10, max_w=10))
+    assert v == pytest.approx(truth[2, 0] * 4, rel=1e-3)
+    assert np.sign(w) == np.sign(truth[2, 1]) or abs(truth[2, 1]) < 1e-3
+
+
+def test_runtime_imports_without_torch_or_tensorflow():
+    code = ("import sys, nomad_jax.runtime; bad = [m for m in ('torch', 'tensorflow') if m in sys.modules]; "
+            "assert not bad, bad")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+
+
+def test_runtime_drives_the_simulator_benchmark(tiny_model, tmp_path):
+    """The benchmark runs the robot runtime end to end (random tiny weights: plumbing, not skill)."""
+    from nomad_jax.runtime.sim_policy import NoMaDSimPolicy
+    from nomad_jax.sim.benchmark import run_benchmark
+
+    cfg, v = tiny_model
+    policy = NoMaDSimPolicy(Policy(cfg, v, num_samples=2))
+    for name in ("navigation-tiny", "exploration-tiny"):
+        rep = run_benchmark(name, policy, tmp_path / name, episodes=1, progress=False)
+        ep = rep["episodes"][0]
+        assert ep["ticks"] > 0 and ep["collisions"] >= 0 and (tmp_path / name / "episode_000.png").is_file()
