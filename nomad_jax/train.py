@@ -188,14 +188,19 @@ class Logger:
 
 
 def evaluate(cfg: TrainConfig, params, sharding) -> dict:
-    from nomad_jax.training.evaluators import DiffusionEvalLosses
+    """Test-split metrics with the reference's names, on the EMA weights."""
+    from nomad_jax.evaluation.evaluators import DiffusionEvalLosses, SamplingMetrics
 
-    ev = DiffusionEvalLosses(cfg)
+    losses_ev = DiffusionEvalLosses(cfg)
+    sampling = SamplingMetrics(cfg) if cfg.eval_sampling and jax.process_count() == 1 else None
     for i, batch in enumerate(make_batches(cfg, "test", train=False)):
         if i >= cfg.eval_batches:
             break
-        ev.update(params, to_global(batch, sharding))
-    return {f"{k} (test)": v for k, v in ev.result().items()}
+        losses_ev.update(params, to_global(batch, sharding))
+        if sampling is not None:
+            sampling.update(params, batch)
+    out = {**losses_ev.result(), **(sampling.result() if sampling is not None else {})}
+    return {f"{k} (test)": v for k, v in out.items() if k != "num_samples"}
 
 
 def train(cfg: TrainConfig, workdir: Path, resume: bool, use_wandb: bool = False) -> dict:

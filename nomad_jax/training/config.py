@@ -28,6 +28,7 @@ class TrainConfig:
     log_every: int = 50
     eval_every: int = 1000
     eval_batches: int = 4
+    eval_sampling: bool = True  # also the sampled-trajectory metrics (uc_/gc_*), as the reference logs
     checkpoint_every: int = 1000
     keep_checkpoints: int = 3
     init_from: str | None = None  # a model directory (e.g. converted from nomad.pth): fine-tune from it
@@ -54,7 +55,7 @@ PRESETS: dict[str, TrainConfig] = {
                         data=DataConfig(datasets=("minisim",), image_size=(32, 32), shuffle_buffer=64,
                                         negative_buffer=32),
                         batch_size=8, steps=6, lr=1e-3, warmup_steps=2, log_every=1, eval_every=3,
-                        eval_batches=1, checkpoint_every=2),
+                        eval_batches=1, eval_sampling=False, checkpoint_every=2),
 }
 
 

@@ -27,7 +27,8 @@ def lr_schedule(cfg: TrainConfig) -> optax.Schedule:
     (The reference steps a per-epoch schedule twice per epoch: one full cosine down-and-up in 100
     epochs. We run the schedule it intended; docs/training.md.)
     """
-    return optax.warmup_cosine_decay_schedule(0.0, cfg.lr, max(cfg.warmup_steps, 1), max(cfg.steps, 2), 0.0)
+    warmup = max(cfg.warmup_steps, 1)
+    return optax.warmup_cosine_decay_schedule(0.0, cfg.lr, warmup, max(cfg.steps, warmup + 1), 0.0)
 
 
 def make_optimizer(cfg: TrainConfig) -> optax.GradientTransformation:

@@ -1,0 +1,125 @@
+"""python -m nomad_jax.eval --checkpoint DIR [--data NAME|PATH ...] [--split test] [--num-batches N]
+                           [--batch-size B] [--sim BENCHMARK ...] [--out DIR]
+
+Offline metrics with the reference's names (plus rank correlation, closer-than accuracy, sample spread,
+per-dataset breakdowns, EMA vs raw weights for training workdirs), pictures of the action distribution
+and of the distance head, and closed-loop simulator results next to the expert and random baselines.
+Writes OUT/report.json and PNGs. Never needs torch.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+
+def parse_args(argv=None):
+    ap = argparse.ArgumentParser(prog="python -m nomad_jax.eval", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--checkpoint", required=True, help="model directory or training workdir")
+    ap.add_argument("--data", action="append", help="registry name or TFDS dir (default: the run's datasets)")
+    ap.add_argument("--split", default="test")
+    ap.add_argument("--num-batches", type=int, default=4)
+    ap.add_argument("--batch-size", type=int, default=16)
+    ap.add_argument("--pictures", type=int, default=4, help="examples drawn with 30 + 30 samples")
+    ap.add_argument("--sim", action="append", help="simulator benchmark(s) to run closed-loop")
+    ap.add_argument("--sim-episodes", type=int)
+    ap.add_argument("--out", default="eval_out")
+    return ap.parse_args(argv)
+
+
+def weights(checkpoint: Path) -> dict[str, tuple]:
+    """{'ema': (config, variables, norm), 'raw': ...} for a workdir; {'model': ...} for a model dir."""
+    from nomad_jax.checkpoint import load_model
+
+    if (checkpoint / "checkpoints").is_dir():
+        return {"ema": load_model(checkpoint, use_ema=True), "raw": load_model(checkpoint, use_ema=False)}
+    return {"model": load_model(checkpoint)}
+
+
+def offline(args, cfg, variables, datasets, out: Path, tag: str) -> dict:
+    from tqdm import tqdm
+
+    from nomad_jax.data.pipeline import DataConfig, iterate
+    from nomad_jax.evaluation.evaluators import DiffusionEvalLosses, SamplingMetrics
+    from nomad_jax.evaluation.pictures import action_distribution, distance_histogram
+    from nomad_jax.training.config import get_train_config
+
+    tcfg = get_train_config("tiny", model=cfg, data=DataConfig(datasets=tuple(datasets), image_size=cfg.image_size))
+    sampling, diffusion = SamplingMetrics(tcfg), DiffusionEvalLosses(tcfg)
+    batches = iterate(tcfg.data, args.split, args.batch_size, seed=0, train=False, drop_remainder=False)
+    first = None
+    for i, batch in enumerate(tqdm(batches, total=args.num_batches, desc=f"eval {tag}", unit="batch")):
+        if i >= args.num_batches:
+            break
+        first = first or batch
+        sampling.update(variables, batch)
+        diffusion.update(variables, {k: batch[k] for k in ("obs", "goal", "normalized_deltas", "action_mask",
+                                                           "distance")})
+    if first is None:
+        raise SystemExit(f"error: split {args.split!r} of {datasets} yielded no batch")
+    pics = out / f"pictures_{tag}"
+    pics.mkdir(parents=True, exist_ok=True)
+    n = min(args.pictures, len(first["obs"]))
+    sub = {k: v[:n] for k, v in first.items()}
+    uc, _ = sampling.samples(variables, sub, True, 30)
+    gc, gd = sampling.samples(variables, sub, False, 30)
+    for i in range(n):
+        action_distribution(pics / f"sample_{i}.png", sub["obs"][i, -1], sub["goal"][i], uc[i], gc[i],
+                            sub["actions"][i], sub["goal_pos"][i], int(sub["distance"][i]), gd[i])
+    distance_histogram(pics / "distance.png", np.array([r["dist_pred"] for r in sampling.rows]),
+                       np.array([r["distance"] for r in sampling.rows]))
+    per = {datasets[k]: v for k, v in sampling.per_dataset().items()}
+    return {**sampling.result(), **diffusion.result(), "per_dataset": per}
+
+
+def closed_loop(args, checkpoint: Path, out: Path) -> dict:
+    from nomad_jax.runtime.sim_policy import NoMaDSimPolicy
+    from nomad_jax.sim.benchmark import run_benchmark
+    from nomad_jax.sim.policies import builtin_policy
+
+    res = {}
+    for name in args.sim:
+        res[name] = {}
+        for label, policy in (("checkpoint", NoMaDSimPolicy.from_checkpoint(checkpoint)),
+                              ("expert", builtin_policy("expert")), ("random", builtin_policy("random"))):
+            rep = run_benchmark(name, policy, out / "sim" / name / label, args.sim_episodes)
+            res[name][label] = rep["summary"]
+    return res
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    ckpt, out = Path(args.checkpoint), Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        variants = weights(ckpt)
+    except (FileNotFoundError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    datasets = args.data or _run_datasets(ckpt)
+    report = {"checkpoint": str(ckpt), "split": args.split, "datasets": datasets, "offline": {}}
+    for tag, (cfg, variables, _) in variants.items():
+        report["offline"][tag] = offline(args, cfg, variables, datasets, out, tag)
+    if args.sim:
+        report["closed_loop"] = closed_loop(args, ckpt, out)
+    (out / "report.json").write_text(json.dumps(report, indent=2, default=float))
+    print(json.dumps({"report": str(out / "report.json"), **{t: {k: v for k, v in r.items() if k != "per_dataset"}
+                                                            for t, r in report["offline"].items()}}, indent=2))
+    return 0
+
+
+def _run_datasets(ckpt: Path) -> list[str]:
+    cfg = ckpt / "config.json"
+    if cfg.is_file():
+        return list(json.loads(cfg.read_text())["data"]["datasets"])
+    raise SystemExit("error: --data is required for a model directory (it does not record its datasets)")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,123 @@
+"""Evaluators: small classes with `update(params, batch)` / `result()`, shared by the training loop's
+periodic evaluation and `python -m nomad_jax.eval`."""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from nomad_jax.training.config import TrainConfig
+from nomad_jax.training.step import losses
+
+
+class DiffusionEvalLosses:
+    """Reference `evaluate_nomad`: unmasked diffusion MSE under random / no / goal masking (one eps and t
+    shared by the three), and `gc_dist_loss`, the distance MSE with the goal shown."""
+
+    def __init__(self, cfg: TrainConfig, seed: int = 0):
+        self.cfg, self.key = cfg, jax.random.key(seed)
+        self.sums, self.n = {}, 0
+        self._fn = _diffusion_eval_fn(cfg)
+
+    def update(self, params, batch) -> None:
+        self.key, k = jax.random.split(self.key)
+        for name, v in self._fn(params, batch, k).items():
+            self.sums[name] = self.sums.get(name, 0.0) + float(v)
+        self.n += 1
+
+    def result(self) -> dict[str, float]:
+        return {k: v / max(self.n, 1) for k, v in self.sums.items()}
+
+
+@functools.lru_cache(maxsize=8)
+def _diffusion_eval_fn(cfg: TrainConfig):
+    """One compiled program per config, shared by every evaluator instance (EMA and raw weights)."""
+
+    def fn(params, batch, key):
+        b = batch["obs"].shape[0]
+        masks = {"random masking": jax.random.uniform(jax.random.fold_in(key, 1), (b,)) < cfg.goal_mask_prob,
+                 "no masking": jnp.zeros(b, bool), "goal masking": jnp.ones(b, bool)}
+        out = {f"diffusion_eval_loss ({k})": losses(params, batch, key, cfg, False, m)["diffusion_mse_unmasked"]
+               for k, m in masks.items()}
+        shown = losses(params, batch, key, cfg, False, masks["no masking"])
+        out["gc_dist_loss"] = jnp.mean(shown["dist_sq"])
+        return out
+
+    return jax.jit(fn)
+
+
+class SamplingMetrics:
+    """Reference `_compute_losses_nomad`: one sampled trajectory per example for the undirected (goal
+    hidden) and goal-conditioned paths -> uc_* / gc_* action metrics; gc_dist_loss; plus the distance
+    head's rank correlation and closer-than accuracy, and the spread of `spread_samples` undirected
+    samples (multimodality). Keeps per-dataset breakdowns."""
+
+    def __init__(self, cfg: TrainConfig, seed: int = 0, spread_samples: int = 8):
+        self.cfg, self.k, self.rng = cfg, spread_samples, np.random.default_rng(seed)
+        self._run = _sampling_fn(cfg.model)
+        self.rows: list[dict] = []
+
+    def _noise(self, b):
+        shape = (b, self.cfg.model.len_traj_pred, self.cfg.model.action_dim)
+        n = self.cfg.model.num_diffusion_iters
+        return (self.rng.standard_normal(shape).astype(np.float32),
+                self.rng.standard_normal((n,) + shape).astype(np.float32))
+
+    def samples(self, params, batch, goal_hidden: bool, repeats: int = 1):
+        """(B, repeats, L, 2) trajectories in dataset units and (B, repeats) distances."""
+        b = len(batch["obs"])
+        rep = lambda x: np.repeat(np.asarray(x), repeats, axis=0)  # noqa: E731
+        pos, d = self._run(params, rep(batch["obs"]), rep(batch["goal"]), np.full(b * repeats, goal_hidden),
+                           *self._noise(b * repeats))
+        return np.asarray(pos).reshape(b, repeats, *pos.shape[1:]), np.asarray(d).reshape(b, repeats)
+
+    def update(self, params, batch) -> None:
+        uc, _ = self.samples(params, batch, True)
+        gc, dist = self.samples(params, batch, False)
+        spread, _ = self.samples(params, batch, True, self.k)
+        for i in range(len(batch["obs"])):
+            self.rows.append({"uc": uc[i, 0], "gc": gc[i, 0], "dist_pred": float(dist[i, 0]),
+                              "spread": spread[i], "actions": batch["actions"][i],
+                              "distance": int(batch["distance"][i]), "mask": bool(batch["action_mask"][i]),
+                              "negative": bool(batch["goal_is_negative"][i]),
+                              "dataset": int(batch["dataset_index"][i])})
+
+    def result(self, rows: list[dict] | None = None) -> dict[str, float]:
+        from nomad_jax.evaluation import metrics as M
+
+        rows = self.rows if rows is None else rows
+        if not rows:
+            return {}
+        st = lambda k: np.stack([r[k] for r in rows])  # noqa: E731
+        label, mask, dist, pred = st("actions"), st("mask"), st("distance"), st("dist_pred")
+        out = {**M.action_metrics(st("uc"), label, mask, "uc"), **M.action_metrics(st("gc"), label, mask, "gc"),
+               "gc_dist_loss": float(np.mean((pred - dist) ** 2)),
+               "dist_spearman": M.spearman(pred, dist), "dist_closer_than_accuracy": M.closer_than_accuracy(pred, dist),
+               "uc_sample_spread": M.sample_spread(st("spread")), "num_samples": len(rows)}
+        return out
+
+    def per_dataset(self) -> dict[int, dict[str, float]]:
+        keys = sorted({r["dataset"] for r in self.rows})
+        return {k: self.result([r for r in self.rows if r["dataset"] == k]) for k in keys}
+
+
+@functools.lru_cache(maxsize=8)
+def _sampling_fn(model_cfg):
+    """Encode -> K-step sampling -> waypoints in dataset units, and the distance head; compiled once."""
+    from nomad_jax.actions import normalized_to_positions
+    from nomad_jax.data.preprocess import to_model_input
+    from nomad_jax.diffusion import DDPM
+    from nomad_jax.models.nomad import NoMaD
+
+    model, ddpm, stats = NoMaD(model_cfg), DDPM(model_cfg.num_diffusion_iters), model_cfg.action_stats
+
+    def run(params, obs, goal, mask, init, z):
+        c = model.apply(params, to_model_input(obs), to_model_input(goal), mask, method=NoMaD.encode)
+        eps = lambda x, t: model.apply(params, x, t, c, method=NoMaD.predict_noise)  # noqa: E731
+        return normalized_to_positions(ddpm.sample(eps, init, z), stats), \
+            model.apply(params, c, method=NoMaD.predict_distance)
+
+    return jax.jit(run)

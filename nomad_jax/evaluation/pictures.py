@@ -1,0 +1,63 @@
+"""PNG pictures of what a policy does (the paper's Fig. 4 style) and of its distance predictions."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def action_distribution(path: Path, obs: np.ndarray, goal: np.ndarray, uc: np.ndarray, gc: np.ndarray,
+                        truth: np.ndarray, goal_pos: np.ndarray, label_distance: int, gc_dist: np.ndarray) -> None:
+    """uc / gc: (K, L, 2) sampled trajectories, truth (L, 2), robot frame (x forward drawn up, y left
+    drawn left), dataset units; obs / goal uint8 images."""
+    plt = _plt()
+    fig, ax = plt.subplots(1, 3, figsize=(12, 4))
+    plot = lambda t, **kw: ax[0].plot(-np.concatenate([[0], t[:, 1]]), np.concatenate([[0], t[:, 0]]), **kw)  # noqa: E731
+    for t in uc:
+        plot(t, color="red", alpha=0.1)
+    for t in gc:
+        plot(t, color="green", alpha=0.1)
+    plot(truth, color="magenta", lw=2, label="ground truth")
+    ax[0].plot([0], [0], "o", color="green", label="robot")
+    ax[0].plot([-goal_pos[1]], [goal_pos[0]], "*", color="red", ms=10, label="goal")
+    ax[0].plot([], [], color="red", label=f"undirected ({len(uc)})")
+    ax[0].plot([], [], color="green", label=f"goal-conditioned ({len(gc)})")
+    ax[0].set_aspect("equal")
+    ax[0].set_xlabel("-y (left is left)")
+    ax[0].set_ylabel("x forward (dataset units)")
+    ax[0].legend(fontsize=7, loc="lower right")
+    ax[1].imshow(obs)
+    ax[1].set_title("observation (current)")
+    ax[2].imshow(goal)
+    ax[2].set_title(f"goal: label {label_distance}, predicted {gc_dist.mean():.1f} ± {gc_dist.std():.1f}")
+    for a in ax[1:]:
+        a.axis("off")
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
+def distance_histogram(path: Path, pred: np.ndarray, true: np.ndarray) -> None:
+    plt = _plt()
+    fig, ax = plt.subplots(1, 2, figsize=(10, 4))
+    ax[0].scatter(true, pred, s=8, alpha=0.5)
+    lim = [0, max(float(np.max(true)), float(np.max(pred)), 1.0) + 1]
+    ax[0].plot(lim, lim, "k--", lw=1)
+    ax[0].set_xlabel("true temporal distance")
+    ax[0].set_ylabel("predicted")
+    ax[1].hist([true, pred], bins=21, label=["true", "predicted"])
+    ax[1].legend()
+    ax[1].set_xlabel("temporal distance (frames)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)

@@ -1,0 +1,85 @@
+"""Evaluation: metric definitions on constructed cases, the eval CLI end to end."""
+
+import json
+
+import numpy as np
+import pytest
+
+from nomad_jax.evaluation import metrics as M
+
+
+def test_perfect_prediction():
+    a = np.cumsum(np.random.default_rng(0).normal(size=(5, 8, 2)), axis=1)
+    mask = np.ones(5)
+    out = M.action_metrics(a, a, mask, "uc")
+    assert out["uc_action_loss"] == 0
+    # cosines are 1 exactly; action_reduce divides by mean(mask) + 0.01 as the reference does
+    assert out["uc_action_waypts_cos_sim"] == pytest.approx(1 / 1.01)
+    assert out["uc_multi_action_waypts_cos_sim"] == pytest.approx(1 / 1.01)
+
+
+def test_known_values():
+    pred = np.array([[[1.0, 0.0]], [[0.0, 1.0]]])
+    label = np.array([[[0.0, 1.0]], [[0.0, 2.0]]])
+    mask = np.array([1.0, 0.0])
+    out = M.action_metrics(pred, label, mask, "gc")
+    assert out["gc_action_loss"] == pytest.approx(1.0 * 0.5 / (0.5 + 0.01))  # only sample 0 counts: mse 1
+    assert out["gc_action_waypts_cos_sim"] == pytest.approx(0.0)  # orthogonal
+    assert M.cosine(np.array([3.0, 4.0]), np.array([6.0, 8.0])) == pytest.approx(1.0)
+    assert M.cosine(np.zeros(2), np.ones(2)) == 0.0
+
+
+def test_distance_metrics():
+    true = np.array([1, 2, 3, 4, 5])
+    assert M.spearman(true * 2.0 + 1, true) == pytest.approx(1.0)
+    assert M.spearman(-true, true) == pytest.approx(-1.0)
+    assert M.closer_than_accuracy(true + 0.1, true) == 1.0
+    assert M.closer_than_accuracy(np.array([2, 1, 3, 4, 5]), true) == pytest.approx(9 / 10)
+
+
+def test_sample_spread():
+    s = np.zeros((2, 4, 8, 2))
+    assert M.sample_spread(s) == 0
+    s[0, :, -1, 0] = [1, -1, 1, -1]
+    assert M.sample_spread(s) == pytest.approx(0.5)
+
+
+def test_eval_on_converted_reference(reference_dir, gnm_tiny_rlds, tmp_path):
+    from nomad_jax.convert.__main__ import main as convert
+    from nomad_jax.eval import main
+
+    model = tmp_path / "nomad_random"
+    assert convert(["torch", str(reference_dir / "nomad_random.pth"), str(model)]) == 0
+    out = tmp_path / "eval"
+    assert main(["--checkpoint", str(model), "--data", str(gnm_tiny_rlds), "--num-batches", "1",
+                 "--batch-size", "4", "--pictures", "1", "--out", str(out)]) == 0
+    rep = json.loads((out / "report.json").read_text())["offline"]["model"]
+    names = ["uc_action_loss", "uc_action_waypts_cos_sim", "uc_multi_action_waypts_cos_sim", "gc_action_loss",
+             "gc_action_waypts_cos_sim", "gc_multi_action_waypts_cos_sim", "gc_dist_loss",
+             "diffusion_eval_loss (random masking)", "diffusion_eval_loss (no masking)",
+             "diffusion_eval_loss (goal masking)", "dist_spearman", "dist_closer_than_accuracy", "uc_sample_spread"]
+    for n in names:
+        assert np.isfinite(rep[n]), n
+    assert set(rep["per_dataset"]) == {str(gnm_tiny_rlds)}
+    assert (out / "pictures_model" / "sample_0.png").stat().st_size > 10_000
+    assert (out / "pictures_model" / "distance.png").is_file()
+
+
+def test_eval_closed_loop_on_a_trained_run(minisim_tiny, tmp_path):
+    from nomad_jax.eval import main
+    from nomad_jax.train import train
+    from nomad_jax.training.config import get_train_config
+
+    wd = tmp_path / "run"
+    wd.mkdir()
+    cfg = get_train_config("tiny", steps=2, **{"data.datasets": (str(minisim_tiny),)})
+    (wd / "config.json").write_text(json.dumps(cfg.to_dict(), default=list))
+    train(cfg, wd, resume=False)
+    out = tmp_path / "eval"
+    assert main(["--checkpoint", str(wd), "--num-batches", "1", "--batch-size", "4", "--pictures", "1",
+                 "--sim", "navigation-tiny", "--sim-episodes", "1", "--out", str(out)]) == 0
+    rep = json.loads((out / "report.json").read_text())
+    assert set(rep["offline"]) == {"ema", "raw"}
+    loop = rep["closed_loop"]["navigation-tiny"]
+    assert set(loop) == {"checkpoint", "expert", "random"} and loop["expert"]["success_rate"] == 1.0
+    assert (out / "sim" / "navigation-tiny" / "checkpoint" / "episode_000.png").is_file()
