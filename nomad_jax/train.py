@@ -203,8 +203,10 @@ def evaluate(cfg: TrainConfig, params, sharding) -> dict:
     return {f"{k} (test)": v for k, v in out.items() if k != "num_samples"}
 
 
-def train(cfg: TrainConfig, workdir: Path, resume: bool, use_wandb: bool = False) -> dict:
-    """Runs (or continues) a run to cfg.steps. Returns the last logged metrics."""
+def train(cfg: TrainConfig, workdir: Path, resume: bool, use_wandb: bool = False,
+          stop_at: int | None = None) -> dict:
+    """Runs (or continues) a run to cfg.steps (or stops early after step `stop_at`, as if preempted
+    there). Returns the last logged metrics."""
     from tqdm import tqdm
 
     mesh = make_mesh(cfg.fsdp)
@@ -224,7 +226,8 @@ def train(cfg: TrainConfig, workdir: Path, resume: bool, use_wandb: bool = False
     batches = make_batches(cfg, "train", train=True, skip=start)
     bar = tqdm(total=cfg.steps, initial=start, desc="train", unit="step", disable=jax.process_index() != 0)
     try:
-        last = _loop(cfg, state, step_fn, batches, mesh, ckpt, meta, logger, sched, bar, stop, start)
+        last = _loop(cfg, state, step_fn, batches, mesh, ckpt, meta, logger, sched, bar, stop, start,
+                     min(stop_at or cfg.steps, cfg.steps))
     finally:
         bar.close()
         ckpt.close()
@@ -232,10 +235,10 @@ def train(cfg: TrainConfig, workdir: Path, resume: bool, use_wandb: bool = False
     return last
 
 
-def _loop(cfg, state, step_fn, batches, mesh, ckpt, meta, logger, sched, bar, stop, start) -> dict:
-    """Steps start..cfg.steps: log, evaluate, checkpoint; stop cleanly on SIGTERM, loudly on NaN."""
+def _loop(cfg, state, step_fn, batches, mesh, ckpt, meta, logger, sched, bar, stop, start, end) -> dict:
+    """Steps start..end: log, evaluate, checkpoint; stop cleanly on SIGTERM, loudly on NaN."""
     last, t_log = {}, time.perf_counter()
-    for step in range(start, cfg.steps):
+    for step in range(start, end):
         state, metrics = step_fn(state, to_global(next(batches), batch_sharding(mesh)))
         done = step + 1
         loss = float(metrics["loss"])
@@ -253,7 +256,7 @@ def _loop(cfg, state, step_fn, batches, mesh, ckpt, meta, logger, sched, bar, st
             bar.set_postfix(loss=f"{loss:.4f}", diff=f"{last['diffusion_loss']:.4f}",
                             dist=f"{last['dist_loss']:.2f}", sps=f"{last['samples_per_s']:.1f}")
         bar.update(1)
-        ckpt.save(done, state, meta, force=done == cfg.steps or stop["signal"] is not None)
+        ckpt.save(done, state, meta, force=done == end or stop["signal"] is not None)
         if stop["signal"] is not None:
             print(f"\nreceived signal {stop['signal']}: saved step {done}, exiting", file=sys.stderr)
             break

@@ -149,3 +149,12 @@ def test_runtime_drives_the_simulator_benchmark(tiny_model, tmp_path):
         rep = run_benchmark(name, policy, tmp_path / name, episodes=1, progress=False)
         ep = rep["episodes"][0]
         assert ep["ticks"] > 0 and ep["collisions"] >= 0 and (tmp_path / name / "episode_000.png").is_file()
+
+
+def test_ros2_node_needs_rclpy_only_where_it_runs():
+    code = ("import importlib, sys\n"
+            "try:\n    import rclpy\n    sys.exit(0)\nexcept ImportError:\n    pass\n"
+            "try:\n    importlib.import_module('nomad_jax.runtime.ros2_node')\nexcept ImportError as e:\n"
+            "    assert 'rclpy' in str(e), e\nelse:\n    raise SystemExit('imported without rclpy')\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr

@@ -40,7 +40,7 @@ def test_resume_reproduces_uninterrupted_run(minisim_tiny, tmp_path):
     for d in (full, part):
         d.mkdir()
     train(_cfg(minisim_tiny), full, resume=False)
-    train(_cfg(minisim_tiny, steps=3, checkpoint_every=3), part, resume=False)  # "killed" after step 3
+    train(_cfg(minisim_tiny), part, resume=False, stop_at=3)  # "killed" right after saving step 3
     train(_cfg(minisim_tiny), part, resume=True)
     a, b = _losses(full), _losses(part)
     assert sorted(a) == list(range(1, 7)) and sorted(b) == list(range(1, 7))
@@ -57,12 +57,26 @@ def test_refuses_non_empty_workdir(tmp_path):
         main(["--config", "tiny", "--workdir", str(tmp_path)])
 
 
-def test_nan_loss_stops_with_message(minisim_tiny, tmp_path):
-    from nomad_jax.train import train
+def test_nan_loss_stops_with_message(tmp_path):
+    """The real loop with a step that goes NaN at step 3: it raises, and only the good step 2 is saved."""
+    import jax.numpy as jnp
+    from tqdm import tqdm
 
-    with pytest.raises(FloatingPointError, match="loss is nan at step 1"):
-        train(_cfg(minisim_tiny, lr=float("nan"), warmup_steps=0, steps=3, alpha=float("nan")), tmp_path, False)
-    assert not (tmp_path / "checkpoints" / "1").exists()
+    from nomad_jax.train import MODEL_KEYS, Logger, _loop
+    from nomad_jax.training.checkpoints import Checkpointer
+    from nomad_jax.training.mesh import make_mesh
+
+    cfg = get_train_config("tiny", checkpoint_every=2, log_every=100, eval_every=100)
+    state = {"w": jnp.zeros(3)}
+    step_fn = lambda s, b: ({"w": s["w"] + 1}, {"loss": jnp.where(s["w"][0] >= 2, jnp.nan, 1.0)})  # noqa: E731
+    batches = iter(lambda: {k: np.zeros((8, 1), np.float32) for k in MODEL_KEYS}, None)
+    ckpt, logger = Checkpointer(tmp_path, keep=3, every=2), Logger(tmp_path, cfg, False)
+    with pytest.raises(FloatingPointError, match="loss is nan at step 3.*last good checkpoint is step 2"):
+        _loop(cfg, state, step_fn, batches, make_mesh(), ckpt, {}, logger, lr_schedule(cfg),
+              tqdm(disable=True), {"signal": None}, 0, 6)
+    ckpt.close()
+    logger.close()
+    assert (tmp_path / "checkpoints" / "2").is_dir() and not (tmp_path / "checkpoints" / "3").exists()
 
 
 def test_one_and_eight_devices_agree(minisim_tiny):
