@@ -57,20 +57,21 @@ class ContextQueue:
         """Whether the oldest context frame is covered (else `frames` repeats the oldest frame held)."""
         return bool(self.buf) and self.buf[0][0] <= self.buf[-1][0] - (self.num_frames - 1) * self.spacing + 1e-6
 
-    def frames(self) -> np.ndarray:
-        """uint8 (T, H, W, 3), oldest first."""
+    def _picks(self) -> list[int]:
+        """Buffer index of the frame nearest to each slot t - (T-1) s, ..., t."""
         if not self.buf:
             raise RuntimeError("empty context: push at least one camera frame first")
         times = np.array([t for t, _ in self.buf])
-        now = times[-1]
-        picks = [int(np.argmin(np.abs(times - (now - k * self.spacing)))) for k in range(self.num_frames - 1, -1, -1)]
-        return np.stack([self.buf[i][1] for i in picks])
+        return [int(np.argmin(np.abs(times - (times[-1] - k * self.spacing))))
+                for k in range(self.num_frames - 1, -1, -1)]
+
+    def frames(self) -> np.ndarray:
+        """uint8 (T, H, W, 3), oldest first."""
+        return np.stack([self.buf[i][1] for i in self._picks()])
 
     def times(self) -> np.ndarray:
-        times = np.array([t for t, _ in self.buf])
-        now = times[-1]
-        return np.array([times[int(np.argmin(np.abs(times - (now - k * self.spacing))))]
-                         for k in range(self.num_frames - 1, -1, -1)])
+        """Capture times (s) of the frames `frames` returns."""
+        return np.array([self.buf[i][0] for i in self._picks()])
 
 
 def choose_sample(trajectories: np.ndarray) -> int:
