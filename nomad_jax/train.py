@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import ast
 import dataclasses
+import itertools
 import json
 import os
 import signal
@@ -25,7 +26,7 @@ import numpy as np
 from nomad_jax.checkpoint import Normalization
 from nomad_jax.training.checkpoints import META_FORMAT, Checkpointer
 from nomad_jax.training.config import TrainConfig, apply_overrides, get_train_config
-from nomad_jax.training.mesh import batch_sharding, make_mesh, param_sharding, replicated
+from nomad_jax.training.mesh import batch_sharding, make_mesh, param_sharding, process_barrier, replicated
 from nomad_jax.training.state import TrainState, lr_schedule, make_optimizer
 from nomad_jax.training.step import train_step
 
@@ -224,6 +225,11 @@ def train(cfg: TrainConfig, workdir: Path, resume: bool, use_wandb: bool = False
     signal.signal(signal.SIGTERM, lambda sig, _: stop.update(signal=sig))
     logger, sched = Logger(workdir, cfg, use_wandb), lr_schedule(cfg)
     batches = make_batches(cfg, "train", train=True, skip=start)
+    if jax.process_count() > 1:  # compile everywhere first, then line up (see process_barrier)
+        first = next(batches)
+        step_fn = step_fn.lower(state, to_global(first, batch_sharding(mesh))).compile()
+        process_barrier("train_step_compiled")
+        batches = itertools.chain([first], batches)
     bar = tqdm(total=cfg.steps, initial=start, desc="train", unit="step", disable=jax.process_index() != 0)
     try:
         last = _loop(cfg, state, step_fn, batches, mesh, ckpt, meta, logger, sched, bar, stop, start,

@@ -40,7 +40,7 @@ def main(argv=None) -> int:
 
     from nomad_jax.train import create_state, to_global
     from nomad_jax.training.config import get_train_config
-    from nomad_jax.training.mesh import batch_sharding, make_mesh, replicated
+    from nomad_jax.training.mesh import batch_sharding, make_mesh, process_barrier, replicated
     from nomad_jax.training.state import make_optimizer
     from nomad_jax.training.step import train_step
 
@@ -53,6 +53,8 @@ def main(argv=None) -> int:
     local = {k: v[i * rows:(i + 1) * rows] for k, v in full.items()}
     step = jax.jit(lambda s, b: train_step(s, b, cfg, tx), donate_argnums=0,
                    in_shardings=(shardings, batch_sharding(mesh)), out_shardings=(shardings, replicated(mesh)))
+    step = step.lower(state, to_global(local, batch_sharding(mesh))).compile()
+    process_barrier("distributed_check_compiled")
     out = {"processes": n, "devices": jax.device_count(), "loss": [], "grad_norm": []}
     for _ in range(args.steps):
         state, m = step(state, to_global(local, batch_sharding(mesh)))
