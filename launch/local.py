@@ -7,6 +7,7 @@ use gloo. Exits with the first non-zero return code.
 """
 
 import argparse
+import signal
 import socket
 import subprocess
 import sys
@@ -25,11 +26,17 @@ def main() -> int:
     ap.add_argument("args", nargs=argparse.REMAINDER)
     a = ap.parse_args()
     rest = a.args[1:] if a.args[:1] == ["--"] else a.args
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     addr = f"127.0.0.1:{free_port()}"
     procs = [subprocess.Popen([sys.executable, "-m", a.module, *rest, "--coordinator-address", addr,
                                "--num-processes", str(a.num_processes), "--process-id", str(i)])
              for i in range(a.num_processes)]
-    codes = [p.wait() for p in procs]
+    try:
+        codes = [p.wait() for p in procs]
+    finally:  # never leave workers behind (a killed launcher, a failed peer)
+        for p in procs:
+            if p.poll() is None:
+                p.terminate()
     return next((c for c in codes if c), 0)
 
 
