@@ -178,6 +178,10 @@ class Policy:
         if frame is not None:
             self.observe(frame, t)
         c, d = self.distances(goal_frames)
-        sg = pick(d, 0, close_threshold) if subgoal is None else int(subgoal)
-        out = self._sample(self.params, c[sg:sg + 1], *self._noise())
-        return self._output(out, distances=d, subgoal=sg)
+        return self.toward(c, d, pick(d, 0, close_threshold) if subgoal is None else int(subgoal))
+
+    def toward(self, contexts, distances: np.ndarray, subgoal: int) -> PolicyOutput:
+        """Trajectories toward candidate `subgoal`, from contexts already computed by `distances`
+        (so a tick that localises first encodes its frames once)."""
+        out = self._sample(self.params, contexts[subgoal:subgoal + 1], *self._noise())
+        return self._output(out, distances=distances, subgoal=subgoal)

@@ -73,9 +73,9 @@ class NoMaDNode(Node):
             out = self.policy.explore()
         else:
             nodes = list(self.nav.nodes())
-            _, d = self.policy.distances([self.map[i] for i in nodes])
+            c, d = self.policy.distances([self.map[i] for i in nodes])
             _, sg, reached = self.nav.update(d)
-            out = self.policy.navigate([self.map[i] for i in nodes], subgoal=sg - nodes[0])
+            out = self.policy.toward(c, d, sg - nodes[0])
         self.pub_wp.publish(Float32MultiArray(data=[float(x) for x in out.waypoint]))
         v, w = (0.0, 0.0) if reached else waypoint_to_command(*map(float, out.waypoint), self.profile)
         cmd = Twist()

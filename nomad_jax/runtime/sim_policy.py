@@ -38,11 +38,10 @@ class NoMaDSimPolicy:
             nodes = list(self.nav.nodes())
             window = [self.task.map_images[i] for i in nodes]
             pad = 2 * self.radius + 2 - len(window)  # one compiled shape for every window
-            _, d = self.policy.distances(window + [window[-1]] * pad)
+            c, d = self.policy.distances(window + [window[-1]] * pad)
             _, sg, _ = self.nav.update(d[:len(window)])
-            out = self.policy.navigate(window + [window[-1]] * pad, subgoal=sg - nodes[0])
+            out = self.policy.toward(c, d, sg - nodes[0])
         else:
-            _, d = self.policy.distances([self.task.goal_image])
-            out = self.policy.navigate([self.task.goal_image], subgoal=0) if d[0] < self.detect \
-                else self.policy.explore()
+            c, d = self.policy.distances([self.task.goal_image])
+            out = self.policy.toward(c, d, 0) if d[0] < self.detect else self.policy.explore()
         return waypoint_to_command(float(out.waypoint[0]), float(out.waypoint[1]), self.profile)
