@@ -51,6 +51,10 @@ class ModelConfig:
     # "shift": depthwise convs as k*k shifted multiply-adds (7x faster on XLA:CPU than a grouped conv);
     # "conv": feature_group_count conv (what accelerators are tuned for); "auto": shift on CPU only.
     depthwise_impl: str = "auto"
+    # Frames per chunk when an EfficientNet runs over many frames: the trunk runs as a scan over chunks,
+    # rematerialised in the backward pass, so each chunk's activations stay in cache (2x faster training
+    # on XLA:CPU). -1: 16 on CPU, off elsewhere; 0: off. Same result (GroupNorm is per frame).
+    encoder_chunk: int = -1
     action_stats: ActionStats = ActionStats()
 
     @property

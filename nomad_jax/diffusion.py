@@ -79,13 +79,15 @@ class DDPM:
         return np.asarray(rows, np.float32)
 
     def sample(self, eps_fn: EpsFn, init_noise: jax.Array, step_noise: jax.Array | None = None, *,
-               num_inference_steps: int | None = None, method: str = "ddpm", eta: float = 0.0) -> jax.Array:
+               num_inference_steps: int | None = None, method: str = "ddpm", eta: float = 0.0,
+               unroll: bool = False) -> jax.Array:
         """Runs the reverse chain from x_K = init_noise (B, T, A) and returns x_0 (normalised deltas).
 
         step_noise: (n, B, T, A), z for each reverse step in order (ignored where sigma = 0; may be None
         for DDIM with eta = 0). `method="ddim"` uses DDIM updates, which stay accurate with fewer steps
         than training steps (`num_inference_steps < num_train_steps`); DDPM with fewer steps uses the
-        strided posterior of diffusers' DDPMScheduler.
+        strided posterior of diffusers' DDPMScheduler. `unroll=True` traces the steps as straight-line code
+        instead of one `lax.scan` (for exporters and runtimes without a loop op, e.g. ONNX -> TensorRT).
         """
         if method not in ("ddpm", "ddim"):
             raise ValueError(f"unknown sampling method {method!r}")
@@ -113,5 +115,10 @@ class DDPM:
                 x = c0 * x0 + ct * x + sigma * z
             return x, None
 
+        if unroll:
+            x = init_noise
+            for i, t in enumerate(ts):
+                x, _ = body(x, (jnp.int32(t), coefs[i], step_noise[i]))
+            return x
         x, _ = jax.lax.scan(body, init_noise, (jnp.asarray(ts), coefs, step_noise))
         return x

@@ -112,3 +112,18 @@ def test_init_follows_pytorch_defaults():
     q = init_variables(cfg, 0)["params"]
     np.testing.assert_array_equal(k, q["vision_encoder"]["compress_obs_enc"]["kernel"])  # deterministic
     assert jax.tree.structure(p) == jax.tree.structure(param_shapes(cfg)["params"])
+
+
+def test_chunked_encoder_matches_unchunked():
+    """The scan-over-chunks trunk (with remat) is the same function: outputs, parameter gradients, and a
+    frame count that is not a multiple of the chunk (padded, then dropped)."""
+    from nomad_jax.models.efficientnet import EfficientNet
+
+    x = jax.random.normal(jax.random.key(0), (7, 16, 16, 3))
+    plain, chunked = (EfficientNet(width=0.25, depth=0.25, chunk=c) for c in (0, 3))
+    p = plain.init(jax.random.key(1), x)
+    assert jax.tree.structure(chunked.init(jax.random.key(1), x)) == jax.tree.structure(p)
+    outs = [jax.jit(jax.value_and_grad(lambda q, m=m: jnp.sum(m.apply(q, x) ** 2)))(p) for m in (plain, chunked)]
+    np.testing.assert_allclose(outs[1][0], outs[0][0], rtol=1e-5)
+    for a, b in zip(*(jax.tree.leaves(o[1]) for o in outs)):  # float32 reduction order differs
+        np.testing.assert_allclose(b, a, atol=1e-3 * float(jnp.abs(a).max()) + 1e-6)

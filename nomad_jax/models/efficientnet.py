@@ -110,10 +110,20 @@ class MBConvBlock(nn.Module):
         return x
 
 
+def _chunk_size(chunk: int) -> int:
+    if chunk < 0:
+        return 16 if jax.default_backend() == "cpu" else 0
+    return chunk
+
+
 class EfficientNet(nn.Module):
     """Feature extractor: (N, H, W, C_in) -> pooled (N, 1280 * width), post-swish then mean-pooled.
 
     The reference applies Dropout(0.2) after pooling (`include_top`); that is done here too (train only).
+    With `chunk` > 0 and more frames than that, the trunk runs chunk by chunk in a `scan` whose body is
+    rematerialised for the backward pass: the working set of one chunk stays in cache on a CPU, and
+    the activations kept for the backward pass shrink to the chunks' inputs. Parameters are shared
+    across chunks and named as without chunking; drop-connect draws differ per chunk.
     """
 
     width: float = 1.0
@@ -121,9 +131,26 @@ class EfficientNet(nn.Module):
     drop_connect_rate: float = 0.2
     dropout_rate: float = 0.2
     depthwise_impl: str = "auto"
+    chunk: int = 0
+
+    def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
+        n, chunk = x.shape[0], _chunk_size(self.chunk)
+        if chunk and n > chunk:
+            pad = (-n) % chunk
+            xs = jnp.pad(x, ((0, pad),) + ((0, 0),) * 3).reshape((-1, chunk) + x.shape[1:])
+            trunk = nn.scan(nn.remat(lambda m, c, xc: (c, m.trunk(xc, train)), prevent_cse=False),
+                            variable_broadcast="params", split_rngs={"params": False, "dropout": True})
+            x = trunk(self, None, xs)[1].reshape(n + pad, -1)[:n]
+        else:
+            x = self.trunk(x, train)
+        if train and self.dropout_rate > 0:  # nn.Dropout's rule, written out (no submodule outside `trunk`)
+            keep = 1.0 - self.dropout_rate
+            x = jnp.where(jax.random.bernoulli(self.make_rng("dropout"), keep, x.shape), x / keep, 0)
+        return x
 
     @nn.compact
-    def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
+    def trunk(self, x: jax.Array, train: bool = False) -> jax.Array:
+        """(N, H, W, C_in) -> (N, 1280 * width): everything but the final dropout."""
         stem = round_filters(STEM_CHANNELS, self.width)
         x = MatmulConv2D(stem, 3, strides=2, name="_conv_stem")(x)
         x = swish(_gn(stem, "_bn0")(x))
@@ -131,8 +158,7 @@ class EfficientNet(nn.Module):
             x = MBConvBlock(spec, self.depthwise_impl, name=f"_blocks_{i}")(x, train)
         head = round_filters(HEAD_CHANNELS, self.width)
         x = swish(_gn(head, "_bn1")(_conv1x1(head, "_conv_head")(x)))
-        x = jnp.mean(x, axis=(1, 2))
-        return nn.Dropout(self.dropout_rate)(x, deterministic=not train)
+        return jnp.mean(x, axis=(1, 2))
 
 
 EfficientNetB0 = partial(EfficientNet, width=1.0, depth=1.0)

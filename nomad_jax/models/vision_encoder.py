@@ -38,7 +38,7 @@ class VisionEncoder(nn.Module):
         cfg = self.config
         enc = dict(width=cfg.width_coefficient, depth=cfg.depth_coefficient,
                    drop_connect_rate=cfg.drop_connect_rate, dropout_rate=cfg.efficientnet_dropout,
-                   depthwise_impl=cfg.depthwise_impl)
+                   depthwise_impl=cfg.depthwise_impl, chunk=cfg.encoder_chunk)
         self.obs_encoder = EfficientNet(**enc)
         self.goal_encoder = EfficientNet(**enc)
         dense = lambda: nn.Dense(cfg.encoding_size)  # noqa: E731
