@@ -13,7 +13,6 @@ import json
 from pathlib import Path
 from typing import Any
 
-import jax
 import numpy as np
 
 from nomad_jax.config import ModelConfig
@@ -43,6 +42,7 @@ def save_model(directory: str | Path, config: ModelConfig, variables: dict, *,
                normalization: Normalization = Normalization(), source: str = "",
                overwrite: bool = False) -> Path:
     """Writes `variables` ({'params': ...}) and the config. Refuses a non-empty target unless `overwrite`."""
+    import jax
     import orbax.checkpoint as ocp
 
     directory = Path(directory).absolute()
@@ -72,6 +72,7 @@ def read_model_json(directory: str | Path) -> tuple[ModelConfig, Normalization, 
 def load_model(directory: str | Path, use_ema: bool = True) -> tuple[ModelConfig, dict, Normalization]:
     """Returns (config, {'params': numpy tree}, normalization) for a model directory or a training
     workdir (its latest checkpoint; the EMA weights unless `use_ema=False`)."""
+    import jax
     import orbax.checkpoint as ocp
 
     directory = Path(directory).absolute()
@@ -91,6 +92,8 @@ def load_model(directory: str | Path, use_ema: bool = True) -> tuple[ModelConfig
 
 
 def _check_shapes(config: ModelConfig, params: dict, where: Path) -> None:
+    import jax
+
     from nomad_jax.models.nomad import param_shapes
 
     want = param_shapes(config)["params"]

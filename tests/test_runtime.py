@@ -69,7 +69,7 @@ def test_context_queue_keeps_training_spacing_at_camera_rate():
 @pytest.fixture(scope="module")
 def tiny_policy(tiny_model):
     cfg, v = tiny_model
-    return Policy(cfg, v, num_samples=4)
+    return Policy.from_variables(cfg, v, num_samples=4)
 
 
 def test_bad_input_is_refused(tiny_policy):
@@ -144,7 +144,7 @@ def test_runtime_drives_the_simulator_benchmark(tiny_model, tmp_path):
     from nomad_jax.sim.benchmark import run_benchmark
 
     cfg, v = tiny_model
-    policy = NoMaDSimPolicy(Policy(cfg, v, num_samples=2))
+    policy = NoMaDSimPolicy(Policy.from_variables(cfg, v, num_samples=2))
     for name in ("navigation-tiny", "exploration-tiny"):
         rep = run_benchmark(name, policy, tmp_path / name, episodes=1, progress=False)
         ep = rep["episodes"][0]
@@ -158,3 +158,78 @@ def test_ros2_node_needs_rclpy_only_where_it_runs():
             "    assert 'rclpy' in str(e), e\nelse:\n    raise SystemExit('imported without rclpy')\n")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
+
+
+def _walk(graph, positions):
+    """Drives the graph with 'true' temporal distances: frames are 1-D positions, d = |a - b|."""
+    for x in positions:
+        cand = graph.candidates()
+        graph.update(np.array(x), [abs(x - float(graph.frames[n])) for n in cand])
+
+
+def test_exploration_graph_grows_closes_loops_and_picks_the_frontier():
+    from nomad_jax.runtime.exploration import ExplorationGraph
+
+    g = ExplorationGraph(new_node_distance=6.0, merge_distance=2.0, patience=5)
+    _walk(g, range(0, 21))  # out: nodes at 0, 7, 14 (a new node only beyond 6 steps from all compared)
+    assert [float(f) for f in g.frames] == [0, 7, 14] and g.current == 2
+    assert {n: sorted(e) for n, e in g.edges.items()} == {0: [1], 1: [0, 2], 2: [1]}
+    _walk(g, range(20, -1, -1))  # back: re-localised at 7 then 0, no duplicate nodes
+    assert len(g) == 3 and g.current == 0 and g.visits == [2, 2, 1]
+    assert g.exhausted and g.frontier() == 2  # the unvisited dead end
+    assert g.path(0, 2) == [0, 1, 2]
+    g.arrived(2)
+    assert g.current == 2 and not g.exhausted and g.frontier() == 0
+    with pytest.raises(ValueError, match="expected 3 distances"):
+        g.update(np.array(0.0), [1.0])
+
+
+def test_exploration_graph_links_a_loop_closure():
+    from nomad_jax.runtime.exploration import ExplorationGraph
+
+    g = ExplorationGraph(max_candidates=8)
+    _walk(g, [0, 7, 14, 21])
+    _walk(g, [1])  # node 0 is 3 hops away but still a candidate: the loop closes with an edge 3-0
+    assert g.current == 0 and 3 in g.edges[0]
+
+
+class _LinePolicy:
+    """A policy double on a 1-D corridor: frames are positions, predicted distance = |a - b|; `toward`
+    returns the index it was asked to head for, so the Explorer's decisions are visible."""
+
+    def __init__(self):
+        self.pos = 0.0
+
+    def observe(self, frame, t):
+        self.pos = float(frame)
+
+    def distances(self, images):
+        return None, np.array([abs(self.pos - float(im)) for im in images])
+
+    def toward(self, contexts, distances, subgoal):
+        return ("toward", subgoal)
+
+    def explore(self):
+        return ("explore", None)
+
+
+def test_explorer_returns_to_the_frontier_then_takes_the_goal():
+    from nomad_jax.runtime.exploration import ExplorationGraph, Explorer
+
+    ex = Explorer(_LinePolicy(), ExplorationGraph(patience=8), detect_threshold=3.0, radius=2)
+
+    def step(x, goal):
+        ex.policy.observe(np.array(float(x)), None)
+        return ex.tick(np.array(float(x)), goal)
+
+    far_goal = np.array(100.0)
+    modes = [step(x, far_goal)[1] for x in range(0, 15)]
+    assert set(modes) == {"explore"} and len(ex.graph) == 3  # nodes at 0, 7, 14; steady progress
+    modes = [step(14, far_goal)[1] for i in range(8)]  # stuck: patience runs out
+    assert modes[:-1] == ["explore"] * 7 and modes[-1] == "frontier" and ex.route == [2, 1, 0]
+    out, mode = step(10, far_goal)
+    assert mode == "frontier" and out[0] == "toward"
+    out, mode = step(0, far_goal)  # at the frontier node: back to exploring from there
+    assert mode == "explore" and ex.route is None and ex.graph.current == 0
+    out, mode = step(-3, np.array(-5.0))  # the goal image is predicted 2 steps away
+    assert mode == "goal" and out == ("toward", 0)

@@ -1,16 +1,20 @@
-"""python -m nomad_jax.bench inference [--preset nomad] [--runs 30] [--checkpoint DIR]
+"""python -m nomad_jax.bench inference [--preset nomad] [--runs 30] [--checkpoint DIR] [--onnx DIR|auto|none]
 
-Latency of one robot tick, batch 1, JAX on this CPU, median over runs after warm-up:
+Latency of one robot tick, batch 1, median over runs after warm-up, for JAX on this CPU and for the
+ONNX export on ONNX Runtime (CPU execution provider), through the same `Policy`:
 - exploration: encode the context (goal hidden) + 10 denoising steps for 8 samples;
 - navigation: encode against 10 candidate goal images (frames encoded once) + distances + 10 denoising
   steps for 8 samples toward the chosen subgoal.
 Random weights of the preset unless --checkpoint is given (latency does not depend on the values).
+`--onnx auto` exports the same weights once into runs/bench/ (a few minutes) and reuses that export.
 """
 
 from __future__ import annotations
 
 import argparse
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -28,33 +32,55 @@ def _median_ms(fn, runs: int, warmup: int = 3) -> float:
     return round(float(np.median(times)) * 1e3, 2)
 
 
+def _ticks(policy, runs: int) -> dict[str, float]:
+    rng = np.random.default_rng(0)
+    frames = [rng.integers(0, 255, (120, 160, 3), np.uint8) for _ in range(12)]
+    policy.reset()
+    for f in frames[:6]:
+        policy.observe(f)
+    # PolicyOutput holds NumPy arrays: each tick is complete when it returns.
+    return {"explore_tick_ms": _median_ms(policy.explore, runs),
+            "navigate_tick_10_goals_ms": _median_ms(lambda: policy.navigate(frames[:10]), runs)}
+
+
+def _model_dir(args) -> Path:
+    if args.checkpoint:
+        return Path(args.checkpoint)
+    from nomad_jax.checkpoint import save_model
+    from nomad_jax.config import get_model_config
+    from nomad_jax.models.nomad import init_variables
+
+    cfg = get_model_config(args.preset)
+    return save_model(Path(tempfile.mkdtemp()) / args.preset, cfg, init_variables(cfg, 0))
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(prog="python -m nomad_jax.bench inference", description=__doc__)
     ap.add_argument("--preset", default="nomad")
     ap.add_argument("--checkpoint")
+    ap.add_argument("--onnx", default="auto", help="an export directory, 'auto' (export once) or 'none'")
     ap.add_argument("--runs", type=int, default=30)
     args = ap.parse_args(argv)
 
     import jax
 
-    from nomad_jax.config import get_model_config
-    from nomad_jax.models.nomad import init_variables
     from nomad_jax.runtime.policy import Policy
 
-    if args.checkpoint:
-        policy = Policy.from_checkpoint(args.checkpoint)
-    else:
-        cfg = get_model_config(args.preset)
-        policy = Policy(cfg, init_variables(cfg, 0))
-    rng = np.random.default_rng(0)
-    frames = [rng.integers(0, 255, (120, 160, 3), np.uint8) for _ in range(12)]
-    for f in frames[:6]:
-        policy.observe(f)
-    block = lambda out: jax.block_until_ready(out.trajectories)  # noqa: E731
-    explore = _median_ms(lambda: block(policy.explore()), args.runs)
-    navigate = _median_ms(lambda: block(policy.navigate(frames[:10])), args.runs)
-    emit({"benchmark": "inference", "preset": args.preset, "backend": f"jax-{jax.default_backend()}",
-          "explore_tick_ms": explore, "navigate_tick_10_goals_ms": navigate, "samples": policy.k,
-          "denoising_steps": policy.n_steps, "runs": args.runs,
-          "reference_pytorch_ms": {"explore_tick": 125, "navigate_tick_10_goals": 360},
-          "onnxruntime": "not exported yet (issue 6)", "peak_rss_mb": round(peak_rss_mb(), 1), **machine()})
+    model_dir = _model_dir(args)
+    policy = Policy.from_checkpoint(model_dir)
+    result = {"benchmark": "inference", "preset": args.preset, "samples": policy.k,
+              "denoising_steps": policy.n_steps, "runs": args.runs,
+              f"jax_{jax.default_backend()}": _ticks(policy, args.runs)}
+    onnx_dir = None if args.onnx == "none" else Path(args.onnx)
+    if args.onnx == "auto":
+        onnx_dir = Path("runs/bench") / f"onnx-{Path(args.checkpoint).name if args.checkpoint else args.preset}"
+        if not (onnx_dir / "export.json").is_file():
+            from nomad_jax.export import export_model
+
+            export_model(model_dir, onnx_dir, "onnx", overwrite=True)
+    if onnx_dir is not None:
+        import onnxruntime
+
+        result[f"onnxruntime_{onnxruntime.__version__}_cpu"] = _ticks(Policy.from_checkpoint(onnx_dir), args.runs)
+    emit({**result, "reference_pytorch_ms": {"explore_tick": 125, "navigate_tick_10_goals": 360},
+          "peak_rss_mb": round(peak_rss_mb(), 1), **machine()})

@@ -45,17 +45,18 @@ class NoMaD(nn.Module):
         drop-connect (needs a 'dropout' rng)."""
         return self.vision_encoder(obs, goal, goal_mask, train)
 
-    def encode_goals(self, obs: jax.Array, goals: jax.Array) -> jax.Array:
-        """One observation against M candidate goals (goals shown), encoding the frames once.
+    def encode_goals(self, obs: jax.Array, goals: jax.Array, goal_mask: jax.Array | None = None) -> jax.Array:
+        """One observation against M candidate goals, encoding the frames once.
 
-        obs (1, T, H, W, 3), goals (M, H, W, 3) -> c (M, D); equals `encode` on obs tiled M times.
+        obs (1, T, H, W, 3), goals (M, H, W, 3), goal_mask (M,) (default: all shown) -> c (M, D); equals
+        `encode` on obs tiled M times.
         """
         m = goals.shape[0]
         enc = self.vision_encoder
         tok = enc.obs_tokens(obs)
         tok = jnp.broadcast_to(tok, (m,) + tok.shape[1:])
         current = jnp.broadcast_to(obs[:, -1], (m,) + obs.shape[2:])
-        return enc.fuse(tok, current, goals, jnp.zeros((m,), bool))
+        return enc.fuse(tok, current, goals, jnp.zeros((m,), bool) if goal_mask is None else goal_mask)
 
     def predict_noise(self, noisy_actions: jax.Array, timesteps: jax.Array, context: jax.Array) -> jax.Array:
         """noisy_actions (B, T, 2) normalised deltas, timesteps (B,) or scalar int, context (B, D) -> eps (B, T, 2)."""

@@ -4,7 +4,8 @@ out, in metres in the robot frame (x forward, y left).
 Context frames are kept `context_spacing_s` apart (default: the checkpoint's training spacing, 0.25 s for
 4 Hz data) whatever the camera rate; the reference instead keeps the last 4 camera frames (~0.11 s apart
 at 9 fps), a train/deploy mismatch (docs/runtime.md). Each tick encodes the frames once; the same context
-serves the distance head and every sample. Compiled once per input shape.
+serves the distance head and every sample. The model runs through `graphs`: JAX (compiled once
+per input shape) or an ONNX export on ONNX Runtime.
 """
 
 from __future__ import annotations
@@ -13,16 +14,12 @@ import collections
 import dataclasses
 from pathlib import Path
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
 from nomad_jax.actions import normalized_to_positions, to_metres
-from nomad_jax.checkpoint import Normalization, load_model
+from nomad_jax.checkpoint import Normalization
 from nomad_jax.config import ModelConfig
-from nomad_jax.data.preprocess import crop_and_resize, to_model_input
-from nomad_jax.diffusion import DDPM
-from nomad_jax.models.nomad import NoMaD
+from nomad_jax.data.preprocess import crop_and_resize
 
 
 def check_frame(frame) -> np.ndarray:
@@ -92,43 +89,45 @@ class PolicyOutput:
 
 
 class Policy:
-    """NoMaD policy over raw frames. `explore` (goal hidden) and `navigate` (goal candidates)."""
+    """NoMaD policy over raw frames. `explore` (goal hidden) and `navigate` (goal candidates).
 
-    def __init__(self, config: ModelConfig, variables: dict, normalization: Normalization = Normalization(), *,
-                 num_samples: int = 8, waypoint_index: int = 2, context_spacing_s: float | None = None,
-                 num_inference_steps: int | None = None, seed: int = 0):
-        self.config, self.norm = config, normalization
-        self.params = jax.device_put(variables)
+    `graphs` runs the model: `runtime.graphs.JaxGraphs` (a checkpoint, compiled with JAX) or
+    `runtime.onnx_graphs.OnnxGraphs` (an ONNX export, on ONNX Runtime, no JAX needed); everything around
+    them (context queue, noise, units, sample choice) is the same NumPy code for both.
+    """
+
+    def __init__(self, graphs, normalization: Normalization = Normalization(), *, num_samples: int = 8,
+                 waypoint_index: int = 2, context_spacing_s: float | None = None, seed: int = 0):
+        self.graphs, self.config, self.norm = graphs, graphs.config, normalization
         self.k, self.waypoint_index = num_samples, waypoint_index
-        self.queue = ContextQueue(config.num_frames, context_spacing_s or normalization.context_spacing_s,
-                                  config.image_size)
-        self.ddpm, self.steps = DDPM(config.num_diffusion_iters), num_inference_steps
-        self.n_steps = len(self.ddpm.timesteps(num_inference_steps))
+        self.queue = ContextQueue(self.config.num_frames, context_spacing_s or normalization.context_spacing_s,
+                                  self.config.image_size)
+        self.n_steps = graphs.num_steps
         self.rng, self._t = np.random.default_rng(seed), 0.0
-        model = NoMaD(config)
-
-        def sample(params, c, init, z):
-            c = jnp.broadcast_to(c, (init.shape[0], c.shape[-1]))
-            eps = lambda x, t: model.apply(params, x, t, c, method=NoMaD.predict_noise)  # noqa: E731
-            return self.ddpm.sample(eps, init, z, num_inference_steps=num_inference_steps)
-
-        def explore(params, obs, init, z):
-            h, w = config.image_size
-            c = model.apply(params, to_model_input(obs), jnp.zeros((1, h, w, 3)), jnp.ones((1,), bool),
-                            method=NoMaD.encode)
-            return sample(params, c, init, z)
-
-        def goals(params, obs, goal_imgs):
-            c = model.apply(params, to_model_input(obs), to_model_input(goal_imgs), method=NoMaD.encode_goals)
-            return c, model.apply(params, c, method=NoMaD.predict_distance)
-
-        self._explore, self._goals, self._sample = jax.jit(explore), jax.jit(goals), jax.jit(sample)
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path, **kw) -> "Policy":
-        """A model directory (e.g. converted from nomad.pth) or a training workdir (EMA weights)."""
+    def from_variables(cls, config: ModelConfig, variables: dict, normalization: Normalization = Normalization(),
+                       *, num_inference_steps: int | None = None, **kw) -> "Policy":
+        from nomad_jax.runtime.graphs import JaxGraphs
+
+        return cls(JaxGraphs(config, variables, num_inference_steps), normalization, **kw)
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path, *, num_inference_steps: int | None = None,
+                        providers: list[str] | None = None, **kw) -> "Policy":
+        """A model directory (e.g. converted from nomad.pth), a training workdir (EMA weights), or an
+        ONNX export (`python -m nomad_jax.export`, run on ONNX Runtime with `providers`)."""
+        from nomad_jax.runtime.onnx_graphs import OnnxGraphs, is_export, read_export
+
+        if is_export(path):
+            if num_inference_steps is not None:
+                raise ValueError("an export has its number of denoising steps built in; re-export to change it")
+            graphs = OnnxGraphs(path, providers)
+            return cls(graphs, Normalization(**read_export(path)["normalization"]), **kw)
+        from nomad_jax.checkpoint import load_model
+
         config, variables, norm = load_model(path)
-        return cls(config, variables, norm, **kw)
+        return cls.from_variables(config, variables, norm, num_inference_steps=num_inference_steps, **kw)
 
     # -- context ----------------------------------------------------------------------------------
     def reset(self) -> None:
@@ -140,8 +139,8 @@ class Policy:
         self._t = self._t + 0.25 if t is None else float(t)
         self.queue.push(frame, self._t)
 
-    def _obs(self) -> jnp.ndarray:
-        return jnp.asarray(self.queue.frames()[None])
+    def _obs(self) -> np.ndarray:
+        return self.queue.frames()[None]
 
     def _noise(self):
         shape = (self.k, self.config.len_traj_pred, self.config.action_dim)
@@ -159,14 +158,14 @@ class Policy:
         """Undirected mode (goal hidden): K sampled trajectories and the chosen waypoint, in metres."""
         if frame is not None:
             self.observe(frame, t)
-        return self._output(self._explore(self.params, self._obs(), *self._noise()))
+        return self._output(self.graphs.explore(self._obs(), *self._noise()))
 
-    def distances(self, goal_frames) -> tuple[jax.Array, np.ndarray]:
+    def distances(self, goal_frames) -> tuple[object, np.ndarray]:
         """Contexts (M, D) and predicted temporal distances (M,) from the current context to each goal."""
         goals = [crop_and_resize(check_frame(g), self.config.image_size) for g in goal_frames]
         if not goals:
             raise ValueError("navigate needs at least one goal image")
-        c, d = self._goals(self.params, self._obs(), jnp.asarray(np.stack(goals)))
+        c, d = self.graphs.encode(self._obs(), np.stack(goals), np.zeros((len(goals),), bool))
         return c, np.asarray(d)
 
     def navigate(self, goal_frames, frame: np.ndarray | None = None, t: float | None = None,
@@ -183,5 +182,5 @@ class Policy:
     def toward(self, contexts, distances: np.ndarray, subgoal: int) -> PolicyOutput:
         """Trajectories toward candidate `subgoal`, from contexts already computed by `distances`
         (so a tick that localises first encodes its frames once)."""
-        out = self._sample(self.params, contexts[subgoal:subgoal + 1], *self._noise())
+        out = self.graphs.sample(contexts[subgoal:subgoal + 1], *self._noise())
         return self._output(out, distances=distances, subgoal=subgoal)

@@ -1,13 +1,14 @@
 """A thin ROS 2 adapter over the runtime (importable only where `rclpy` exists).
 
-    python -m nomad_jax.runtime.ros2_node --checkpoint DIR [--mode explore|navigate --topomap DIR]
+    python -m nomad_jax.runtime.ros2_node --checkpoint DIR [--mode explore [--goal IMAGE] | navigate --topomap DIR]
         [--image-topic /usb_cam/image_raw] [--waypoint-topic /waypoint] [--cmd-vel-topic /cmd_vel]
         [--profile locobot]
 
 Image messages feed `Policy.observe` with their header stamps; a timer at the profile's rate runs one
-tick (`explore`, or topological `navigate` over the map's images) and publishes the waypoint (metres,
-robot frame) and the controller's Twist. All logic lives in `Policy`, `TopoNavigator` and
-`waypoint_to_command`, which are tested without ROS.
+tick (`explore`; with `--goal`, goal search over an online exploration graph (`Explorer`); or
+topological `navigate` over the map's images) and publishes the waypoint (metres, robot frame) and the
+controller's Twist. CHECKPOINT may be an ONNX export (ONNX Runtime, no JAX). All logic lives in `Policy`,
+`Explorer`, `TopoNavigator` and `waypoint_to_command`, which are tested without ROS.
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ except ImportError as e:  # pragma: no cover - only on robots
     raise ImportError("nomad_jax.runtime.ros2_node needs ROS 2 (rclpy); the runtime itself does not") from e
 
 from nomad_jax.runtime.controller import PROFILES, waypoint_to_command
+from nomad_jax.runtime.exploration import Explorer
 from nomad_jax.runtime.policy import Policy
 from nomad_jax.runtime.topomap import TopoNavigator
 
@@ -43,10 +45,13 @@ class NoMaDNode(Node):
         super().__init__("nomad_jax")
         self.policy = Policy.from_checkpoint(args.checkpoint)
         self.profile = PROFILES[args.profile]
-        self.map = None
-        if args.mode == "navigate":
-            from PIL import Image as PILImage
+        from PIL import Image as PILImage
 
+        self.map, self.explorer, self.frame = None, None, None
+        if args.mode == "explore" and args.goal:
+            self.goal = np.asarray(PILImage.open(args.goal).convert("RGB"))
+            self.explorer = Explorer(self.policy)
+        if args.mode == "navigate":
             files = sorted(Path(args.topomap).glob("*.png"), key=lambda p: int(p.stem))
             self.map = [np.asarray(PILImage.open(f).convert("RGB")) for f in files]
             self.nav = TopoNavigator(len(self.map))
@@ -55,21 +60,23 @@ class NoMaDNode(Node):
         self.pub_cmd = self.create_publisher(Twist, args.cmd_vel_topic, 1)
         self.pub_done = self.create_publisher(Bool, "/topoplan/reached_goal", 1)
         self.create_timer(1.0 / self.profile.rate, self.tick)
-        self.have_frame = False
 
     def on_image(self, msg) -> None:
         stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
         try:
-            self.policy.observe(image_to_array(msg), stamp)
-            self.have_frame = True
+            frame = image_to_array(msg)
+            self.policy.observe(frame, stamp)
+            self.frame = frame
         except ValueError as e:
             self.get_logger().warning(f"dropped frame: {e}")
 
     def tick(self) -> None:
-        if not self.have_frame:
+        if self.frame is None:
             return
         reached = False
-        if self.map is None:
+        if self.explorer is not None:
+            out, _ = self.explorer.tick(self.frame, self.goal)
+        elif self.map is None:
             out = self.policy.explore()
         else:
             nodes = list(self.nav.nodes())
@@ -90,6 +97,7 @@ def main(argv=None) -> None:
     ap.add_argument("--checkpoint", required=True)
     ap.add_argument("--mode", choices=("explore", "navigate"), default="explore")
     ap.add_argument("--topomap", help="directory of 0.png ... N-1.png (navigate mode)")
+    ap.add_argument("--goal", help="goal image to search for (explore mode)")
     ap.add_argument("--image-topic", default="/usb_cam/image_raw")
     ap.add_argument("--waypoint-topic", default="/waypoint")
     ap.add_argument("--cmd-vel-topic", default="/cmd_vel_mux/input/navi")

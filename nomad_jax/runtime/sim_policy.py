@@ -3,8 +3,9 @@ closed-loop benchmarks exercise exactly the code a robot runs.
 
 - navigation: the task's topological map; each tick localise in a window around the last node
   (`TopoNavigator`), sample toward the subgoal, drive to the chosen waypoint.
-- exploration: undirected samples; the distance head watches the goal image, and once the predicted
-  distance drops under `detect_threshold` the robot samples toward the goal instead.
+- exploration: `Explorer`: undirected samples while a topological graph grows online, a return to the
+  frontier node when the surroundings are exhausted; the distance head watches the goal image, and once
+  the predicted distance drops under `detect_threshold` the robot samples toward the goal instead.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from nomad_jax.runtime.controller import PROFILES, RobotProfile, waypoint_to_command
+from nomad_jax.runtime.exploration import ExplorationGraph, Explorer
 from nomad_jax.runtime.policy import Policy
 from nomad_jax.runtime.topomap import TopoNavigator
 
@@ -30,6 +32,8 @@ class NoMaDSimPolicy:
         self.task, self.tick = task, 0
         self.policy.reset()
         self.nav = TopoNavigator(len(task.map_images), self.radius, self.close) if task.map_images else None
+        self.explorer = None if task.map_images else Explorer(self.policy, ExplorationGraph(),
+                                                               self.detect, close_threshold=self.close)
 
     def act(self, frame: np.ndarray, pose) -> tuple[float, float]:
         self.tick += 1
@@ -42,6 +46,5 @@ class NoMaDSimPolicy:
             _, sg, _ = self.nav.update(d[:len(window)])
             out = self.policy.toward(c, d, sg - nodes[0])
         else:
-            c, d = self.policy.distances([self.task.goal_image])
-            out = self.policy.toward(c, d, 0) if d[0] < self.detect else self.policy.explore()
+            out, self.mode = self.explorer.tick(frame, self.task.goal_image)
         return waypoint_to_command(float(out.waypoint[0]), float(out.waypoint[1]), self.profile)

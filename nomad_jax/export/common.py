@@ -1,0 +1,96 @@
+"""What every format shares: the graphs' input specs, seeded check inputs, the JAX reference outputs,
+the check, and writing `export.json` next to the graphs (into a staging directory moved into place
+only once the check passed, so a failed export leaves nothing that looks usable)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from nomad_jax import __version__
+from nomad_jax.checkpoint import load_model
+from nomad_jax.config import ModelConfig
+from nomad_jax.runtime.graphs import JaxGraphs, num_steps
+from nomad_jax.runtime.onnx_graphs import EXPORT_JSON, FORMAT
+
+TOLERANCE = 1e-4
+
+
+@dataclasses.dataclass(frozen=True)
+class Specs:
+    """Shapes of the two graphs: M goal candidates and K samples are dynamic where the format allows."""
+
+    config: ModelConfig
+    num_samples: int
+    num_steps: int
+
+    def check_inputs(self, num_goals: int = 3, seed: int = 0) -> dict[str, tuple[np.ndarray, ...]]:
+        c, rng = self.config, np.random.default_rng(seed)
+        h, w = c.image_size
+        act = (self.num_samples, c.len_traj_pred, c.action_dim)
+        mask = np.zeros(num_goals, bool)
+        mask[-1] = True  # one hidden goal: both branches of the goal mask are checked
+        return {"encoder": (rng.integers(0, 256, (1, c.num_frames, h, w, 3), np.uint8),
+                            rng.integers(0, 256, (num_goals, h, w, 3), np.uint8), mask),
+                "sampler": (rng.standard_normal((1, c.encoding_size)).astype(np.float32),
+                            rng.standard_normal(act).astype(np.float32),
+                            rng.standard_normal((self.num_steps,) + act).astype(np.float32))}
+
+
+def reference_outputs(config: ModelConfig, variables: dict, num_inference_steps: int | None,
+                      inputs: dict) -> dict[str, tuple[np.ndarray, ...]]:
+    """What the JAX policy computes on the check inputs."""
+    g = JaxGraphs(config, variables, num_inference_steps)
+    c, d = g.encode(*inputs["encoder"])
+    return {"encoder": (np.asarray(c), d), "sampler": (g.sample(*inputs["sampler"]),)}
+
+
+def max_errors(got: dict, want: dict, names: dict[str, tuple[str, ...]]) -> dict[str, float]:
+    return {f"{graph}.{n}": float(np.max(np.abs(np.asarray(a, np.float64) - np.asarray(b, np.float64))))
+            for graph in want for n, a, b in zip(names[graph], got[graph], want[graph])}
+
+
+def export_model(checkpoint: str | Path, out: str | Path, fmt: str = "onnx", *, num_samples: int = 8,
+                 num_inference_steps: int | None = None, overwrite: bool = False, tolerance: float = TOLERANCE,
+                 log=print) -> dict:
+    """Exports CHECKPOINT (ours, a training workdir, or one converted from nomad.pth) to OUT; returns the
+    `export.json` contents, whose "check" holds the max abs error of every output against JAX."""
+    out = Path(out).absolute()
+    if out.exists() and any(out.iterdir()) and not overwrite:
+        raise FileExistsError(f"{out} is not empty; pass --overwrite to replace it")
+    config, variables, norm = load_model(checkpoint)
+    specs = Specs(config, num_samples, num_steps(config, num_inference_steps))
+    inputs = specs.check_inputs()
+    want = reference_outputs(config, variables, num_inference_steps, inputs)
+    stage = out.with_name(out.name + ".partial")
+    shutil.rmtree(stage, ignore_errors=True)
+    stage.mkdir(parents=True)
+    t = time.perf_counter()
+    if fmt == "onnx":
+        from nomad_jax.export import to_onnx as writer
+    elif fmt == "stablehlo":
+        from nomad_jax.export import to_stablehlo as writer
+    else:
+        raise ValueError(f"unknown export format {fmt!r}; choose onnx or stablehlo")
+    files, names, got, extra = writer.write(stage, config, variables, specs, num_inference_steps, inputs, log)
+    errors = max_errors(got, want, names)
+    meta = {"format": FORMAT, "model": config.to_dict(), "normalization": norm.to_dict(),
+            "num_steps": specs.num_steps, "num_inference_steps": num_inference_steps,
+            "num_samples": num_samples, "graphs": {fmt: files}, "source": str(Path(checkpoint).absolute()),
+            "check": {"max_abs_error": errors, "tolerance": tolerance, "passed": max(errors.values()) <= tolerance},
+            "export_s": round(time.perf_counter() - t, 1), "nomad_jax": __version__, "jax": jax.__version__, **extra}
+    (stage / EXPORT_JSON).write_text(json.dumps(meta, indent=2))
+    if not meta["check"]["passed"]:
+        raise RuntimeError(f"exported graphs disagree with JAX beyond {tolerance}: {errors}; "
+                           f"the failed export is kept in {stage} for inspection")
+    if out.exists():
+        shutil.rmtree(out)
+    stage.rename(out)
+    return meta
+

@@ -1,0 +1,75 @@
+"""ONNX graphs with jax2onnx, checked on ONNX Runtime.
+
+The sampler's denoising loop is unrolled into straight-line code: jax2onnx's `Loop` lowering of our
+`lax.scan` fails ONNX shape inference, and TensorRT handles straight-line graphs best anyway (the
+parameters are shared initialisers, so unrolling costs nodes, not weights). Depthwise convolutions are
+exported as grouped `Conv` (what ONNX Runtime and TensorRT have kernels for) rather than the CPU-tuned
+shifted multiply-adds; the check against JAX covers that switch. jax2onnx pins an older
+orbax-checkpoint in its metadata but never imports it, so it is installed without its dependencies
+(docs/runtime.md).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from nomad_jax.runtime.graphs import encoder_fn, sampler_fn
+from nomad_jax.runtime.onnx_graphs import ENCODER_IO, FORMAT, SAMPLER_IO, OnnxGraphs
+
+OPSET = 18  # Mish and GroupNorm lower cleanly from 18 on
+
+
+def _import_jax2onnx():
+    for name in ("jax2onnx", "onnx_ir"):  # plugin discovery and per-node conversion chatter
+        logging.getLogger(name).setLevel(logging.CRITICAL)
+    try:
+        import jax2onnx
+        import onnx  # noqa: F401
+    except ImportError as e:
+        raise ImportError("ONNX export needs the export extra: pip install -e '.[export]' && "
+                          "pip install --no-deps jax2onnx==0.17.1 (see docs/runtime.md)") from e
+    return jax2onnx
+
+
+def write(stage: Path, config, variables, specs, num_inference_steps, inputs, log):
+    jax2onnx = _import_jax2onnx()
+    cfg = dataclasses.replace(config, depthwise_impl="conv", encoder_chunk=0)
+    params = jax.tree.map(jnp.asarray, variables)
+    enc, samp = encoder_fn(cfg), sampler_fn(cfg, num_inference_steps, unroll=True)
+    c, (h, w) = cfg, cfg.image_size
+    m_dim, k_dim = jax.export.symbolic_shape("M, K")
+    act = (k_dim, c.len_traj_pred, c.action_dim)
+    graphs = {
+        "encoder": (lambda obs, goals, mask: enc(params, obs, goals, mask), ENCODER_IO,
+                    [jax.ShapeDtypeStruct((1, c.num_frames, h, w, 3), jnp.uint8),
+                     jax.ShapeDtypeStruct((m_dim, h, w, 3), jnp.uint8), jax.ShapeDtypeStruct((m_dim,), jnp.bool_)]),
+        "sampler": (lambda ctx, init, z: samp(params, ctx, init, z), SAMPLER_IO,
+                    [jax.ShapeDtypeStruct((1, c.encoding_size), jnp.float32), jax.ShapeDtypeStruct(act, jnp.float32),
+                     jax.ShapeDtypeStruct((specs.num_steps,) + act, jnp.float32)]),
+    }
+    files = {}
+    for name, (fn, (ins, outs), shapes) in graphs.items():
+        log(f"converting the {name} graph to ONNX (opset {OPSET}) ...")
+        files[name] = f"{name}.onnx"
+        jax2onnx.to_onnx(fn, shapes, model_name=f"nomad_{name}", opset=OPSET, input_names=list(ins),
+                         output_names=list(outs), return_mode="file", output_path=str(stage / files[name]))
+    # The check runs the files just written, through the runtime's own loader.
+    g = OnnxGraphs(stage, meta={"format": FORMAT, "model": config.to_dict(), "num_steps": specs.num_steps,
+                                "graphs": {"onnx": files}})
+    got = {"encoder": g.encode(*inputs["encoder"]), "sampler": (g.sample(*inputs["sampler"]),)}
+    import onnxruntime
+
+    return files, {"encoder": ENCODER_IO[1], "sampler": SAMPLER_IO[1]}, got, {
+        "opset": OPSET, "jax2onnx": jax2onnx.__version__ if hasattr(jax2onnx, "__version__") else "0.17.1",
+        "onnxruntime": onnxruntime.__version__, "inputs": _describe(graphs)}
+
+
+def _describe(graphs) -> dict:
+    return {name: {n: [str(d) for d in s.shape] + [str(np.dtype(s.dtype))] for n, s in zip(io[0], shapes)}
+            for name, (_, io, shapes) in graphs.items()}

@@ -1,0 +1,40 @@
+"""`jax.export` StableHLO modules (parameters baked in as constants) for JAX/XLA consumers; M and K
+symbolic. Checked by deserialising the written bytes and calling them."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from nomad_jax.runtime.graphs import encoder_fn, sampler_fn
+from nomad_jax.runtime.onnx_graphs import ENCODER_IO, SAMPLER_IO
+
+
+def write(stage: Path, config, variables, specs, num_inference_steps, inputs, log):
+    platform = jax.default_backend()
+    cfg = dataclasses.replace(config, depthwise_impl="shift" if platform == "cpu" else "conv", encoder_chunk=0)
+    params = jax.tree.map(jnp.asarray, variables)
+    enc, samp = encoder_fn(cfg), sampler_fn(cfg, num_inference_steps)
+    c, (h, w) = cfg, cfg.image_size
+    m_dim, k_dim = jax.export.symbolic_shape("M, K")
+    act = (k_dim, c.len_traj_pred, c.action_dim)
+    graphs = {
+        "encoder": (lambda obs, goals, mask: enc(params, obs, goals, mask),
+                    [jax.ShapeDtypeStruct((1, c.num_frames, h, w, 3), jnp.uint8),
+                     jax.ShapeDtypeStruct((m_dim, h, w, 3), jnp.uint8), jax.ShapeDtypeStruct((m_dim,), jnp.bool_)]),
+        "sampler": (lambda ctx, init, z: (samp(params, ctx, init, z),),
+                    [jax.ShapeDtypeStruct((1, c.encoding_size), jnp.float32), jax.ShapeDtypeStruct(act, jnp.float32),
+                     jax.ShapeDtypeStruct((specs.num_steps,) + act, jnp.float32)]),
+    }
+    files, got = {}, {}
+    for name, (fn, shapes) in graphs.items():
+        log(f"exporting the {name} graph as StableHLO for {platform} ...")
+        files[name] = f"{name}.stablehlo"
+        (stage / files[name]).write_bytes(jax.export.export(jax.jit(fn), platforms=[platform])(*shapes).serialize())
+        loaded = jax.export.deserialize((stage / files[name]).read_bytes())
+        got[name] = tuple(np.asarray(o) for o in loaded.call(*inputs[name]))
+    return files, {"encoder": ENCODER_IO[1], "sampler": SAMPLER_IO[1]}, got, {"platforms": [platform]}

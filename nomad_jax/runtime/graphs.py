@@ -1,0 +1,78 @@
+"""The two inference graphs, as plain JAX functions of (params, inputs): what the JAX policy runs and
+what `nomad_jax.export` writes to ONNX / StableHLO, so the robot runs exactly the tested computation.
+
+    encoder: obs uint8 (1, T, H, W, 3), goals uint8 (M, H, W, 3), goal_mask bool (M,)
+             -> context (M, D), distance (M,)    [goal_mask=True hides the goal: exploration]
+    sampler: context (1, D), init_noise (K, L, 2), step_noise (n, K, L, 2) -> normalised deltas (K, L, 2)
+
+Frames are crop-and-resized uint8 (`data.preprocess.crop_and_resize`); the ImageNet normalisation is
+inside the encoder graph, so an edge runtime only resizes.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from nomad_jax.config import ModelConfig
+from nomad_jax.data.preprocess import to_model_input
+from nomad_jax.diffusion import DDPM
+from nomad_jax.models.nomad import NoMaD
+
+
+def encoder_fn(config: ModelConfig) -> Callable:
+    """(params, obs, goals, goal_mask) -> (context, distance); the frames are encoded once for all M goals."""
+    model = NoMaD(config)
+
+    def encode(params, obs, goals, goal_mask):
+        c = model.apply(params, to_model_input(obs), to_model_input(goals), goal_mask, method=NoMaD.encode_goals)
+        return c, model.apply(params, c, method=NoMaD.predict_distance)
+
+    return encode
+
+
+def sampler_fn(config: ModelConfig, num_inference_steps: int | None = None, unroll: bool = False) -> Callable:
+    """(params, context (1, D), init_noise, step_noise) -> x_0: the reverse chain for K samples of one context."""
+    model, ddpm = NoMaD(config), DDPM(config.num_diffusion_iters)
+
+    def sample(params, context, init_noise, step_noise):
+        c = jnp.broadcast_to(context, (init_noise.shape[0], context.shape[-1]))
+        eps = lambda x, t: model.apply(params, x, t, c, method=NoMaD.predict_noise)  # noqa: E731
+        return ddpm.sample(eps, init_noise, step_noise, num_inference_steps=num_inference_steps, unroll=unroll)
+
+    return sample
+
+
+def num_steps(config: ModelConfig, num_inference_steps: int | None = None) -> int:
+    return len(DDPM(config.num_diffusion_iters).timesteps(num_inference_steps))
+
+
+class JaxGraphs:
+    """The graphs compiled with `jax.jit` (once per input shape) over device-resident parameters."""
+
+    def __init__(self, config: ModelConfig, variables: dict, num_inference_steps: int | None = None):
+        self.config, self.num_steps = config, num_steps(config, num_inference_steps)
+        self.params = jax.device_put(variables)
+        enc, samp = encoder_fn(config), sampler_fn(config, num_inference_steps)
+
+        def explore(params, obs, goal, init, z):
+            c, _ = enc(params, obs, goal, jnp.ones((1,), bool))
+            return samp(params, c, init, z)
+
+        self._encode, self._sample, self._explore = jax.jit(enc), jax.jit(samp), jax.jit(explore)
+
+    def encode(self, obs: np.ndarray, goals: np.ndarray, goal_mask: np.ndarray):
+        """Contexts stay on the device (they feed `sample`); distances come back as NumPy."""
+        c, d = self._encode(self.params, obs, goals, goal_mask)
+        return c, np.asarray(d)
+
+    def sample(self, context, init: np.ndarray, z: np.ndarray) -> np.ndarray:
+        return np.asarray(self._sample(self.params, context, init, z))
+
+    def explore(self, obs: np.ndarray, init: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """Encode (goal hidden) and sample in one compiled call."""
+        h, w = self.config.image_size
+        return np.asarray(self._explore(self.params, obs, np.zeros((1, h, w, 3), np.uint8), init, z))

@@ -1,0 +1,86 @@
+"""The inference graphs from an ONNX export, on ONNX Runtime: the robot path without JAX (Jetson).
+
+Reads what `python -m nomad_jax.export --format onnx` writes:
+
+    DIR/export.json    {"format": "nomad_jax.export/1", "model": ModelConfig, "normalization": {...},
+                        "num_inference_steps": n, "graphs": {"encoder": "encoder.onnx", ...}, "check": {...}}
+    DIR/encoder.onnx   obs uint8 (1, T, H, W, 3), goals uint8 (M, H, W, 3), goal_mask bool (M,)
+                       -> context (M, D), distance (M,)
+    DIR/sampler.onnx   context (1, D), init_noise (K, L, 2), step_noise (n, K, L, 2) -> actions (K, L, 2)
+
+Imports numpy and onnxruntime only.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from nomad_jax.config import ModelConfig
+
+FORMAT = "nomad_jax.export/1"
+EXPORT_JSON = "export.json"
+ENCODER_IO = (("obs", "goals", "goal_mask"), ("context", "distance"))
+SAMPLER_IO = (("context", "init_noise", "step_noise"), ("actions",))
+
+
+def is_export(directory: str | Path) -> bool:
+    return (Path(directory) / EXPORT_JSON).is_file()
+
+
+def read_export(directory: str | Path) -> dict:
+    path = Path(directory) / EXPORT_JSON
+    if not path.is_file():
+        raise FileNotFoundError(f"{directory} is not a nomad_jax export: no {EXPORT_JSON}")
+    meta = json.loads(path.read_text())
+    if meta.get("format") != FORMAT:
+        raise ValueError(f"{path}: unsupported format {meta.get('format')!r}, expected {FORMAT!r}")
+    return meta
+
+
+class OnnxGraphs:
+    """Same interface as `runtime.graphs.JaxGraphs`, over two ONNX Runtime sessions."""
+
+    def __init__(self, directory: str | Path, providers: list[str] | None = None, meta: dict | None = None):
+        try:
+            import onnxruntime as ort
+        except ImportError as e:  # pragma: no cover - depends on the install
+            raise ImportError("running an ONNX export needs onnxruntime: pip install onnxruntime "
+                              "(or onnxruntime-gpu / the JetPack wheel)") from e
+        directory = Path(directory)
+        self.meta = meta = meta or read_export(directory)
+        if "onnx" not in meta["graphs"]:
+            raise ValueError(f"{directory} holds a {sorted(meta['graphs'])} export, not ONNX")
+        self.config = ModelConfig.from_dict(meta["model"])
+        self.num_steps = int(meta["num_steps"])
+        opts = ort.SessionOptions()
+        opts.log_severity_level = 3  # initializer clean-up warnings are noise
+        providers = providers or ["CPUExecutionProvider"]
+        self._sessions = {}
+        for name, (ins, outs) in (("encoder", ENCODER_IO), ("sampler", SAMPLER_IO)):
+            path = directory / meta["graphs"]["onnx"][name]
+            if not path.is_file():
+                raise FileNotFoundError(f"{path} is missing from the export")
+            sess = ort.InferenceSession(str(path), opts, providers=providers)
+            got = tuple(i.name for i in sess.get_inputs()), tuple(o.name for o in sess.get_outputs())
+            if got != (ins, outs):
+                raise ValueError(f"{path}: graph inputs/outputs {got}, expected {(ins, outs)}")
+            self._sessions[name] = sess
+
+    def encode(self, obs: np.ndarray, goals: np.ndarray, goal_mask: np.ndarray):
+        c, d = self._sessions["encoder"].run(None, {"obs": np.asarray(obs, np.uint8),
+                                                     "goals": np.asarray(goals, np.uint8),
+                                                     "goal_mask": np.asarray(goal_mask, bool)})
+        return c, d
+
+    def sample(self, context, init: np.ndarray, z: np.ndarray) -> np.ndarray:
+        return self._sessions["sampler"].run(None, {"context": np.asarray(context, np.float32),
+                                                    "init_noise": np.asarray(init, np.float32),
+                                                    "step_noise": np.asarray(z, np.float32)})[0]
+
+    def explore(self, obs: np.ndarray, init: np.ndarray, z: np.ndarray) -> np.ndarray:
+        h, w = self.config.image_size
+        c, _ = self.encode(obs, np.zeros((1, h, w, 3), np.uint8), np.ones((1,), bool))
+        return self.sample(c, init, z)

@@ -1,0 +1,93 @@
+"""Export: ONNX graphs on ONNX Runtime and StableHLO modules agree with JAX; the policy runs an export."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from nomad_jax.checkpoint import save_model
+from nomad_jax.export import export_model
+from nomad_jax.runtime.graphs import JaxGraphs
+from nomad_jax.runtime.onnx_graphs import OnnxGraphs
+from nomad_jax.runtime.policy import Policy
+
+TOL = 1e-4  # the issue's bound on every output (measured ~1e-6)
+
+
+@pytest.fixture(scope="module")
+def tiny_dir(tiny_model, tmp_path_factory):
+    cfg, v = tiny_model
+    return save_model(tmp_path_factory.mktemp("tiny") / "model", cfg, v)
+
+
+@pytest.fixture(scope="module")
+def tiny_onnx(tiny_dir, tmp_path_factory):
+    out = tmp_path_factory.mktemp("onnx") / "export"
+    r = subprocess.run([sys.executable, "-m", "nomad_jax.export", str(tiny_dir), "--format", "onnx",
+                        "--out", str(out), "--num-inference-steps", "3"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-3000:]
+    report = json.loads(r.stdout)
+    assert "max abs error vs JAX" in r.stderr and report["max_abs_error"] <= TOL
+    return out
+
+
+def test_onnx_graphs_match_jax_on_fresh_inputs(tiny_model, tiny_onnx):
+    """Not only the export-time check inputs: other M and K than the ones exported with, and a hidden goal."""
+    cfg, v = tiny_model
+    meta = json.loads((tiny_onnx / "export.json").read_text())
+    assert meta["opset"] >= 18 and meta["check"]["passed"] and meta["normalization"]["context_spacing_s"] == 0.25
+    onnx, jx = OnnxGraphs(tiny_onnx), JaxGraphs(cfg, v, num_inference_steps=3)
+    rng, (h, w) = np.random.default_rng(5), cfg.image_size
+    obs = rng.integers(0, 256, (1, cfg.num_frames, h, w, 3), np.uint8)
+    goals = rng.integers(0, 256, (5, h, w, 3), np.uint8)
+    mask = np.array([False, True, False, False, True])
+    for a, b in zip(onnx.encode(obs, goals, mask), jx.encode(obs, goals, mask)):
+        np.testing.assert_allclose(a, np.asarray(b), atol=TOL)
+    init = rng.standard_normal((3, cfg.len_traj_pred, 2)).astype(np.float32)
+    z = rng.standard_normal((3, 3, cfg.len_traj_pred, 2)).astype(np.float32)
+    c = np.asarray(jx.encode(obs, goals[:1], mask[:1])[0])
+    np.testing.assert_allclose(onnx.sample(c, init, z), jx.sample(c, init, z), atol=TOL)
+    np.testing.assert_allclose(onnx.explore(obs, init, z), jx.explore(obs, init, z), atol=TOL)
+
+
+def test_policy_runs_an_onnx_export_like_the_checkpoint(tiny_dir, tiny_onnx):
+    frames = [np.random.default_rng(i).integers(0, 256, (40, 50, 3), np.uint8) for i in range(6)]
+    outs = []
+    for path in (tiny_onnx, tiny_dir):
+        kw = {} if path == tiny_onnx else {"num_inference_steps": 3}
+        p = Policy.from_checkpoint(path, num_samples=4, seed=1, **kw)
+        for f in frames[:4]:
+            p.observe(f)
+        outs.append((p.explore(), p.navigate(frames[3:])))
+    (e1, n1), (e2, n2) = outs
+    np.testing.assert_allclose(e1.trajectories, e2.trajectories, atol=1e-4)  # metres
+    np.testing.assert_allclose(n1.distances, n2.distances, atol=1e-4)
+    assert n1.subgoal == n2.subgoal
+    np.testing.assert_allclose(n1.trajectories, n2.trajectories, atol=1e-4)
+    with pytest.raises(ValueError, match="re-export"):
+        Policy.from_checkpoint(tiny_onnx, num_inference_steps=5)
+
+
+def test_converted_reference_checkpoint_exports(reference_model, tmp_path):
+    """The released-weights path: nomad.pth -> our converter -> ONNX, checked against JAX (full-size model)."""
+    cfg, v = reference_model
+    src = save_model(tmp_path / "nomad", cfg, v, source="nomad_random.pth")
+    meta = export_model(src, tmp_path / "onnx", "onnx", num_inference_steps=2, log=lambda m: None)
+    errs = meta["check"]["max_abs_error"]
+    assert set(errs) == {"encoder.context", "encoder.distance", "sampler.actions"}
+    assert max(errs.values()) <= TOL, errs
+
+
+def test_stablehlo_round_trip_and_failed_check_leaves_no_export(tiny_dir, tmp_path):
+    meta = export_model(tiny_dir, tmp_path / "shlo", "stablehlo", num_inference_steps=2, log=lambda m: None)
+    assert max(meta["check"]["max_abs_error"].values()) <= TOL
+    assert sorted(p.name for p in (tmp_path / "shlo").iterdir()) == ["encoder.stablehlo", "export.json",
+                                                                      "sampler.stablehlo"]
+    with pytest.raises(FileExistsError, match="not empty"):
+        export_model(tiny_dir, tmp_path / "shlo", "stablehlo", log=lambda m: None)
+    with pytest.raises(RuntimeError, match="disagree"):  # an impossible tolerance makes the check fail
+        export_model(tiny_dir, tmp_path / "bad", "stablehlo", num_inference_steps=2, tolerance=-1.0,
+                     log=lambda m: None)
+    assert not (tmp_path / "bad").exists() and (tmp_path / "bad.partial" / "export.json").is_file()
