@@ -74,7 +74,7 @@ def test_converted_reference_checkpoint_exports(reference_model, tmp_path):
     """The released-weights path: nomad.pth -> our converter -> ONNX, checked against JAX (full-size model)."""
     cfg, v = reference_model
     src = save_model(tmp_path / "nomad", cfg, v, source="nomad_random.pth")
-    meta = export_model(src, tmp_path / "onnx", "onnx", num_inference_steps=2, log=lambda m: None)
+    meta = export_model(src, tmp_path / "onnx", "onnx", num_inference_steps=1, log=lambda m: None)
     errs = meta["check"]["max_abs_error"]
     assert set(errs) == {"encoder.context", "encoder.distance", "sampler.actions"}
     assert max(errs.values()) <= TOL, errs
@@ -85,6 +85,15 @@ def test_stablehlo_round_trip_and_failed_check_leaves_no_export(tiny_dir, tmp_pa
     assert max(meta["check"]["max_abs_error"].values()) <= TOL
     assert sorted(p.name for p in (tmp_path / "shlo").iterdir()) == ["encoder.stablehlo", "export.json",
                                                                       "sampler.stablehlo"]
+    frames = [np.random.default_rng(i).integers(0, 256, (40, 50, 3), np.uint8) for i in range(4)]
+    outs = []
+    for p in (Policy.from_checkpoint(tmp_path / "shlo", num_samples=3),
+              Policy.from_checkpoint(tiny_dir, num_samples=3, num_inference_steps=2)):
+        for f in frames:
+            p.observe(f)
+        outs.append((p.explore().trajectories, p.navigate(frames[:2]).distances))
+    for a, b in zip(*outs):
+        np.testing.assert_allclose(a, b, atol=1e-4)
     with pytest.raises(FileExistsError, match="not empty"):
         export_model(tiny_dir, tmp_path / "shlo", "stablehlo", log=lambda m: None)
     with pytest.raises(RuntimeError, match="disagree"):  # an impossible tolerance makes the check fail

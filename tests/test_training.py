@@ -113,19 +113,20 @@ def test_one_and_eight_devices_agree(minisim_tiny):
     assert r.returncode == 0 and "ok" in r.stdout, r.stderr[-3000:]
 
 
-@pytest.mark.skipif(not os.environ.get("NOMAD_TEST_MULTIPROCESS"),
-                    reason="opt-in (NOMAD_TEST_MULTIPROCESS=1): once hung inside the full suite on 2 cores")
 def test_two_processes_agree_with_one(tmp_path):
-    """Two CPU processes (jax.distributed over loopback) train on one global batch like one process."""
+    """Two CPU processes (jax.distributed over loopback) train on one global batch like one process.
+    The workers dump their stacks and exit if they run past the watchdog, so a stuck collective shows
+    where it is instead of hanging the suite."""
     from pathlib import Path
 
     repo = Path(__file__).resolve().parents[1]
     one, two = tmp_path / "one.json", tmp_path / "two.json"
     r1 = subprocess.run([sys.executable, "-m", "nomad_jax.training.distributed_check", "--out", str(one)],
-                        capture_output=True, text=True, cwd=repo)
+                        capture_output=True, text=True, cwd=repo, timeout=600)
     assert r1.returncode == 0, r1.stderr[-3000:]
     r2 = subprocess.run([sys.executable, str(repo / "launch" / "local.py"), "--num-processes", "2",
-                         "--module", "nomad_jax.training.distributed_check", "--", "--out", str(two)],
+                         "--module", "nomad_jax.training.distributed_check", "--", "--out", str(two),
+                         "--watchdog", "420"],
                         capture_output=True, text=True, cwd=repo, timeout=600)
     assert r2.returncode == 0, r2.stderr[-3000:]
     a, b = json.loads(one.read_text()), json.loads(two.read_text())

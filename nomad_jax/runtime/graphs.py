@@ -76,3 +76,23 @@ class JaxGraphs:
         """Encode (goal hidden) and sample in one compiled call."""
         h, w = self.config.image_size
         return np.asarray(self._explore(self.params, obs, np.zeros((1, h, w, 3), np.uint8), init, z))
+
+
+class StableHLOGraphs(JaxGraphs):
+    """The graphs of a `--format stablehlo` export (`jax.export` modules, weights inside), on JAX."""
+
+    def __init__(self, directory, meta: dict):
+        from pathlib import Path
+
+        self.config, self.num_steps = ModelConfig.from_dict(meta["model"]), int(meta["num_steps"])
+        files = meta["graphs"]["stablehlo"]
+        enc, samp = (jax.export.deserialize((Path(directory) / files[k]).read_bytes()) for k in ("encoder", "sampler"))
+        self.params = None
+        self._encode = lambda _, *a: enc.call(*a)
+        self._sample = lambda _, *a: samp.call(*a)[0]
+
+        def explore(_, obs, goal, init, z):
+            c, _ = enc.call(obs, goal, jnp.ones((1,), bool))
+            return samp.call(c, init, z)[0]
+
+        self._explore = jax.jit(explore)

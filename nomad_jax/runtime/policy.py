@@ -116,14 +116,20 @@ class Policy:
     def from_checkpoint(cls, path: str | Path, *, num_inference_steps: int | None = None,
                         providers: list[str] | None = None, **kw) -> "Policy":
         """A model directory (e.g. converted from nomad.pth), a training workdir (EMA weights), or an
-        ONNX export (`python -m nomad_jax.export`, run on ONNX Runtime with `providers`)."""
+        export (`python -m nomad_jax.export`): ONNX runs on ONNX Runtime with `providers`, StableHLO on JAX."""
         from nomad_jax.runtime.onnx_graphs import OnnxGraphs, is_export, read_export
 
         if is_export(path):
             if num_inference_steps is not None:
                 raise ValueError("an export has its number of denoising steps built in; re-export to change it")
-            graphs = OnnxGraphs(path, providers)
-            return cls(graphs, Normalization(**read_export(path)["normalization"]), **kw)
+            meta = read_export(path)
+            if "stablehlo" in meta["graphs"]:
+                from nomad_jax.runtime.graphs import StableHLOGraphs
+
+                graphs = StableHLOGraphs(path, meta)
+            else:
+                graphs = OnnxGraphs(path, providers, meta)
+            return cls(graphs, Normalization(**meta["normalization"]), **kw)
         from nomad_jax.checkpoint import load_model
 
         config, variables, norm = load_model(path)

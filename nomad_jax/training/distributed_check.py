@@ -33,7 +33,13 @@ def main(argv=None) -> int:
     ap.add_argument("--preset", default="tiny")
     ap.add_argument("--steps", type=int, default=2)
     ap.add_argument("--out")
+    ap.add_argument("--watchdog", type=float, default=0,
+                    help="seconds after which every thread's stack is dumped to stderr and the process exits (status 1)")
     args = ap.parse_args(argv)
+    if args.watchdog:  # a stuck collective otherwise just hangs silently; this says where
+        import faulthandler
+
+        faulthandler.dump_traceback_later(args.watchdog, exit=True)
     if args.coordinator_address:
         jax.distributed.initialize(args.coordinator_address, args.num_processes, args.process_id,
                                    initialization_timeout=120)
