@@ -206,3 +206,22 @@ def test_registry_lists_reference_and_oxe_datasets():
                  "berkeley_gnm_recon", "berkeley_gnm_cory_hall", "berkeley_gnm_sac_son"):
         assert reg[name]["metric_waypoint_spacing"] > 0
     assert reg["berkeley_gnm_recon"]["path"].startswith("gs://")
+
+
+def test_topomap_from_a_recorded_episode(gnm_tiny_rlds, tmp_path):
+    """RLDS episode -> 0.png ... N-1.png -> the runtime's map loader: every 2nd frame, the goal frame kept."""
+    from nomad_jax.data.topomap import episode_frames, write_map
+    from nomad_jax.runtime.topomap import TopoNavigator, load_map
+
+    frames = episode_frames(str(gnm_tiny_rlds), "train", 0)
+    nodes = load_map(write_map(frames, tmp_path / "map", every=2))
+    want = frames[::2] + ([] if (len(frames) - 1) % 2 == 0 else [frames[-1]])
+    assert len(nodes) == len(want) and TopoNavigator(len(nodes)).goal == len(nodes) - 1
+    for a, b in zip(nodes, want):
+        np.testing.assert_array_equal(a, b)  # PNG is lossless
+    np.testing.assert_array_equal(nodes[-1], frames[-1])
+    (tmp_path / "map" / "0.png").rename(tmp_path / "map" / "99.png")
+    with pytest.raises(ValueError, match="without gaps"):
+        load_map(tmp_path / "map")
+    with pytest.raises(ValueError, match="episodes"):
+        episode_frames(str(gnm_tiny_rlds), "train", 10_000)

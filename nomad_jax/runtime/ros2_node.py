@@ -14,7 +14,6 @@ controller's Twist. CHECKPOINT may be an ONNX export (ONNX Runtime, no JAX). All
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
 import numpy as np
 
@@ -30,7 +29,7 @@ except ImportError as e:  # pragma: no cover - only on robots
 from nomad_jax.runtime.controller import PROFILES, waypoint_to_command
 from nomad_jax.runtime.exploration import Explorer
 from nomad_jax.runtime.policy import Policy
-from nomad_jax.runtime.topomap import TopoNavigator
+from nomad_jax.runtime.topomap import TopoNavigator, load_map
 
 
 def image_to_array(msg) -> np.ndarray:
@@ -52,8 +51,7 @@ class NoMaDNode(Node):
             self.goal = np.asarray(PILImage.open(args.goal).convert("RGB"))
             self.explorer = Explorer(self.policy)
         if args.mode == "navigate":
-            files = sorted(Path(args.topomap).glob("*.png"), key=lambda p: int(p.stem))
-            self.map = [np.asarray(PILImage.open(f).convert("RGB")) for f in files]
+            self.map = load_map(args.topomap)
             self.nav = TopoNavigator(len(self.map))
         self.create_subscription(Image, args.image_topic, self.on_image, 1)
         self.pub_wp = self.create_publisher(Float32MultiArray, args.waypoint_topic, 1)

@@ -11,8 +11,23 @@ Pure functions over predicted temporal distances, so they are tested on construc
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import numpy as np
+
+
+def load_map(directory: str | Path) -> list[np.ndarray]:
+    """A topological map directory: 0.png ... N-1.png (or .jpg), node order by the number, goal last.
+    Written by `python -m nomad_jax.data.topomap` from a recorded episode, or by hand from images."""
+    from PIL import Image
+
+    files = [p for p in Path(directory).iterdir() if p.suffix.lower() in (".png", ".jpg", ".jpeg")]
+    if not files or not all(p.stem.isdigit() for p in files):
+        raise ValueError(f"{directory}: a topological map is images named 0.png ... N-1.png")
+    files.sort(key=lambda p: int(p.stem))
+    if [int(p.stem) for p in files] != list(range(len(files))):
+        raise ValueError(f"{directory}: node numbers must run 0 ... {len(files) - 1} without gaps")
+    return [np.asarray(Image.open(p).convert("RGB")) for p in files]
 
 
 def window(closest: int, radius: int, goal: int) -> tuple[int, int]:

@@ -1,0 +1,57 @@
+"""python -m nomad_jax.data.topomap DATASET --out DIR [--split test] [--episode 0] [--every 1]
+
+A topological map from a recorded RLDS episode: every `every`-th frame written as DIR/0.png ... N-1.png,
+the layout `runtime.topomap.load_map` and the ROS 2 node read (the reference's `create_topomap.py` does the
+same from a ROS bag). DATASET is a registry name or a TFDS directory. The spacing matters: the navigator's
+distances are in steps of the training data, so `every` should match how far apart the training
+`distance` labels count frames (1 for the same frame rate).
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+from pathlib import Path
+
+import numpy as np
+from PIL import Image
+
+
+def episode_frames(dataset: str, split: str = "test", episode: int = 0) -> list[np.ndarray]:
+    """uint8 (H, W, 3) frames of one episode, in order."""
+    from nomad_jax.data.pipeline import _trajectories
+    from nomad_jax.data.registry import resolve
+
+    ds, n = _trajectories(resolve(dataset), split, 0, 1)
+    if not 0 <= episode < n:
+        raise ValueError(f"split {split!r} of {dataset!r} has {n} episodes; no episode {episode}")
+    ep = next(iter(ds.skip(episode).take(1).as_numpy_iterator()))
+    return [np.asarray(Image.open(io.BytesIO(b)).convert("RGB")) for b in ep["images"]]
+
+
+def write_map(frames: list[np.ndarray], out: str | Path, every: int = 1) -> Path:
+    out = Path(out)
+    if out.exists() and any(out.iterdir()):
+        raise FileExistsError(f"{out} is not empty")
+    out.mkdir(parents=True, exist_ok=True)
+    for i, f in enumerate(frames[::every] + ([] if (len(frames) - 1) % every == 0 else [frames[-1]])):
+        Image.fromarray(f).save(out / f"{i}.png")  # the last frame (the goal) is always a node
+    return out
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(prog="python -m nomad_jax.data.topomap", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("dataset")
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--split", default="test")
+    ap.add_argument("--episode", type=int, default=0)
+    ap.add_argument("--every", type=int, default=1)
+    a = ap.parse_args(argv)
+    frames = episode_frames(a.dataset, a.split, a.episode)
+    out = write_map(frames, a.out, a.every)
+    print(f"{len(list(out.glob('*.png')))} nodes from {len(frames)} frames -> {out}")
+
+
+if __name__ == "__main__":
+    main()
