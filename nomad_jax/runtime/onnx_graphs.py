@@ -57,6 +57,9 @@ class OnnxGraphs:
         self.num_steps = int(meta["num_steps"])
         opts = ort.SessionOptions()
         opts.log_severity_level = 3  # initializer clean-up warnings are noise
+        # No busy-waiting between runs: the two sessions alternate every tick (and share a robot's CPU
+        # with other nodes); spinning pools then compete (measured 5-10% slower ticks here).
+        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
         providers = providers or ["CPUExecutionProvider"]
         self._sessions = {}
         for name, (ins, outs) in (("encoder", ENCODER_IO), ("sampler", SAMPLER_IO)):
