@@ -53,7 +53,8 @@ class ModelConfig:
     depthwise_impl: str = "auto"
     # Frames per chunk when an EfficientNet runs over many frames: the trunk runs as a scan over chunks,
     # rematerialised in the backward pass, so each chunk's activations stay in cache (2x faster training
-    # on XLA:CPU). -1: 16 on CPU, off elsewhere; 0: off. Same result (GroupNorm is per frame).
+    # on XLA:CPU). -1: on CPU for large batches (see efficientnet._chunk_size), off elsewhere; 0: off.
+    # Same result (GroupNorm is per frame).
     encoder_chunk: int = -1
     action_stats: ActionStats = ActionStats()
 

@@ -70,6 +70,16 @@ def test_policy_runs_an_onnx_export_like_the_checkpoint(tiny_dir, tiny_onnx):
         Policy.from_checkpoint(tiny_onnx, num_inference_steps=5)
 
 
+def test_onnx_policy_runs_without_jax(tiny_onnx):
+    """The Jetson path: loading and running an ONNX export imports neither JAX nor TensorFlow nor torch."""
+    code = ("import sys, numpy as np; from nomad_jax.runtime import Policy; "
+            f"p = Policy.from_checkpoint({str(tiny_onnx)!r}, num_samples=2); "
+            "f = np.zeros((48, 64, 3), np.uint8); p.observe(f); p.explore(); p.navigate([f, f]); "
+            "bad = [m for m in ('jax', 'flax', 'tensorflow', 'torch') if m in sys.modules]; assert not bad, bad")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-2000:]
+
+
 def test_converted_reference_checkpoint_exports(reference_model, tmp_path):
     """The released-weights path: nomad.pth -> our converter -> ONNX, checked against JAX (full-size model)."""
     cfg, v = reference_model

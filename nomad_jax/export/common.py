@@ -30,6 +30,20 @@ class Specs:
     num_samples: int
     num_steps: int
 
+    def structs(self) -> dict[str, list[jax.ShapeDtypeStruct]]:
+        """The graphs' input specs, with M and K symbolic."""
+        import jax.numpy as jnp
+
+        c, (h, w) = self.config, self.config.image_size
+        m_dim, k_dim = jax.export.symbolic_shape("M, K")
+        act = (k_dim, c.len_traj_pred, c.action_dim)
+        return {"encoder": [jax.ShapeDtypeStruct((1, c.num_frames, h, w, 3), jnp.uint8),
+                            jax.ShapeDtypeStruct((m_dim, h, w, 3), jnp.uint8),
+                            jax.ShapeDtypeStruct((m_dim,), jnp.bool_)],
+                "sampler": [jax.ShapeDtypeStruct((1, c.encoding_size), jnp.float32),
+                            jax.ShapeDtypeStruct(act, jnp.float32),
+                            jax.ShapeDtypeStruct((self.num_steps,) + act, jnp.float32)]}
+
     def check_inputs(self, num_goals: int = 3, seed: int = 0) -> dict[str, tuple[np.ndarray, ...]]:
         c, rng = self.config, np.random.default_rng(seed)
         h, w = c.image_size

@@ -42,17 +42,9 @@ def write(stage: Path, config, variables, specs, num_inference_steps, inputs, lo
     cfg = dataclasses.replace(config, depthwise_impl="conv", encoder_chunk=0)
     params = jax.tree.map(jnp.asarray, variables)
     enc, samp = encoder_fn(cfg), sampler_fn(cfg, num_inference_steps, unroll=True)
-    c, (h, w) = cfg, cfg.image_size
-    m_dim, k_dim = jax.export.symbolic_shape("M, K")
-    act = (k_dim, c.len_traj_pred, c.action_dim)
-    graphs = {
-        "encoder": (lambda obs, goals, mask: enc(params, obs, goals, mask), ENCODER_IO,
-                    [jax.ShapeDtypeStruct((1, c.num_frames, h, w, 3), jnp.uint8),
-                     jax.ShapeDtypeStruct((m_dim, h, w, 3), jnp.uint8), jax.ShapeDtypeStruct((m_dim,), jnp.bool_)]),
-        "sampler": (lambda ctx, init, z: samp(params, ctx, init, z), SAMPLER_IO,
-                    [jax.ShapeDtypeStruct((1, c.encoding_size), jnp.float32), jax.ShapeDtypeStruct(act, jnp.float32),
-                     jax.ShapeDtypeStruct((specs.num_steps,) + act, jnp.float32)]),
-    }
+    structs = specs.structs()
+    graphs = {"encoder": (lambda obs, goals, mask: enc(params, obs, goals, mask), ENCODER_IO, structs["encoder"]),
+              "sampler": (lambda ctx, init, z: samp(params, ctx, init, z), SAMPLER_IO, structs["sampler"])}
     files = {}
     for name, (fn, (ins, outs), shapes) in graphs.items():
         log(f"converting the {name} graph to ONNX (opset {OPSET}) ...")
@@ -63,11 +55,11 @@ def write(stage: Path, config, variables, specs, num_inference_steps, inputs, lo
     g = OnnxGraphs(stage, meta={"format": FORMAT, "model": config.to_dict(), "num_steps": specs.num_steps,
                                 "graphs": {"onnx": files}})
     got = {"encoder": g.encode(*inputs["encoder"]), "sampler": (g.sample(*inputs["sampler"]),)}
-    import onnxruntime
+    from importlib.metadata import version
 
     return files, {"encoder": ENCODER_IO[1], "sampler": SAMPLER_IO[1]}, got, {
-        "opset": OPSET, "jax2onnx": jax2onnx.__version__ if hasattr(jax2onnx, "__version__") else "0.17.1",
-        "onnxruntime": onnxruntime.__version__, "inputs": _describe(graphs)}
+        "opset": OPSET, "jax2onnx": version("jax2onnx"), "onnxruntime": version("onnxruntime"),
+        "inputs": _describe(graphs)}
 
 
 def _describe(graphs) -> dict:

@@ -19,17 +19,9 @@ def write(stage: Path, config, variables, specs, num_inference_steps, inputs, lo
     cfg = dataclasses.replace(config, depthwise_impl="shift" if platform == "cpu" else "conv", encoder_chunk=0)
     params = jax.tree.map(jnp.asarray, variables)
     enc, samp = encoder_fn(cfg), sampler_fn(cfg, num_inference_steps)
-    c, (h, w) = cfg, cfg.image_size
-    m_dim, k_dim = jax.export.symbolic_shape("M, K")
-    act = (k_dim, c.len_traj_pred, c.action_dim)
-    graphs = {
-        "encoder": (lambda obs, goals, mask: enc(params, obs, goals, mask),
-                    [jax.ShapeDtypeStruct((1, c.num_frames, h, w, 3), jnp.uint8),
-                     jax.ShapeDtypeStruct((m_dim, h, w, 3), jnp.uint8), jax.ShapeDtypeStruct((m_dim,), jnp.bool_)]),
-        "sampler": (lambda ctx, init, z: (samp(params, ctx, init, z),),
-                    [jax.ShapeDtypeStruct((1, c.encoding_size), jnp.float32), jax.ShapeDtypeStruct(act, jnp.float32),
-                     jax.ShapeDtypeStruct((specs.num_steps,) + act, jnp.float32)]),
-    }
+    structs = specs.structs()
+    graphs = {"encoder": (lambda obs, goals, mask: enc(params, obs, goals, mask), structs["encoder"]),
+              "sampler": (lambda ctx, init, z: (samp(params, ctx, init, z),), structs["sampler"])}
     files, got = {}, {}
     for name, (fn, shapes) in graphs.items():
         log(f"exporting the {name} graph as StableHLO for {platform} ...")

@@ -110,10 +110,14 @@ class MBConvBlock(nn.Module):
         return x
 
 
-def _chunk_size(chunk: int) -> int:
-    if chunk < 0:
-        return 16 if jax.default_backend() == "cpu" else 0
-    return chunk
+def _chunk_size(chunk: int, frames: int, height: int, width: int, channels_scale: float) -> int:
+    """`chunk` < 0 (auto): on CPU, chunks of what 16 full-width 96x96 frames hold (~14 MB per activation,
+    the measured sweet spot), used only once the batch fills at least 2 such chunks: smaller batches
+    (the demo at 64 px, the test models) stay in cache anyway and run faster unchunked. Elsewhere off."""
+    if chunk >= 0:
+        return chunk
+    most = max(1, round(16 * 96 * 96 / (height * width * channels_scale)))
+    return most if jax.default_backend() == "cpu" and frames >= 2 * most else 0
 
 
 class EfficientNet(nn.Module):
@@ -134,9 +138,11 @@ class EfficientNet(nn.Module):
     chunk: int = 0
 
     def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
-        n, chunk = x.shape[0], _chunk_size(self.chunk)
-        if chunk and n > chunk:
-            pad = (-n) % chunk
+        n, most = x.shape[0], _chunk_size(self.chunk, x.shape[0], x.shape[1], x.shape[2], self.width)
+        if most and n > most:
+            chunks = -(-n // most)
+            chunk = -(-n // chunks)  # equal chunks of at most `most` frames: padding < one frame per chunk
+            pad = chunks * chunk - n
             xs = jnp.pad(x, ((0, pad),) + ((0, 0),) * 3).reshape((-1, chunk) + x.shape[1:])
             trunk = nn.scan(nn.remat(lambda m, c, xc: (c, m.trunk(xc, train)), prevent_cse=False),
                             variable_broadcast="params", split_rngs={"params": False, "dropout": True})
