@@ -114,13 +114,17 @@ def test_init_follows_pytorch_defaults():
     assert jax.tree.structure(p) == jax.tree.structure(param_shapes(cfg)["params"])
 
 
-def test_chunked_encoder_matches_unchunked():
+def test_chunked_encoder_matches_unchunked(monkeypatch):
     """The scan-over-chunks trunk (with remat) is the same function: outputs, parameter gradients, and a
     frame count that is not a multiple of the chunk (padded, then dropped)."""
+    from nomad_jax.models import efficientnet
     from nomad_jax.models.efficientnet import EfficientNet
 
+    # The wrapper is under test, not the trunk: the first two stages (3 blocks, the last with a skip
+    # connection and drop-connect) keep compiles short.
+    monkeypatch.setattr(efficientnet, "B0_STAGES", efficientnet.B0_STAGES[:2])
     x = jax.random.normal(jax.random.key(0), (7, 16, 16, 3))
-    plain, chunked = (EfficientNet(width=0.25, depth=0.25, chunk=c) for c in (0, 3))
+    plain, chunked = (EfficientNet(width=0.25, depth=1.0, chunk=c) for c in (0, 3))
     p = plain.init(jax.random.key(1), x)
     assert jax.tree.structure(chunked.init(jax.random.key(1), x)) == jax.tree.structure(p)
     outs = [jax.jit(jax.value_and_grad(lambda q, m=m: jnp.sum(m.apply(q, x) ** 2)))(p) for m in (plain, chunked)]
