@@ -59,13 +59,19 @@ def save_model(directory: str | Path, config: ModelConfig, variables: dict, *,
     return directory
 
 
-def read_model_json(directory: str | Path) -> tuple[ModelConfig, Normalization, dict]:
-    path = Path(directory) / MODEL_JSON
+def read_format_json(directory: str | Path, name: str, fmt: str, kind: str) -> dict:
+    """DIR/name parsed, refused unless its "format" is `fmt` (model dirs, exports)."""
+    path = Path(directory) / name
     if not path.is_file():
-        raise FileNotFoundError(f"{directory} is not a nomad_jax model directory: no {MODEL_JSON}")
+        raise FileNotFoundError(f"{directory} is not a nomad_jax {kind}: no {name}")
     meta = json.loads(path.read_text())
-    if meta.get("format") != FORMAT:
-        raise ValueError(f"{path}: unsupported format {meta.get('format')!r}, expected {FORMAT!r}")
+    if meta.get("format") != fmt:
+        raise ValueError(f"{path}: unsupported format {meta.get('format')!r}, expected {fmt!r}")
+    return meta
+
+
+def read_model_json(directory: str | Path) -> tuple[ModelConfig, Normalization, dict]:
+    meta = read_format_json(directory, MODEL_JSON, FORMAT, "model directory")
     return ModelConfig.from_dict(meta["model"]), Normalization(**meta.get("normalization", {})), meta
 
 

@@ -13,11 +13,11 @@ Imports numpy and onnxruntime only.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 
+from nomad_jax.checkpoint import read_format_json
 from nomad_jax.config import ModelConfig
 
 FORMAT = "nomad_jax.export/1"
@@ -31,13 +31,7 @@ def is_export(directory: str | Path) -> bool:
 
 
 def read_export(directory: str | Path) -> dict:
-    path = Path(directory) / EXPORT_JSON
-    if not path.is_file():
-        raise FileNotFoundError(f"{directory} is not a nomad_jax export: no {EXPORT_JSON}")
-    meta = json.loads(path.read_text())
-    if meta.get("format") != FORMAT:
-        raise ValueError(f"{path}: unsupported format {meta.get('format')!r}, expected {FORMAT!r}")
-    return meta
+    return read_format_json(directory, EXPORT_JSON, FORMAT, "export")
 
 
 class OnnxGraphs:
