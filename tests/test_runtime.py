@@ -100,6 +100,9 @@ def test_explore_and_navigate_outputs(tiny_policy):
     assert nav.distances.shape == (3,) and 0 <= nav.subgoal < 3
     _, d = p.distances(goals)
     np.testing.assert_allclose(d, nav.distances, rtol=1e-5)
+    c, d_pad = p.distances(goals, pad_to=5)  # padded to one compiled shape: same distances, real ones only
+    assert c.shape[0] == 5 and d_pad.shape == (3,)
+    np.testing.assert_allclose(d_pad, d, rtol=1e-5, atol=1e-6)
 
 
 def test_medoid_choice_ignores_an_outlier():
@@ -203,7 +206,7 @@ class _LinePolicy:
     def observe(self, frame, t):
         self.pos = float(frame)
 
-    def distances(self, images):
+    def distances(self, images, pad_to=None):
         return None, np.array([abs(self.pos - float(im)) for im in images])
 
     def toward(self, contexts, distances, subgoal):

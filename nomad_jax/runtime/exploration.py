@@ -134,20 +134,12 @@ class Explorer:
         self.route: list[int] | None = None
         self.nav: TopoNavigator | None = None
 
-    def reset(self) -> None:
-        self.policy.reset()
-        self.graph = dataclasses.replace(self.graph, frames=[], visits=[], edges=collections.defaultdict(set),
-                                         current=None, since_new=0)
-        self.route = self.nav = None
-
     def tick(self, frame: np.ndarray, goal_frame: np.ndarray):
         p, g = self.policy, self.graph
         if self.route is None:
             cand = g.candidates()
-            images = [goal_frame] + [g.frames[i] for i in cand]
-            pad = 1 + g.max_candidates - len(images)  # one compiled shape for every tick
-            c, d = p.distances(images + [images[-1]] * pad)
-            g.update(frame, d[1:1 + len(cand)])  # raw frames: `distances` crops and resizes them
+            c, d = p.distances([goal_frame] + [g.frames[i] for i in cand], pad_to=1 + g.max_candidates)
+            g.update(frame, d[1:])  # raw frames: `distances` crops and resizes them
             if d[0] < self.detect:
                 return p.toward(c, d, 0), "goal"
             if g.exhausted and (target := g.frontier()) is not None:
@@ -156,13 +148,11 @@ class Explorer:
             else:
                 return p.explore(), "explore"
         nodes = list(self.nav.nodes())
-        images = [goal_frame] + [g.frames[self.route[i]] for i in nodes]
-        pad = 2 * self.radius + 3 - len(images)
-        c, d = p.distances(images + [images[-1]] * pad)
+        c, d = p.distances([goal_frame] + [g.frames[self.route[i]] for i in nodes], pad_to=2 * self.radius + 3)
         if d[0] < self.detect:
             self.route = self.nav = None
             return p.toward(c, d, 0), "goal"
-        _, sg, reached = self.nav.update(d[1:1 + len(nodes)])
+        _, sg, reached = self.nav.update(d[1:])
         if reached:
             g.arrived(self.route[-1])
             self.route = self.nav = None

@@ -166,13 +166,19 @@ class Policy:
             self.observe(frame, t)
         return self._output(self.graphs.explore(self._obs(), *self._noise()))
 
-    def distances(self, goal_frames) -> tuple[object, np.ndarray]:
-        """Contexts (M, D) and predicted temporal distances (M,) from the current context to each goal."""
+    def distances(self, goal_frames, pad_to: int | None = None) -> tuple[object, np.ndarray]:
+        """Contexts (M, D) and predicted temporal distances (M,) from the current context to each goal.
+
+        `pad_to`: encode that many candidates, repeating the last, so a caller whose candidate count
+        varies tick to tick (a map window, an exploration neighbourhood) runs one compiled shape; the
+        distances returned are the real candidates' only (contexts keep the padded rows)."""
         goals = [crop_and_resize(check_frame(g), self.config.image_size) for g in goal_frames]
         if not goals:
             raise ValueError("navigate needs at least one goal image")
+        m = len(goals)
+        goals += [goals[-1]] * max(0, (pad_to or 0) - m)
         c, d = self.graphs.encode(self._obs(), np.stack(goals), np.zeros((len(goals),), bool))
-        return c, np.asarray(d)
+        return c, d[:m]
 
     def navigate(self, goal_frames, frame: np.ndarray | None = None, t: float | None = None,
                  subgoal: int | None = None, close_threshold: float = 3.0) -> PolicyOutput:

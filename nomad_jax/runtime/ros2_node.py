@@ -78,7 +78,7 @@ class NoMaDNode(Node):
             out = self.policy.explore()
         else:
             nodes = list(self.nav.nodes())
-            c, d = self.policy.distances([self.map[i] for i in nodes])
+            c, d = self.policy.distances([self.map[i] for i in nodes], pad_to=2 * self.nav.radius + 1)
             _, sg, reached = self.nav.update(d)
             out = self.policy.toward(c, d, sg - nodes[0])
         self.pub_wp.publish(Float32MultiArray(data=[float(x) for x in out.waypoint]))

@@ -40,10 +40,8 @@ class NoMaDSimPolicy:
         self.policy.observe(frame, self.tick * self.task.dt)
         if self.nav is not None:
             nodes = list(self.nav.nodes())
-            window = [self.task.map_images[i] for i in nodes]
-            pad = 2 * self.radius + 2 - len(window)  # one compiled shape for every window
-            c, d = self.policy.distances(window + [window[-1]] * pad)
-            _, sg, _ = self.nav.update(d[:len(window)])
+            c, d = self.policy.distances([self.task.map_images[i] for i in nodes], pad_to=2 * self.radius + 2)
+            _, sg, _ = self.nav.update(d)
             out = self.policy.toward(c, d, sg - nodes[0])
         else:
             out, self.mode = self.explorer.tick(frame, self.task.goal_image)
