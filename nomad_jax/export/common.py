@@ -17,7 +17,7 @@ from nomad_jax import __version__
 from nomad_jax.checkpoint import load_model
 from nomad_jax.config import ModelConfig
 from nomad_jax.runtime.graphs import JaxGraphs, num_steps
-from nomad_jax.runtime.onnx_graphs import EXPORT_JSON, FORMAT
+from nomad_jax.runtime.onnx_graphs import ENCODER_IO, EXPORT_JSON, FORMAT, SAMPLER_IO
 
 TOLERANCE = 1e-4
 
@@ -92,8 +92,8 @@ def export_model(checkpoint: str | Path, out: str | Path, fmt: str = "onnx", *, 
         from nomad_jax.export import to_stablehlo as writer
     else:
         raise ValueError(f"unknown export format {fmt!r}; choose onnx or stablehlo")
-    files, names, got, extra = writer.write(stage, config, variables, specs, num_inference_steps, inputs, log)
-    errors = max_errors(got, want, names)
+    files, got, extra = writer.write(stage, config, variables, specs, num_inference_steps, inputs, log)
+    errors = max_errors(got, want, {"encoder": ENCODER_IO[1], "sampler": SAMPLER_IO[1]})
     meta = {"format": FORMAT, "model": config.to_dict(), "normalization": norm.to_dict(),
             "num_steps": specs.num_steps, "num_inference_steps": num_inference_steps,
             "num_samples": num_samples, "graphs": {fmt: files}, "source": str(Path(checkpoint).absolute()),

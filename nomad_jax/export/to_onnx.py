@@ -57,7 +57,7 @@ def write(stage: Path, config, variables, specs, num_inference_steps, inputs, lo
     got = {"encoder": g.encode(*inputs["encoder"]), "sampler": (g.sample(*inputs["sampler"]),)}
     from importlib.metadata import version
 
-    return files, {"encoder": ENCODER_IO[1], "sampler": SAMPLER_IO[1]}, got, {
+    return files, got, {
         "opset": OPSET, "jax2onnx": version("jax2onnx"), "onnxruntime": version("onnxruntime"),
         "inputs": _describe(graphs)}
 

@@ -11,7 +11,6 @@ import jax.numpy as jnp
 import numpy as np
 
 from nomad_jax.runtime.graphs import encoder_fn, sampler_fn
-from nomad_jax.runtime.onnx_graphs import ENCODER_IO, SAMPLER_IO
 
 
 def write(stage: Path, config, variables, specs, num_inference_steps, inputs, log):
@@ -29,4 +28,4 @@ def write(stage: Path, config, variables, specs, num_inference_steps, inputs, lo
         (stage / files[name]).write_bytes(jax.export.export(jax.jit(fn), platforms=[platform])(*shapes).serialize())
         loaded = jax.export.deserialize((stage / files[name]).read_bytes())
         got[name] = tuple(np.asarray(o) for o in loaded.call(*inputs[name]))
-    return files, {"encoder": ENCODER_IO[1], "sampler": SAMPLER_IO[1]}, got, {"platforms": [platform]}
+    return files, got, {"platforms": [platform]}

@@ -54,9 +54,11 @@ class JaxGraphs:
     """The graphs compiled with `jax.jit` (once per input shape) over device-resident parameters."""
 
     def __init__(self, config: ModelConfig, variables: dict, num_inference_steps: int | None = None):
-        self.config, self.num_steps = config, num_steps(config, num_inference_steps)
-        self.params = jax.device_put(variables)
-        enc, samp = encoder_fn(config), sampler_fn(config, num_inference_steps)
+        self._setup(config, num_steps(config, num_inference_steps), jax.device_put(variables),
+                    encoder_fn(config), sampler_fn(config, num_inference_steps))
+
+    def _setup(self, config: ModelConfig, n_steps: int, params, enc: Callable, samp: Callable) -> None:
+        self.config, self.num_steps, self.params = config, n_steps, params
 
         def explore(params, obs, goal, init, z):
             c, _ = enc(params, obs, goal, jnp.ones((1,), bool))
@@ -84,15 +86,7 @@ class StableHLOGraphs(JaxGraphs):
     def __init__(self, directory, meta: dict):
         from pathlib import Path
 
-        self.config, self.num_steps = ModelConfig.from_dict(meta["model"]), int(meta["num_steps"])
         files = meta["graphs"]["stablehlo"]
         enc, samp = (jax.export.deserialize((Path(directory) / files[k]).read_bytes()) for k in ("encoder", "sampler"))
-        self.params = None
-        self._encode = lambda _, *a: enc.call(*a)
-        self._sample = lambda _, *a: samp.call(*a)[0]
-
-        def explore(_, obs, goal, init, z):
-            c, _ = enc.call(obs, goal, jnp.ones((1,), bool))
-            return samp.call(c, init, z)[0]
-
-        self._explore = jax.jit(explore)
+        self._setup(ModelConfig.from_dict(meta["model"]), int(meta["num_steps"]), None,
+                    lambda _, *a: tuple(enc.call(*a)), lambda _, *a: samp.call(*a)[0])
