@@ -13,7 +13,6 @@ import ast
 import dataclasses
 import itertools
 import json
-import os
 import signal
 import sys
 import time
@@ -26,7 +25,8 @@ import numpy as np
 from nomad_jax.checkpoint import Normalization
 from nomad_jax.training.checkpoints import META_FORMAT, Checkpointer
 from nomad_jax.training.config import TrainConfig, apply_overrides, get_train_config
-from nomad_jax.training.mesh import batch_sharding, make_mesh, param_sharding, process_barrier, replicated
+from nomad_jax.training.mesh import batch_sharding, make_mesh, param_sharding, replicated
+from nomad_jax.training.processes import init_distributed, process_barrier
 from nomad_jax.training.state import TrainState, lr_schedule, make_optimizer
 from nomad_jax.training.step import train_step
 
@@ -65,15 +65,6 @@ def build_config(args) -> TrainConfig:
     if args.init_from:
         over["init_from"] = args.init_from
     return apply_overrides(get_train_config(args.config), over)
-
-
-def init_distributed(args) -> None:
-    """Explicit flags, else automatic on SLURM / TPU pods, else a single process."""
-    if args.coordinator_address:
-        jax.distributed.initialize(args.coordinator_address, args.num_processes, args.process_id,
-                                   initialization_timeout=120)
-    elif int(os.environ.get("SLURM_NTASKS", "1")) > 1 or os.environ.get("TPU_WORKER_HOSTNAMES"):
-        jax.distributed.initialize()
 
 
 def check_workdir(workdir: Path, resume: bool) -> None:
@@ -271,7 +262,7 @@ def _loop(cfg, state, step_fn, batches, mesh, ckpt, meta, logger, sched, bar, st
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    init_distributed(args)
+    init_distributed(args.coordinator_address, args.num_processes, args.process_id)
     cfg = build_config(args)
     workdir = Path(args.workdir)
     check_workdir(workdir, args.resume)

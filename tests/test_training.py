@@ -1,10 +1,10 @@
 """Training: the loss, exact resume, device-count invariance, refusals."""
 
 import json
-import os
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -113,42 +113,70 @@ def test_one_and_eight_devices_agree(minisim_tiny):
     assert r.returncode == 0 and "ok" in r.stdout, r.stderr[-3000:]
 
 
-@pytest.mark.skipif(not os.environ.get("NOMAD_TEST_MULTIPROCESS"),
-                    reason="opt-in (NOMAD_TEST_MULTIPROCESS=1): intermittently deadlocks in the first step's "
-                           "gloo collectives inside the full suite on 2 cores (see docs/training.md)")
-def test_two_processes_agree_with_one(tmp_path):
-    """Two CPU processes (jax.distributed over loopback) train on one global batch like one process.
-    The workers dump their stacks and exit if they run past the watchdog, so a stuck collective shows
-    where it is instead of hanging the suite."""
-    from pathlib import Path
+REPO = Path(__file__).resolve().parents[1]
+CHECK = ("-m", "nomad_jax.training.distributed_check")
 
-    repo = Path(__file__).resolve().parents[1]
-    one, two = tmp_path / "one.json", tmp_path / "two.json"
-    r1 = subprocess.run([sys.executable, "-m", "nomad_jax.training.distributed_check", "--out", str(one)],
-                        capture_output=True, text=True, cwd=repo, timeout=600)
-    assert r1.returncode == 0, r1.stderr[-3000:]
-    r2 = subprocess.run([sys.executable, str(repo / "launch" / "local.py"), "--num-processes", "2",
-                         "--module", "nomad_jax.training.distributed_check", "--", "--out", str(two),
-                         "--watchdog", "420"],
-                        capture_output=True, text=True, cwd=repo, timeout=600)
-    assert r2.returncode == 0, r2.stderr[-3000:]
-    a, b = json.loads(one.read_text()), json.loads(two.read_text())
-    assert (a["processes"], b["processes"]) == (1, 2)
-    np.testing.assert_allclose(a["loss"], b["loss"], rtol=1e-5)
-    np.testing.assert_allclose(a["grad_norm"], b["grad_norm"], rtol=1e-4)
+
+def _distributed_check(out: Path, *args: str, processes: int = 1) -> dict:
+    launch = (str(REPO / "launch" / "local.py"), "--num-processes", str(processes), "--module", CHECK[1], "--")
+    cmd = [sys.executable, *(launch if processes > 1 else CHECK), "--out", str(out), "--watchdog", "420", *args]
+    r = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return json.loads(out.read_text())
+
+
+@pytest.fixture(scope="module")
+def one_process(tmp_path_factory) -> dict:
+    """Losses of the distributed check's fixed global batch on one process and one device."""
+    return _distributed_check(tmp_path_factory.mktemp("one") / "one.json")
+
+
+def test_two_processes_agree_with_one(one_process, tmp_path):
+    """Two CPU processes (jax.distributed over loopback) train on one global batch like one process.
+    The workers inherit the suite's persistent compilation cache (conftest), which made them deadlock
+    before `init_distributed` turned it off for multi-process CPU runs. They dump their stacks and exit
+    if they run past the watchdog, so a stuck collective shows where it is instead of hanging the suite."""
+    two = _distributed_check(tmp_path / "two.json", processes=2)
+    assert (one_process["processes"], two["processes"]) == (1, 2)
+    np.testing.assert_allclose(one_process["loss"], two["loss"], rtol=1e-5)
+    np.testing.assert_allclose(one_process["grad_norm"], two["grad_norm"], rtol=1e-4)
+
+
+def test_fsdp_mesh_agrees_with_one_device(one_process, tmp_path):
+    """Parameters and optimizer state sharded over an fsdp axis (a 4 x 2 mesh of simulated CPU devices)
+    train like replicated parameters on one device; the largest leaves really are sharded."""
+    fsdp = _distributed_check(tmp_path / "fsdp.json", "--cpu-devices", "8", "--fsdp", "2")
+    assert (fsdp["devices"], fsdp["fsdp"], one_process["sharded_param_leaves"]) == (8, 2, 0)
+    assert fsdp["sharded_param_leaves"] >= 4
+    np.testing.assert_allclose(one_process["loss"], fsdp["loss"], rtol=1e-5)
+    np.testing.assert_allclose(one_process["grad_norm"], fsdp["grad_norm"], rtol=1e-4)
+
+
+def test_multi_process_cpu_runs_compile_without_the_persistent_cache(monkeypatch):
+    """The guard behind the two-process test: with more than one CPU process, JAX's persistent cache is
+    switched off (a cached and a freshly compiled executable never meet in their collectives)."""
+    import jax
+    from nomad_jax.training import processes
+
+    monkeypatch.setattr(jax, "process_count", lambda: 2)
+    before = jax.config.jax_enable_compilation_cache
+    try:
+        jax.config.update("jax_enable_compilation_cache", True)
+        processes.init_distributed()
+        assert jax.config.jax_enable_compilation_cache is False
+    finally:
+        jax.config.update("jax_enable_compilation_cache", before)
 
 
 def test_sigterm_saves_and_exits(minisim_tiny, tmp_path):
     """Preemption: SIGTERM mid-run saves the current step and exits cleanly; --resume continues from it."""
     import signal
     import time
-    from pathlib import Path
 
-    repo = Path(__file__).resolve().parents[1]
     wd = tmp_path / "run"
     cmd = [sys.executable, "-m", "nomad_jax.train", "--config", "tiny", "--workdir", str(wd), "--data",
            str(minisim_tiny), "--steps", "100000", "checkpoint_every=1000", "log_every=1", "eval_every=1000"]
-    p = subprocess.Popen(cmd, cwd=repo, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    p = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 400
     while time.time() < deadline and p.poll() is None:
         m = wd / "metrics.jsonl"

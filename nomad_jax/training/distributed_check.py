@@ -1,9 +1,10 @@
 """python -m nomad_jax.training.distributed_check [--coordinator-address H:P --num-processes N --process-id I]
-       [--preset tiny] [--steps 2] [--out FILE]
+       [--preset tiny] [--steps 2] [--fsdp F] [--cpu-devices D] [--out FILE]
 
 A cluster smoke test: every process contributes its rows of one fixed synthetic global batch, and the
 job runs real train steps on the global mesh. The losses must equal a single-process run's, which is
-what `tests/test_training.py` checks with two CPU processes over loopback (`launch/local.py`).
+what `tests/test_training.py` checks with two CPU processes over loopback (`launch/local.py`), and with
+parameters sharded over an FSDP axis of simulated CPU devices (`--cpu-devices 8 --fsdp 2`).
 """
 
 from __future__ import annotations
@@ -32,6 +33,8 @@ def main(argv=None) -> int:
     ap.add_argument("--process-id", type=int)
     ap.add_argument("--preset", default="tiny")
     ap.add_argument("--steps", type=int, default=2)
+    ap.add_argument("--fsdp", type=int, help="devices per parameter shard (default: the preset's)")
+    ap.add_argument("--cpu-devices", type=int, help="simulate this many CPU devices in each process")
     ap.add_argument("--out")
     ap.add_argument("--watchdog", type=float, default=0,
                     help="seconds after which every thread's stack is dumped to stderr and the process exits (status 1)")
@@ -40,17 +43,19 @@ def main(argv=None) -> int:
         import faulthandler
 
         faulthandler.dump_traceback_later(args.watchdog, exit=True)
-    if args.coordinator_address:
-        jax.distributed.initialize(args.coordinator_address, args.num_processes, args.process_id,
-                                   initialization_timeout=120)
+    if args.cpu_devices:
+        jax.config.update("jax_num_cpu_devices", args.cpu_devices)
+    from nomad_jax.training.processes import init_distributed, process_barrier
+
+    init_distributed(args.coordinator_address, args.num_processes, args.process_id)
 
     from nomad_jax.train import create_state, to_global
     from nomad_jax.training.config import get_train_config
-    from nomad_jax.training.mesh import batch_sharding, make_mesh, process_barrier, replicated
+    from nomad_jax.training.mesh import batch_sharding, make_mesh, replicated
     from nomad_jax.training.state import make_optimizer
     from nomad_jax.training.step import train_step
 
-    cfg = get_train_config(args.preset)
+    cfg = get_train_config(args.preset, **({} if args.fsdp is None else {"fsdp": args.fsdp}))
     mesh, tx = make_mesh(cfg.fsdp), make_optimizer(cfg)
     state, shardings = create_state(cfg, mesh, tx)
     n, i = jax.process_count(), jax.process_index()
@@ -61,7 +66,9 @@ def main(argv=None) -> int:
                    in_shardings=(shardings, batch_sharding(mesh)), out_shardings=(shardings, replicated(mesh)))
     step = step.lower(state, to_global(local, batch_sharding(mesh))).compile()
     process_barrier("distributed_check_compiled")
-    out = {"processes": n, "devices": jax.device_count(), "loss": [], "grad_norm": []}
+    sharded = sum(not s.is_fully_replicated for s in jax.tree.leaves(shardings.params))
+    out = {"processes": n, "devices": jax.device_count(), "fsdp": cfg.fsdp, "sharded_param_leaves": sharded,
+           "loss": [], "grad_norm": []}
     for _ in range(args.steps):
         state, m = step(state, to_global(local, batch_sharding(mesh)))
         out["loss"].append(float(m["loss"]))

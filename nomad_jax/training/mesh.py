@@ -44,15 +44,3 @@ def param_sharding(mesh, shapes, min_size: int = 2**16):
 
     return jax.tree.map(spec, shapes)
 
-
-def process_barrier(name: str, timeout_s: float = 1800) -> None:
-    """Wait until every process gets here, through the coordination service (not a device collective).
-
-    Processes compile at different speeds; the first CPU (gloo) collective times out if one process
-    reaches it minutes before another, so multi-process runs line up here after compiling.
-    """
-    if jax.process_count() == 1:
-        return
-    from jax._src import distributed
-
-    distributed.global_state.client.wait_at_barrier(name, int(timeout_s * 1000))
