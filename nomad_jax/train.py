@@ -26,7 +26,7 @@ from nomad_jax.checkpoint import Normalization
 from nomad_jax.training.checkpoints import META_FORMAT, Checkpointer
 from nomad_jax.training.config import TrainConfig, apply_overrides, get_train_config
 from nomad_jax.training.mesh import batch_sharding, make_mesh, param_sharding, replicated
-from nomad_jax.training.processes import init_distributed, process_barrier
+from nomad_jax.training.processes import all_processes, init_distributed, process_barrier
 from nomad_jax.training.state import TrainState, lr_schedule, make_optimizer
 from nomad_jax.training.step import train_step
 
@@ -84,6 +84,7 @@ def ensure_default_data(cfg: TrainConfig) -> None:
 
         print(f"generating the bundled simulator dataset at {path} (about half a minute)...", flush=True)
         collect(path, episodes=40, seed=0)
+    process_barrier("default_data_ready")  # the others read what process 0 wrote (a shared filesystem)
 
 
 def initial_params(cfg: TrainConfig) -> dict:
@@ -185,8 +186,10 @@ def evaluate(cfg: TrainConfig, params, sharding) -> dict:
 
     losses_ev = DiffusionEvalLosses(cfg)
     sampling = SamplingMetrics(cfg) if cfg.eval_sampling and jax.process_count() == 1 else None
-    for i, batch in enumerate(make_batches(cfg, "test", train=False)):
-        if i >= cfg.eval_batches:
+    batches = make_batches(cfg, "test", train=False)
+    for _ in range(cfg.eval_batches):
+        batch = next(batches, None)
+        if not all_processes(batch is not None):
             break
         losses_ev.update(params, to_global(batch, sharding))
         if sampling is not None:

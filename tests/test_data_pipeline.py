@@ -127,6 +127,18 @@ def test_eval_pass_covers_the_split_once(gnm_tiny_rlds):
     assert spec.end_slack == 3 and len(got) == len(set(got)) == 48 - 3 - 8 - 3  # the 48-frame test trajectory
 
 
+def test_split_with_fewer_episodes_than_processes_is_dealt_out_by_sample(gnm_tiny_rlds):
+    """The one-episode test split over two processes: each gets samples (no empty shard), none twice,
+    and together they are the one-process pass."""
+    cfg = DataConfig(datasets=(str(gnm_tiny_rlds),), **SMALL)
+    take = lambda p, n: [(int(e), int(t), int(g)) for b in iterate(  # noqa: E731
+        cfg, "test", 5, train=False, drop_remainder=False, process_index=p, process_count=n)
+        for e, t, g in zip(b["episode_id"], b["time"], b["goal_time"])]
+    a, b, whole = take(0, 2), take(1, 2), take(0, 1)
+    assert a and b and not set(a) & set(b)
+    assert sorted(a + b) == sorted(whole)
+
+
 def test_mixture_weights(gnm_tiny_rlds, tmp_path):
     other = tmp_path / "copy"
     shutil.copytree(gnm_tiny_rlds, other)

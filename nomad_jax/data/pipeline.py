@@ -10,7 +10,8 @@ Layered like Octo's data layer:
 
 Determinism: for a given seed and process count every process sees the same batches on every run
 (seeded shuffles, deterministic parallel maps, goals drawn from NumPy generators keyed by
-(seed, dataset, episode visit)). Processes read disjoint episode shards (`tfds.even_splits`).
+(seed, dataset, episode visit)). Processes read disjoint episode shards (`tfds.even_splits`); a split
+with fewer episodes than processes is read whole by each and its samples are dealt out instead.
 
 Memory knobs (DataConfig): `shuffle_buffer` encoded samples (~5 JPEGs each), `negative_buffer` frames,
 `prefetch` decoded batches, `num_parallel_calls` decode threads, `ram_budget_gb` for tf.data autotuning.
@@ -99,6 +100,8 @@ def _label_arrays(cfg: DataConfig, spec: DatasetSpec, seed: int, dataset_index: 
 
 
 def _trajectories(spec: DatasetSpec, split: str, process_index: int, process_count: int):
+    """This process's episodes, their count, and whether the processes split the samples instead: a
+    split with fewer episodes than processes (a small test split) is read whole by every process."""
     tf, tfds = import_tf()
     builder = tfds.builder_from_directory(spec.path)
     expr = spec.split(split)
@@ -106,7 +109,11 @@ def _trajectories(spec: DatasetSpec, split: str, process_index: int, process_cou
     if base not in builder.info.splits:
         raise ValueError(f"dataset {spec.name!r} at {spec.path} has no split {base!r} "
                          f"(it has {sorted(builder.info.splits)})")
-    sub = tfds.even_splits(expr, n=process_count)[process_index]
+    n_episodes = builder.info.splits[expr].num_examples
+    if n_episodes == 0:
+        raise ValueError(f"split {expr!r} of dataset {spec.name!r} at {spec.path} has no episodes")
+    by_sample = n_episodes < process_count
+    sub = expr if by_sample else tfds.even_splits(expr, n=process_count)[process_index]
     ds = builder.as_dataset(split=sub, shuffle_files=False,
                             decoders={"steps": _nested(spec.image_key, tfds.decode.SkipDecoding())},
                             read_config=tfds.ReadConfig(add_tfds_id=True, shuffle_seed=0))
@@ -122,15 +129,16 @@ def _trajectories(spec: DatasetSpec, split: str, process_index: int, process_cou
                 "yaw": tf.reshape(tf.cast(_get(steps, spec.yaw_key), tf.float64), [-1]),
                 "episode_id": tf.cast(eid, tf.int64)}
 
-    return ds.map(to_traj), builder.info.splits[sub].num_examples
+    return ds.map(to_traj), builder.info.splits[sub].num_examples, by_sample
 
 
 def _samples(cfg: DataConfig, spec: DatasetSpec, dataset_index: int, split: str, seed: int, train: bool,
              process_index: int, process_count: int):
     """One dataset's stream of encoded, labelled samples with negatives resolved."""
     tf, _ = import_tf()
-    trajs, n_eps = _trajectories(spec, split, process_index, process_count)
-    label_fn = _label_arrays(cfg, spec, seed * 1000 + process_index, dataset_index)
+    trajs, n_eps, by_sample = _trajectories(spec, split, process_index, process_count)
+    # Split by sample, every process draws the same labelled stream and keeps every process_count-th.
+    label_fn = _label_arrays(cfg, spec, seed * 1000 + (0 if by_sample else process_index), dataset_index)
     out_types = (tf.int32, tf.int32, tf.bool, tf.int32, tf.float32, tf.float32, tf.int32, tf.bool, tf.float32)
     names = ("time", "goal_time", "goal_is_negative", "ctx", "actions", "normalized_deltas", "distance",
              "action_mask", "goal_pos")
@@ -159,7 +167,8 @@ def _samples(cfg: DataConfig, spec: DatasetSpec, dataset_index: int, split: str,
                 "goal_time": tf.where(neg, f["time"], s["goal_time"]),
                 "goal_episode_id": tf.where(neg, f["episode_id"], s["goal_episode_id"])}
 
-    return tf.data.Dataset.zip(samples, frames).map(resolve_negative), n_eps
+    out = tf.data.Dataset.zip(samples, frames).map(resolve_negative)
+    return (out.shard(process_count, process_index) if by_sample else out), n_eps
 
 
 def make_dataset(cfg: DataConfig, split: str, batch_size: int, *, seed: int = 0, train: bool = True,

@@ -6,6 +6,7 @@ import logging
 import os
 
 import jax
+import numpy as np
 
 log = logging.getLogger(__name__)
 
@@ -47,3 +48,13 @@ def process_barrier(name: str, timeout_s: float = 1800) -> None:
     from jax._src import distributed
 
     distributed.global_state.client.wait_at_barrier(name, int(timeout_s * 1000))
+
+
+def all_processes(flag: bool) -> bool:
+    """True when `flag` is true in every process: lets processes with host-local, finite streams (a test
+    split dealt out unevenly) stop together instead of one entering a collective alone."""
+    if jax.process_count() == 1:
+        return flag
+    from jax.experimental import multihost_utils
+
+    return bool(multihost_utils.process_allgather(np.int32(flag)).min())
