@@ -3,7 +3,8 @@
     python launch/local.py --num-processes 2 -- --config tiny --workdir runs/mp
 
 Each process gets --coordinator-address 127.0.0.1:PORT --num-processes N --process-id i; CPU collectives
-use gloo. Exits with the first non-zero return code.
+use gloo. SIGTERM is passed on to every process (a preemption notice: they save one agreed step and exit)
+and the launcher waits for them. Exits with the first non-zero return code.
 """
 
 import argparse
@@ -26,17 +27,17 @@ def main() -> int:
     ap.add_argument("args", nargs=argparse.REMAINDER)
     a = ap.parse_args()
     rest = a.args[1:] if a.args[:1] == ["--"] else a.args
-    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     addr = f"127.0.0.1:{free_port()}"
     procs = [subprocess.Popen([sys.executable, "-m", a.module, *rest, "--coordinator-address", addr,
                                "--num-processes", str(a.num_processes), "--process-id", str(i)])
              for i in range(a.num_processes)]
+    signal.signal(signal.SIGTERM, lambda *_: [p.send_signal(signal.SIGTERM) for p in procs if p.poll() is None])
     try:
         codes = [p.wait() for p in procs]
-    finally:  # never leave workers behind (a killed launcher, a failed peer)
+    finally:  # never leave workers behind (an interrupted launcher, a failed peer)
         for p in procs:
             if p.poll() is None:
-                p.terminate()
+                p.kill()
     return next((c for c in codes if c), 0)
 
 

@@ -13,7 +13,6 @@ import ast
 import dataclasses
 import itertools
 import json
-import signal
 import sys
 import time
 from pathlib import Path
@@ -26,7 +25,7 @@ from nomad_jax.checkpoint import Normalization
 from nomad_jax.training.checkpoints import META_FORMAT, Checkpointer
 from nomad_jax.training.config import TrainConfig, apply_overrides, get_train_config
 from nomad_jax.training.mesh import batch_sharding, make_mesh, param_sharding, replicated
-from nomad_jax.training.processes import all_processes, init_distributed, process_barrier
+from nomad_jax.training.processes import Preemption, all_processes, init_distributed, process_barrier
 from nomad_jax.training.state import TrainState, lr_schedule, make_optimizer
 from nomad_jax.training.step import train_step
 
@@ -215,8 +214,7 @@ def train(cfg: TrainConfig, workdir: Path, resume: bool, use_wandb: bool = False
     start = int(state.step)
     step_fn = jax.jit(lambda s, b: train_step(s, b, cfg, tx), donate_argnums=0,
                       in_shardings=(shardings, batch_sharding(mesh)), out_shardings=(shardings, replicated(mesh)))
-    stop = {"signal": None}
-    signal.signal(signal.SIGTERM, lambda sig, _: stop.update(signal=sig))
+    stop = Preemption()
     logger, sched = Logger(workdir, cfg, use_wandb), lr_schedule(cfg)
     batches = make_batches(cfg, "train", train=True, skip=start)
     if jax.process_count() > 1:  # compile everywhere first, then line up (see process_barrier)
@@ -236,7 +234,7 @@ def train(cfg: TrainConfig, workdir: Path, resume: bool, use_wandb: bool = False
 
 
 def _loop(cfg, state, step_fn, batches, mesh, ckpt, meta, logger, sched, bar, stop, start, end) -> dict:
-    """Steps start..end: log, evaluate, checkpoint; stop cleanly on SIGTERM, loudly on NaN."""
+    """Steps start..end: log, evaluate, checkpoint; stop cleanly on preemption, loudly on NaN."""
     last, t_log = {}, time.perf_counter()
     for step in range(start, end):
         state, metrics = step_fn(state, to_global(next(batches), batch_sharding(mesh)))
@@ -256,9 +254,10 @@ def _loop(cfg, state, step_fn, batches, mesh, ckpt, meta, logger, sched, bar, st
             bar.set_postfix(loss=f"{loss:.4f}", diff=f"{last['diffusion_loss']:.4f}",
                             dist=f"{last['dist_loss']:.2f}", sps=f"{last['samples_per_s']:.1f}")
         bar.update(1)
-        ckpt.save(done, state, meta, force=done == end or stop["signal"] is not None)
-        if stop["signal"] is not None:
-            print(f"\nreceived signal {stop['signal']}: saved step {done}, exiting", file=sys.stderr)
+        preempted = stop.reached(done)
+        ckpt.save(done, state, meta, force=done == end or preempted)
+        if preempted:
+            print(f"\npreempted (SIGTERM): saved step {done}, exiting", file=sys.stderr)
             break
     return last
 

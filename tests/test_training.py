@@ -5,6 +5,7 @@ import subprocess
 import sys
 import textwrap
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -74,7 +75,7 @@ def test_nan_loss_stops_with_message(tmp_path):
     ckpt, logger = Checkpointer(tmp_path, keep=3, every=2), Logger(tmp_path, cfg, False)
     with pytest.raises(FloatingPointError, match="loss is nan at step 3.*last good checkpoint is step 2"):
         _loop(cfg, state, step_fn, batches, make_mesh(), ckpt, {}, logger, lr_schedule(cfg),
-              tqdm(disable=True), {"signal": None}, 0, 6)
+              tqdm(disable=True), SimpleNamespace(reached=lambda step: False), 0, 6)
     ckpt.close()
     logger.close()
     assert (tmp_path / "checkpoints" / "2").is_dir() and not (tmp_path / "checkpoints" / "3").exists()
@@ -168,24 +169,31 @@ def test_multi_process_cpu_runs_compile_without_the_persistent_cache(monkeypatch
         jax.config.update("jax_enable_compilation_cache", before)
 
 
-def test_sigterm_saves_and_exits(minisim_tiny, tmp_path):
-    """Preemption: SIGTERM mid-run saves the current step and exits cleanly; --resume continues from it."""
+@pytest.mark.parametrize("processes", [1, 2])
+def test_sigterm_saves_and_exits(minisim_tiny, tmp_path, processes):
+    """Preemption: SIGTERM mid-run saves one step and exits cleanly. With two processes (SIGTERM to the
+    launcher, which passes it on) they agree on the step through JAX's preemption service and save it
+    together; only process 0 writes the metrics."""
     import signal
     import time
 
     wd = tmp_path / "run"
-    cmd = [sys.executable, "-m", "nomad_jax.train", "--config", "tiny", "--workdir", str(wd), "--data",
-           str(minisim_tiny), "--steps", "100000", "checkpoint_every=1000", "log_every=1", "eval_every=1000"]
-    p = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.time() + 400
-    while time.time() < deadline and p.poll() is None:
+    launch = [str(REPO / "launch" / "local.py"), "--num-processes", "2", "--"] if processes > 1 else ["-m"]
+    cmd = [sys.executable, *launch, *([] if processes > 1 else ["nomad_jax.train"]), "--config", "tiny",
+           "--workdir", str(wd), "--data", str(minisim_tiny), "--steps", "100000", "checkpoint_every=1000",
+           "log_every=1", "eval_every=1000"]
+    log = tmp_path / "stderr.txt"
+    with open(log, "w") as err:  # a file, not a pipe: nobody reads while the run goes
+        p = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=err, text=True)
+        deadline = time.time() + 500
         m = wd / "metrics.jsonl"
-        if m.exists() and len(m.read_text().splitlines()) >= 3:
-            break
-        time.sleep(0.5)
-    p.send_signal(signal.SIGTERM)
-    _, err = p.communicate(timeout=300)
-    assert p.returncode == 0, err[-2000:]
-    assert "received signal" in err
+        while time.time() < deadline and p.poll() is None and not (m.exists() and len(m.read_text().splitlines()) >= 3):
+            time.sleep(0.5)
+        p.send_signal(signal.SIGTERM)
+        p.wait(timeout=300)
+    text = log.read_text()
+    assert p.returncode == 0, text[-3000:]
+    assert text.count("preempted (SIGTERM): saved step") == processes, text[-3000:]
     saved = sorted(int(d.name) for d in (wd / "checkpoints").iterdir() if d.name.isdigit())
-    assert saved and saved[-1] >= 3
+    steps = [json.loads(line)["step"] for line in m.read_text().splitlines()]
+    assert saved and saved[-1] >= 3 and steps == list(range(1, saved[-1] + 1))

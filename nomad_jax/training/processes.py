@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import os
+import signal
 
 import jax
 import numpy as np
@@ -58,3 +59,25 @@ def all_processes(flag: bool) -> bool:
     from jax.experimental import multihost_utils
 
     return bool(multihost_utils.process_allgather(np.int32(flag)).min())
+
+
+class Preemption:
+    """SIGTERM (a scheduler's preemption notice) as "save after this step and exit", at one step for all.
+
+    One process: a Python SIGTERM handler. Several: JAX's preemption service, which
+    `jax.distributed.initialize` starts and which owns SIGTERM, agrees on the first step every process can
+    still reach, so all of them save that step together (a lone process saving or stepping on would wait
+    in a collective forever). Construct it after `init_distributed`; ask `reached(step)` after every step.
+    """
+
+    def __init__(self):
+        self.notice = False
+        if jax.process_count() == 1:
+            signal.signal(signal.SIGTERM, lambda *_: setattr(self, "notice", True))
+
+    def reached(self, step: int) -> bool:
+        if jax.process_count() == 1:
+            return self.notice
+        from jax.experimental import multihost_utils
+
+        return multihost_utils.reached_preemption_sync_point(step)
