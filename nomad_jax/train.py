@@ -120,6 +120,12 @@ def state_shardings(abstract, mesh):
     return TrainState(replicated(mesh), p, p, opt, replicated(mesh))
 
 
+def restore_state(ckpt: Checkpointer, like: TrainState, shardings) -> TrainState:
+    """The latest checkpoint placed on this run's shardings, whatever device count or mesh saved it."""
+    abstract = jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), like, shardings)
+    return ckpt.restore(abstract)[0]
+
+
 def make_batches(cfg: TrainConfig, split: str, train: bool, skip: int = 0):
     from nomad_jax.data.pipeline import iterate
 
@@ -177,6 +183,8 @@ class Logger:
         if self.file:
             self.file.close()
             self.tb.close()
+        if self.wandb:
+            self.wandb.finish()
 
 
 def evaluate(cfg: TrainConfig, params, sharding) -> dict:
@@ -209,8 +217,7 @@ def train(cfg: TrainConfig, workdir: Path, resume: bool, use_wandb: bool = False
     ckpt = Checkpointer(workdir, cfg.keep_checkpoints, cfg.checkpoint_every)
     meta = run_meta(cfg)
     if resume and ckpt.latest_step() is not None:
-        state, _ = ckpt.restore(jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s),
-                                             state, shardings))
+        state = restore_state(ckpt, state, shardings)
     start = int(state.step)
     step_fn = jax.jit(lambda s, b: train_step(s, b, cfg, tx), donate_argnums=0,
                       in_shardings=(shardings, batch_sharding(mesh)), out_shardings=(shardings, replicated(mesh)))

@@ -72,9 +72,9 @@ def test_eval_closed_loop_on_a_trained_run(minisim_tiny, tmp_path):
 
     wd = tmp_path / "run"
     wd.mkdir()
-    cfg = get_train_config("tiny", steps=2, **{"data.datasets": (str(minisim_tiny),)})
+    cfg = get_train_config("tiny", **{"data.datasets": (str(minisim_tiny),)})
     (wd / "config.json").write_text(json.dumps(cfg.to_dict(), default=list))
-    train(cfg, wd, resume=False)
+    train(cfg, wd, resume=False, stop_at=2)  # the resume test's config: one compiled step for both
     out = tmp_path / "eval"
     assert main(["--checkpoint", str(wd), "--num-batches", "1", "--batch-size", "4", "--pictures", "1",
                  "--sim", "navigation-tiny", "--sim-episodes", "1", "--out", str(out)]) == 0

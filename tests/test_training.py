@@ -51,6 +51,67 @@ def test_resume_reproduces_uninterrupted_run(minisim_tiny, tmp_path):
     assert (part / "checkpoints" / "6").is_dir()
 
 
+def test_checkpoint_restores_on_another_device_count(tmp_path):
+    """A state saved from one device restores onto 8 simulated devices with FSDP-sharded parameters:
+    every leaf equal to what was saved, and placed on the new run's shardings."""
+    import jax
+
+    from nomad_jax.train import create_state
+    from nomad_jax.training.checkpoints import Checkpointer
+    from nomad_jax.training.mesh import make_mesh
+    from nomad_jax.training.state import make_optimizer
+
+    cfg = get_train_config("tiny")
+    tx = make_optimizer(cfg)
+    state, _ = create_state(cfg, make_mesh(), tx)
+    state = state.replace(step=state.step + 7, params=jax.tree.map(lambda x: x + 1, state.params))
+    ckpt = Checkpointer(tmp_path, keep=1, every=1)
+    ckpt.save(7, state, {"format": "test"})
+    ckpt.close()
+    code = textwrap.dedent(f"""
+        import jax, numpy as np
+        jax.config.update("jax_num_cpu_devices", 8)
+        from nomad_jax.train import create_state, restore_state
+        from nomad_jax.training.checkpoints import Checkpointer, restore_numpy
+        from nomad_jax.training.config import get_train_config
+        from nomad_jax.training.mesh import make_mesh
+        from nomad_jax.training.state import make_optimizer
+        cfg = get_train_config("tiny", fsdp=2)
+        tx = make_optimizer(cfg)
+        fresh, shardings = create_state(cfg, make_mesh(cfg.fsdp), tx)
+        ckpt = Checkpointer("{tmp_path}")
+        got = restore_state(ckpt, fresh, shardings)
+        ckpt.close()
+        saved, _ = restore_numpy("{tmp_path}")
+        assert int(got.step) == 7 and int(saved["step"]) == 7
+        for a, b in zip(jax.tree.leaves(got.params), jax.tree.leaves(saved["params"])):
+            np.testing.assert_array_equal(np.asarray(a), b)
+        placed = [a.sharding == s for a, s in zip(jax.tree.leaves(got), jax.tree.leaves(shardings))]
+        sharded = sum(not a.sharding.is_fully_replicated for a in jax.tree.leaves(got.params))
+        assert all(placed) and sharded >= 4, (sum(placed), len(placed), sharded)
+        print("ok", len(placed), sharded)
+    """)
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, timeout=600)
+    assert r.returncode == 0 and "ok" in r.stdout, r.stderr[-3000:]
+
+
+def test_wandb_gets_the_logged_metrics(tmp_path, monkeypatch):
+    """--wandb: the run's config at init, every logged step's metrics, finish at close (a stand-in module:
+    the real one needs an account and a network)."""
+    from nomad_jax.train import Logger
+
+    calls = []
+    run = SimpleNamespace(log=lambda m, step: calls.append(("log", step, m)), finish=lambda: calls.append(("finish",)))
+    fake = SimpleNamespace(init=lambda **kw: calls.append(("init", kw)) or run)
+    monkeypatch.setitem(sys.modules, "wandb", fake)
+    cfg = get_train_config("tiny")
+    logger = Logger(tmp_path, cfg, use_wandb=True)
+    logger.log(3, {"loss": 0.5})
+    logger.close()
+    assert calls[0][0] == "init" and calls[0][1]["config"]["batch_size"] == cfg.batch_size
+    assert calls[1:] == [("log", 3, {"loss": 0.5}), ("finish",)]
+
+
 def test_refuses_non_empty_workdir(tmp_path):
     from nomad_jax.train import main
 

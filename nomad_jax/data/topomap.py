@@ -22,7 +22,7 @@ def episode_frames(dataset: str, split: str = "test", episode: int = 0) -> list[
     from nomad_jax.data.pipeline import _trajectories
     from nomad_jax.data.registry import resolve
 
-    ds, n = _trajectories(resolve(dataset), split, 0, 1)
+    ds, n, _ = _trajectories(resolve(dataset), split, 0, 1)
     if not 0 <= episode < n:
         raise ValueError(f"split {split!r} of {dataset!r} has {n} episodes; no episode {episode}")
     ep = next(iter(ds.skip(episode).take(1).as_numpy_iterator()))

@@ -1,4 +1,4 @@
-"""The processes of a job: joining them (jax.distributed) and lining them up (a coordination barrier)."""
+"""The processes of a job: joining them (jax.distributed), lining them up, and stopping them together."""
 
 from __future__ import annotations
 
