@@ -26,7 +26,7 @@ def parse_args(argv=None):
     ap.add_argument("--split", default="test")
     ap.add_argument("--num-batches", type=int, default=4)
     ap.add_argument("--batch-size", type=int, default=16)
-    ap.add_argument("--pictures", type=int, default=4, help="examples drawn with 30 + 30 samples")
+    ap.add_argument("--pictures", type=int, default=4, help="examples drawn with 30 + 30 samples (0: none)")
     ap.add_argument("--sim", action="append", help="simulator benchmark(s) to run closed-loop")
     ap.add_argument("--sim-episodes", type=int)
     ap.add_argument("--out", default="eval_out")
@@ -47,7 +47,6 @@ def offline(args, cfg, variables, datasets, out: Path, tag: str) -> dict:
 
     from nomad_jax.data.pipeline import DataConfig, iterate
     from nomad_jax.evaluation.evaluators import DiffusionEvalLosses, SamplingMetrics
-    from nomad_jax.evaluation.pictures import action_distribution, distance_histogram
     from nomad_jax.training.config import get_train_config
 
     tcfg = get_train_config("tiny", model=cfg, data=DataConfig(datasets=tuple(datasets), image_size=cfg.image_size))
@@ -63,10 +62,19 @@ def offline(args, cfg, variables, datasets, out: Path, tag: str) -> dict:
                                                            "distance")})
     if first is None:
         raise SystemExit(f"error: split {args.split!r} of {datasets} yielded no batch")
-    pics = out / f"pictures_{tag}"
+    if args.pictures > 0:
+        pictures(sampling, variables, first, args.pictures, out / f"pictures_{tag}")
+    per = {datasets[k]: v for k, v in sampling.per_dataset().items()}
+    return {**sampling.result(), **diffusion.result(), "per_dataset": per}
+
+
+def pictures(sampling, variables, batch: dict, n: int, pics: Path) -> None:
+    """The first n examples' action distributions (30 + 30 samples) and the distance-head histogram."""
+    from nomad_jax.evaluation.pictures import action_distribution, distance_histogram
+
     pics.mkdir(parents=True, exist_ok=True)
-    n = min(args.pictures, len(first["obs"]))
-    sub = {k: v[:n] for k, v in first.items()}
+    n = min(n, len(batch["obs"]))
+    sub = {k: v[:n] for k, v in batch.items()}
     uc, _ = sampling.samples(variables, sub, True, 30)
     gc, gd = sampling.samples(variables, sub, False, 30)
     for i in range(n):
@@ -74,8 +82,6 @@ def offline(args, cfg, variables, datasets, out: Path, tag: str) -> dict:
                             sub["actions"][i], sub["goal_pos"][i], int(sub["distance"][i]), gd[i])
     distance_histogram(pics / "distance.png", np.array([r["dist_pred"] for r in sampling.rows]),
                        np.array([r["distance"] for r in sampling.rows]))
-    per = {datasets[k]: v for k, v in sampling.per_dataset().items()}
-    return {**sampling.result(), **diffusion.result(), "per_dataset": per}
 
 
 def closed_loop(args, checkpoint: Path, out: Path) -> dict:

@@ -76,10 +76,11 @@ def test_eval_closed_loop_on_a_trained_run(minisim_tiny, tmp_path):
     (wd / "config.json").write_text(json.dumps(cfg.to_dict(), default=list))
     train(cfg, wd, resume=False, stop_at=2)  # the resume test's config: one compiled step for both
     out = tmp_path / "eval"
-    assert main(["--checkpoint", str(wd), "--num-batches", "1", "--batch-size", "4", "--pictures", "1",
+    assert main(["--checkpoint", str(wd), "--num-batches", "1", "--batch-size", "4", "--pictures", "0",
                  "--sim", "navigation-tiny", "--sim-episodes", "1", "--out", str(out)]) == 0
     rep = json.loads((out / "report.json").read_text())
     assert set(rep["offline"]) == {"ema", "raw"}
     loop = rep["closed_loop"]["navigation-tiny"]
     assert set(loop) == {"checkpoint", "expert", "random"} and loop["expert"]["success_rate"] == 1.0
     assert (out / "sim" / "navigation-tiny" / "checkpoint" / "episode_000.png").is_file()
+    assert not (out / "pictures_ema").exists()  # --pictures 0 (the other eval test draws them)
