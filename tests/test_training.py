@@ -230,31 +230,66 @@ def test_multi_process_cpu_runs_compile_without_the_persistent_cache(monkeypatch
         jax.config.update("jax_enable_compilation_cache", before)
 
 
-@pytest.mark.parametrize("processes", [1, 2])
-def test_sigterm_saves_and_exits(minisim_tiny, tmp_path, processes):
-    """Preemption: SIGTERM mid-run saves one step and exits cleanly. With two processes (SIGTERM to the
-    launcher, which passes it on) they agree on the step through JAX's preemption service and save it
-    together; only process 0 writes the metrics."""
-    import signal
+def _run_until(cmd: list[str], metrics: Path, lines: int, sig: int, log: Path) -> int:
+    """Start cmd, wait until `metrics` has `lines` lines, send `sig`; the return code. Output goes to a
+    file, not a pipe, since nobody reads while the run goes."""
     import time
 
-    wd = tmp_path / "run"
-    launch = [str(REPO / "launch" / "local.py"), "--num-processes", "2", "--"] if processes > 1 else ["-m"]
-    cmd = [sys.executable, *launch, *([] if processes > 1 else ["nomad_jax.train"]), "--config", "tiny",
-           "--workdir", str(wd), "--data", str(minisim_tiny), "--steps", "100000", "checkpoint_every=1000",
-           "log_every=1", "eval_every=1000"]
-    log = tmp_path / "stderr.txt"
-    with open(log, "w") as err:  # a file, not a pipe: nobody reads while the run goes
+    with open(log, "a") as err:
         p = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=err, text=True)
         deadline = time.time() + 500
-        m = wd / "metrics.jsonl"
-        while time.time() < deadline and p.poll() is None and not (m.exists() and len(m.read_text().splitlines()) >= 3):
+        count = lambda: len(metrics.read_text().splitlines()) if metrics.exists() else 0  # noqa: E731
+        while time.time() < deadline and p.poll() is None and count() < lines:
             time.sleep(0.5)
-        p.send_signal(signal.SIGTERM)
-        p.wait(timeout=300)
-    text = log.read_text()
-    assert p.returncode == 0, text[-3000:]
-    assert text.count("preempted (SIGTERM): saved step") == processes, text[-3000:]
+        p.send_signal(sig)
+        return p.wait(timeout=300)
+
+
+def _train_cmd(data, wd, processes: int = 1) -> list[str]:
+    launch = [str(REPO / "launch" / "local.py"), "--num-processes", str(processes), "--"] if processes > 1 \
+        else ["-m", "nomad_jax.train"]
+    return [sys.executable, *launch, "--config", "tiny", "--workdir", str(wd), "--data", str(data),
+            "--steps", "100000", "checkpoint_every=2", "log_every=1", "eval_every=1000"]
+
+
+def _records(metrics: Path) -> list[tuple[int, float]]:
+    return [(r["step"], r["loss"]) for r in map(json.loads, metrics.read_text().splitlines())]
+
+
+def test_sigkill_then_resume_continues_the_same_run(minisim_tiny, tmp_path):
+    """A run killed with SIGKILL (checkpoints every 2 steps, one maybe half-written) resumes from its last
+    complete checkpoint and recomputes the steps it had run past it with the same losses; SIGTERM then
+    saves the current step and exits cleanly."""
+    import signal
+
+    wd, log = tmp_path / "run", tmp_path / "stderr.txt"
+    m = wd / "metrics.jsonl"
+    assert _run_until(_train_cmd(minisim_tiny, wd), m, 5, signal.SIGKILL, log) == -signal.SIGKILL
+    first = dict(_records(m))
+    n_first = len(first)
+    assert _run_until(_train_cmd(minisim_tiny, wd) + ["--resume"], m, n_first + 4, signal.SIGTERM, log) == 0, \
+        log.read_text()[-3000:]
+    second = _records(m)[n_first:]
+    restored = second[0][0] - 1
+    assert restored >= 2 and restored % 2 == 0 and restored < max(first)
+    again = [(step, loss) for step, loss in second if step in first]
+    assert again and all(loss == pytest.approx(first[step], rel=1e-5) for step, loss in again), (first, second)
+    assert log.read_text().count("preempted (SIGTERM): saved step") == 1
     saved = sorted(int(d.name) for d in (wd / "checkpoints").iterdir() if d.name.isdigit())
-    steps = [json.loads(line)["step"] for line in m.read_text().splitlines()]
-    assert saved and saved[-1] >= 3 and steps == list(range(1, saved[-1] + 1))
+    assert saved[-1] == second[-1][0]
+
+
+def test_sigterm_stops_two_processes_at_one_step(minisim_tiny, tmp_path):
+    """Preemption of a two-process job (SIGTERM to the launcher, which passes it on): the processes agree
+    on the step through JAX's preemption service, save it together and exit cleanly; only process 0
+    writes the metrics."""
+    import signal
+
+    wd, log = tmp_path / "run", tmp_path / "stderr.txt"
+    m = wd / "metrics.jsonl"
+    assert _run_until(_train_cmd(minisim_tiny, wd, processes=2), m, 3, signal.SIGTERM, log) == 0, \
+        log.read_text()[-3000:]
+    text = log.read_text()
+    assert text.count("preempted (SIGTERM): saved step") == 2, text[-3000:]
+    saved = sorted(int(d.name) for d in (wd / "checkpoints").iterdir() if d.name.isdigit())
+    assert saved and saved[-1] >= 3 and [s for s, _ in _records(m)] == list(range(1, saved[-1] + 1))
