@@ -26,7 +26,7 @@ def synthetic_batch(cfg, batch_size: int, seed: int = 0) -> dict:
             "distance": rng.integers(1, 21, batch_size).astype(np.int32)}
 
 
-def main(argv=None) -> int:
+def parse_args(argv=None):
     ap = argparse.ArgumentParser(prog="python -m nomad_jax.training.distributed_check", description=__doc__)
     ap.add_argument("--coordinator-address")
     ap.add_argument("--num-processes", type=int)
@@ -38,30 +38,22 @@ def main(argv=None) -> int:
     ap.add_argument("--out")
     ap.add_argument("--watchdog", type=float, default=0,
                     help="seconds after which every thread's stack is dumped to stderr and the process exits (status 1)")
-    args = ap.parse_args(argv)
-    if args.watchdog:  # a stuck collective otherwise just hangs silently; this says where
-        import faulthandler
+    return ap.parse_args(argv)
 
-        faulthandler.dump_traceback_later(args.watchdog, exit=True)
-    if args.cpu_devices:
-        jax.config.update("jax_num_cpu_devices", args.cpu_devices)
-    from nomad_jax.training.processes import init_distributed, process_barrier
 
-    init_distributed(args.coordinator_address, args.num_processes, args.process_id)
-
+def run_check(cfg, steps: int) -> dict:
+    """`steps` train steps on this process's rows of the fixed global batch; losses and gradient norms."""
     from nomad_jax.train import create_state, to_global
-    from nomad_jax.training.config import get_train_config
     from nomad_jax.training.mesh import batch_sharding, make_mesh, replicated
+    from nomad_jax.training.processes import process_barrier
     from nomad_jax.training.state import make_optimizer
     from nomad_jax.training.step import train_step
 
-    cfg = get_train_config(args.preset, **({} if args.fsdp is None else {"fsdp": args.fsdp}))
     mesh, tx = make_mesh(cfg.fsdp), make_optimizer(cfg)
     state, shardings = create_state(cfg, mesh, tx)
     n, i = jax.process_count(), jax.process_index()
-    full = synthetic_batch(cfg, cfg.batch_size)
     rows = cfg.batch_size // n
-    local = {k: v[i * rows:(i + 1) * rows] for k, v in full.items()}
+    local = {k: v[i * rows:(i + 1) * rows] for k, v in synthetic_batch(cfg, cfg.batch_size).items()}
     step = jax.jit(lambda s, b: train_step(s, b, cfg, tx), donate_argnums=0,
                    in_shardings=(shardings, batch_sharding(mesh)), out_shardings=(shardings, replicated(mesh)))
     step = step.lower(state, to_global(local, batch_sharding(mesh))).compile()
@@ -69,11 +61,28 @@ def main(argv=None) -> int:
     sharded = sum(not s.is_fully_replicated for s in jax.tree.leaves(shardings.params))
     out = {"processes": n, "devices": jax.device_count(), "fsdp": cfg.fsdp, "sharded_param_leaves": sharded,
            "loss": [], "grad_norm": []}
-    for _ in range(args.steps):
+    for _ in range(steps):
         state, m = step(state, to_global(local, batch_sharding(mesh)))
         out["loss"].append(float(m["loss"]))
         out["grad_norm"].append(float(m["grad_norm"]))
-    if i == 0:
+    return out
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    if args.watchdog:  # a stuck collective otherwise just hangs silently; this says where
+        import faulthandler
+
+        faulthandler.dump_traceback_later(args.watchdog, exit=True)
+    if args.cpu_devices:
+        jax.config.update("jax_num_cpu_devices", args.cpu_devices)
+    from nomad_jax.training.config import get_train_config
+    from nomad_jax.training.processes import init_distributed
+
+    init_distributed(args.coordinator_address, args.num_processes, args.process_id)
+    cfg = get_train_config(args.preset, **({} if args.fsdp is None else {"fsdp": args.fsdp}))
+    out = run_check(cfg, args.steps)
+    if jax.process_index() == 0:
         text = json.dumps(out)
         print(text)
         if args.out:

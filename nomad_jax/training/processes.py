@@ -71,7 +71,7 @@ class Preemption:
     """
 
     def __init__(self):
-        self.notice = False
+        self.notice = self._warned = False
         if jax.process_count() == 1:
             signal.signal(signal.SIGTERM, lambda *_: setattr(self, "notice", True))
 
@@ -80,4 +80,10 @@ class Preemption:
             return self.notice
         from jax.experimental import multihost_utils
 
-        return multihost_utils.reached_preemption_sync_point(step)
+        try:
+            return multihost_utils.reached_preemption_sync_point(step)
+        except RuntimeError as e:  # jax_enable_preemption_service=False: keep training, say so once
+            if not self._warned:
+                log.warning("no preemption service (%s): SIGTERM will not save a checkpoint", e)
+                self._warned = True
+            return False
