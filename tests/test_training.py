@@ -13,6 +13,8 @@ import pytest
 from nomad_jax.training.config import get_train_config
 from nomad_jax.training.state import ema_decay, lr_schedule
 
+REPO = Path(__file__).resolve().parents[1]
+
 
 def _cfg(data_dir, **kw):
     return get_train_config("tiny", **{"data.datasets": (str(data_dir),), **kw})
@@ -175,13 +177,17 @@ def test_one_and_eight_devices_agree(minisim_tiny):
     assert r.returncode == 0 and "ok" in r.stdout, r.stderr[-3000:]
 
 
-REPO = Path(__file__).resolve().parents[1]
-CHECK = ("-m", "nomad_jax.training.distributed_check")
+def _command(module: str, processes: int = 1) -> list[str]:
+    """`python -m module`, or that module in N processes through launch/local.py; arguments follow."""
+    if processes == 1:
+        return [sys.executable, "-m", module]
+    return [sys.executable, str(REPO / "launch" / "local.py"), "--num-processes", str(processes), "--module", module,
+            "--"]
 
 
 def _distributed_check(out: Path, *args: str, processes: int = 1) -> dict:
-    launch = (str(REPO / "launch" / "local.py"), "--num-processes", str(processes), "--module", CHECK[1], "--")
-    cmd = [sys.executable, *(launch if processes > 1 else CHECK), "--out", str(out), "--watchdog", "420", *args]
+    cmd = [*_command("nomad_jax.training.distributed_check", processes), "--out", str(out), "--watchdog", "420",
+           *args]
     r = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     return json.loads(out.read_text())
@@ -246,14 +252,16 @@ def _run_until(cmd: list[str], metrics: Path, lines: int, sig: int, log: Path) -
 
 
 def _train_cmd(data, wd, processes: int = 1) -> list[str]:
-    launch = [str(REPO / "launch" / "local.py"), "--num-processes", str(processes), "--"] if processes > 1 \
-        else ["-m", "nomad_jax.train"]
-    return [sys.executable, *launch, "--config", "tiny", "--workdir", str(wd), "--data", str(data),
+    return [*_command("nomad_jax.train", processes), "--config", "tiny", "--workdir", str(wd), "--data", str(data),
             "--steps", "100000", "checkpoint_every=2", "log_every=1", "eval_every=1000"]
 
 
 def _records(metrics: Path) -> list[tuple[int, float]]:
     return [(r["step"], r["loss"]) for r in map(json.loads, metrics.read_text().splitlines())]
+
+
+def _saved_steps(workdir: Path) -> list[int]:
+    return sorted(int(d.name) for d in (workdir / "checkpoints").iterdir() if d.name.isdigit())
 
 
 def test_sigkill_then_resume_continues_the_same_run(minisim_tiny, tmp_path):
@@ -275,7 +283,7 @@ def test_sigkill_then_resume_continues_the_same_run(minisim_tiny, tmp_path):
     again = [(step, loss) for step, loss in second if step in first]
     assert again and all(loss == pytest.approx(first[step], rel=1e-5) for step, loss in again), (first, second)
     assert log.read_text().count("preempted (SIGTERM): saved step") == 1
-    saved = sorted(int(d.name) for d in (wd / "checkpoints").iterdir() if d.name.isdigit())
+    saved = _saved_steps(wd)
     assert saved[-1] == second[-1][0]
 
 
@@ -291,5 +299,5 @@ def test_sigterm_stops_two_processes_at_one_step(minisim_tiny, tmp_path):
         log.read_text()[-3000:]
     text = log.read_text()
     assert text.count("preempted (SIGTERM): saved step") == 2, text[-3000:]
-    saved = sorted(int(d.name) for d in (wd / "checkpoints").iterdir() if d.name.isdigit())
+    saved = _saved_steps(wd)
     assert saved and saved[-1] >= 3 and [s for s, _ in _records(m)] == list(range(1, saved[-1] + 1))
