@@ -28,11 +28,12 @@ def main() -> int:
     a = ap.parse_args()
     rest = a.args[1:] if a.args[:1] == ["--"] else a.args
     addr = f"127.0.0.1:{free_port()}"
-    procs = [subprocess.Popen([sys.executable, "-m", a.module, *rest, "--coordinator-address", addr,
-                               "--num-processes", str(a.num_processes), "--process-id", str(i)])
-             for i in range(a.num_processes)]
+    procs: list[subprocess.Popen] = []  # the handler first, so a SIGTERM while starting reaches the started ones
     signal.signal(signal.SIGTERM, lambda *_: [p.send_signal(signal.SIGTERM) for p in procs if p.poll() is None])
     try:
+        for i in range(a.num_processes):
+            procs.append(subprocess.Popen([sys.executable, "-m", a.module, *rest, "--coordinator-address", addr,
+                                           "--num-processes", str(a.num_processes), "--process-id", str(i)]))
         codes = [p.wait() for p in procs]
     finally:  # never leave workers behind (an interrupted launcher, a failed peer)
         for p in procs:
