@@ -1,14 +1,19 @@
 """Model configuration: one frozen dataclass, named presets.
 
-Every architectural number lives here. The `nomad` preset is the reference `nomad.yaml` merged over
-`defaults.yaml` (see docs/architecture.md); `tiny` keeps every code path but is small enough that a test
-compiles and runs it in seconds.
+Every architectural number lives here, and so does the contract the model shares with the data pipeline
+and the runtime: the frames it sees (`image_size`, `context_size`), the horizon it predicts
+(`len_traj_pred`), the action normalisation (`action_stats`) and, in `Normalization`, the units that turn
+its outputs into metres. The pipeline and the runtime take these from a `ModelConfig`; they keep no copy.
+
+The `nomad` preset is the reference `nomad.yaml` merged over `defaults.yaml` (see docs/architecture.md);
+`tiny` keeps every code path but is small enough that a test compiles and runs it in seconds.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
+import math
+import typing
 from typing import Any
 
 
@@ -42,7 +47,6 @@ class ModelConfig:
     unet_kernel_size: int = 3
     unet_groups: int = 8
     num_diffusion_iters: int = 10
-    max_goal_distance: int = 20
     width_coefficient: float = 1.0
     depth_coefficient: float = 1.0
     efficientnet_dropout: float = 0.2
@@ -67,25 +71,62 @@ class ModelConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "ModelConfig":
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(d) - known
-        if unknown:
-            raise ValueError(f"unknown ModelConfig fields: {sorted(unknown)}")
-        d = dict(d)
-        if "action_stats" in d and isinstance(d["action_stats"], dict):
-            s = d["action_stats"]
-            d["action_stats"] = ActionStats(min=tuple(s["min"]), max=tuple(s["max"]))
-        for k in ("image_size", "down_dims"):
-            if k in d:
-                d[k] = tuple(d[k])
-        return cls(**d)
+        d = {k: v for k, v in d.items() if k not in _REMOVED_FIELDS}
+        return from_dict(cls, d)
 
-    def to_json(self) -> str:
-        return json.dumps(self.to_dict(), indent=2)
+
+# Fields that older checkpoints still carry and nothing reads any more.
+_REMOVED_FIELDS = frozenset({"max_goal_distance"})
+
+
+@dataclasses.dataclass(frozen=True)
+class Normalization:
+    """What turns model outputs into metres; travels with every checkpoint.
+
+    `metric_waypoint_spacing` (m per dataset unit) of the training data; for a converted `nomad.pth`
+    the reference deployment's MAX_V / RATE = 0.2 / 4 = 0.05 m. `waypoint_spacing`: frames per predicted
+    step. `context_spacing_s`: seconds between context frames during training (0.25 s for 4 Hz data).
+    """
+
+    metric_waypoint_spacing: float = 0.05
+    waypoint_spacing: int = 1
+    context_spacing_s: float = 0.25
+
+    def __post_init__(self):
+        for name in ("metric_waypoint_spacing", "context_spacing_s"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"normalization {name} must be a finite number > 0, got {v!r}")
+        if not (isinstance(self.waypoint_spacing, int) and self.waypoint_spacing >= 1):
+            raise ValueError(f"normalization waypoint_spacing must be an integer >= 1, got {self.waypoint_spacing!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
 
     @classmethod
-    def from_json(cls, text: str) -> "ModelConfig":
-        return cls.from_dict(json.loads(text))
+    def from_dict(cls, d: dict[str, Any]) -> "Normalization":
+        return from_dict(cls, d)
+
+
+def from_dict(cls, d: dict[str, Any], where: str = ""):
+    """A frozen config dataclass from its `dataclasses.asdict` form (JSON lists back to tuples, nested
+    configs rebuilt); unknown fields are refused by name."""
+    where = where or cls.__name__
+    if not isinstance(d, dict):
+        raise ValueError(f"{where}: expected an object, got {type(d).__name__}")
+    hints = typing.get_type_hints(cls)
+    unknown = sorted(set(d) - set(hints))
+    if unknown:
+        raise ValueError(f"{where}: unknown fields {unknown}")
+    out = {}
+    for k, v in d.items():
+        hint = hints[k]
+        if dataclasses.is_dataclass(hint):
+            v = hint.from_dict(v) if hasattr(hint, "from_dict") else from_dict(hint, v, f"{where}.{k}")
+        elif isinstance(v, list):
+            v = tuple(tuple(x) if isinstance(x, list) else x for x in v)
+        out[k] = v
+    return cls(**out)
 
 
 PRESETS: dict[str, ModelConfig] = {

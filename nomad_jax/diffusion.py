@@ -58,7 +58,7 @@ class DDPM:
                              "the model was trained on that many noise levels only")
         return (np.arange(n) * (self.num_train_steps // n))[::-1].astype(np.int32)
 
-    def _coefficients(self, ts: np.ndarray, method: str, eta: float) -> np.ndarray:
+    def coefficients(self, ts: np.ndarray, method: str, eta: float) -> np.ndarray:
         """Per reverse step (n, 5): sqrt(abar_t), sqrt(1-abar_t), coef on x0, coef on x_t|eps, sigma."""
         abar = self.alphas_cumprod.astype(np.float32)
         stride = self.num_train_steps // len(ts)
@@ -92,7 +92,7 @@ class DDPM:
         if method not in ("ddpm", "ddim"):
             raise ValueError(f"unknown sampling method {method!r}")
         ts = self.timesteps(num_inference_steps)
-        coefs = jnp.asarray(self._coefficients(ts, method, eta))
+        coefs = jnp.asarray(self.coefficients(ts, method, eta))
         stochastic = method == "ddpm" or eta > 0
         if step_noise is None:
             if stochastic:

@@ -10,12 +10,20 @@ Writes OUT/report.json and PNGs. Never needs torch.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 from pathlib import Path
 
 import numpy as np
+
+REFERENCE_DEFAULTS = "model directory: its model config with the reference's goal_mask_prob 0.5 and alpha 1e-4"
+
+
+def _positive(text: str) -> int:
+    v = int(text)
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
+    return v
 
 
 def parse_args(argv=None):
@@ -24,34 +32,57 @@ def parse_args(argv=None):
     ap.add_argument("--checkpoint", required=True, help="model directory or training workdir")
     ap.add_argument("--data", action="append", help="registry name or TFDS dir (default: the run's datasets)")
     ap.add_argument("--split", default="test")
-    ap.add_argument("--num-batches", type=int, default=4)
-    ap.add_argument("--batch-size", type=int, default=16)
+    ap.add_argument("--num-batches", type=_positive, default=4)
+    ap.add_argument("--batch-size", type=_positive, default=16)
     ap.add_argument("--pictures", type=int, default=4, help="examples drawn with 30 + 30 samples (0: none)")
-    ap.add_argument("--sim", action="append", help="simulator benchmark(s) to run closed-loop")
-    ap.add_argument("--sim-episodes", type=int)
+    from nomad_jax.sim.benchmark import BENCHMARKS
+
+    ap.add_argument("--sim", action="append", choices=sorted(BENCHMARKS),
+                    help="simulator benchmark(s) to run closed-loop")
+    ap.add_argument("--sim-episodes", type=_positive)
     ap.add_argument("--out", default="eval_out")
     return ap.parse_args(argv)
 
 
 def weights(checkpoint: Path) -> dict[str, tuple]:
     """{'ema': (config, variables, norm), 'raw': ...} for a workdir; {'model': ...} for a model dir."""
-    from nomad_jax.checkpoint import load_model
+    from nomad_jax.artifacts import is_model_dir, is_run_dir, load_model
 
-    if (checkpoint / "checkpoints").is_dir():
+    if is_run_dir(checkpoint) and not is_model_dir(checkpoint):
         return {"ema": load_model(checkpoint, use_ema=True), "raw": load_model(checkpoint, use_ema=False)}
     return {"model": load_model(checkpoint)}
 
 
-def offline(args, cfg, variables, datasets, out: Path, tag: str) -> dict:
+def eval_config(checkpoint: Path, model_cfg, datasets: list[str] | None):
+    """(TrainConfig, where it came from): a run's own saved config (its objective's goal_mask_prob and
+    alpha, its data settings), or for a model directory its model config with the reference defaults."""
+    import dataclasses
+
+    from nomad_jax.artifacts import is_model_dir, is_run_dir, read_run_config
+    from nomad_jax.training.config import TrainConfig
+
+    if is_run_dir(checkpoint) and not is_model_dir(checkpoint):
+        cfg, source = TrainConfig.from_dict(read_run_config(checkpoint)), "the run's saved config"
+    else:
+        if not datasets:
+            raise SystemExit("error: --data is required for a model directory (it does not record its datasets)")
+        cfg, source = TrainConfig(), REFERENCE_DEFAULTS
+    cfg = dataclasses.replace(cfg, model=model_cfg)
+    if datasets:
+        cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, datasets=tuple(datasets)))
+    return cfg, source
+
+
+def offline(args, cfg, variables, out: Path, tag: str) -> dict:
     from tqdm import tqdm
 
-    from nomad_jax.data.pipeline import DataConfig, iterate
+    from nomad_jax.data.pipeline import iterate
     from nomad_jax.evaluation.evaluators import DiffusionEvalLosses, SamplingMetrics
-    from nomad_jax.training.config import get_train_config
+    from nomad_jax.training.step import Objective
 
-    tcfg = get_train_config("tiny", model=cfg, data=DataConfig(datasets=tuple(datasets), image_size=cfg.image_size))
-    sampling, diffusion = SamplingMetrics(tcfg), DiffusionEvalLosses(tcfg)
-    batches = iterate(tcfg.data, args.split, args.batch_size, seed=0, train=False, drop_remainder=False)
+    datasets = list(cfg.data.datasets)
+    sampling, diffusion = SamplingMetrics(cfg.model), DiffusionEvalLosses(Objective.of(cfg))
+    batches = iterate(cfg.data, cfg.model, args.split, args.batch_size, seed=0, train=False, drop_remainder=False)
     first = None
     for i, batch in enumerate(tqdm(batches, total=args.num_batches, desc=f"eval {tag}", unit="batch")):
         if i >= args.num_batches:
@@ -61,7 +92,7 @@ def offline(args, cfg, variables, datasets, out: Path, tag: str) -> dict:
         diffusion.update(variables, {k: batch[k] for k in ("obs", "goal", "normalized_deltas", "action_mask",
                                                            "distance")})
     if first is None:
-        raise SystemExit(f"error: split {args.split!r} of {datasets} yielded no batch")
+        raise SystemExit(f"error: --split {args.split!r} of {datasets} yielded no batch")
     if args.pictures > 0:
         pictures(sampling, variables, first, args.pictures, out / f"pictures_{tag}")
     per = {datasets[k]: v for k, v in sampling.per_dataset().items()}
@@ -84,47 +115,48 @@ def pictures(sampling, variables, batch: dict, n: int, pics: Path) -> None:
                        np.array([r["distance"] for r in sampling.rows]))
 
 
-def closed_loop(args, checkpoint: Path, out: Path) -> dict:
+def closed_loop(args, checkpoint: Path, out: Path, report: dict, write) -> None:
+    """Each benchmark for the checkpoint, the expert and a random walk; the report is rewritten after
+    every one, so an interrupted evaluation keeps what it finished."""
     from nomad_jax.runtime.sim_policy import NoMaDSimPolicy
     from nomad_jax.sim.benchmark import run_benchmark
     from nomad_jax.sim.policies import builtin_policy
 
-    res = {}
+    res = report.setdefault("closed_loop", {})
     for name in args.sim:
         res[name] = {}
         for label, policy in (("checkpoint", NoMaDSimPolicy.from_checkpoint(checkpoint)),
                               ("expert", builtin_policy("expert")), ("random", builtin_policy("random"))):
             rep = run_benchmark(name, policy, out / "sim" / name / label, args.sim_episodes)
             res[name][label] = rep["summary"]
-    return res
+            write()
 
 
 def main(argv=None) -> int:
     args = parse_args(argv)
     ckpt, out = Path(args.checkpoint), Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     try:
         variants = weights(ckpt)
+        cfg, source = eval_config(ckpt, next(iter(variants.values()))[0], args.data)
     except (FileNotFoundError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
+        print(f"error: --checkpoint {ckpt}: {e}", file=sys.stderr)
         return 2
-    datasets = args.data or _run_datasets(ckpt)
-    report = {"checkpoint": str(ckpt), "split": args.split, "datasets": datasets, "offline": {}}
-    for tag, (cfg, variables, _) in variants.items():
-        report["offline"][tag] = offline(args, cfg, variables, datasets, out, tag)
+    out.mkdir(parents=True, exist_ok=True)
+    report = {"checkpoint": str(ckpt), "split": args.split, "datasets": list(cfg.data.datasets),
+              "config": source, "goal_mask_prob": cfg.goal_mask_prob, "alpha": cfg.alpha,
+              "data": json.loads(json.dumps(cfg.data.__dict__, default=list)), "offline": {}}
+
+    def write():
+        (out / "report.json").write_text(json.dumps(report, indent=2, default=float))
+
+    for tag, (model_cfg, variables, _) in variants.items():
+        report["offline"][tag] = offline(args, cfg, variables, out, tag)
+    write()
     if args.sim:
-        report["closed_loop"] = closed_loop(args, ckpt, out)
-    (out / "report.json").write_text(json.dumps(report, indent=2, default=float))
+        closed_loop(args, ckpt, out, report, write)
     print(json.dumps({"report": str(out / "report.json"), **{t: {k: v for k, v in r.items() if k != "per_dataset"}
                                                             for t, r in report["offline"].items()}}, indent=2))
     return 0
-
-
-def _run_datasets(ckpt: Path) -> list[str]:
-    cfg = ckpt / "config.json"
-    if cfg.is_file():
-        return list(json.loads(cfg.read_text())["data"]["datasets"])
-    raise SystemExit("error: --data is required for a model directory (it does not record its datasets)")
 
 
 if __name__ == "__main__":

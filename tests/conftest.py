@@ -43,7 +43,6 @@ def model_cases(reference_dir) -> dict[str, np.ndarray]:
 @pytest.fixture(scope="session")
 def tiny_model():
     """(config, variables) of the `tiny` preset, randomly initialised (seed 0)."""
-    import jax
 
     from nomad_jax.models import get_model_config, init_variables
 

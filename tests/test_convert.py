@@ -1,14 +1,19 @@
 """Torch-free checkpoint import: strictness, prefixes, corrupt files, the CLI round trip."""
 
-import io
 import pickle
 import zipfile
 
 import numpy as np
 import pytest
 
-from nomad_jax.convert import (CheckpointFormatError, CheckpointMismatchError, infer_config, read_state_dict,
-                               state_dict_to_variables, strip_prefix)
+from nomad_jax.convert import (
+    CheckpointFormatError,
+    CheckpointMismatchError,
+    infer_config,
+    read_state_dict,
+    state_dict_to_variables,
+    strip_prefix,
+)
 from nomad_jax.convert.rename import is_unused, torch_key
 
 
@@ -93,7 +98,7 @@ def test_corrupt_and_missing_files(tmp_path, reference_dir):
 
 
 def test_cli_roundtrip(tmp_path, reference_dir, reference_model, capsys):
-    from nomad_jax.checkpoint import load_model
+    from nomad_jax.artifacts import load_model
     from nomad_jax.convert.__main__ import main
 
     out = tmp_path / "converted"

@@ -7,6 +7,7 @@ import shutil
 import numpy as np
 import pytest
 
+from nomad_jax.config import get_model_config
 from nomad_jax.data.convert import convert_gnm
 from nomad_jax.data.labels import compute_labels, context_times
 from nomad_jax.data.pipeline import DataConfig, iterate
@@ -14,6 +15,7 @@ from nomad_jax.data.preprocess import crop_and_resize, decode_jpeg
 from nomad_jax.data.registry import resolve
 
 SMALL = dict(shuffle_buffer=64, negative_buffer=32)
+MODEL = get_model_config("nomad")  # 96 px, 4 frames, 8 waypoints, the reference action statistics
 
 
 def _pickle(reference_dir, name):
@@ -59,7 +61,7 @@ def test_split_is_reproducible(gnm_tiny_rlds, reference_dir, tmp_path):
 def test_batch_layout_labels_and_provenance(gnm_tiny_rlds, reference_dir):
     cfg = DataConfig(datasets=(str(gnm_tiny_rlds),), **SMALL)
     names, _ = _names(gnm_tiny_rlds)
-    it = iterate(cfg, "train", 8, seed=3)
+    it = iterate(cfg, MODEL, "train", 8, seed=3)
     batches = [next(it) for _ in range(12)]
     b = batches[0]
     want = {"obs": (np.uint8, (8, 4, 96, 96, 3)), "goal": (np.uint8, (8, 96, 96, 3)),
@@ -102,7 +104,7 @@ def test_batch_layout_labels_and_provenance(gnm_tiny_rlds, reference_dir):
 
 def test_same_seed_same_batches_other_seed_differs(gnm_tiny_rlds):
     cfg = DataConfig(datasets=(str(gnm_tiny_rlds),), **SMALL)
-    take = lambda seed: [next(it) for it in [iterate(cfg, "train", 4, seed=seed)] for _ in range(6)]  # noqa: E731
+    take = lambda seed: [next(it) for it in [iterate(cfg, MODEL, "train", 4, seed=seed)] for _ in range(6)]  # noqa: E731
     a, b, c = take(0), take(0), take(1)
     for x, y in zip(a, b):
         for k in x:
@@ -114,14 +116,14 @@ def test_processes_get_disjoint_shards(gnm_tiny_rlds):
     cfg = DataConfig(datasets=(str(gnm_tiny_rlds),), **SMALL)
     seen = []
     for p in range(2):
-        it = iterate(cfg, "train", 4, seed=0, process_index=p, process_count=2)
+        it = iterate(cfg, MODEL, "train", 4, seed=0, process_index=p, process_count=2)
         seen.append({int(e) for _ in range(5) for e in next(it)["episode_id"]})
     assert seen[0] and seen[1] and not seen[0] & seen[1]
 
 
 def test_eval_pass_covers_the_split_once(gnm_tiny_rlds):
     cfg = DataConfig(datasets=(str(gnm_tiny_rlds),), **SMALL)
-    got = [(int(e), int(t)) for b in iterate(cfg, "test", 5, train=False, drop_remainder=False)
+    got = [(int(e), int(t)) for b in iterate(cfg, MODEL, "test", 5, train=False, drop_remainder=False)
            for e, t in zip(b["episode_id"], b["time"])]
     spec = resolve(str(gnm_tiny_rlds))
     assert spec.end_slack == 3 and len(got) == len(set(got)) == 48 - 3 - 8 - 3  # the 48-frame test trajectory
@@ -143,7 +145,7 @@ def test_mixture_weights(gnm_tiny_rlds, tmp_path):
     other = tmp_path / "copy"
     shutil.copytree(gnm_tiny_rlds, other)
     cfg = DataConfig(datasets=(str(gnm_tiny_rlds), str(other)), weights=(0.8, 0.2), **SMALL)
-    it = iterate(cfg, "train", 50, seed=0)
+    it = iterate(cfg, MODEL, "train", 50, seed=0)
     idx = np.concatenate([next(it)["dataset_index"] for _ in range(8)])
     assert 0.7 < (idx == 0).mean() < 0.9
 
@@ -193,7 +195,7 @@ def test_short_trajectory_is_kept_as_goals_only(reference_dir, tmp_path):
     assert "too short" in rep["warnings"]["traj_0_2"]
     split = next(s for s, names in rep["splits"].items() if "traj_0_2" in names)
     cfg = DataConfig(datasets=(str(tmp_path / "out"),), **SMALL)
-    eps = {int(e) for b in iterate(cfg, split, 2, train=False, drop_remainder=False) for e in b["episode_id"]}
+    eps = {int(e) for b in iterate(cfg, MODEL, split, 2, train=False, drop_remainder=False) for e in b["episode_id"]}
     assert 2 not in eps  # yields no samples, breaks nothing
 
 

@@ -26,7 +26,7 @@ def test_schedule_constants_match_reference_table():
     d = DDPM(10)
     np.testing.assert_allclose(d.betas, TABLE[:, 1], atol=1e-6)
     np.testing.assert_allclose(d.alphas_cumprod, TABLE[:, 2], rtol=1e-4, atol=1e-7)
-    coefs = d._coefficients(d.timesteps(), "ddpm", 0.0)[::-1]  # rows for t = 0..9
+    coefs = d.coefficients(d.timesteps(), "ddpm", 0.0)[::-1]  # rows for t = 0..9
     np.testing.assert_allclose(coefs[:, 0], TABLE[:, 3], atol=1e-6)
     np.testing.assert_allclose(coefs[:, 1], TABLE[:, 4], atol=1e-6)
     np.testing.assert_allclose(coefs[:, 2], TABLE[:, 6], atol=1e-6)

@@ -53,7 +53,9 @@ def test_eval_on_converted_reference(reference_dir, gnm_tiny_rlds, tmp_path):
     out = tmp_path / "eval"
     assert main(["--checkpoint", str(model), "--data", str(gnm_tiny_rlds), "--num-batches", "1",
                  "--batch-size", "4", "--pictures", "1", "--out", str(out)]) == 0
-    rep = json.loads((out / "report.json").read_text())["offline"]["model"]
+    full = json.loads((out / "report.json").read_text())
+    assert full["config"].startswith("model directory") and full["goal_mask_prob"] == 0.5
+    rep = full["offline"]["model"]
     names = ["uc_action_loss", "uc_action_waypts_cos_sim", "uc_multi_action_waypts_cos_sim", "gc_action_loss",
              "gc_action_waypts_cos_sim", "gc_multi_action_waypts_cos_sim", "gc_dist_loss",
              "diffusion_eval_loss (random masking)", "diffusion_eval_loss (no masking)",
@@ -67,19 +69,20 @@ def test_eval_on_converted_reference(reference_dir, gnm_tiny_rlds, tmp_path):
 
 def test_eval_closed_loop_on_a_trained_run(minisim_tiny, tmp_path):
     from nomad_jax.eval import main
-    from nomad_jax.train import train
     from nomad_jax.training.config import get_train_config
+    from nomad_jax.training.loop import train
 
     wd = tmp_path / "run"
     wd.mkdir()
-    cfg = get_train_config("tiny", **{"data.datasets": (str(minisim_tiny),)})
-    (wd / "config.json").write_text(json.dumps(cfg.to_dict(), default=list))
-    train(cfg, wd, resume=False, stop_at=2)  # the resume test's config: one compiled step for both
+    # The resume test's model and objective (one compiled step for both); a data setting of its own.
+    cfg = get_train_config("tiny", **{"data.datasets": (str(minisim_tiny),), "data.max_goal_distance": 15})
+    train(cfg, wd, resume=False, stop_at=2)
     out = tmp_path / "eval"
     assert main(["--checkpoint", str(wd), "--num-batches", "1", "--batch-size", "4", "--pictures", "0",
                  "--sim", "navigation-tiny", "--sim-episodes", "1", "--out", str(out)]) == 0
     rep = json.loads((out / "report.json").read_text())
     assert set(rep["offline"]) == {"ema", "raw"}
+    assert rep["config"] == "the run's saved config" and rep["data"]["max_goal_distance"] == 15
     loop = rep["closed_loop"]["navigation-tiny"]
     assert set(loop) == {"checkpoint", "expert", "random"} and loop["expert"]["success_rate"] == 1.0
     assert (out / "sim" / "navigation-tiny" / "checkpoint" / "episode_000.png").is_file()

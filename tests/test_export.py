@@ -7,7 +7,7 @@ import sys
 import numpy as np
 import pytest
 
-from nomad_jax.checkpoint import save_model
+from nomad_jax.artifacts import save_model
 from nomad_jax.export import export_model
 from nomad_jax.runtime.graphs import JaxGraphs
 from nomad_jax.runtime.onnx_graphs import OnnxGraphs

@@ -6,7 +6,7 @@ import sys
 import pytest
 
 LIGHT = ["nomad_jax", "nomad_jax.models", "nomad_jax.convert", "nomad_jax.diffusion", "nomad_jax.actions",
-         "nomad_jax.checkpoint"]
+         "nomad_jax.artifacts"]
 
 
 @pytest.mark.parametrize("module", LIGHT)

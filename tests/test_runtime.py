@@ -118,8 +118,7 @@ def test_units_from_dataset_poses_to_command(reference_dir):
     a policy that outputs the label exactly drives toward where the robot really went."""
     import pickle
 
-    from nomad_jax.actions import normalized_to_positions, to_metres
-    from nomad_jax.actions import to_robot_frame
+    from nomad_jax.actions import normalized_to_positions, to_metres, to_robot_frame
     from nomad_jax.data.labels import compute_labels
 
     with open(reference_dir / "gnm_tiny" / "data" / "traj_0_0" / "traj_data.pkl", "rb") as f:

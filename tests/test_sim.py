@@ -60,6 +60,7 @@ def test_benchmark_tells_expert_from_random(name, tmp_path):
 def test_collected_dataset_loads_with_correct_labels(tmp_path):
     import tensorflow_datasets as tfds
 
+    from nomad_jax.config import get_model_config
     from nomad_jax.data.labels import compute_labels
     from nomad_jax.data.pipeline import DataConfig, iterate
     from nomad_jax.sim.collect import collect
@@ -74,8 +75,8 @@ def test_collected_dataset_loads_with_correct_labels(tmp_path):
         poses[int(ep["episode_metadata"]["episode_id"])] = (
             np.stack([s["observation"]["position"] for s in steps]),
             np.stack([s["observation"]["yaw"][0] for s in steps]))
-    cfg = DataConfig(datasets=(str(tmp_path / "sim"),), image_size=(32, 32), shuffle_buffer=32, negative_buffer=16)
-    b = next(iterate(cfg, "train", 6, seed=0))
+    cfg = DataConfig(datasets=(str(tmp_path / "sim"),), shuffle_buffer=32, negative_buffer=16)
+    b = next(iterate(cfg, get_model_config("tiny"), "train", 6, seed=0))
     assert b["obs"].shape == (6, 4, 32, 32, 3)
     for i in range(6):
         pos, yaw = poses[int(b["episode_id"][i])]

@@ -38,7 +38,7 @@ def test_lr_schedule_per_step():
 
 
 def test_resume_reproduces_uninterrupted_run(minisim_tiny, tmp_path):
-    from nomad_jax.train import train
+    from nomad_jax.training.loop import train
 
     full, part = tmp_path / "full", tmp_path / "part"
     for d in (full, part):
@@ -58,10 +58,9 @@ def test_checkpoint_restores_on_another_device_count(tmp_path):
     every leaf equal to what was saved, and placed on the new run's shardings."""
     import jax
 
-    from nomad_jax.train import create_state
     from nomad_jax.training.checkpoints import Checkpointer
     from nomad_jax.training.mesh import make_mesh
-    from nomad_jax.training.state import make_optimizer
+    from nomad_jax.training.state import create_state, make_optimizer
 
     cfg = get_train_config("tiny")
     tx = make_optimizer(cfg)
@@ -73,16 +72,16 @@ def test_checkpoint_restores_on_another_device_count(tmp_path):
     code = textwrap.dedent(f"""
         import jax, numpy as np
         jax.config.update("jax_num_cpu_devices", 8)
-        from nomad_jax.train import create_state, restore_state
-        from nomad_jax.training.checkpoints import Checkpointer, restore_numpy
+        from nomad_jax.artifacts import restore_numpy
+        from nomad_jax.training.checkpoints import Checkpointer
         from nomad_jax.training.config import get_train_config
         from nomad_jax.training.mesh import make_mesh
-        from nomad_jax.training.state import make_optimizer
+        from nomad_jax.training.state import abstract_state, create_state, make_optimizer
         cfg = get_train_config("tiny", fsdp=2)
         tx = make_optimizer(cfg)
         fresh, shardings = create_state(cfg, make_mesh(cfg.fsdp), tx)
         ckpt = Checkpointer("{tmp_path}")
-        got = restore_state(ckpt, fresh, shardings)
+        _, got, _ = ckpt.restore(abstract_state(fresh, shardings))
         ckpt.close()
         saved, _ = restore_numpy("{tmp_path}")
         assert int(got.step) == 7 and int(saved["step"]) == 7
@@ -100,7 +99,7 @@ def test_checkpoint_restores_on_another_device_count(tmp_path):
 def test_wandb_gets_the_logged_metrics(tmp_path, monkeypatch):
     """--wandb: the run's config at init, every logged step's metrics, finish at close (a stand-in module:
     the real one needs an account and a network)."""
-    from nomad_jax.train import Logger
+    from nomad_jax.training.loop import Logger
 
     calls = []
     run = SimpleNamespace(log=lambda m, step: calls.append(("log", step, m)), finish=lambda: calls.append(("finish",)))
@@ -122,26 +121,59 @@ def test_refuses_non_empty_workdir(tmp_path):
         main(["--config", "tiny", "--workdir", str(tmp_path)])
 
 
-def test_nan_loss_stops_with_message(tmp_path):
-    """The real loop with a step that goes NaN at step 3: it raises, and only the good step 2 is saved."""
-    import jax.numpy as jnp
-    from tqdm import tqdm
-
-    from nomad_jax.train import MODEL_KEYS, Logger, _loop
+def _fake_run(tmp_path, cfg, step_fn, evaluate=lambda s: {}):
+    """A Run around a stand-in step: the real loop, checkpointer and logger, no model."""
     from nomad_jax.training.checkpoints import Checkpointer
-    from nomad_jax.training.mesh import make_mesh
+    from nomad_jax.training.loop import Logger, Run
+
+    ckpt = Checkpointer(tmp_path, keep=10, every=cfg.checkpoint_every)
+    return Run(cfg, step_fn, iter(lambda: {}, None), ckpt, {"format": "test"}, Logger(tmp_path, cfg, False),
+               SimpleNamespace(reached=lambda step: False, notice=None), evaluate)
+
+
+def test_nan_loss_stops_with_message(tmp_path):
+    """The real loop with a step that goes NaN at step 3 (logging only every 100 steps): it raises at the
+    next checkpoint step, and only the good step 2 is saved."""
+    import jax.numpy as jnp
+
+    from nomad_jax.training.loop import loop
 
     cfg = get_train_config("tiny", checkpoint_every=2, log_every=100, eval_every=100)
-    state = {"w": jnp.zeros(3)}
-    step_fn = lambda s, b: ({"w": s["w"] + 1}, {"loss": jnp.where(s["w"][0] >= 2, jnp.nan, 1.0)})  # noqa: E731
-    batches = iter(lambda: {k: np.zeros((8, 1), np.float32) for k in MODEL_KEYS}, None)
-    ckpt, logger = Checkpointer(tmp_path, keep=3, every=2), Logger(tmp_path, cfg, False)
-    with pytest.raises(FloatingPointError, match="loss is nan at step 3.*last good checkpoint is step 2"):
-        _loop(cfg, state, step_fn, batches, make_mesh(), ckpt, {}, logger, lr_schedule(cfg),
-              tqdm(disable=True), SimpleNamespace(reached=lambda step: False), 0, 6)
-    ckpt.close()
-    logger.close()
-    assert (tmp_path / "checkpoints" / "2").is_dir() and not (tmp_path / "checkpoints" / "3").exists()
+    step_fn = lambda s, b, lr: ({"w": s["w"] + 1}, {"loss": jnp.where(s["w"][0] >= 2, jnp.nan, 1.0)})  # noqa: E731
+    run = _fake_run(tmp_path, cfg, step_fn)
+    with pytest.raises(FloatingPointError, match="loss is nan at step 4.*last good checkpoint is step 2"):
+        loop(run, {"w": jnp.zeros(3)}, 0, 6)
+    run.ckpt.close()
+    run.logger.close()
+    assert (tmp_path / "checkpoints" / "2").is_dir() and not (tmp_path / "checkpoints" / "4").exists()
+
+
+def test_evaluates_every_eval_every_steps_whatever_log_every(tmp_path):
+    """log_every=4, eval_every=6 over 12 steps: evaluations at 6 and 12 (not only where both divide),
+    training metrics at 4, 6, 8, 12; the step's learning rate follows the schedule."""
+    import jax.numpy as jnp
+
+    from nomad_jax.training.loop import loop
+
+    cfg = get_train_config("tiny", steps=12, log_every=4, eval_every=6, checkpoint_every=100)
+    seen = []
+    step_fn = lambda s, b, lr: ({"w": s["w"] + 1, "lr": lr}, {"loss": jnp.float32(1.0)})  # noqa: E731
+
+    def evaluate(state):
+        seen.append(int(state["w"][0]))
+        return {"eval_metric": 1.0}
+
+    run = _fake_run(tmp_path, cfg, step_fn, evaluate)
+    loop(run, {"w": jnp.zeros(1), "lr": jnp.float32(0)}, 0, 12)
+    run.ckpt.close()
+    run.logger.close()
+    records = [json.loads(line) for line in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert seen == [6, 12]
+    assert [r["step"] for r in records] == [4, 6, 8, 12]
+    assert [r["step"] for r in records if "eval_metric" in r] == [6, 12]
+    sched = lr_schedule(cfg)
+    assert all(r["lr"] == pytest.approx(float(sched(r["step"] - 1))) for r in records)
+    assert all(r["samples_per_s"] > 0 for r in records)
 
 
 def test_one_and_eight_devices_agree(minisim_tiny):
@@ -152,14 +184,14 @@ def test_one_and_eight_devices_agree(minisim_tiny):
         import jax, numpy as np
         from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
         from nomad_jax.training.config import get_train_config
-        from nomad_jax.training.step import losses
+        from nomad_jax.training.step import Objective
         from nomad_jax.models.nomad import init_variables
         from nomad_jax.data.pipeline import iterate
         cfg = get_train_config("tiny", **{{"data.datasets": ("{minisim_tiny}",)}})
-        batch = next(iterate(cfg.data, "train", 8, seed=0))
+        batch = next(iterate(cfg.data, cfg.model, "train", 8, seed=0))
         batch = {{k: batch[k] for k in ("obs", "goal", "normalized_deltas", "action_mask", "distance")}}
         params = init_variables(cfg.model, 0)
-        f = lambda p, b: losses(p, b, jax.random.key(1), cfg)["loss"]
+        f = lambda p, b: Objective.of(cfg)(p, b, jax.random.key(1))["loss"]
         out = []
         for n in (1, 8):
             mesh = Mesh(np.array(jax.devices()[:n]), ("data",))
@@ -224,6 +256,7 @@ def test_multi_process_cpu_runs_compile_without_the_persistent_cache(monkeypatch
     """The guard behind the two-process test: with more than one CPU process, JAX's persistent cache is
     switched off (a cached and a freshly compiled executable never meet in their collectives)."""
     import jax
+
     from nomad_jax.training import processes
 
     monkeypatch.setattr(jax, "process_count", lambda: 2)

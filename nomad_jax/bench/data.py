@@ -23,10 +23,11 @@ def main(argv=None) -> None:
     ap.add_argument("--threads", type=int, default=-1, help="decode threads (-1: tf.data AUTOTUNE)")
     args = ap.parse_args(argv)
 
+    from nomad_jax.config import get_model_config
     from nomad_jax.data.pipeline import DataConfig, iterate
 
-    cfg = DataConfig(datasets=(args.data,), image_size=tuple(args.image_size), num_parallel_calls=args.threads)
-    it = iterate(cfg, "train", args.batch_size, seed=0)
+    cfg = DataConfig(datasets=(args.data,), num_parallel_calls=args.threads)
+    it = iterate(cfg, get_model_config("nomad", image_size=tuple(args.image_size)), "train", args.batch_size, seed=0)
     for _ in range(args.warmup):
         next(it)
     t0 = time.perf_counter()

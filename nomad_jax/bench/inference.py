@@ -46,7 +46,7 @@ def _ticks(policy, runs: int) -> dict[str, float]:
 def _model_dir(args) -> Path:
     if args.checkpoint:
         return Path(args.checkpoint)
-    from nomad_jax.checkpoint import save_model
+    from nomad_jax.artifacts import save_model
     from nomad_jax.config import get_model_config
     from nomad_jax.models.nomad import init_variables
 
@@ -82,5 +82,4 @@ def main(argv=None) -> None:
         import onnxruntime
 
         result[f"onnxruntime_{onnxruntime.__version__}_cpu"] = _ticks(Policy.from_checkpoint(onnx_dir), args.runs)
-    emit({**result, "reference_pytorch_ms": {"explore_tick": 125, "navigate_tick_10_goals": 360},
-          "peak_rss_mb": round(peak_rss_mb(), 1), **machine()})
+    emit({**result, "peak_rss_mb": round(peak_rss_mb(), 1), **machine()})

@@ -20,39 +20,31 @@ def main(argv=None) -> None:
     args = ap.parse_args(argv)
 
     import jax
-    import numpy as np
+    import jax.numpy as jnp
 
     from nomad_jax.config import get_model_config
-    from nomad_jax.train import create_state
+    from nomad_jax.training.batches import synthetic_batch
     from nomad_jax.training.config import get_train_config
-    from nomad_jax.training.mesh import batch_sharding, make_mesh, replicated
-    from nomad_jax.training.state import make_optimizer
-    from nomad_jax.training.step import train_step
+    from nomad_jax.training.mesh import batch_sharding, make_mesh
+    from nomad_jax.training.state import create_state, make_optimizer
+    from nomad_jax.training.step import make_train_step
 
     cfg = get_train_config("nomad", model=get_model_config(args.preset), batch_size=args.batch_size)
     mesh, tx = make_mesh(), make_optimizer(cfg)
     state, shardings = create_state(cfg, mesh, tx)
-    h, w = cfg.model.image_size
-    rng, b = np.random.default_rng(0), args.batch_size
-    batch = {"obs": rng.integers(0, 255, (b, cfg.model.num_frames, h, w, 3), np.uint8),
-             "goal": rng.integers(0, 255, (b, h, w, 3), np.uint8),
-             "normalized_deltas": rng.uniform(-1, 1, (b, cfg.model.len_traj_pred, 2)).astype(np.float32),
-             "action_mask": np.ones(b, bool), "distance": rng.integers(1, 20, b).astype(np.int32)}
-    batch = jax.device_put(batch, batch_sharding(mesh))
-    step = jax.jit(lambda s, x: train_step(s, x, cfg, tx), donate_argnums=0,
-                   in_shardings=(shardings, batch_sharding(mesh)), out_shardings=(shardings, replicated(mesh)))
+    b, lr = args.batch_size, jnp.float32(cfg.lr)
+    batch = jax.device_put(synthetic_batch(cfg, b), batch_sharding(mesh))
     t = time.perf_counter()
-    compiled = step.lower(state, batch).compile()
+    compiled = make_train_step(cfg, tx, mesh, shardings).lower(state, batch, lr).compile()
     compile_s = time.perf_counter() - t
-    state, m = compiled(state, batch)
+    state, m = compiled(state, batch, lr)
     jax.block_until_ready(m)
     t = time.perf_counter()
     for _ in range(args.steps):
-        state, m = compiled(state, batch)
+        state, m = compiled(state, batch, lr)
     jax.block_until_ready(m)
     dt = time.perf_counter() - t
     emit({"benchmark": "train", "preset": args.preset, "batch_size": b, "steps": args.steps,
           "samples_per_s": round(args.steps * b / dt, 2), "step_s": round(dt / args.steps, 4),
           "compile_s": round(compile_s, 1), "peak_rss_mb": round(peak_rss_mb(), 1),
-          "devices": jax.device_count(), "backend": jax.default_backend(),
-          "reference_pytorch_samples_per_s": 7.6, **machine()})
+          "devices": jax.device_count(), "backend": jax.default_backend(), **machine()})

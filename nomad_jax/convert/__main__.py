@@ -24,7 +24,8 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--parity", metavar="NPZ", help="compare against golden outputs (model_cases.npz layout)")
     args = ap.parse_args(argv)
 
-    from nomad_jax.checkpoint import Normalization, save_model
+    from nomad_jax.artifacts import save_model
+    from nomad_jax.config import Normalization
     from nomad_jax.convert import CheckpointFormatError, CheckpointMismatchError, load_torch_checkpoint
     from nomad_jax.models import count_params
 

@@ -65,7 +65,3 @@ def iter_leaves(tree: dict, prefix: tuple[str, ...] = ()) -> Iterator[tuple[tupl
         else:
             yield prefix + (k,), v
 
-
-def rename_table(params_shapes: dict) -> list[tuple[str, str, tuple[int, ...]]]:
-    """[(flax path 'a/b/kernel', torch key, flax shape)] for every parameter of a `params` tree."""
-    return [("/".join(p), torch_key(p), tuple(x.shape)) for p, x in iter_leaves(params_shapes)]

@@ -6,7 +6,6 @@ import dataclasses
 import re
 from pathlib import Path
 
-import jax
 import numpy as np
 
 from nomad_jax.config import ModelConfig, get_model_config

@@ -77,7 +77,7 @@ def convert_gnm(input_dir: str | Path, output_dir: str | Path, *, dataset_name: 
         raise ValueError(f"no usable trajectory in {input_dir}: {report['skipped']}")
     try:
         write_rlds(output_dir, dataset_name, {s: episodes(s) for s in splits if s not in empty},
-                   conversion_meta=report, overwrite=overwrite,
+                   conversion_meta=report, overwrite=overwrite, inputs=(input_dir,),
                    description=f"{dataset_name} converted from the GNM layout by nomad_jax")
     finally:
         bar.close()

@@ -1,12 +1,15 @@
 """The training / evaluation input pipeline: RLDS episodes -> sampled, labelled, decoded batches.
 
-Layered like Octo's data layer:
-  1. trajectory level: read this process's shard of episodes (frames stay JPEG bytes), and for each
-     episode draw the reference sampler's (current time, goal) pairs and labels with `compute_labels`;
-  2. sample level: shuffle the small encoded samples, pair negatives (goal offset 0) with frames drawn from
-     a shuffled stream of the split's frames (any trajectory, as the reference's goals_index), mix datasets;
-  3. frame level: decode only the 5 frames a sample needs, 4:3 centre crop and resize (`crop_and_resize`,
-     the same function the robot uses), batch, prefetch.
+Named stages, as in Octo's data layer:
+  1. `trajectories`: this process's shard of a dataset's episodes (frames stay JPEG bytes);
+  2. `samples`: for each episode the reference sampler's (current time, goal) pairs and labels
+     (`label_episode` -> `LABEL_FIELDS`), shuffled while small and encoded, negatives (goal offset 0)
+     paired with frames from a shuffled stream of the split's frames (any trajectory, as the reference's
+     goals_index);
+  3. `frame_transform`: decode only the 5 frames a sample needs, 4:3 centre crop and resize
+     (`crop_and_resize`, the same function the robot uses);
+  4. `make_dataset`: mix datasets, decode in parallel, batch, prefetch.
+What the model sees (image size, context, horizon, action statistics) comes from its `ModelConfig`.
 
 Determinism: for a given seed and process count every process sees the same batches on every run
 (seeded shuffles, deterministic parallel maps, goals drawn from NumPy generators keyed by
@@ -26,9 +29,11 @@ Batch layout (B = host-local batch size, T = context_size + 1, (H, W) = image_si
 from __future__ import annotations
 
 import dataclasses
+from typing import Any, NamedTuple
+
 import numpy as np
 
-from nomad_jax.config import ActionStats
+from nomad_jax.config import ModelConfig
 from nomad_jax.data.labels import compute_labels, context_times, sample_goal_offsets, sample_times
 from nomad_jax.data.preprocess import crop_and_resize, decode_jpeg
 from nomad_jax.data.registry import DatasetSpec, resolve
@@ -37,20 +42,36 @@ from nomad_jax.data.tf_setup import import_tf
 
 @dataclasses.dataclass(frozen=True)
 class DataConfig:
+    """How samples are drawn. What the model sees (frames, context, horizon, action normalisation) is
+    the model's: every stage takes a `ModelConfig`."""
+
     datasets: tuple[str, ...] = ("minisim",)  # registry names or TFDS directories
     weights: tuple[float, ...] = ()  # sampling weights; empty: proportional to episode counts
-    image_size: tuple[int, int] = (96, 96)  # (height, width)
-    context_size: int = 3
-    len_traj_pred: int = 8
     waypoint_spacing: int = 1
     max_goal_distance: int = 20
     action_distance_range: tuple[int, int] = (3, 20)
-    action_stats: ActionStats = ActionStats()
     shuffle_buffer: int = 5000
     negative_buffer: int = 1000
     num_parallel_calls: int = -1  # -1: tf.data.AUTOTUNE
     prefetch: int = 2
     ram_budget_gb: float = 4.0
+
+
+class Episodes(NamedTuple):
+    """Stage 1: one process's episodes of one dataset's split (frames still JPEG bytes)."""
+
+    dataset: Any  # tf.data.Dataset of {"images", "position", "yaw", "episode_id"}
+    num_episodes: int
+    split_by_sample: bool  # fewer episodes than processes: every process reads all, samples are dealt out
+
+
+# Per-sample labels drawn from one episode, in the order `tf.numpy_function` returns them:
+# (name, dtype, shape given (context frames T, horizon L)).
+LABEL_FIELDS = (("time", np.int32, lambda T, L: ()), ("goal_time", np.int32, lambda T, L: ()),
+                ("goal_is_negative", np.bool_, lambda T, L: ()), ("ctx", np.int32, lambda T, L: (T,)),
+                ("actions", np.float32, lambda T, L: (L, 2)), ("normalized_deltas", np.float32, lambda T, L: (L, 2)),
+                ("distance", np.int32, lambda T, L: ()), ("action_mask", np.bool_, lambda T, L: ()),
+                ("goal_pos", np.float32, lambda T, L: (2,)))
 
 
 def _get(tree, key: str):
@@ -66,42 +87,37 @@ def _nested(key: str, leaf):
     return out
 
 
-def _label_arrays(cfg: DataConfig, spec: DatasetSpec, seed: int, dataset_index: int):
-    """NumPy: one episode's (position, yaw, visit) -> per-sample times, goal times and labels."""
+def label_episode(cfg: DataConfig, model: ModelConfig, spec: DatasetSpec, seed: int, dataset_index: int):
+    """NumPy: one episode's (position, yaw, visit) -> the `LABEL_FIELDS` arrays of its samples."""
+    T, L = model.num_frames, model.len_traj_pred
 
     def fn(position, yaw, visit):
         n = len(position)
-        times = sample_times(n, context_size=cfg.context_size, waypoint_spacing=cfg.waypoint_spacing,
-                             len_traj_pred=cfg.len_traj_pred, end_slack=spec.end_slack)
+        times = sample_times(n, context_size=model.context_size, waypoint_spacing=cfg.waypoint_spacing,
+                             len_traj_pred=L, end_slack=spec.end_slack)
         rng = np.random.default_rng([seed, dataset_index, int(visit)])
         offsets = sample_goal_offsets(rng, n, times, waypoint_spacing=cfg.waypoint_spacing,
                                       max_goal_distance=cfg.max_goal_distance)
         negative = offsets == 0
         goal_times = times + offsets * cfg.waypoint_spacing  # = time for negatives (goal comes later)
-        labels = [compute_labels(position, yaw, int(t), int(g), bool(neg),
-                                 metric_waypoint_spacing=spec.metric_waypoint_spacing,
-                                 waypoint_spacing=cfg.waypoint_spacing, len_traj_pred=cfg.len_traj_pred,
-                                 max_goal_distance=cfg.max_goal_distance,
-                                 action_distance_range=cfg.action_distance_range, action_stats=cfg.action_stats)
-                  for t, g, neg in zip(times, goal_times, negative)]
-        ctx = np.stack([context_times(int(t), context_size=cfg.context_size,
-                                      waypoint_spacing=cfg.waypoint_spacing) for t in times]) if len(times) \
-            else np.zeros((0, cfg.context_size + 1), np.int64)
-        stack = lambda k, dt, shape: (np.stack([l[k] for l in labels]).astype(dt) if labels  # noqa: E731
-                                      else np.zeros((0,) + shape, dt))
-        return (times.astype(np.int32), goal_times.astype(np.int32), negative, ctx.astype(np.int32),
-                stack("actions", np.float32, (cfg.len_traj_pred, 2)),
-                stack("normalized_deltas", np.float32, (cfg.len_traj_pred, 2)),
-                np.array([l["distance"] for l in labels], np.int32),
-                np.array([l["action_mask"] for l in labels], bool),
-                stack("goal_pos", np.float32, (2,)))
+        rows = [compute_labels(position, yaw, int(t), int(g), bool(neg),
+                               metric_waypoint_spacing=spec.metric_waypoint_spacing,
+                               waypoint_spacing=cfg.waypoint_spacing, len_traj_pred=L,
+                               max_goal_distance=cfg.max_goal_distance,
+                               action_distance_range=cfg.action_distance_range, action_stats=model.action_stats)
+                for t, g, neg in zip(times, goal_times, negative)]
+        for r, t, g, neg in zip(rows, times, goal_times, negative):
+            r.update(time=t, goal_time=g, goal_is_negative=neg,
+                     ctx=context_times(int(t), context_size=model.context_size, waypoint_spacing=cfg.waypoint_spacing))
+        return tuple(np.array([r[k] for r in rows], dt).reshape((len(rows),) + shape(T, L))
+                     for k, dt, shape in LABEL_FIELDS)
 
     return fn
 
 
-def _trajectories(spec: DatasetSpec, split: str, process_index: int, process_count: int):
-    """This process's episodes, their count, and whether the processes split the samples instead: a
-    split with fewer episodes than processes (a small test split) is read whole by every process."""
+def trajectories(spec: DatasetSpec, split: str, process_index: int = 0, process_count: int = 1) -> Episodes:
+    """Stage 1: this process's episodes. A split with fewer episodes than processes (a small test
+    split) is read whole by every process, which then keep disjoint samples (`samples`)."""
     tf, tfds = import_tf()
     builder = tfds.builder_from_directory(spec.path)
     expr = spec.split(split)
@@ -129,19 +145,20 @@ def _trajectories(spec: DatasetSpec, split: str, process_index: int, process_cou
                 "yaw": tf.reshape(tf.cast(_get(steps, spec.yaw_key), tf.float64), [-1]),
                 "episode_id": tf.cast(eid, tf.int64)}
 
-    return ds.map(to_traj), builder.info.splits[sub].num_examples, by_sample
+    return Episodes(ds.map(to_traj), builder.info.splits[sub].num_examples, by_sample)
 
 
-def _samples(cfg: DataConfig, spec: DatasetSpec, dataset_index: int, split: str, seed: int, train: bool,
-             process_index: int, process_count: int):
-    """One dataset's stream of encoded, labelled samples with negatives resolved."""
+def samples(cfg: DataConfig, model: ModelConfig, spec: DatasetSpec, dataset_index: int, split: str, seed: int,
+            train: bool, process_index: int = 0, process_count: int = 1):
+    """Stage 2: one dataset's stream of encoded, labelled samples with negatives resolved, and its
+    episode count."""
     tf, _ = import_tf()
-    trajs, n_eps, by_sample = _trajectories(spec, split, process_index, process_count)
+    eps = trajectories(spec, split, process_index, process_count)
     # Split by sample, every process draws the same labelled stream and keeps every process_count-th.
-    label_fn = _label_arrays(cfg, spec, seed * 1000 + (0 if by_sample else process_index), dataset_index)
-    out_types = (tf.int32, tf.int32, tf.bool, tf.int32, tf.float32, tf.float32, tf.int32, tf.bool, tf.float32)
-    names = ("time", "goal_time", "goal_is_negative", "ctx", "actions", "normalized_deltas", "distance",
-             "action_mask", "goal_pos")
+    label_fn = label_episode(cfg, model, spec, seed * 1000 + (0 if eps.split_by_sample else process_index),
+                             dataset_index)
+    names = [name for name, _, _ in LABEL_FIELDS]
+    out_types = [tf.as_dtype(dt) for _, dt, _ in LABEL_FIELDS]
 
     def expand(visit, tr):
         arrays = dict(zip(names, tf.numpy_function(label_fn, [tr["position"], tr["yaw"], visit], out_types)))
@@ -153,12 +170,13 @@ def _samples(cfg: DataConfig, spec: DatasetSpec, dataset_index: int, split: str,
             "episode_id": tf.fill([s], tr["episode_id"]), "goal_episode_id": tf.fill([s], tr["episode_id"]),
             "dataset_index": tf.fill([s], dataset_index)})
 
-    samples = (trajs.repeat() if train else trajs).enumerate().flat_map(expand)
+    trajs = eps.dataset
+    out = (trajs.repeat() if train else trajs).enumerate().flat_map(expand)
     frames = trajs.repeat().flat_map(lambda tr: tf.data.Dataset.from_tensor_slices({
         "jpeg": tr["images"], "time": tf.range(tf.shape(tr["images"])[0], dtype=tf.int32),
         "episode_id": tf.fill(tf.shape(tr["images"]), tr["episode_id"])}))
     if train:
-        samples = samples.shuffle(cfg.shuffle_buffer, seed=seed)
+        out = out.shuffle(cfg.shuffle_buffer, seed=seed)
         frames = frames.shuffle(cfg.negative_buffer, seed=seed + 1)
 
     def resolve_negative(s, f):
@@ -167,22 +185,46 @@ def _samples(cfg: DataConfig, spec: DatasetSpec, dataset_index: int, split: str,
                 "goal_time": tf.where(neg, f["time"], s["goal_time"]),
                 "goal_episode_id": tf.where(neg, f["episode_id"], s["goal_episode_id"])}
 
-    out = tf.data.Dataset.zip(samples, frames).map(resolve_negative)
-    return (out.shard(process_count, process_index) if by_sample else out), n_eps
+    out = tf.data.Dataset.zip(out, frames).map(resolve_negative)
+    return (out.shard(process_count, process_index) if eps.split_by_sample else out), eps.num_episodes
 
 
-def make_dataset(cfg: DataConfig, split: str, batch_size: int, *, seed: int = 0, train: bool = True,
-                 process_index: int = 0, process_count: int = 1, drop_remainder: bool = True,
+def frame_transform(model: ModelConfig):
+    """Stage 3: an encoded sample -> decoded, cropped and resized frames (the robot's `crop_and_resize`)."""
+    tf, _ = import_tf()
+    size, T, L = tuple(model.image_size), model.num_frames, model.len_traj_pred
+
+    def decode(obs_jpegs, goal_jpeg):
+        obs = np.stack([crop_and_resize(decode_jpeg(b), size) for b in obs_jpegs])
+        return obs, crop_and_resize(decode_jpeg(goal_jpeg), size)
+
+    def fn(s):
+        obs, goal = tf.numpy_function(decode, [s["obs_jpeg"], s["goal_jpeg"]], (tf.uint8, tf.uint8))
+        out = {k: v for k, v in s.items() if not k.endswith("_jpeg")}
+        out["obs"] = tf.ensure_shape(obs, (T,) + size + (3,))
+        out["goal"] = tf.ensure_shape(goal, size + (3,))
+        for k, dt, shape in LABEL_FIELDS:
+            if k in out:
+                out[k] = tf.ensure_shape(out[k], shape(T, L))
+        return out
+
+    return fn
+
+
+def make_dataset(cfg: DataConfig, model: ModelConfig, split: str, batch_size: int, *, seed: int = 0,
+                 train: bool = True, process_index: int = 0, process_count: int = 1, drop_remainder: bool = True,
                  skip_batches: int = 0):
-    """A tf.data.Dataset of host-local batches (layout in the module docstring).
+    """Stage 4: a tf.data.Dataset of host-local batches (layout in the module docstring).
 
     train=True: infinite, shuffled, fresh goals on every pass. train=False: one deterministic pass.
     skip_batches: resume point; skipped before decoding, so the stream continues exactly where a run
     with the same seed stopped, at the cost of reading (not decoding) the skipped samples.
     """
     tf, _ = import_tf()
+    if batch_size < 1:
+        raise ValueError(f"batch size must be >= 1, got {batch_size}")
     specs = [resolve(d) for d in cfg.datasets]
-    streams, sizes = zip(*[_samples(cfg, s, i, split, seed, train, process_index, process_count)
+    streams, sizes = zip(*[samples(cfg, model, s, i, split, seed, train, process_index, process_count)
                            for i, s in enumerate(specs)])
     if len(streams) == 1:
         ds = streams[0]
@@ -192,26 +234,10 @@ def make_dataset(cfg: DataConfig, split: str, batch_size: int, *, seed: int = 0,
             raise ValueError(f"{len(weights)} weights for {len(streams)} datasets")
         ds = tf.data.Dataset.sample_from_datasets(list(streams), weights=weights, seed=seed,
                                                   stop_on_empty_dataset=not train)
-    size = tuple(cfg.image_size)
-
-    def decode(obs_jpegs, goal_jpeg):
-        obs = np.stack([crop_and_resize(decode_jpeg(b), size) for b in obs_jpegs])
-        return obs, crop_and_resize(decode_jpeg(goal_jpeg), size)
-
-    def frame_transform(s):
-        obs, goal = tf.numpy_function(decode, [s["obs_jpeg"], s["goal_jpeg"]], (tf.uint8, tf.uint8))
-        out = {k: v for k, v in s.items() if not k.endswith("_jpeg")}
-        out["obs"] = tf.ensure_shape(obs, (cfg.context_size + 1,) + size + (3,))
-        out["goal"] = tf.ensure_shape(goal, size + (3,))
-        for k, shape in (("actions", (cfg.len_traj_pred, 2)), ("normalized_deltas", (cfg.len_traj_pred, 2)),
-                         ("goal_pos", (2,))):
-            out[k] = tf.ensure_shape(out[k], shape)
-        return out
-
     par = tf.data.AUTOTUNE if cfg.num_parallel_calls < 0 else cfg.num_parallel_calls
     if skip_batches:
         ds = ds.skip(skip_batches * batch_size)
-    ds = ds.map(frame_transform, num_parallel_calls=par, deterministic=True)
+    ds = ds.map(frame_transform(model), num_parallel_calls=par, deterministic=True)
     ds = ds.batch(batch_size, drop_remainder=drop_remainder).prefetch(cfg.prefetch)
     opts = tf.data.Options()
     opts.deterministic = True
@@ -219,7 +245,6 @@ def make_dataset(cfg: DataConfig, split: str, batch_size: int, *, seed: int = 0,
     return ds.with_options(opts)
 
 
-def iterate(cfg: DataConfig, split: str, batch_size: int, **kw):
+def iterate(cfg: DataConfig, model: ModelConfig, split: str, batch_size: int, **kw):
     """NumPy batches (dicts of np.ndarray)."""
-    return make_dataset(cfg, split, batch_size, **kw).as_numpy_iterator()
-
+    return make_dataset(cfg, model, split, batch_size, **kw).as_numpy_iterator()

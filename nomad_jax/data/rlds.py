@@ -15,6 +15,7 @@ from typing import Callable, Iterable, Iterator
 
 import numpy as np
 
+from nomad_jax.artifacts import check_output
 from nomad_jax.data.registry import CONVERSION_FILE
 from nomad_jax.data.tf_setup import import_tf
 
@@ -56,21 +57,18 @@ def make_episode(jpegs: list[bytes], positions: np.ndarray, yaws: np.ndarray, *,
 
 
 def write_rlds(out_dir: str | Path, dataset_name: str, splits: dict[str, Iterable[dict]], *, description: str,
-               conversion_meta: dict | Callable[[], dict], overwrite: bool = False) -> Path:
+               conversion_meta: dict | Callable[[], dict], overwrite: bool = False, inputs: tuple = ()) -> Path:
     """Writes the episodes of each split as a TFDS dataset directory at `out_dir`.
 
     Written into a staging directory beside `out_dir` and moved into place only when complete, so an
     interrupted conversion never leaves a dataset that looks complete. `conversion_meta` (split seed,
     skipped trajectories, spacing, ...) is stored as `nomad_conversion.json` next to `dataset_info.json`;
     it may be filled in by the generators while they run (or be a callable evaluated then), so it is
-    written last.
+    written last. `inputs`: what the episodes are read from; an `out_dir` overlapping one is refused.
     """
     _, tfds = import_tf()
 
-    out_dir = Path(out_dir).absolute()
-    if out_dir.exists() and any(out_dir.iterdir()):
-        if not overwrite:
-            raise FileExistsError(f"{out_dir} is not empty; pass --overwrite to replace it")
+    out_dir = check_output(out_dir, flag="OUT", inputs=inputs, overwrite=overwrite)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
     try:

@@ -19,20 +19,22 @@ from PIL import Image
 
 def episode_frames(dataset: str, split: str = "test", episode: int = 0) -> list[np.ndarray]:
     """uint8 (H, W, 3) frames of one episode, in order."""
-    from nomad_jax.data.pipeline import _trajectories
+    from nomad_jax.data.pipeline import trajectories
     from nomad_jax.data.registry import resolve
 
-    ds, n, _ = _trajectories(resolve(dataset), split, 0, 1)
-    if not 0 <= episode < n:
-        raise ValueError(f"split {split!r} of {dataset!r} has {n} episodes; no episode {episode}")
-    ep = next(iter(ds.skip(episode).take(1).as_numpy_iterator()))
+    eps = trajectories(resolve(dataset), split)
+    if not 0 <= episode < eps.num_episodes:
+        raise ValueError(f"--episode {episode}: split {split!r} of {dataset!r} has episodes 0 ... {eps.num_episodes - 1}")
+    ep = next(iter(eps.dataset.skip(episode).take(1).as_numpy_iterator()))
     return [np.asarray(Image.open(io.BytesIO(b)).convert("RGB")) for b in ep["images"]]
 
 
 def write_map(frames: list[np.ndarray], out: str | Path, every: int = 1) -> Path:
-    out = Path(out)
-    if out.exists() and any(out.iterdir()):
-        raise FileExistsError(f"{out} is not empty")
+    from nomad_jax.artifacts import check_output
+
+    if every < 1:
+        raise ValueError(f"--every must be >= 1, got {every}")
+    out = check_output(out, flag="--out")
     out.mkdir(parents=True, exist_ok=True)
     for i, f in enumerate(frames[::every] + ([] if (len(frames) - 1) % every == 0 else [frames[-1]])):
         Image.fromarray(f).save(out / f"{i}.png")  # the last frame (the goal) is always a node

@@ -1,26 +1,30 @@
 """Evaluators: small classes with `update(params, batch)` / `result()`, shared by the training loop's
-periodic evaluation and `python -m nomad_jax.eval`."""
+periodic evaluation and `python -m nomad_jax.eval`. They are handed what they evaluate (the run's
+objective, the model config) rather than reaching for the training code."""
 
 from __future__ import annotations
 
 import functools
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from nomad_jax.training.config import TrainConfig
-from nomad_jax.training.step import losses
+from nomad_jax.config import ModelConfig
 
 
 class DiffusionEvalLosses:
     """Reference `evaluate_nomad`: unmasked diffusion MSE under random / no / goal masking (one eps and t
-    shared by the three), and `gc_dist_loss`, the distance MSE with the goal shown."""
+    shared by the three), and `gc_dist_loss`, the distance MSE with the goal shown.
 
-    def __init__(self, cfg: TrainConfig, seed: int = 0):
-        self.cfg, self.key = cfg, jax.random.key(seed)
+    `objective(params, batch, rng, train, goal_mask)` -> {"diffusion_mse_unmasked", "dist_sq", ...}, with
+    a `goal_mask_prob` attribute (`training.step.Objective`); hashable, so one program per objective."""
+
+    def __init__(self, objective: Callable, seed: int = 0):
+        self.key = jax.random.key(seed)
         self.sums, self.n = {}, 0
-        self._fn = _diffusion_eval_fn(cfg)
+        self._fn = _diffusion_eval_fn(objective)
 
     def update(self, params, batch) -> None:
         self.key, k = jax.random.split(self.key)
@@ -33,16 +37,16 @@ class DiffusionEvalLosses:
 
 
 @functools.lru_cache(maxsize=8)
-def _diffusion_eval_fn(cfg: TrainConfig):
-    """One compiled program per config, shared by every evaluator instance (EMA and raw weights)."""
+def _diffusion_eval_fn(objective):
+    """One compiled program per objective, shared by every evaluator instance (EMA and raw weights)."""
 
     def fn(params, batch, key):
         b = batch["obs"].shape[0]
-        masks = {"random masking": jax.random.uniform(jax.random.fold_in(key, 1), (b,)) < cfg.goal_mask_prob,
+        masks = {"random masking": jax.random.uniform(jax.random.fold_in(key, 1), (b,)) < objective.goal_mask_prob,
                  "no masking": jnp.zeros(b, bool), "goal masking": jnp.ones(b, bool)}
-        out = {f"diffusion_eval_loss ({k})": losses(params, batch, key, cfg, False, m)["diffusion_mse_unmasked"]
+        out = {f"diffusion_eval_loss ({k})": objective(params, batch, key, False, m)["diffusion_mse_unmasked"]
                for k, m in masks.items()}
-        shown = losses(params, batch, key, cfg, False, masks["no masking"])
+        shown = objective(params, batch, key, False, masks["no masking"])
         out["gc_dist_loss"] = jnp.mean(shown["dist_sq"])
         return out
 
@@ -55,14 +59,14 @@ class SamplingMetrics:
     head's rank correlation and closer-than accuracy, and the spread of `spread_samples` undirected
     samples (multimodality). Keeps per-dataset breakdowns."""
 
-    def __init__(self, cfg: TrainConfig, seed: int = 0, spread_samples: int = 8):
-        self.cfg, self.k, self.rng = cfg, spread_samples, np.random.default_rng(seed)
-        self._run = _sampling_fn(cfg.model)
+    def __init__(self, model: ModelConfig, seed: int = 0, spread_samples: int = 8):
+        self.model, self.k, self.rng = model, spread_samples, np.random.default_rng(seed)
+        self._run = _sampling_fn(model)
         self.rows: list[dict] = []
 
     def _noise(self, b):
-        shape = (b, self.cfg.model.len_traj_pred, self.cfg.model.action_dim)
-        n = self.cfg.model.num_diffusion_iters
+        shape = (b, self.model.len_traj_pred, self.model.action_dim)
+        n = self.model.num_diffusion_iters
         return (self.rng.standard_normal(shape).astype(np.float32),
                 self.rng.standard_normal((n,) + shape).astype(np.float32))
 

@@ -5,7 +5,6 @@ only once the check passed, so a failed export leaves nothing that looks usable)
 from __future__ import annotations
 
 import dataclasses
-import json
 import shutil
 import time
 from pathlib import Path
@@ -14,10 +13,10 @@ import jax
 import numpy as np
 
 from nomad_jax import __version__
-from nomad_jax.checkpoint import load_model
+from nomad_jax.artifacts import EXPORT_FORMAT, check_output, load_model, write_export_json
 from nomad_jax.config import ModelConfig
 from nomad_jax.runtime.graphs import JaxGraphs, num_steps
-from nomad_jax.runtime.onnx_graphs import ENCODER_IO, EXPORT_JSON, FORMAT, SAMPLER_IO
+from nomad_jax.runtime.onnx_graphs import ENCODER_IO, SAMPLER_IO
 
 TOLERANCE = 1e-4
 
@@ -75,9 +74,7 @@ def export_model(checkpoint: str | Path, out: str | Path, fmt: str = "onnx", *, 
                  log=print) -> dict:
     """Exports CHECKPOINT (ours, a training workdir, or one converted from nomad.pth) to OUT; returns the
     `export.json` contents, whose "check" holds the max abs error of every output against JAX."""
-    out = Path(out).absolute()
-    if out.exists() and any(out.iterdir()) and not overwrite:
-        raise FileExistsError(f"{out} is not empty; pass --overwrite to replace it")
+    out = check_output(out, flag="--out", inputs=(checkpoint,), overwrite=overwrite)
     config, variables, norm = load_model(checkpoint)
     specs = Specs(config, num_samples, num_steps(config, num_inference_steps))
     inputs = specs.check_inputs()
@@ -94,12 +91,12 @@ def export_model(checkpoint: str | Path, out: str | Path, fmt: str = "onnx", *, 
         raise ValueError(f"unknown export format {fmt!r}; choose onnx or stablehlo")
     files, got, extra = writer.write(stage, config, variables, specs, num_inference_steps, inputs, log)
     errors = max_errors(got, want, {"encoder": ENCODER_IO[1], "sampler": SAMPLER_IO[1]})
-    meta = {"format": FORMAT, "model": config.to_dict(), "normalization": norm.to_dict(),
+    meta = {"format": EXPORT_FORMAT, "model": config.to_dict(), "normalization": norm.to_dict(),
             "num_steps": specs.num_steps, "num_inference_steps": num_inference_steps,
             "num_samples": num_samples, "graphs": {fmt: files}, "source": str(Path(checkpoint).absolute()),
             "check": {"max_abs_error": errors, "tolerance": tolerance, "passed": max(errors.values()) <= tolerance},
             "export_s": round(time.perf_counter() - t, 1), "nomad_jax": __version__, "jax": jax.__version__, **extra}
-    (stage / EXPORT_JSON).write_text(json.dumps(meta, indent=2))
+    write_export_json(stage, meta)
     if not meta["check"]["passed"]:
         raise RuntimeError(f"exported graphs disagree with JAX beyond {tolerance}: {errors}; "
                            f"the failed export is kept in {stage} for inspection")

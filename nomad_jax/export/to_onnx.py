@@ -19,8 +19,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from nomad_jax.artifacts import EXPORT_FORMAT
 from nomad_jax.runtime.graphs import encoder_fn, sampler_fn
-from nomad_jax.runtime.onnx_graphs import ENCODER_IO, FORMAT, SAMPLER_IO, OnnxGraphs
+from nomad_jax.runtime.onnx_graphs import ENCODER_IO, SAMPLER_IO, OnnxGraphs
 
 OPSET = 18  # Mish and GroupNorm lower cleanly from 18 on
 
@@ -52,7 +53,7 @@ def write(stage: Path, config, variables, specs, num_inference_steps, inputs, lo
         jax2onnx.to_onnx(fn, shapes, model_name=f"nomad_{name}", opset=OPSET, input_names=list(ins),
                          output_names=list(outs), return_mode="file", output_path=str(stage / files[name]))
     # The check runs the files just written, through the runtime's own loader.
-    g = OnnxGraphs(stage, meta={"format": FORMAT, "model": config.to_dict(), "num_steps": specs.num_steps,
+    g = OnnxGraphs(stage, meta={"format": EXPORT_FORMAT, "model": config.to_dict(), "num_steps": specs.num_steps,
                                 "graphs": {"onnx": files}})
     got = {"encoder": g.encode(*inputs["encoder"]), "sampler": (g.sample(*inputs["sampler"]),)}
     from importlib.metadata import version

@@ -10,11 +10,10 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from functools import partial
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
-import flax.linen as nn
 
 from nomad_jax.models.layers import DepthwiseConv2D, MatmulConv2D, group_count, swish
 
@@ -166,5 +165,3 @@ class EfficientNet(nn.Module):
         x = swish(_gn(head, "_bn1")(_conv1x1(head, "_conv_head")(x)))
         return jnp.mean(x, axis=(1, 2))
 
-
-EfficientNetB0 = partial(EfficientNet, width=1.0, depth=1.0)

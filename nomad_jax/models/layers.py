@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import functools
+
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
-import flax.linen as nn
 
 
 def swish(x: jax.Array) -> jax.Array:

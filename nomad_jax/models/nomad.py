@@ -7,9 +7,9 @@ parameter.
 
 from __future__ import annotations
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
-import flax.linen as nn
 import numpy as np
 
 from nomad_jax.config import ModelConfig

@@ -6,10 +6,9 @@ Names mirror the PyTorch layer: `self_attn.in_proj` (q, k, v stacked, one matmul
 
 from __future__ import annotations
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
-import flax.linen as nn
-
 
 _dense = nn.Dense
 

@@ -7,9 +7,9 @@ skip is computed and never used, and every up level upsamples.
 
 from __future__ import annotations
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
-import flax.linen as nn
 
 from nomad_jax.config import ModelConfig
 from nomad_jax.models.layers import MatmulConv1D, MatmulConvTranspose1D, mish

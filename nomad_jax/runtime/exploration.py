@@ -147,14 +147,14 @@ class Explorer:
                 self.nav = TopoNavigator(len(self.route), self.radius, self.close)
             else:
                 return p.explore(), "explore"
-        nodes = list(self.nav.nodes())
-        c, d = p.distances([goal_frame] + [g.frames[self.route[i]] for i in nodes], pad_to=2 * self.radius + 3)
-        if d[0] < self.detect:
+        start = self.nav.nodes().start
+        c, dg, d = p.map_distances(self.nav, [g.frames[i] for i in self.route], extra=[goal_frame])
+        if dg[0] < self.detect:
             self.route = self.nav = None
-            return p.toward(c, d, 0), "goal"
-        _, sg, reached = self.nav.update(d[1:])
+            return p.toward(c, np.concatenate([dg, d]), 0), "goal"
+        _, sg, reached = self.nav.update(d)
         if reached:
             g.arrived(self.route[-1])
             self.route = self.nav = None
             return p.explore(), "explore"
-        return p.toward(c, d, 1 + sg - nodes[0]), "frontier"
+        return p.toward(c, d, 1 + sg - start), "frontier"

@@ -1,9 +1,7 @@
 """The inference graphs from an ONNX export, on ONNX Runtime: the robot path without JAX (Jetson).
 
-Reads what `python -m nomad_jax.export --format onnx` writes:
+Reads what `python -m nomad_jax.export --format onnx` writes (export.json: `nomad_jax.artifacts`):
 
-    DIR/export.json    {"format": "nomad_jax.export/1", "model": ModelConfig, "normalization": {...},
-                        "num_inference_steps": n, "graphs": {"encoder": "encoder.onnx", ...}, "check": {...}}
     DIR/encoder.onnx   obs uint8 (1, T, H, W, 3), goals uint8 (M, H, W, 3), goal_mask bool (M,)
                        -> context (M, D), distance (M,)
     DIR/sampler.onnx   context (1, D), init_noise (K, L, 2), step_noise (n, K, L, 2) -> actions (K, L, 2)
@@ -17,21 +15,11 @@ from pathlib import Path
 
 import numpy as np
 
-from nomad_jax.checkpoint import read_format_json
+from nomad_jax.artifacts import read_export
 from nomad_jax.config import ModelConfig
 
-FORMAT = "nomad_jax.export/1"
-EXPORT_JSON = "export.json"
 ENCODER_IO = (("obs", "goals", "goal_mask"), ("context", "distance"))
 SAMPLER_IO = (("context", "init_noise", "step_noise"), ("actions",))
-
-
-def is_export(directory: str | Path) -> bool:
-    return (Path(directory) / EXPORT_JSON).is_file()
-
-
-def read_export(directory: str | Path) -> dict:
-    return read_format_json(directory, EXPORT_JSON, FORMAT, "export")
 
 
 class OnnxGraphs:
@@ -44,7 +32,7 @@ class OnnxGraphs:
             raise ImportError("running an ONNX export needs onnxruntime: pip install onnxruntime "
                               "(or onnxruntime-gpu / the JetPack wheel)") from e
         directory = Path(directory)
-        self.meta = meta = meta or read_export(directory)
+        meta = meta or read_export(directory)
         if "onnx" not in meta["graphs"]:
             raise ValueError(f"{directory} holds a {sorted(meta['graphs'])} export, not ONNX")
         self.config = ModelConfig.from_dict(meta["model"])

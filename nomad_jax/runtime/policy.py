@@ -17,8 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from nomad_jax.actions import normalized_to_positions, to_metres
-from nomad_jax.checkpoint import Normalization
-from nomad_jax.config import ModelConfig
+from nomad_jax.config import ModelConfig, Normalization
 from nomad_jax.data.preprocess import crop_and_resize
 
 
@@ -114,23 +113,27 @@ class Policy:
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, *, num_inference_steps: int | None = None,
-                        providers: list[str] | None = None, **kw) -> "Policy":
+                        providers: list[str] | None = None, allow_failed_check: bool = False,
+                        **kw) -> "Policy":
         """A model directory (e.g. converted from nomad.pth), a training workdir (EMA weights), or an
-        export (`python -m nomad_jax.export`): ONNX runs on ONNX Runtime with `providers`, StableHLO on JAX."""
-        from nomad_jax.runtime.onnx_graphs import OnnxGraphs, is_export, read_export
+        export (`python -m nomad_jax.export`): ONNX runs on ONNX Runtime with `providers`, StableHLO on JAX.
+        An export whose check against JAX failed is refused unless `allow_failed_check`."""
+        from nomad_jax.artifacts import is_export, read_export
 
         if is_export(path):
+            from nomad_jax.runtime.onnx_graphs import OnnxGraphs
+
             if num_inference_steps is not None:
                 raise ValueError("an export has its number of denoising steps built in; re-export to change it")
-            meta = read_export(path)
+            meta = read_export(path, allow_failed_check)
             if "stablehlo" in meta["graphs"]:
                 from nomad_jax.runtime.graphs import StableHLOGraphs
 
                 graphs = StableHLOGraphs(path, meta)
             else:
                 graphs = OnnxGraphs(path, providers, meta)
-            return cls(graphs, Normalization(**meta["normalization"]), **kw)
-        from nomad_jax.checkpoint import load_model
+            return cls(graphs, Normalization.from_dict(meta["normalization"]), **kw)
+        from nomad_jax.artifacts import load_model
 
         config, variables, norm = load_model(path)
         return cls.from_variables(config, variables, norm, num_inference_steps=num_inference_steps, **kw)
@@ -141,9 +144,13 @@ class Policy:
         self._t = 0.0
 
     def observe(self, frame: np.ndarray, t: float | None = None) -> None:
-        """Adds a camera frame taken at time t (s); without t, frames are taken to come at 4 Hz."""
-        self._t = self._t + 0.25 if t is None else float(t)
-        self.queue.push(frame, self._t)
+        """Adds a camera frame taken at time t (s); without t, frames are taken to come one context
+        spacing apart (the checkpoint's, 0.25 s for 4 Hz data)."""
+        if t is not None and not np.isfinite(t):
+            raise ValueError(f"frame time must be a finite number of seconds, got {t}")
+        t = self._t + self.queue.spacing if t is None else float(t)
+        self.queue.push(frame, t)
+        self._t = t
 
     def _obs(self) -> np.ndarray:
         return self.queue.frames()[None]
@@ -190,6 +197,23 @@ class Policy:
             self.observe(frame, t)
         c, d = self.distances(goal_frames)
         return self.toward(c, d, pick(d, 0, close_threshold) if subgoal is None else int(subgoal))
+
+    def map_distances(self, navigator, images, extra=()) -> tuple[object, np.ndarray, np.ndarray]:
+        """Contexts, and distances from the current context to the `extra` frames (e.g. an exploration
+        goal) and to the navigator's current window of map `images`, encoded at one shape for a whole
+        route: len(extra) + navigator.max_nodes candidates. Returns (contexts, extra distances,
+        window distances); the contexts' rows are extra first, then the window."""
+        extra = list(extra)
+        c, d = self.distances(extra + [images[i] for i in navigator.nodes()], pad_to=len(extra) + navigator.max_nodes)
+        return c, d[:len(extra)], d[len(extra):]
+
+    def navigate_map(self, navigator, images) -> tuple[PolicyOutput, bool]:
+        """One tick along a topological map (simulator, ROS node and exploration routes alike): localise
+        in the window, pick the subgoal, sample toward it. Returns (output, reached the goal node)."""
+        start = navigator.nodes().start
+        c, _, d = self.map_distances(navigator, images)
+        _, sg, reached = navigator.update(d)
+        return self.toward(c, d, sg - start), reached
 
     def toward(self, contexts, distances: np.ndarray, subgoal: int) -> PolicyOutput:
         """Trajectories toward candidate `subgoal`, from contexts already computed by `distances`

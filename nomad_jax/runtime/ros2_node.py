@@ -77,10 +77,7 @@ class NoMaDNode(Node):
         elif self.map is None:
             out = self.policy.explore()
         else:
-            nodes = list(self.nav.nodes())
-            c, d = self.policy.distances([self.map[i] for i in nodes], pad_to=2 * self.nav.radius + 1)
-            _, sg, reached = self.nav.update(d)
-            out = self.policy.toward(c, d, sg - nodes[0])
+            out, reached = self.policy.navigate_map(self.nav, self.map)
         self.pub_wp.publish(Float32MultiArray(data=[float(x) for x in out.waypoint]))
         v, w = (0.0, 0.0) if reached else waypoint_to_command(*map(float, out.waypoint), self.profile)
         cmd = Twist()

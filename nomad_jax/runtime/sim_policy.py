@@ -39,10 +39,7 @@ class NoMaDSimPolicy:
         self.tick += 1
         self.policy.observe(frame, self.tick * self.task.dt)
         if self.nav is not None:
-            nodes = list(self.nav.nodes())
-            c, d = self.policy.distances([self.task.map_images[i] for i in nodes], pad_to=2 * self.radius + 2)
-            _, sg, _ = self.nav.update(d)
-            out = self.policy.toward(c, d, sg - nodes[0])
+            out, _ = self.policy.navigate_map(self.nav, self.task.map_images)
         else:
-            out, self.mode = self.explorer.tick(frame, self.task.goal_image)
+            out, _ = self.explorer.tick(frame, self.task.goal_image)
         return waypoint_to_command(float(out.waypoint[0]), float(out.waypoint[1]), self.profile)

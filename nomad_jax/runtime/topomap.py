@@ -50,8 +50,10 @@ def subgoal(dists: np.ndarray, start: int, threshold: float) -> int:
 
 @dataclasses.dataclass
 class TopoNavigator:
-    """Keeps the localisation state over ticks. `step(distance_fn)` asks for the predicted distances to
-    the window's nodes and returns (closest, subgoal, window start, reached_goal)."""
+    """The localisation state over ticks: `nodes()` is the window of map nodes to compare the current
+    observation against, `update(dists)` takes the predicted distances to them and returns (closest,
+    subgoal, reached_goal). `Policy.navigate_map` runs one tick; every window fits in `max_nodes`, so one
+    compiled encoder shape serves a whole route."""
 
     num_nodes: int
     radius: int = 4
@@ -63,6 +65,11 @@ class TopoNavigator:
         if self.num_nodes < 1:
             raise ValueError("a topological map needs at least one node")
         self.goal = self.num_nodes - 1 if self.goal is None or self.goal < 0 else self.goal
+
+    @property
+    def max_nodes(self) -> int:
+        """The largest window `nodes()` can return: 2 * radius + 2 nodes, or the whole map if smaller."""
+        return min(2 * self.radius + 2, self.goal + 1)
 
     def nodes(self) -> range:
         start, end = window(self.closest, self.radius, self.goal)

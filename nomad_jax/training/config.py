@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-from nomad_jax.config import ModelConfig, get_model_config
+from nomad_jax.config import ModelConfig, from_dict, get_model_config
 from nomad_jax.data.pipeline import DataConfig
 
 
@@ -36,6 +36,11 @@ class TrainConfig:
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "TrainConfig":
+        """What `to_dict` wrote (a run's config.json or checkpoint meta)."""
+        return from_dict(cls, d)
+
 
 def _small_model(**kw) -> ModelConfig:
     return get_model_config("nomad", image_size=(64, 64), encoding_size=128, num_layers=2, num_heads=4,
@@ -47,13 +52,12 @@ PRESETS: dict[str, TrainConfig] = {
     # The reference recipe at batch 256 (per-step warmup + cosine; see docs/training.md).
     "nomad": TrainConfig(data=DataConfig(datasets=("recon", "go_stanford", "cory_hall", "tartan_drive", "sacson"))),
     # The README's main job: a small model on the bundled simulator data, a few minutes on a laptop CPU.
-    "demo": TrainConfig(model=_small_model(), data=DataConfig(datasets=("minisim",), image_size=(64, 64)),
+    "demo": TrainConfig(model=_small_model(), data=DataConfig(datasets=("minisim",)),
                         batch_size=32, steps=300, lr=3e-4, warmup_steps=30, log_every=10, eval_every=150,
                         eval_batches=2, checkpoint_every=100),
     # Seconds: the tests' configuration.
     "tiny": TrainConfig(model=get_model_config("tiny"),
-                        data=DataConfig(datasets=("minisim",), image_size=(32, 32), shuffle_buffer=64,
-                                        negative_buffer=32),
+                        data=DataConfig(datasets=("minisim",), shuffle_buffer=64, negative_buffer=32),
                         batch_size=8, steps=6, lr=1e-3, warmup_steps=2, log_every=1, eval_every=3,
                         eval_batches=1, eval_sampling=False, checkpoint_every=2),
 }

@@ -13,17 +13,6 @@ import argparse
 import json
 
 import jax
-import numpy as np
-
-
-def synthetic_batch(cfg, batch_size: int, seed: int = 0) -> dict:
-    h, w = cfg.model.image_size
-    rng = np.random.default_rng(seed)
-    return {"obs": rng.integers(0, 255, (batch_size, cfg.model.num_frames, h, w, 3), np.uint8),
-            "goal": rng.integers(0, 255, (batch_size, h, w, 3), np.uint8),
-            "normalized_deltas": rng.uniform(-1, 1, (batch_size, cfg.model.len_traj_pred, 2)).astype(np.float32),
-            "action_mask": rng.random(batch_size) < 0.8,
-            "distance": rng.integers(1, 21, batch_size).astype(np.int32)}
 
 
 def parse_args(argv=None):
@@ -43,26 +32,28 @@ def parse_args(argv=None):
 
 def run_check(cfg, steps: int) -> dict:
     """`steps` train steps on this process's rows of the fixed global batch; losses and gradient norms."""
-    from nomad_jax.train import create_state, to_global
-    from nomad_jax.training.mesh import batch_sharding, make_mesh, replicated
+    import jax.numpy as jnp
+
+    from nomad_jax.training.batches import synthetic_batch, to_global
+    from nomad_jax.training.mesh import batch_sharding, make_mesh
     from nomad_jax.training.processes import process_barrier
-    from nomad_jax.training.state import make_optimizer
-    from nomad_jax.training.step import train_step
+    from nomad_jax.training.state import create_state, lr_schedule, make_optimizer
+    from nomad_jax.training.step import make_train_step
 
     mesh, tx = make_mesh(cfg.fsdp), make_optimizer(cfg)
     state, shardings = create_state(cfg, mesh, tx)
     n, i = jax.process_count(), jax.process_index()
     rows = cfg.batch_size // n
     local = {k: v[i * rows:(i + 1) * rows] for k, v in synthetic_batch(cfg, cfg.batch_size).items()}
-    step = jax.jit(lambda s, b: train_step(s, b, cfg, tx), donate_argnums=0,
-                   in_shardings=(shardings, batch_sharding(mesh)), out_shardings=(shardings, replicated(mesh)))
-    step = step.lower(state, to_global(local, batch_sharding(mesh))).compile()
+    batch = to_global(local, batch_sharding(mesh))
+    sched = lr_schedule(cfg)
+    step = make_train_step(cfg, tx, mesh, shardings).lower(state, batch, jnp.float32(0)).compile()
     process_barrier("distributed_check_compiled")
     sharded = sum(not s.is_fully_replicated for s in jax.tree.leaves(shardings.params))
     out = {"processes": n, "devices": jax.device_count(), "fsdp": cfg.fsdp, "sharded_param_leaves": sharded,
            "loss": [], "grad_norm": []}
-    for _ in range(steps):
-        state, m = step(state, to_global(local, batch_sharding(mesh)))
+    for k in range(steps):
+        state, m = step(state, batch, jnp.float32(sched(k)))
         out["loss"].append(float(m["loss"]))
         out["grad_norm"].append(float(m["grad_norm"]))
     return out

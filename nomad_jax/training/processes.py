@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import os
 import signal
+import sys
 
 import jax
 import numpy as np
@@ -27,10 +28,10 @@ def init_distributed(coordinator_address: str | None = None, num_processes: int 
 def _no_persistent_cache_on_cpu() -> None:
     """Multi-process XLA:CPU runs compile every program themselves, never from JAX's persistent cache.
 
-    JAX keys CPU cache entries per process and only process 0 writes them, so in a second run process 0
-    loads its step from the cache while the others compile theirs. A loaded executable runs under another
-    launch id than a freshly compiled one, and the two processes' gloo collectives then wait for each
-    other forever (seen as both workers blocked in the first step's all-reduce, jaxlib 0.12.1).
+    Why: only process 0 writes cache entries, so with a warm cache process 0 would run a loaded
+    executable and the others fresh ones; on XLA:CPU these run under different launch ids and their
+    gloo collectives never meet (jaxlib 0.12.1). Pinned by
+    `test_multi_process_cpu_runs_compile_without_the_persistent_cache`.
     """
     if jax.config.jax_enable_compilation_cache and jax.config.jax_compilation_cache_dir:
         log.warning("multi-process CPU run: JAX's persistent compilation cache is disabled "
@@ -46,9 +47,15 @@ def process_barrier(name: str, timeout_s: float = 1800) -> None:
     """
     if jax.process_count() == 1:
         return
+    _coordination_client().wait_at_barrier(name, int(timeout_s * 1000))
+
+
+def _coordination_client():
+    """JAX's coordination-service client. JAX has no public handle to it (checked on jax 0.11.2 and
+    0.12.1): this is the one place that reaches into `jax._src`."""
     from jax._src import distributed
 
-    distributed.global_state.client.wait_at_barrier(name, int(timeout_s * 1000))
+    return distributed.global_state.client
 
 
 def all_processes(flag: bool) -> bool:
@@ -71,13 +78,29 @@ class Preemption:
     """
 
     def __init__(self):
-        self.notice = self._warned = False
-        if jax.process_count() == 1:
-            signal.signal(signal.SIGTERM, lambda *_: setattr(self, "notice", True))
+        self.notice: str | None = None
+        self._warned = False
+        self._previous: dict = {}
+        if jax.process_count() == 1:  # Ctrl-C too: the first saves and stops, a second one interrupts
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                self._previous[sig] = signal.signal(sig, self._on_signal)
+
+    def _on_signal(self, sig, frame) -> None:
+        if self.notice and sig == signal.SIGINT:
+            raise KeyboardInterrupt
+        self.notice = signal.Signals(sig).name
+        if sig == signal.SIGINT:
+            print("\nCtrl-C: saving after this step (again to stop at once)", file=sys.stderr, flush=True)
+
+    def close(self) -> None:
+        """Gives the signals back to whoever had them before training started."""
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+        self._previous = {}
 
     def reached(self, step: int) -> bool:
         if jax.process_count() == 1:
-            return self.notice
+            return self.notice is not None
         from jax.experimental import multihost_utils
 
         try:

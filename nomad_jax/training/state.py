@@ -1,7 +1,12 @@
-"""Train state, optimiser, learning-rate schedule and EMA."""
+"""Train state, optimiser, learning-rate schedule, EMA, and the sharded state of a run.
+
+The learning rate is an input of the compiled step (computed on the host from `lr_schedule`), not a
+constant inside it: runs that differ only in `steps`, `warmup_steps` or `lr` share one compiled program.
+"""
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import flax.struct
@@ -10,6 +15,7 @@ import jax.numpy as jnp
 import optax
 
 from nomad_jax.training.config import TrainConfig
+from nomad_jax.training.mesh import param_sharding, replicated
 
 
 @flax.struct.dataclass
@@ -32,8 +38,9 @@ def lr_schedule(cfg: TrainConfig) -> optax.Schedule:
 
 
 def make_optimizer(cfg: TrainConfig) -> optax.GradientTransformation:
-    """AdamW (torch defaults: b1 0.9, b2 0.999, eps 1e-8) with weight decay on every parameter."""
-    tx = optax.adamw(lr_schedule(cfg), b1=0.9, b2=0.999, eps=1e-8, weight_decay=cfg.weight_decay)
+    """AdamW (torch defaults: b1 0.9, b2 0.999, eps 1e-8) with weight decay on every parameter, before the
+    learning rate: the step applies `-lr * update` with the lr it is given (optax.adamw, lr factored out)."""
+    tx = optax.chain(optax.scale_by_adam(b1=0.9, b2=0.999, eps=1e-8), optax.add_decayed_weights(cfg.weight_decay))
     if cfg.clip_norm:
         tx = optax.chain(optax.clip_by_global_norm(cfg.clip_norm), tx)
     return tx
@@ -47,3 +54,52 @@ def ema_decay(n: jax.Array, power: float = 0.75, max_decay: float = 0.9999) -> j
 
 def ema_update(ema, params, decay):
     return jax.tree.map(lambda e, p: decay * e + (1.0 - decay) * p, ema, params)
+
+
+def initial_params(cfg: TrainConfig) -> dict:
+    """Fresh weights (seed `cfg.seed`), or those of `cfg.init_from` when they fit the run's model."""
+    from nomad_jax.models.nomad import init_variables
+
+    if not cfg.init_from:
+        return init_variables(cfg.model, cfg.seed)
+    from nomad_jax.artifacts import load_model
+
+    model_cfg, variables, _ = load_model(cfg.init_from)
+    check_same_model(model_cfg, cfg.model, f"--init-from {cfg.init_from}")
+    return variables
+
+
+def check_same_model(theirs, ours, what: str) -> None:
+    """Refuses a model config that differs from the run's, naming every differing field and both values
+    (the CPU/accelerator implementation choices excepted)."""
+    impl = {"depthwise_impl", "encoder_chunk"}
+    diff = [f"model.{f.name} is {getattr(theirs, f.name)!r} there but {getattr(ours, f.name)!r} in this run"
+            for f in dataclasses.fields(ours) if f.name not in impl and getattr(theirs, f.name) != getattr(ours, f.name)]
+    if diff:
+        raise ValueError(f"{what}: " + "; ".join(diff) + " (override those keys or pick a matching preset)")
+
+
+def create_state(cfg: TrainConfig, mesh, tx) -> tuple[TrainState, TrainState]:
+    """(state, its shardings): parameters drawn on the host and placed shard by shard; the rest created
+    sharded by jit(init) from its `eval_shape`."""
+    host = initial_params(cfg)
+    p_shard = param_sharding(mesh, host)
+    params = jax.tree.map(lambda x, s: jax.make_array_from_callback(x.shape, s, lambda i: x[i]), host, p_shard)
+    key = jax.random.key_data(jax.random.key(cfg.seed))
+
+    def init(p):
+        return TrainState(jnp.zeros((), jnp.int32), p, jax.tree.map(jnp.copy, p), tx.init(p), key)
+
+    shardings = state_shardings(jax.eval_shape(init, params), mesh)
+    return jax.jit(init, out_shardings=shardings)(params), shardings
+
+
+def state_shardings(abstract: TrainState, mesh) -> TrainState:
+    p = param_sharding(mesh, abstract.params)
+    opt = jax.tree.map(lambda x: param_sharding(mesh, x) if x.ndim else replicated(mesh), abstract.opt_state)
+    return TrainState(replicated(mesh), p, p, opt, replicated(mesh))
+
+
+def abstract_state(like: TrainState, shardings: TrainState) -> TrainState:
+    """ShapeDtypeStructs of `like` on `shardings`: what a checkpoint restores onto, whatever saved it."""
+    return jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), like, shardings)

@@ -11,14 +11,18 @@ value does not depend on how many devices or processes share it:
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import optax
 
+from nomad_jax.config import ModelConfig
 from nomad_jax.data.preprocess import to_model_input
 from nomad_jax.diffusion import DDPM
 from nomad_jax.models.nomad import NoMaD
 from nomad_jax.training.config import TrainConfig
+from nomad_jax.training.mesh import batch_sharding, replicated
 from nomad_jax.training.state import TrainState, ema_decay, ema_update
 
 
@@ -28,41 +32,70 @@ def masked_mean(values: jax.Array, mask: jax.Array) -> jax.Array:
     return jnp.sum(values * m) / (jnp.sum(m) + 0.01 * values.shape[0])
 
 
-def losses(params, batch: dict, rng: jax.Array, cfg: TrainConfig, train: bool = True,
-           goal_mask: jax.Array | None = None) -> dict[str, jax.Array]:
-    model, ddpm = NoMaD(cfg.model), DDPM(cfg.model.num_diffusion_iters)
-    b = batch["obs"].shape[0]
-    k_mask, k_noise, k_t, k_drop = jax.random.split(rng, 4)
-    if goal_mask is None:
-        goal_mask = jax.random.uniform(k_mask, (b,)) < cfg.goal_mask_prob
-    obs, goal = to_model_input(batch["obs"]), to_model_input(batch["goal"])
-    c = model.apply(params, obs, goal, goal_mask, train, method=NoMaD.encode, rngs={"dropout": k_drop})
-    d_hat = model.apply(params, c, method=NoMaD.predict_distance)
-    x0 = batch["normalized_deltas"]
-    noise = jax.random.normal(k_noise, x0.shape, x0.dtype)
-    t = jax.random.randint(k_t, (b,), 0, cfg.model.num_diffusion_iters)
-    eps_hat = model.apply(params, ddpm.add_noise(x0, noise, t), t, c, method=NoMaD.predict_noise)
-    per_sample = jnp.mean((eps_hat - noise) ** 2, axis=(1, 2))
-    diffusion = masked_mean(per_sample, batch["action_mask"])
-    dist_sq = (d_hat - batch["distance"].astype(d_hat.dtype)) ** 2
-    distance = masked_mean(dist_sq, ~goal_mask)
-    return {"loss": cfg.alpha * distance + (1 - cfg.alpha) * diffusion, "diffusion_loss": diffusion,
-            "dist_loss": distance, "diffusion_mse_unmasked": jnp.mean(per_sample), "dist_sq": dist_sq}
+@dataclasses.dataclass(frozen=True)
+class Objective:
+    """The training objective of a run: `objective(params, batch, rng, train, goal_mask)` -> losses.
+    Frozen and hashable, so evaluators compile one program per objective."""
+
+    model: ModelConfig
+    goal_mask_prob: float = 0.5
+    alpha: float = 1e-4
+
+    @classmethod
+    def of(cls, cfg: TrainConfig) -> "Objective":
+        return cls(cfg.model, cfg.goal_mask_prob, cfg.alpha)
+
+    def __call__(self, params, batch: dict, rng: jax.Array, train: bool = True,
+                 goal_mask: jax.Array | None = None) -> dict[str, jax.Array]:
+        """batch: obs uint8 (B, T, H, W, 3), goal uint8 (B, H, W, 3), normalized_deltas (B, L, 2),
+        action_mask bool (B,), distance int (B,). goal_mask (B,), True hides the goal (default: drawn)."""
+        model, ddpm = NoMaD(self.model), DDPM(self.model.num_diffusion_iters)
+        b = batch["obs"].shape[0]
+        k_mask, k_noise, k_t, k_drop = jax.random.split(rng, 4)
+        if goal_mask is None:
+            goal_mask = jax.random.uniform(k_mask, (b,)) < self.goal_mask_prob
+        obs, goal = to_model_input(batch["obs"]), to_model_input(batch["goal"])
+        c = model.apply(params, obs, goal, goal_mask, train, method=NoMaD.encode, rngs={"dropout": k_drop})
+        d_hat = model.apply(params, c, method=NoMaD.predict_distance)
+        x0 = batch["normalized_deltas"]
+        noise = jax.random.normal(k_noise, x0.shape, x0.dtype)
+        t = jax.random.randint(k_t, (b,), 0, self.model.num_diffusion_iters)
+        eps_hat = model.apply(params, ddpm.add_noise(x0, noise, t), t, c, method=NoMaD.predict_noise)
+        per_sample = jnp.mean((eps_hat - noise) ** 2, axis=(1, 2))
+        diffusion = masked_mean(per_sample, batch["action_mask"])
+        dist_sq = (d_hat - batch["distance"].astype(d_hat.dtype)) ** 2
+        distance = masked_mean(dist_sq, ~goal_mask)
+        return {"loss": self.alpha * distance + (1 - self.alpha) * diffusion, "diffusion_loss": diffusion,
+                "dist_loss": distance, "diffusion_mse_unmasked": jnp.mean(per_sample), "dist_sq": dist_sq}
 
 
-def train_step(state: TrainState, batch: dict, cfg: TrainConfig, tx) -> tuple[TrainState, dict]:
+def train_step(state: TrainState, batch: dict, lr: jax.Array, objective: Objective, tx, ema_power: float = 0.75,
+               ema_max_decay: float = 0.9999) -> tuple[TrainState, dict]:
     rng = jax.random.wrap_key_data(state.rng)
     rng, step_rng = jax.random.split(rng)
     step_rng = jax.random.fold_in(step_rng, state.step)
 
     def loss_fn(params):
-        out = losses(params, batch, step_rng, cfg)
+        out = objective(params, batch, step_rng)
         return out["loss"], out
 
     grads, metrics = jax.grad(loss_fn, has_aux=True)(state.params)
     metrics = {k: v for k, v in metrics.items() if k != "dist_sq"}
     updates, opt_state = tx.update(grads, state.opt_state, state.params)
+    updates = jax.tree.map(lambda u: -lr * u, updates)
     params = optax.apply_updates(state.params, updates)
-    ema = ema_update(state.ema_params, params, ema_decay(state.step, cfg.ema_power, cfg.ema_max_decay))
+    ema = ema_update(state.ema_params, params, ema_decay(state.step, ema_power, ema_max_decay))
     metrics = {**metrics, "grad_norm": optax.global_norm(grads)}
     return TrainState(state.step + 1, params, ema, opt_state, jax.random.key_data(rng)), metrics
+
+
+def make_train_step(cfg: TrainConfig, tx, mesh, shardings: TrainState):
+    """The jitted, sharded step `(state, global batch, lr) -> (state, metrics)`, state donated. Training,
+    the benchmark and the distributed check all run this one."""
+    objective = Objective.of(cfg)
+
+    def step(state, batch, lr):
+        return train_step(state, batch, lr, objective, tx, cfg.ema_power, cfg.ema_max_decay)
+
+    return jax.jit(step, donate_argnums=0, in_shardings=(shardings, batch_sharding(mesh), replicated(mesh)),
+                   out_shardings=(shardings, replicated(mesh)))

@@ -1,0 +1,231 @@
+"""Every directory nomad_jax writes, its layout and its readers, in one place.
+
+Model directory (`python -m nomad_jax.convert`, fine-tuning input, evaluation, runtime, export):
+    DIR/model.json    {"format": "nomad_jax.model/1", "model": ModelConfig, "normalization": {...}, "source": ...}
+    DIR/params/       orbax StandardCheckpointer tree {"params": ...}
+Run directory (`python -m nomad_jax.train --workdir`):
+    WORKDIR/config.json         the TrainConfig, written once the run's state exists
+    WORKDIR/metrics.jsonl       one object per logged step; WORKDIR/tensorboard/
+    WORKDIR/checkpoints/<step>/state   TrainState (params, EMA params, optimizer state, step, RNG)
+    WORKDIR/checkpoints/<step>/meta    JSON: format, train config, model config, normalisation, datasets
+Export directory (`python -m nomad_jax.export`, ONNX or StableHLO):
+    DIR/export.json   {"format": "nomad_jax.export/1", "model": ..., "normalization": ..., "graphs": {...},
+                       "check": {"passed": ...}}, next to the graph files it names.
+
+Imports neither JAX nor orbax at module level: the ONNX runtime path reads export directories with
+NumPy alone.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from nomad_jax.config import ModelConfig, Normalization
+
+MODEL_FORMAT = "nomad_jax.model/1"
+MODEL_JSON = "model.json"
+RUN_FORMAT = "nomad_jax.train/1"
+RUN_CONFIG = "config.json"
+RUN_METRICS = "metrics.jsonl"
+CHECKPOINTS = "checkpoints"
+CHECKPOINT_ITEMS = ("state", "meta")
+EXPORT_FORMAT = "nomad_jax.export/1"
+EXPORT_JSON = "export.json"
+
+log = logging.getLogger(__name__)
+
+
+# -- outputs ------------------------------------------------------------------------------------------
+def _inside(a: Path, b: Path) -> bool:
+    """Whether a is b or lies inside it (both resolved)."""
+    return a == b or b in a.parents
+
+
+def check_output(out: str | Path, *, flag: str, inputs: tuple = (), overwrite: bool = False) -> Path:
+    """The absolute output directory `out` of a command, refused (one line naming `flag`) when it is a
+    file, when it is non-empty and `overwrite` is off, or when it is, contains or lies inside one of
+    `inputs` (so no output can delete or overwrite what it reads)."""
+    path = Path(out).absolute()
+    real = Path(os.path.realpath(path))
+    for src in inputs:
+        if src is None:
+            continue
+        s = Path(os.path.realpath(Path(src).absolute()))
+        if _inside(real, s) or _inside(s, real):
+            raise ValueError(f"{flag} {out} overlaps the input {src}; choose an output outside every input")
+    if path.exists() and not path.is_dir():
+        raise ValueError(f"{flag} {out} is a file, not a directory")
+    if path.is_dir() and any(path.iterdir()) and not overwrite:
+        raise FileExistsError(f"{flag} {out} is not empty; pass --overwrite to replace it or choose another")
+    return path
+
+
+def read_format_json(directory: str | Path, name: str, fmt: str, kind: str) -> dict:
+    """DIR/name parsed, refused unless its "format" is `fmt`."""
+    path = Path(directory) / name
+    if not path.is_file():
+        raise FileNotFoundError(f"{directory} is not a nomad_jax {kind}: no {name}")
+    try:
+        meta = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise ValueError(f"{path} is not valid JSON ({e})") from e
+    if not isinstance(meta, dict) or meta.get("format") != fmt:
+        got = meta.get("format") if isinstance(meta, dict) else None
+        raise ValueError(f"{path}: unsupported format {got!r}, expected {fmt!r}")
+    return meta
+
+
+def _json(obj: Any) -> str:
+    """Strict JSON: a NaN or infinity is an error here, never a non-standard token in a file."""
+    return json.dumps(obj, indent=2, allow_nan=False)
+
+
+# -- model directories --------------------------------------------------------------------------------
+def is_model_dir(directory: str | Path) -> bool:
+    return (Path(directory) / MODEL_JSON).is_file()
+
+
+def save_model(directory: str | Path, config: ModelConfig, variables: dict, *,
+               normalization: Normalization = Normalization(), source: str = "",
+               overwrite: bool = False) -> Path:
+    """Writes `variables` ({'params': ...}) and the config. Refuses a non-empty target unless `overwrite`."""
+    import jax
+    import orbax.checkpoint as ocp
+
+    directory = check_output(directory, flag="--out", overwrite=overwrite)
+    meta = _json({"format": MODEL_FORMAT, "model": config.to_dict(), "normalization": normalization.to_dict(),
+                  "source": source})
+    directory.mkdir(parents=True, exist_ok=True)
+    tree = {"params": jax.tree.map(np.asarray, variables["params"])}
+    ckptr = ocp.StandardCheckpointer()
+    ckptr.save(directory / "params", tree, force=overwrite)
+    ckptr.wait_until_finished()
+    (directory / MODEL_JSON).write_text(meta)
+    return directory
+
+
+def read_model_json(directory: str | Path) -> tuple[ModelConfig, Normalization, dict]:
+    meta = read_format_json(directory, MODEL_JSON, MODEL_FORMAT, "model directory")
+    return ModelConfig.from_dict(meta["model"]), Normalization.from_dict(meta.get("normalization", {})), meta
+
+
+def load_model(directory: str | Path, use_ema: bool = True) -> tuple[ModelConfig, dict, Normalization]:
+    """(config, {'params': numpy tree}, normalization) of a model directory or of a run directory (its
+    latest checkpoint; the EMA weights unless `use_ema=False`)."""
+    import jax
+    import orbax.checkpoint as ocp
+
+    directory = Path(directory).absolute()
+    if not is_model_dir(directory) and is_run_dir(directory):
+        state, meta = restore_numpy(directory)
+        config = ModelConfig.from_dict(meta["model"])
+        params = state["ema_params" if use_ema else "params"]["params"]
+        norm = Normalization.from_dict(meta["normalization"])
+    else:
+        config, norm, _ = read_model_json(directory)
+        params = jax.tree.map(np.asarray, ocp.StandardCheckpointer().restore(directory / "params")["params"])
+    check_params(config, params, directory)
+    return config, {"params": params}, norm
+
+
+def check_params(config: ModelConfig, params: dict, where: str | Path) -> None:
+    """Refuses parameters whose names or shapes differ from what `config` builds, or that are not finite."""
+    import jax
+
+    from nomad_jax.models.nomad import param_shapes
+
+    want = param_shapes(config)["params"]
+    want_s = {jax.tree_util.keystr(k): tuple(v.shape) for k, v in jax.tree_util.tree_leaves_with_path(want)}
+    leaves = dict((jax.tree_util.keystr(k), v) for k, v in jax.tree_util.tree_leaves_with_path(params))
+    got_s = {k: tuple(np.shape(v)) for k, v in leaves.items()}
+    bad = sorted(f"{k}: checkpoint {got_s.get(k)}, config {want_s.get(k)}"
+                 for k in set(want_s) | set(got_s) if want_s.get(k) != got_s.get(k))
+    if bad:
+        raise ValueError(f"parameters in {where} do not match its model config:\n  " + "\n  ".join(bad))
+    nonfinite = [k for k, v in leaves.items() if not np.all(np.isfinite(np.asarray(v)))]
+    if nonfinite:
+        raise ValueError(f"parameters in {where} are not finite (NaN or inf) in {len(nonfinite)} tensor(s): "
+                         f"{', '.join(sorted(nonfinite)[:5])}")
+
+
+# -- run directories ----------------------------------------------------------------------------------
+def is_run_dir(directory: str | Path) -> bool:
+    return (Path(directory) / CHECKPOINTS).is_dir()
+
+
+def checkpoint_dir(workdir: str | Path) -> Path:
+    return Path(workdir).absolute() / CHECKPOINTS
+
+
+def read_run_config(workdir: str | Path) -> dict:
+    """The TrainConfig (as a dict) that trained the latest checkpoint of a run."""
+    _, meta = restore_numpy(workdir, state=False)
+    return meta["train_config"]
+
+
+def restore_readable(manager, restore, where: Path, step: int | None = None):
+    """(step, restore(step)) for the newest checkpoint of an orbax `manager` that reads back (or exactly
+    `step`). An unreadable one (a truncated array file, a missing _METADATA) is named in a warning and
+    the previous complete one is used instead; never silently."""
+    steps = [step] if step is not None else sorted(manager.all_steps(), reverse=True)
+    if not steps:
+        raise FileNotFoundError(f"no checkpoint in {where}")
+    errors = []
+    for s in steps:
+        try:
+            return s, restore(s)
+        except Exception as e:  # orbax / tensorstore raise many types for a damaged step
+            first = (str(e).strip().splitlines() or [type(e).__name__])[0][:200]
+            errors.append(f"step {s}: {type(e).__name__}: {first}")
+            if step is None and s != steps[-1]:
+                log.warning("checkpoint step %d in %s is unreadable (%s); falling back to an earlier step",
+                            s, where, errors[-1])
+    raise ValueError(f"no readable checkpoint in {where}: " + "; ".join(errors))
+
+
+def restore_numpy(workdir: str | Path, step: int | None = None, state: bool = True) -> tuple[dict | None, dict]:
+    """(state tree as NumPy, meta) of a run's checkpoint (the newest readable one unless `step`)."""
+    import jax
+    import orbax.checkpoint as ocp
+
+    where = checkpoint_dir(workdir)
+    mgr = ocp.CheckpointManager(where, item_names=CHECKPOINT_ITEMS)
+
+    def restore(s):
+        meta = mgr.restore(s, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+        if not state:
+            return None, meta
+        items = mgr.item_metadata(s)["state"]
+        target = jax.tree.map(lambda m: ocp.ArrayRestoreArgs(restore_type=np.ndarray) if hasattr(m, "shape")
+                              else None, items)
+        tree = mgr.restore(s, args=ocp.args.Composite(state=ocp.args.PyTreeRestore(restore_args=target)))
+        return tree["state"], meta
+
+    try:
+        return restore_readable(mgr, restore, where, step)[1]
+    finally:
+        mgr.close()
+
+
+# -- export directories -------------------------------------------------------------------------------
+def is_export(directory: str | Path) -> bool:
+    return (Path(directory) / EXPORT_JSON).is_file()
+
+
+def read_export(directory: str | Path, allow_failed_check: bool = False) -> dict:
+    """export.json of an export; one whose check against JAX failed is refused unless asked for."""
+    meta = read_format_json(directory, EXPORT_JSON, EXPORT_FORMAT, "export")
+    if not meta.get("check", {}).get("passed", False) and not allow_failed_check:
+        raise ValueError(f"{directory}: this export failed its check against JAX ({meta.get('check')}); "
+                         "pass allow_failed_check=True to load it anyway")
+    return meta
+
+
+def write_export_json(directory: Path, meta: dict) -> None:
+    (Path(directory) / EXPORT_JSON).write_text(_json(meta))

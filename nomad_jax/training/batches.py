@@ -1,0 +1,42 @@
+"""What the train step eats: host-local batches from the data pipeline (or synthetic ones), assembled
+into global arrays over the mesh."""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+
+from nomad_jax.training.config import TrainConfig
+
+MODEL_KEYS = ("obs", "goal", "normalized_deltas", "action_mask", "distance")
+
+
+def local_batch_size(cfg: TrainConfig) -> int:
+    n = jax.process_count()
+    if cfg.batch_size < 1 or cfg.batch_size % n:
+        raise ValueError(f"batch_size {cfg.batch_size} must be a positive multiple of the {n} processes")
+    return cfg.batch_size // n
+
+
+def make_batches(cfg: TrainConfig, split: str, train: bool, skip: int = 0):
+    """This process's NumPy batches of `split` (the run's model decides frames and labels)."""
+    from nomad_jax.data.pipeline import iterate
+
+    return iterate(cfg.data, cfg.model, split, local_batch_size(cfg), seed=cfg.seed, train=train,
+                   process_index=jax.process_index(), process_count=jax.process_count(), skip_batches=skip)
+
+
+def to_global(batch: dict, sharding) -> dict:
+    """The model's inputs of a host-local batch as global arrays (every process passes its own rows)."""
+    return {k: jax.make_array_from_process_local_data(sharding, batch[k]) for k in MODEL_KEYS}
+
+
+def synthetic_batch(cfg: TrainConfig, batch_size: int, seed: int = 0) -> dict:
+    """A fixed random batch of the model's inputs (benchmarks, the distributed check)."""
+    h, w = cfg.model.image_size
+    rng = np.random.default_rng(seed)
+    return {"obs": rng.integers(0, 255, (batch_size, cfg.model.num_frames, h, w, 3), np.uint8),
+            "goal": rng.integers(0, 255, (batch_size, h, w, 3), np.uint8),
+            "normalized_deltas": rng.uniform(-1, 1, (batch_size, cfg.model.len_traj_pred, 2)).astype(np.float32),
+            "action_mask": rng.random(batch_size) < 0.8,
+            "distance": rng.integers(1, 21, batch_size).astype(np.int32)}

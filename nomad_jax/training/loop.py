@@ -1,0 +1,221 @@
+"""The training loop, top to bottom: mesh -> state (eval_shape -> shard -> jit(init)) -> restore ->
+compiled step -> data -> steps, with logging, periodic evaluation and checkpoints.
+
+Host syncs happen only where the host needs a value: at log, eval and checkpoint steps. There the loss
+is checked, so a NaN stops the run before it is logged or saved (big_vision does the same); a NaN in
+between is caught by a flag kept on the device, never by a per-step read that would stall the input
+pipeline behind the step.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+from typing import Callable, Iterator
+
+import jax
+import jax.numpy as jnp
+
+from nomad_jax.artifacts import RUN_CONFIG, RUN_FORMAT, RUN_METRICS, checkpoint_dir
+from nomad_jax.config import Normalization
+from nomad_jax.training.batches import make_batches, to_global
+from nomad_jax.training.checkpoints import Checkpointer
+from nomad_jax.training.config import TrainConfig
+from nomad_jax.training.mesh import batch_sharding, make_mesh
+from nomad_jax.training.processes import Preemption, all_processes, process_barrier
+from nomad_jax.training.state import abstract_state, create_state, lr_schedule, make_optimizer
+from nomad_jax.training.step import Objective, make_train_step
+
+log = logging.getLogger(__name__)
+
+
+def run_meta(cfg: TrainConfig) -> dict:
+    """What every checkpoint of the run carries: the configs and the units of its data."""
+    from nomad_jax.data.registry import resolve
+
+    spec = resolve(cfg.data.datasets[0])
+    norm = Normalization(metric_waypoint_spacing=spec.metric_waypoint_spacing,
+                         waypoint_spacing=cfg.data.waypoint_spacing)
+    return {"format": RUN_FORMAT, "model": cfg.model.to_dict(), "normalization": norm.to_dict(),
+            "train_config": json.loads(json.dumps(cfg.to_dict(), default=list)),
+            "datasets": list(cfg.data.datasets)}
+
+
+class Logger:
+    """metrics.jsonl (one object per logged step), TensorBoard scalars, optional W&B; process 0 only."""
+
+    def __init__(self, workdir: Path, cfg: TrainConfig, use_wandb: bool):
+        self.on = jax.process_index() == 0
+        self.file = open(Path(workdir) / RUN_METRICS, "a") if self.on else None
+        self.tb = self.wandb = None
+        if self.on:
+            from tensorboardX import SummaryWriter
+
+            self.tb = SummaryWriter(str(Path(workdir) / "tensorboard"))
+            if use_wandb:
+                import wandb
+
+                self.wandb = wandb.init(project="nomad_jax", config=cfg.to_dict(), dir=str(workdir))
+
+    def log(self, step: int, metrics: dict) -> None:
+        if not self.on:
+            return
+        self.file.write(json.dumps({"step": step, **metrics}) + "\n")
+        self.file.flush()
+        for k, v in metrics.items():
+            self.tb.add_scalar(k, v, step)
+        self.tb.flush()
+        if self.wandb:
+            self.wandb.log(metrics, step=step)
+
+    def close(self) -> None:
+        if self.file:
+            self.file.close()
+            self.tb.close()
+        if self.wandb:
+            self.wandb.finish()
+
+
+def evaluate(cfg: TrainConfig, params, sharding) -> dict:
+    """Test-split metrics with the reference's names, on the given (EMA) weights."""
+    from nomad_jax.evaluation.evaluators import DiffusionEvalLosses, SamplingMetrics
+
+    losses_ev = DiffusionEvalLosses(Objective.of(cfg))
+    sampling = SamplingMetrics(cfg.model) if cfg.eval_sampling and jax.process_count() == 1 else None
+    batches = make_batches(cfg, "test", train=False)
+    for _ in range(cfg.eval_batches):
+        batch = next(batches, None)
+        if not all_processes(batch is not None):
+            break
+        losses_ev.update(params, to_global(batch, sharding))
+        if sampling is not None:
+            sampling.update(params, batch)
+    out = {**losses_ev.result(), **(sampling.result() if sampling is not None else {})}
+    return {f"{k} (test)": v for k, v in out.items() if k != "num_samples"}
+
+
+@dataclasses.dataclass
+class Run:
+    """What the loop needs besides the state: the compiled step and everything it reports to."""
+
+    cfg: TrainConfig
+    step_fn: Callable  # (state, global batch, lr) -> (state, metrics)
+    batches: Iterator[dict]  # global batches
+    ckpt: Checkpointer
+    meta: dict
+    logger: Logger
+    preemption: Preemption
+    evaluate: Callable[[object], dict]  # state -> test metrics
+    progress: object = None  # tqdm-like: update(n), set_postfix(**kw)
+
+
+def loop(run: Run, state, start: int, end: int) -> dict:
+    """Steps start..end. Logs every `log_every`, evaluates every `eval_every` and at the last step,
+    checkpoints every `checkpoint_every` and at `end`; stops cleanly on preemption, loudly on NaN.
+    Returns the last logged record."""
+    cfg, last = run.cfg, {}
+    sched = lr_schedule(cfg)
+    nonfinite = jnp.zeros((), bool)
+    timed_s, timed_steps, t0 = 0.0, 0, time.perf_counter()
+    for step in range(start, end):
+        state, metrics = run.step_fn(state, next(run.batches), jnp.float32(sched(step)))
+        done = step + 1
+        nonfinite = nonfinite | ~jnp.isfinite(metrics["loss"])
+        logging_ = done % cfg.log_every == 0 or done == cfg.steps
+        evaluating = done % cfg.eval_every == 0 or done == cfg.steps
+        preempted = run.preemption.reached(done)
+        saving = run.ckpt.should_save(done) or done == end or preempted
+        timed_steps += 1
+        if logging_ or evaluating or saving:
+            if bool(nonfinite):  # the one host sync of this step
+                run.ckpt.wait()
+                raise FloatingPointError(
+                    f"loss is {float(metrics['loss'])} at step {done} (non-finite since the last check); stopped "
+                    f"without saving. The last good checkpoint is step {run.ckpt.latest_step()} in {run.ckpt.dir}")
+            timed_s += time.perf_counter() - t0
+        if logging_ or evaluating:
+            rec = {k: float(v) for k, v in metrics.items()} | {"lr": float(sched(step))}
+            rec["samples_per_s"] = cfg.batch_size * timed_steps / max(timed_s, 1e-9)
+            timed_s, timed_steps = 0.0, 0
+            if evaluating:
+                rec |= run.evaluate(state)
+            run.logger.log(done, rec)
+            last = rec
+            if run.progress is not None:
+                run.progress.set_postfix(loss=f"{rec['loss']:.4f}", diff=f"{rec['diffusion_loss']:.4f}",
+                                         dist=f"{rec['dist_loss']:.2f}", sps=f"{rec['samples_per_s']:.1f}")
+        if saving:
+            run.ckpt.save(done, state, run.meta, force=done == end or preempted)
+        if logging_ or evaluating or saving:
+            t0 = time.perf_counter()
+        if run.progress is not None:
+            run.progress.update(1)
+        if preempted:
+            print(f"\npreempted ({run.preemption.notice or 'SIGTERM'}): saved step {done}, exiting", file=sys.stderr)
+            break
+    return last
+
+
+def _set_aside_unreadable(ckpt: Checkpointer, restored: int) -> None:
+    """Steps newer than the one restored could not be read: move them aside (never delete them), so the
+    resumed run can save those step numbers again."""
+    for s in [s for s in ckpt.manager.all_steps() if s > restored]:
+        src = ckpt.dir / str(s)
+        dst = ckpt.dir / f"unreadable-{s}-{int(time.time())}"
+        if jax.process_index() == 0 and src.exists():
+            src.rename(dst)
+            log.warning("moved the unreadable checkpoint %s aside to %s", src, dst)
+    process_barrier("unreadable_checkpoints_moved")
+    ckpt.manager.reload()
+
+
+def train(cfg: TrainConfig, workdir: str | Path, resume: bool, use_wandb: bool = False,
+          stop_at: int | None = None) -> dict:
+    """Runs (or continues) the run in `workdir` to cfg.steps (or stops after step `stop_at`, as if
+    preempted there). Returns the last logged metrics."""
+    from tqdm import tqdm
+
+    workdir = Path(workdir)
+    mesh = make_mesh(cfg.fsdp)
+    tx = make_optimizer(cfg)
+    state, shardings = create_state(cfg, mesh, tx)
+    ckpt = None
+    if resume and checkpoint_dir(workdir).is_dir():
+        ckpt = Checkpointer(workdir, cfg.keep_checkpoints, cfg.checkpoint_every)
+        if ckpt.latest_step() is not None:
+            restored, state, _ = ckpt.restore(abstract_state(state, shardings))
+            _set_aside_unreadable(ckpt, restored)
+    start = int(state.step)
+    sharding = batch_sharding(mesh)
+    local = make_batches(cfg, "train", train=True, skip=start)
+    first = next(local)
+    compiled = make_train_step(cfg, tx, mesh, shardings).lower(state, to_global(first, sharding),
+                                                               jnp.float32(0)).compile()
+    process_barrier("train_step_compiled")  # compile everywhere first, then line up (see process_barrier)
+    # Only now that state, data and step exist does the run write anything: a failed start leaves no
+    # half-made run behind to refuse the retry.
+    ckpt = ckpt or Checkpointer(workdir, cfg.keep_checkpoints, cfg.checkpoint_every)
+    if jax.process_index() == 0:
+        (workdir / RUN_CONFIG).write_text(json.dumps(cfg.to_dict(), indent=2, default=list))
+
+    def batches():
+        yield to_global(first, sharding)
+        for b in local:
+            yield to_global(b, sharding)
+
+    stop = Preemption()
+    logger = Logger(workdir, cfg, use_wandb)
+    bar = tqdm(total=cfg.steps, initial=start, desc="train", unit="step", disable=jax.process_index() != 0)
+    run = Run(cfg, compiled, batches(), ckpt, run_meta(cfg), logger, stop,
+              lambda s: evaluate(cfg, s.ema_params, sharding), bar)
+    try:
+        return loop(run, state, start, min(stop_at or cfg.steps, cfg.steps))
+    finally:
+        bar.close()
+        ckpt.close()
+        logger.close()
+        stop.close()
