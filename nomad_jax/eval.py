@@ -16,14 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
+from nomad_jax.cli import positive_int
+
 REFERENCE_DEFAULTS = "model directory: its model config with the reference's goal_mask_prob 0.5 and alpha 1e-4"
-
-
-def _positive(text: str) -> int:
-    v = int(text)
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {v}")
-    return v
 
 
 def parse_args(argv=None):
@@ -32,14 +27,14 @@ def parse_args(argv=None):
     ap.add_argument("--checkpoint", required=True, help="model directory or training workdir")
     ap.add_argument("--data", action="append", help="registry name or TFDS dir (default: the run's datasets)")
     ap.add_argument("--split", default="test")
-    ap.add_argument("--num-batches", type=_positive, default=4)
-    ap.add_argument("--batch-size", type=_positive, default=16)
+    ap.add_argument("--num-batches", type=positive_int, default=4)
+    ap.add_argument("--batch-size", type=positive_int, default=16)
     ap.add_argument("--pictures", type=int, default=4, help="examples drawn with 30 + 30 samples (0: none)")
     from nomad_jax.sim.benchmark import BENCHMARKS
 
     ap.add_argument("--sim", action="append", choices=sorted(BENCHMARKS),
                     help="simulator benchmark(s) to run closed-loop")
-    ap.add_argument("--sim-episodes", type=_positive)
+    ap.add_argument("--sim-episodes", type=positive_int)
     ap.add_argument("--out", default="eval_out")
     return ap.parse_args(argv)
 
@@ -82,15 +77,16 @@ def offline(args, cfg, variables, out: Path, tag: str) -> dict:
 
     datasets = list(cfg.data.datasets)
     sampling, diffusion = SamplingMetrics(cfg.model), DiffusionEvalLosses(Objective.of(cfg))
-    batches = iterate(cfg.data, cfg.model, args.split, args.batch_size, seed=0, train=False, drop_remainder=False)
     first = None
-    for i, batch in enumerate(tqdm(batches, total=args.num_batches, desc=f"eval {tag}", unit="batch")):
-        if i >= args.num_batches:
-            break
-        first = first or batch
-        sampling.update(variables, batch)
-        diffusion.update(variables, {k: batch[k] for k in ("obs", "goal", "normalized_deltas", "action_mask",
-                                                           "distance")})
+    with iterate(cfg.data, cfg.model, args.split, args.batch_size, seed=0, train=False,
+                 drop_remainder=False) as batches:
+        for i, batch in enumerate(tqdm(batches, total=args.num_batches, desc=f"eval {tag}", unit="batch")):
+            if i >= args.num_batches:
+                break
+            first = first or batch
+            sampling.update(variables, batch)
+            diffusion.update(variables, {k: batch[k] for k in ("obs", "goal", "normalized_deltas",
+                                                               "action_mask", "distance")})
     if first is None:
         raise SystemExit(f"error: --split {args.split!r} of {datasets} yielded no batch")
     if args.pictures > 0:
@@ -140,6 +136,20 @@ def main(argv=None) -> int:
         cfg, source = eval_config(ckpt, next(iter(variants.values()))[0], args.data)
     except (FileNotFoundError, ValueError) as e:
         print(f"error: --checkpoint {ckpt}: {e}", file=sys.stderr)
+        return 2
+    try:
+        from nomad_jax.data.pipeline import check_datasets
+
+        check_datasets(cfg.data, (args.split,))
+    except (FileNotFoundError, ValueError) as e:
+        print(f"error: --split {args.split} / --data: {e}", file=sys.stderr)
+        return 2
+    try:  # results may be rewritten in place, but never into what is evaluated
+        from nomad_jax.artifacts import check_output
+
+        check_output(out, flag="--out", inputs=(ckpt, *cfg.data.datasets), overwrite=True)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
         return 2
     out.mkdir(parents=True, exist_ok=True)
     report = {"checkpoint": str(ckpt), "split": args.split, "datasets": list(cfg.data.datasets),

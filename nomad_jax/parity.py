@@ -43,8 +43,14 @@ def reference_outputs(config: ModelConfig, variables: dict, cases: dict) -> dict
     }
 
 
-def parity_report(config: ModelConfig, variables: dict, npz_path: str) -> dict[str, float]:
-    """{output name: max abs error} against a golden file."""
-    cases = dict(np.load(npz_path))
+CASE_KEYS = ("obs_img", "goal_img", "goal_hidden", "encoder_out", "distance_out", "unet_sample", "unet_timestep",
+             "unet_out", "sampling_init_noise", "sampling_step_noise", "sampling_out")
+
+
+def parity_report(config: ModelConfig, variables: dict, cases: dict) -> dict[str, float]:
+    """{output name: max abs error} against golden cases (a loaded `model_cases.npz`)."""
+    missing = [k for k in CASE_KEYS if k not in cases]
+    if missing:
+        raise ValueError(f"golden cases lack {missing}")
     ours = reference_outputs(config, variables, cases)
     return {k: float(np.max(np.abs(v - cases[k]))) for k, v in ours.items()}

@@ -42,7 +42,9 @@ def parse_args(argv=None):
 def build_config(args) -> TrainConfig:
     over = {}
     for kv in args.overrides:
-        k, _, v = kv.partition("=")
+        k, eq, v = kv.partition("=")
+        if not eq or not k:
+            raise ValueError(f"override {kv!r} is not key=value (e.g. lr=3e-4 data.shuffle_buffer=100)")
         try:
             over[k] = ast.literal_eval(v)
         except (ValueError, SyntaxError):
@@ -57,9 +59,21 @@ def build_config(args) -> TrainConfig:
 
 
 def check_workdir(workdir: Path, resume: bool) -> None:
+    if workdir.exists() and not workdir.is_dir():
+        raise ValueError(f"--workdir {workdir} is a file, not a directory")
     if resume or not workdir.exists() or not any(workdir.iterdir()):
         return
-    raise SystemExit(f"error: {workdir} is not empty; pass --resume to continue that run or choose another workdir")
+    raise ValueError(f"--workdir {workdir} is not empty; pass --resume to continue that run or choose another workdir")
+
+
+def check_resume(cfg: TrainConfig, workdir: Path) -> None:
+    """A resumed run must have steps left: say so instead of silently doing nothing."""
+    from nomad_jax.artifacts import checkpoint_dir
+
+    steps = [int(p.name) for p in checkpoint_dir(workdir).glob("*") if p.name.isdigit()]
+    if steps and max(steps) >= cfg.steps:
+        raise ValueError(f"--resume: {workdir} is already at step {max(steps)}; pass --steps above it to "
+                         f"train on (it has {cfg.steps})")
 
 
 def ensure_default_data(cfg: TrainConfig) -> None:
@@ -78,13 +92,26 @@ def ensure_default_data(cfg: TrainConfig) -> None:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    init_distributed(args.coordinator_address, args.num_processes, args.process_id)
-    cfg = build_config(args)
     workdir = Path(args.workdir)
-    check_workdir(workdir, args.resume)
+    try:  # everything a user can get wrong is refused here, in one line, before anything is written
+        cfg = build_config(args)
+        check_workdir(workdir, args.resume)
+        if args.resume:
+            check_resume(cfg, workdir)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    init_distributed(args.coordinator_address, args.num_processes, args.process_id)
     workdir.mkdir(parents=True, exist_ok=True)
     ensure_default_data(cfg)
-    last = train(cfg, workdir, args.resume, args.wandb)
+    try:
+        from nomad_jax.data.pipeline import check_datasets
+
+        check_datasets(cfg.data, ("train", "test"))  # the test split is needed at the first evaluation
+        last = train(cfg, workdir, args.resume, args.wandb)
+    except (ValueError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     if jax.process_index() == 0:
         print(json.dumps({"workdir": str(workdir), **last}, indent=2))
     return 0

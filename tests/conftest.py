@@ -16,7 +16,8 @@ REFERENCE = Path(os.environ.get("NOMAD_REFERENCE_DIR", REPO.parent / "shared" / 
 @pytest.fixture(scope="session")
 def reference_dir() -> Path:
     if not (REFERENCE / "nomad_random.pth").is_file():
-        pytest.fail(f"reference fixtures not found at {REFERENCE} (set NOMAD_REFERENCE_DIR)")
+        pytest.skip(f"reference fixtures not found at {REFERENCE}: they are generated from the official PyTorch "
+                    "NoMaD and live beside the checkout in ../shared/reference (or set NOMAD_REFERENCE_DIR)")
     return REFERENCE
 
 
@@ -75,3 +76,22 @@ def minisim_tiny(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("sim") / "minisim"
     collect(out, episodes=3, test_episodes=1, frames=40, image_size=(48, 64), progress=False)
     return out
+
+
+@pytest.fixture(scope="session")
+def tiny_run(tiny_run_config, tmp_path_factory) -> Path:
+    """A tiny training run stopped after step 4 of 6 (checkpoints at 2 and 4), with a data setting of its
+    own (`data.max_goal_distance` 15) and the resume test's model and objective (one compiled step).
+    Read-only: tests that damage or continue it work on a copy."""
+    from nomad_jax.training.loop import train
+
+    wd = tmp_path_factory.mktemp("tiny_run") / "run"
+    train(tiny_run_config, wd, resume=False, stop_at=4)
+    return wd
+
+
+@pytest.fixture(scope="session")
+def tiny_run_config(minisim_tiny):
+    from nomad_jax.training.config import get_train_config
+
+    return get_train_config("tiny", **{"data.datasets": (str(minisim_tiny),), "data.max_goal_distance": 15})

@@ -134,7 +134,7 @@ def test_split_with_fewer_episodes_than_processes_is_dealt_out_by_sample(gnm_tin
     and together they are the one-process pass."""
     cfg = DataConfig(datasets=(str(gnm_tiny_rlds),), **SMALL)
     take = lambda p, n: [(int(e), int(t), int(g)) for b in iterate(  # noqa: E731
-        cfg, "test", 5, train=False, drop_remainder=False, process_index=p, process_count=n)
+        cfg, MODEL, "test", 5, train=False, drop_remainder=False, process_index=p, process_count=n)
         for e, t, g in zip(b["episode_id"], b["time"], b["goal_time"])]
     a, b, whole = take(0, 2), take(1, 2), take(0, 1)
     assert a and b and not set(a) & set(b)
@@ -170,6 +170,36 @@ def test_bad_trajectory_is_skipped_and_named(reference_dir, tmp_path, damage, re
     kept = rep["splits"]["train"] + rep["splits"]["test"]
     assert sorted(kept) == ["traj_0_0", "traj_0_2"]
     assert json.loads((tmp_path / "out" / "nomad_conversion.json").read_text())["skipped"] == rep["skipped"]
+
+
+class _Exploit:
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        import os
+
+        return os.system, (f"touch {self.marker}",)
+
+
+def test_a_pickle_that_runs_code_is_refused_not_run(reference_dir, tmp_path):
+    d = _broken_copy(reference_dir, tmp_path)
+    marker = tmp_path / "pwned"
+    with open(d / "traj_0_1" / "traj_data.pkl", "wb") as f:
+        pickle.dump({"position": np.zeros((30, 2)), "yaw": np.zeros(30), "x": _Exploit(marker)}, f)
+    rep = convert_gnm(d, tmp_path / "out", dataset_name="recon", progress=False)
+    assert not marker.exists()
+    assert "refused pickle" in rep["skipped"]["traj_0_1"] and "system" in rep["skipped"]["traj_0_1"]
+
+
+def test_output_inside_its_input_is_refused_and_the_input_kept(reference_dir, tmp_path):
+    """--overwrite with OUT equal to, inside or around IN used to delete the source trajectories."""
+    d = _broken_copy(reference_dir, tmp_path)
+    before = sorted(p.relative_to(d) for p in d.rglob("*"))
+    for out in (d, d / "rlds", tmp_path):
+        with pytest.raises(ValueError, match="overlaps the input"):
+            convert_gnm(d, out, dataset_name="recon", overwrite=True, progress=False)
+    assert sorted(p.relative_to(d) for p in d.rglob("*")) == before
 
 
 def _nan_pose(traj_dir):

@@ -44,6 +44,7 @@ def test_sample_spread():
     assert M.sample_spread(s) == pytest.approx(0.5)
 
 
+@pytest.mark.slow
 def test_eval_on_converted_reference(reference_dir, gnm_tiny_rlds, tmp_path):
     from nomad_jax.convert.__main__ import main as convert
     from nomad_jax.eval import main
@@ -67,18 +68,11 @@ def test_eval_on_converted_reference(reference_dir, gnm_tiny_rlds, tmp_path):
     assert (out / "pictures_model" / "distance.png").is_file()
 
 
-def test_eval_closed_loop_on_a_trained_run(minisim_tiny, tmp_path):
+def test_eval_closed_loop_on_a_trained_run(tiny_run, tmp_path):
     from nomad_jax.eval import main
-    from nomad_jax.training.config import get_train_config
-    from nomad_jax.training.loop import train
 
-    wd = tmp_path / "run"
-    wd.mkdir()
-    # The resume test's model and objective (one compiled step for both); a data setting of its own.
-    cfg = get_train_config("tiny", **{"data.datasets": (str(minisim_tiny),), "data.max_goal_distance": 15})
-    train(cfg, wd, resume=False, stop_at=2)
     out = tmp_path / "eval"
-    assert main(["--checkpoint", str(wd), "--num-batches", "1", "--batch-size", "4", "--pictures", "0",
+    assert main(["--checkpoint", str(tiny_run), "--num-batches", "1", "--batch-size", "4", "--pictures", "0",
                  "--sim", "navigation-tiny", "--sim-episodes", "1", "--out", str(out)]) == 0
     rep = json.loads((out / "report.json").read_text())
     assert set(rep["offline"]) == {"ema", "raw"}
@@ -87,3 +81,17 @@ def test_eval_closed_loop_on_a_trained_run(minisim_tiny, tmp_path):
     assert set(loop) == {"checkpoint", "expert", "random"} and loop["expert"]["success_rate"] == 1.0
     assert (out / "sim" / "navigation-tiny" / "checkpoint" / "episode_000.png").is_file()
     assert not (out / "pictures_ema").exists()  # --pictures 0 (the other eval test draws them)
+
+
+def test_eval_refuses_typos_before_any_work(tiny_run, tmp_path, capsys):
+    """`--sim navigaton` used to run the whole offline evaluation, then fail without a report."""
+    from nomad_jax.eval import main
+
+    with pytest.raises(SystemExit):
+        main(["--checkpoint", str(tiny_run), "--sim", "navigaton", "--out", str(tmp_path / "e")])
+    assert "invalid choice: 'navigaton'" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["--checkpoint", str(tiny_run), "--num-batches", "0", "--out", str(tmp_path / "e")])
+    assert not (tmp_path / "e").exists()
+    assert main(["--checkpoint", str(tiny_run), "--out", str(tiny_run / "eval")]) == 2  # inside its input
+    assert "overlaps the input" in capsys.readouterr().err and not (tiny_run / "eval").exists()

@@ -80,6 +80,7 @@ def test_onnx_policy_runs_without_jax(tiny_onnx):
     assert r.returncode == 0, r.stderr[-2000:]
 
 
+@pytest.mark.slow
 def test_converted_reference_checkpoint_exports(reference_model, tmp_path):
     """The released-weights path: nomad.pth -> our converter -> ONNX, checked against JAX (full-size model)."""
     cfg, v = reference_model
@@ -90,6 +91,7 @@ def test_converted_reference_checkpoint_exports(reference_model, tmp_path):
     assert max(errs.values()) <= TOL, errs
 
 
+@pytest.mark.slow
 def test_stablehlo_round_trip_and_failed_check_leaves_no_export(tiny_dir, tmp_path):
     meta = export_model(tiny_dir, tmp_path / "shlo", "stablehlo", num_inference_steps=2, log=lambda m: None)
     assert max(meta["check"]["max_abs_error"].values()) <= TOL
@@ -110,3 +112,33 @@ def test_stablehlo_round_trip_and_failed_check_leaves_no_export(tiny_dir, tmp_pa
         export_model(tiny_dir, tmp_path / "bad", "stablehlo", num_inference_steps=2, tolerance=-1.0,
                      log=lambda m: None)
     assert not (tmp_path / "bad").exists() and (tmp_path / "bad.partial" / "export.json").is_file()
+
+
+def test_an_export_that_failed_its_check_is_refused_unless_asked(tiny_onnx, tmp_path):
+    """What a failed export leaves in DIR.partial (check "passed": false) does not load by accident."""
+    import shutil
+
+    partial = tmp_path / "export.partial"
+    shutil.copytree(tiny_onnx, partial)
+    meta = json.loads((partial / "export.json").read_text())
+    meta["check"]["passed"] = False
+    (partial / "export.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match="failed its check against JAX"):
+        Policy.from_checkpoint(partial)
+    assert Policy.from_checkpoint(partial, allow_failed_check=True, num_samples=2).config == meta_config(meta)
+
+
+def test_export_refuses_to_write_over_its_own_checkpoint(tiny_dir, capsys):
+    from nomad_jax.export.__main__ import main
+
+    assert main([str(tiny_dir), "--out", str(tiny_dir), "--overwrite"]) == 1
+    assert "overlaps the input" in capsys.readouterr().err and (tiny_dir / "model.json").is_file()
+    with pytest.raises(SystemExit):  # argparse: --num-samples must be >= 1 (0 used to mean "all")
+        main([str(tiny_dir), "--out", str(tiny_dir.parent / "x"), "--num-samples", "0"])
+    assert "must be an integer >= 1" in capsys.readouterr().err
+
+
+def meta_config(meta):
+    from nomad_jax.config import ModelConfig
+
+    return ModelConfig.from_dict(meta["model"])

@@ -84,6 +84,31 @@ def test_bad_input_is_refused(tiny_policy):
     p.observe(np.zeros((120, 160, 3), np.uint8))
     with pytest.raises(ValueError, match="at least one goal"):
         p.navigate([])
+    frame = np.zeros((120, 160, 3), np.uint8)
+    with pytest.raises(ValueError, match="one image; pass a list"):
+        p.navigate(frame)
+    with pytest.raises(ValueError, match="subgoal 3 is not one of the 2"):
+        p.navigate([frame, frame], subgoal=3)
+    for t in (float("inf"), float("nan")):  # inf used to lock the queue until reset()
+        with pytest.raises(ValueError, match="finite"):
+            p.observe(frame, t)
+    p.observe(frame)  # still usable
+    cfg, graphs = p.config, p.graphs
+    for kw, msg in (({"num_samples": 0}, "num_samples"), ({"waypoint_index": cfg.len_traj_pred}, "waypoint_index"),
+                    ({"context_spacing_s": 0.0}, "context_spacing_s")):
+        with pytest.raises(ValueError, match=msg):
+            Policy(graphs, **kw)
+
+
+def test_controller_stops_on_a_non_finite_waypoint_and_refuses_a_bad_profile(caplog):
+    from nomad_jax.runtime.controller import RobotProfile, waypoint_to_command
+
+    for wp in ((float("nan"), 0.1), (0.2, float("inf"))):
+        assert waypoint_to_command(*wp) == (0.0, 0.0)
+    assert "non-finite waypoint" in caplog.text
+    assert waypoint_to_command(0.05, 0.0) == (0.2, 0.0)
+    with pytest.raises(ValueError, match="rate"):
+        RobotProfile(rate=0)
 
 
 def test_explore_and_navigate_outputs(tiny_policy):
@@ -153,6 +178,36 @@ def test_runtime_drives_the_simulator_benchmark(tiny_model, tmp_path):
         assert ep["ticks"] > 0 and ep["collisions"] >= 0 and (tmp_path / name / "episode_000.png").is_file()
 
 
+class _ShapeRecorder:
+    """A graphs backend around another one that records the goal-candidate shape of every encode."""
+
+    def __init__(self, inner):
+        self.inner, self.shapes = inner, []
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def encode(self, obs, goals, goal_mask):
+        self.shapes.append(np.shape(goals))
+        return self.inner.encode(obs, goals, goal_mask)
+
+
+def test_a_whole_route_runs_through_one_encoder_shape(tiny_model, tmp_path):
+    """Navigation ticks (the simulator adapter; the ROS 2 node runs the same `Policy.navigate_map`) pad
+    every localisation window to `TopoNavigator.max_nodes`: one compiled encoder shape for the route."""
+    from nomad_jax.runtime.sim_policy import NoMaDSimPolicy
+    from nomad_jax.sim.benchmark import run_benchmark
+
+    cfg, v = tiny_model
+    policy = Policy.from_variables(cfg, v, num_samples=2)
+    policy.graphs = rec = _ShapeRecorder(policy.graphs)
+    sim = NoMaDSimPolicy(policy, radius=1)
+    ep = run_benchmark("navigation-tiny", sim, tmp_path, episodes=1, progress=False)["episodes"][0]
+    h, w = cfg.image_size
+    assert ep["ticks"] > 3 and len(rec.shapes) == ep["ticks"]
+    assert set(rec.shapes) == {(sim.nav.max_nodes, h, w, 3)}
+
+
 def test_ros2_node_needs_rclpy_only_where_it_runs():
     code = ("import importlib, sys\n"
             "try:\n    import rclpy\n    sys.exit(0)\nexcept ImportError:\n    pass\n"
@@ -200,12 +255,13 @@ class _LinePolicy:
     returns the index it was asked to head for, so the Explorer's decisions are visible."""
 
     def __init__(self):
-        self.pos = 0.0
+        self.pos, self.pads = 0.0, []
 
     def observe(self, frame, t):
         self.pos = float(frame)
 
     def distances(self, images, pad_to=None):
+        self.pads.append(pad_to)
         return None, np.array([abs(self.pos - float(im)) for im in images])
 
     def toward(self, contexts, distances, subgoal):
@@ -231,6 +287,7 @@ def test_explorer_returns_to_the_frontier_then_takes_the_goal():
     assert modes[:-1] == ["explore"] * 7 and modes[-1] == "frontier" and ex.route == [2, 1, 0]
     out, mode = step(10, far_goal)
     assert mode == "frontier" and out[0] == "toward"
+    assert ex.policy.pads[-2:] == [1 + ex.nav.max_nodes] * 2  # route ticks: goal + one padded window shape
     out, mode = step(0, far_goal)  # at the frontier node: back to exploring from there
     assert mode == "explore" and ex.route is None and ex.graph.current == 0
     out, mode = step(-3, np.array(-5.0))  # the goal image is predicted 2 steps away

@@ -53,6 +53,7 @@ def test_resume_reproduces_uninterrupted_run(minisim_tiny, tmp_path):
     assert (part / "checkpoints" / "6").is_dir()
 
 
+@pytest.mark.slow
 def test_checkpoint_restores_on_another_device_count(tmp_path):
     """A state saved from one device restores onto 8 simulated devices with FSDP-sharded parameters:
     every leaf equal to what was saved, and placed on the new run's shardings."""
@@ -60,11 +61,10 @@ def test_checkpoint_restores_on_another_device_count(tmp_path):
 
     from nomad_jax.training.checkpoints import Checkpointer
     from nomad_jax.training.mesh import make_mesh
-    from nomad_jax.training.state import create_state, make_optimizer
+    from nomad_jax.training.state import create_state
 
     cfg = get_train_config("tiny")
-    tx = make_optimizer(cfg)
-    state, _ = create_state(cfg, make_mesh(), tx)
+    state, _ = create_state(cfg, make_mesh())
     state = state.replace(step=state.step + 7, params=jax.tree.map(lambda x: x + 1, state.params))
     ckpt = Checkpointer(tmp_path, keep=1, every=1)
     ckpt.save(7, state, {"format": "test"})
@@ -76,10 +76,9 @@ def test_checkpoint_restores_on_another_device_count(tmp_path):
         from nomad_jax.training.checkpoints import Checkpointer
         from nomad_jax.training.config import get_train_config
         from nomad_jax.training.mesh import make_mesh
-        from nomad_jax.training.state import abstract_state, create_state, make_optimizer
+        from nomad_jax.training.state import abstract_state, create_state
         cfg = get_train_config("tiny", fsdp=2)
-        tx = make_optimizer(cfg)
-        fresh, shardings = create_state(cfg, make_mesh(cfg.fsdp), tx)
+        fresh, shardings = create_state(cfg, make_mesh(cfg.fsdp))
         ckpt = Checkpointer("{tmp_path}")
         _, got, _ = ckpt.restore(abstract_state(fresh, shardings))
         ckpt.close()
@@ -113,12 +112,43 @@ def test_wandb_gets_the_logged_metrics(tmp_path, monkeypatch):
     assert calls[1:] == [("log", 3, {"loss": 0.5}), ("finish",)]
 
 
-def test_refuses_non_empty_workdir(tmp_path):
+def test_refuses_non_empty_workdir(tmp_path, capsys):
     from nomad_jax.train import main
 
     (tmp_path / "something").write_text("x")
-    with pytest.raises(SystemExit, match="not empty"):
-        main(["--config", "tiny", "--workdir", str(tmp_path)])
+    assert main(["--config", "tiny", "--workdir", str(tmp_path)]) == 2
+    assert "is not empty; pass --resume" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("args,message", [
+    (["--config", "tinny"], "did you mean 'tiny'"),
+    (["lrr=1e-3"], "unknown override key 'lrr' (did you mean 'lr'?)"),
+    (["lr=fast"], "override lr='fast': expected float"),
+    (["model.image_size=64"], "override model.image_size=64: expected tuple"),
+    (["--steps", "0"], "steps=0 (must be an integer >= 1)"),
+    (["batch_size=0"], "batch_size=0"),
+    (["--data", "/no/such/dataset"], "unknown dataset '/no/such/dataset'"),
+    (["--init-from", "/no/such/model"], "/no/such/model"),
+])
+def test_a_bad_start_is_one_line_and_leaves_nothing(minisim_tiny, tmp_path, capsys, args, message):
+    """Typos and bad inputs fail in one line naming the flag or key, and a failed start writes nothing
+    (so the retry is not refused as 'not empty')."""
+    from nomad_jax.train import main
+
+    wd = tmp_path / "run"
+    base = ["--config", "tiny", "--workdir", str(wd), "--data", str(minisim_tiny)]
+    assert main(base + args) == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1, err
+    assert not wd.exists() or not any(wd.iterdir()), sorted(wd.iterdir())
+
+
+def test_workdir_that_is_a_file_is_refused(tmp_path, capsys):
+    from nomad_jax.train import main
+
+    (tmp_path / "f").write_text("x")
+    assert main(["--config", "tiny", "--workdir", str(tmp_path / "f")]) == 2
+    assert "is a file" in capsys.readouterr().err
 
 
 def _fake_run(tmp_path, cfg, step_fn, evaluate=lambda s: {}):
@@ -129,6 +159,19 @@ def _fake_run(tmp_path, cfg, step_fn, evaluate=lambda s: {}):
     ckpt = Checkpointer(tmp_path, keep=10, every=cfg.checkpoint_every)
     return Run(cfg, step_fn, iter(lambda: {}, None), ckpt, {"format": "test"}, Logger(tmp_path, cfg, False),
                SimpleNamespace(reached=lambda step: False, notice=None), evaluate)
+
+
+def test_init_from_another_models_contract_is_refused_naming_both_values(tiny_model, tmp_path):
+    """Fine-tuning a 32 px model on a 48 px run: refused before anything is built, both values named."""
+    from nomad_jax.artifacts import save_model
+    from nomad_jax.training.state import initial_params
+
+    cfg, variables = tiny_model
+    save_model(tmp_path / "m", cfg, variables)
+    run = get_train_config("tiny", init_from=str(tmp_path / "m"), **{"model.image_size": (48, 48)})
+    with pytest.raises(ValueError, match=r"model.image_size is \(32, 32\) there but \(48, 48\) in this run"):
+        initial_params(run)
+    assert initial_params(get_train_config("tiny", init_from=str(tmp_path / "m")))["params"].keys()
 
 
 def test_nan_loss_stops_with_message(tmp_path):
@@ -176,39 +219,6 @@ def test_evaluates_every_eval_every_steps_whatever_log_every(tmp_path):
     assert all(r["samples_per_s"] > 0 for r in records)
 
 
-def test_one_and_eight_devices_agree(minisim_tiny):
-    """Loss and gradients of one global batch on 1 device and on 8 simulated CPU devices."""
-    code = textwrap.dedent(f"""
-        import os
-        os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=8"
-        import jax, numpy as np
-        from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
-        from nomad_jax.training.config import get_train_config
-        from nomad_jax.training.step import Objective
-        from nomad_jax.models.nomad import init_variables
-        from nomad_jax.data.pipeline import iterate
-        cfg = get_train_config("tiny", **{{"data.datasets": ("{minisim_tiny}",)}})
-        batch = next(iterate(cfg.data, cfg.model, "train", 8, seed=0))
-        batch = {{k: batch[k] for k in ("obs", "goal", "normalized_deltas", "action_mask", "distance")}}
-        params = init_variables(cfg.model, 0)
-        f = lambda p, b: Objective.of(cfg)(p, b, jax.random.key(1))["loss"]
-        out = []
-        for n in (1, 8):
-            mesh = Mesh(np.array(jax.devices()[:n]), ("data",))
-            b = jax.device_put(batch, NamedSharding(mesh, P("data")))
-            p = jax.device_put(params, NamedSharding(mesh, P()))
-            loss, g = jax.jit(jax.value_and_grad(f))(p, b)
-            out.append((float(loss), np.concatenate([np.ravel(x) for x in jax.tree.leaves(g)])))
-        (l1, g1), (l8, g8) = out
-        assert abs(l1 - l8) < 1e-5 * abs(l1), (l1, l8)
-        err = np.abs(g1 - g8).max() / np.abs(g1).max()
-        assert err < 1e-4, err
-        print("ok", l1, l8, err)
-    """)
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
-    assert r.returncode == 0 and "ok" in r.stdout, r.stderr[-3000:]
-
-
 def _command(module: str, processes: int = 1) -> list[str]:
     """`python -m module`, or that module in N processes through launch/local.py; arguments follow."""
     if processes == 1:
@@ -231,6 +241,7 @@ def one_process(tmp_path_factory) -> dict:
     return _distributed_check(tmp_path_factory.mktemp("one") / "one.json")
 
 
+@pytest.mark.slow
 def test_two_processes_agree_with_one(one_process, tmp_path):
     """Two CPU processes (jax.distributed over loopback) train on one global batch like one process.
     The workers inherit the suite's persistent compilation cache (conftest), which made them deadlock
@@ -242,9 +253,11 @@ def test_two_processes_agree_with_one(one_process, tmp_path):
     np.testing.assert_allclose(one_process["grad_norm"], two["grad_norm"], rtol=1e-4)
 
 
+@pytest.mark.slow
 def test_fsdp_mesh_agrees_with_one_device(one_process, tmp_path):
-    """Parameters and optimizer state sharded over an fsdp axis (a 4 x 2 mesh of simulated CPU devices)
-    train like replicated parameters on one device; the largest leaves really are sharded."""
+    """Parameters and optimizer state sharded over an fsdp axis (a 4 x 2 mesh of simulated CPU devices,
+    the batch split over all 8) train like replicated parameters on one device; the largest leaves
+    really are sharded."""
     fsdp = _distributed_check(tmp_path / "fsdp.json", "--cpu-devices", "8", "--fsdp", "2")
     assert (fsdp["devices"], fsdp["fsdp"], one_process["sharded_param_leaves"]) == (8, 2, 0)
     assert fsdp["sharded_param_leaves"] >= 4
@@ -269,9 +282,10 @@ def test_multi_process_cpu_runs_compile_without_the_persistent_cache(monkeypatch
         jax.config.update("jax_enable_compilation_cache", before)
 
 
-def _run_until(cmd: list[str], metrics: Path, lines: int, sig: int, log: Path) -> int:
-    """Start cmd, wait until `metrics` has `lines` lines, send `sig`; the return code. Output goes to a
-    file, not a pipe, since nobody reads while the run goes."""
+def _run_until(cmd: list[str], metrics: Path, lines: int, sig: int, log: Path, timings: list | None = None) -> int:
+    """Start cmd, wait until `metrics` has `lines` lines, send `sig`; the return code (and, in `timings`,
+    the seconds from the signal to the exit). Output goes to a file, not a pipe, since nobody reads
+    while the run goes."""
     import time
 
     with open(log, "a") as err:
@@ -280,8 +294,12 @@ def _run_until(cmd: list[str], metrics: Path, lines: int, sig: int, log: Path) -
         count = lambda: len(metrics.read_text().splitlines()) if metrics.exists() else 0  # noqa: E731
         while time.time() < deadline and p.poll() is None and count() < lines:
             time.sleep(0.5)
+        t = time.time()
         p.send_signal(sig)
-        return p.wait(timeout=300)
+        rc = p.wait(timeout=300)
+        if timings is not None:
+            timings.append(time.time() - t)
+        return rc
 
 
 def _train_cmd(data, wd, processes: int = 1) -> list[str]:
@@ -297,6 +315,7 @@ def _saved_steps(workdir: Path) -> list[int]:
     return sorted(int(d.name) for d in (workdir / "checkpoints").iterdir() if d.name.isdigit())
 
 
+@pytest.mark.slow
 def test_sigkill_then_resume_continues_the_same_run(minisim_tiny, tmp_path):
     """A run killed with SIGKILL (checkpoints every 2 steps, one maybe half-written) resumes from its last
     complete checkpoint and recomputes the steps it had run past it with the same losses; SIGTERM then
@@ -320,6 +339,7 @@ def test_sigkill_then_resume_continues_the_same_run(minisim_tiny, tmp_path):
     assert saved[-1] == second[-1][0]
 
 
+@pytest.mark.slow
 def test_sigterm_stops_two_processes_at_one_step(minisim_tiny, tmp_path):
     """Preemption of a two-process job (SIGTERM to the launcher, which passes it on): the processes agree
     on the step through JAX's preemption service, save it together and exit cleanly; only process 0
@@ -334,3 +354,87 @@ def test_sigterm_stops_two_processes_at_one_step(minisim_tiny, tmp_path):
     assert text.count("preempted (SIGTERM): saved step") == 2, text[-3000:]
     saved = _saved_steps(wd)
     assert saved and saved[-1] >= 3 and [s for s, _ in _records(m)] == list(range(1, saved[-1] + 1))
+
+
+@pytest.mark.slow
+def test_ctrl_c_saves_and_stops_promptly(minisim_tiny, tmp_path):
+    """SIGINT to a long run (it used to keep training for minutes): it saves the current step and exits 0
+    within seconds, like a preemption."""
+    import signal
+
+    wd, log, took = tmp_path / "run", tmp_path / "stderr.txt", []
+    m = wd / "metrics.jsonl"
+    assert _run_until(_train_cmd(minisim_tiny, wd), m, 3, signal.SIGINT, log, took) == 0, log.read_text()[-3000:]
+    assert took[0] < 30 and "preempted (SIGINT): saved step" in log.read_text()
+    assert _saved_steps(wd)[-1] == _records(m)[-1][0]
+
+
+def test_a_failure_with_the_pipeline_running_ends_the_process(minisim_tiny, tmp_path):
+    """An error raised while the input pipeline is in full flight (here: compiling the step) ends the
+    process with the error and a non-zero status, instead of hanging in the tf.data iterator's teardown."""
+    code = textwrap.dedent(f"""
+        import nomad_jax.training.loop as L
+        from nomad_jax.training.config import get_train_config
+        def fail(*a, **k):
+            raise RuntimeError("step failed on purpose")
+        L.compile_train_step = fail
+        L.train(get_train_config("tiny", **{{"data.datasets": ("{minisim_tiny}",)}}), "{tmp_path / 'run'}", False)
+    """)
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, timeout=180)
+    assert r.returncode != 0 and "step failed on purpose" in r.stderr, r.stderr[-2000:]
+    assert not (tmp_path / "run").exists()  # nothing written by a start that failed
+
+
+def _damage(run: Path, dst: Path, how: str) -> Path:
+    """A copy of `run` whose newest checkpoint (step 4) cannot be read back."""
+    import shutil
+
+    shutil.copytree(run, dst)
+    state = dst / "checkpoints" / "4" / "state"
+    if how == "truncated array file":
+        files = [p for p in state.rglob("*") if p.is_file() and "_METADATA" not in p.name and p.stat().st_size > 1000]
+        biggest = max(files, key=lambda p: p.stat().st_size)
+        biggest.write_bytes(biggest.read_bytes()[: biggest.stat().st_size // 3])
+    else:
+        (state / "_METADATA").unlink()
+    return dst
+
+
+@pytest.mark.parametrize("how", ["truncated array file", "missing _METADATA"])
+def test_an_unreadable_newest_checkpoint_falls_back_with_a_warning(tiny_run, tmp_path, how, caplog):
+    """Evaluation and export readers (`load_model` on a workdir) name the unreadable step and use the
+    previous complete one, never silently."""
+    from nomad_jax.artifacts import restore_numpy
+
+    wd = _damage(tiny_run, tmp_path / "run", how)
+    with caplog.at_level("WARNING"):
+        state, _ = restore_numpy(wd)
+    assert int(state["step"]) == 2
+    assert "checkpoint step 4" in caplog.text and "unreadable" in caplog.text
+
+
+def test_resume_past_an_unreadable_checkpoint(tiny_run, tiny_run_config, tmp_path, caplog):
+    """--resume restores step 2, moves the damaged step 4 aside (not deleted) and trains to the end."""
+    from nomad_jax.training.loop import train
+
+    wd = _damage(tiny_run, tmp_path / "run", "truncated array file")
+    with caplog.at_level("WARNING"):
+        train(tiny_run_config, wd, resume=True)
+    assert "checkpoint step 4" in caplog.text
+    assert list((wd / "checkpoints").glob("unreadable-4-*")) and _saved_steps(wd)[-1] == 6
+    steps = [s for s, _ in _records(wd / "metrics.jsonl")]
+    assert steps == [1, 2, 3, 4, 3, 4, 5, 6]
+
+
+def test_resume_with_another_model_config_changes_nothing(tiny_run, tmp_path, capsys):
+    """A --resume whose model config differs from the run's fails before writing: config.json kept."""
+    import shutil
+
+    from nomad_jax.train import main
+
+    wd = tmp_path / "run"
+    shutil.copytree(tiny_run, wd)
+    before = (wd / "config.json").read_text()
+    data = json.loads(before)["data"]["datasets"][0]
+    assert main(["--config", "tiny", "--workdir", str(wd), "--data", data, "--resume", "model.num_layers=2"]) == 2
+    assert (wd / "config.json").read_text() == before and _saved_steps(wd) == [2, 4]

@@ -26,16 +26,16 @@ def main(argv=None) -> None:
     from nomad_jax.training.batches import synthetic_batch
     from nomad_jax.training.config import get_train_config
     from nomad_jax.training.mesh import batch_sharding, make_mesh
-    from nomad_jax.training.state import create_state, make_optimizer
-    from nomad_jax.training.step import make_train_step
+    from nomad_jax.training.state import create_state
+    from nomad_jax.training.step import compile_train_step
 
     cfg = get_train_config("nomad", model=get_model_config(args.preset), batch_size=args.batch_size)
-    mesh, tx = make_mesh(), make_optimizer(cfg)
-    state, shardings = create_state(cfg, mesh, tx)
+    mesh = make_mesh()
+    state, shardings = create_state(cfg, mesh)
     b, lr = args.batch_size, jnp.float32(cfg.lr)
     batch = jax.device_put(synthetic_batch(cfg, b), batch_sharding(mesh))
     t = time.perf_counter()
-    compiled = make_train_step(cfg, tx, mesh, shardings).lower(state, batch, lr).compile()
+    compiled = compile_train_step(cfg, mesh, shardings, state, batch)
     compile_s = time.perf_counter() - t
     state, m = compiled(state, batch, lr)
     jax.block_until_ready(m)

@@ -24,29 +24,47 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--parity", metavar="NPZ", help="compare against golden outputs (model_cases.npz layout)")
     args = ap.parse_args(argv)
 
-    from nomad_jax.artifacts import save_model
+    from nomad_jax.artifacts import check_output, save_model
     from nomad_jax.config import Normalization
-    from nomad_jax.convert import CheckpointFormatError, CheckpointMismatchError, load_torch_checkpoint
+    from nomad_jax.convert import load_torch_checkpoint
     from nomad_jax.models import count_params
 
-    try:
+    try:  # everything that can be refused is refused before OUTDIR is touched
+        norm = Normalization(metric_waypoint_spacing=args.metric_waypoint_spacing)
+        check_output(args.outdir, flag="OUTDIR", inputs=(args.checkpoint, args.parity), overwrite=args.overwrite)
+        cases = _parity_cases(args.parity) if args.parity else None
         config, variables = load_torch_checkpoint(args.checkpoint)
-    except (FileNotFoundError, CheckpointFormatError, CheckpointMismatchError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    try:
         out = save_model(args.outdir, config, variables, overwrite=args.overwrite, source=str(args.checkpoint),
-                         normalization=Normalization(metric_waypoint_spacing=args.metric_waypoint_spacing))
-    except FileExistsError as e:
+                         normalization=norm)
+    except (FileNotFoundError, FileExistsError, ValueError) as e:  # incl. the checkpoint errors
         print(f"error: {e}", file=sys.stderr)
         return 2
     report = {"output": str(out), "parameters": count_params(variables)}
-    if args.parity:
+    if cases is not None:
         from nomad_jax.parity import parity_report
 
-        report["parity"] = parity_report(config, variables, args.parity)
+        report["parity"] = parity_report(config, variables, cases)
     print(json.dumps(report, indent=2))
     return 0
+
+
+def _parity_cases(path: str) -> dict:
+    """The golden cases of --parity, read (and checked to be a model_cases.npz) before anything is written."""
+    import numpy as np
+
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            cases = dict(f)
+    except FileNotFoundError:
+        raise FileNotFoundError(f"--parity {path}: no such file") from None
+    except Exception as e:
+        raise ValueError(f"--parity {path}: not a readable .npz of golden outputs ({type(e).__name__})") from e
+    from nomad_jax.parity import CASE_KEYS
+
+    missing = [k for k in CASE_KEYS if k not in cases]
+    if missing:
+        raise ValueError(f"--parity {path}: not a model_cases.npz (it lacks {missing[:4]})")
+    return cases
 
 
 if __name__ == "__main__":

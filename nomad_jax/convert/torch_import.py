@@ -57,7 +57,7 @@ def infer_config(sd: dict[str, np.ndarray], base: ModelConfig | None = None) -> 
 def state_dict_to_variables(sd: dict[str, np.ndarray], config: ModelConfig) -> dict:
     """Maps every Flax parameter from `sd`; raises CheckpointMismatchError naming every problem."""
     shapes = param_shapes(config)["params"]
-    params, used, missing, misshaped = {}, set(), [], []
+    params, used, missing, misshaped, nonfinite = {}, set(), [], [], []
     for path, leaf in iter_leaves(shapes):
         key = torch_key(path)
         if key not in sd:
@@ -69,14 +69,18 @@ def state_dict_to_variables(sd: dict[str, np.ndarray], config: ModelConfig) -> d
             misshaped.append(f"{key}: checkpoint {tuple(sd[key].shape)} -> {tuple(value.shape)}, "
                              f"model expects {tuple(leaf.shape)}")
             continue
+        if not np.all(np.isfinite(value)):
+            nonfinite.append(key)
+            continue
         node = params
         for p in path[:-1]:
             node = node.setdefault(p, {})
         node[path[-1]] = value.astype(np.float32)
     unexpected = sorted(k for k in sd if k not in used and not is_unused(k))
-    if missing or unexpected or misshaped:
+    if missing or unexpected or misshaped or nonfinite:
         lines = ["checkpoint does not match the model config:"]
-        for title, items in (("missing", missing), ("unexpected", unexpected), ("mis-shaped", misshaped)):
+        for title, items in (("missing", missing), ("unexpected", unexpected), ("mis-shaped", misshaped),
+                             ("not finite (NaN or inf values)", nonfinite)):
             if items:
                 lines.append(f"  {len(items)} {title}:")
                 lines.extend(f"    {x}" for x in items)

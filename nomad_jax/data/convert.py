@@ -10,9 +10,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
+from nomad_jax.artifacts import check_output
 from nomad_jax.data.gnm import TrajectoryError, list_trajectories, read_trajectory, split_trajectories
 from nomad_jax.data.registry import load_registry
 from nomad_jax.data.rlds import make_episode, write_rlds
@@ -33,7 +35,15 @@ def convert_gnm(input_dir: str | Path, output_dir: str | Path, *, dataset_name: 
         if dataset_name not in reg:
             raise ValueError(f"dataset {dataset_name!r} is not in the registry; pass --metric-waypoint-spacing")
         metric_waypoint_spacing = reg[dataset_name]["metric_waypoint_spacing"]
+    if not (isinstance(metric_waypoint_spacing, (int, float)) and math.isfinite(metric_waypoint_spacing)
+            and metric_waypoint_spacing > 0):
+        raise ValueError(f"--metric-waypoint-spacing must be a finite number of metres > 0, got {metric_waypoint_spacing}")
+    if not 0 < train_fraction <= 1:  # also refuses NaN
+        raise ValueError(f"--train-fraction must be in (0, 1], got {train_fraction}")
+    if split_seed < 0:
+        raise ValueError(f"--split-seed must be >= 0, got {split_seed}")
     input_dir = Path(input_dir)
+    check_output(output_dir, flag="OUT", inputs=(input_dir,), overwrite=overwrite)  # before reading anything
     names = list_trajectories(input_dir)
     if not names:
         raise ValueError(f"no trajectories (sub-directories with traj_data.pkl) in {input_dir}")

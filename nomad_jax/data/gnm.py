@@ -14,6 +14,24 @@ class TrajectoryError(ValueError):
     """One trajectory cannot be used; the message says why."""
 
 
+# What a traj_data.pkl may reference: NumPy arrays and scalars (either NumPy's module layout), ordered
+# dicts and the bytes helper of protocol 2. Dicts, lists, strings and numbers need no global.
+_SAFE_GLOBALS = {(m, n) for m in ("numpy.core.multiarray", "numpy._core.multiarray") for n in ("_reconstruct", "scalar")}
+_SAFE_GLOBALS |= {("numpy.core.numeric", "_frombuffer"), ("numpy._core.numeric", "_frombuffer"), ("numpy", "ndarray"),
+                  ("numpy", "dtype"), ("collections", "OrderedDict"), ("_codecs", "encode")}
+
+
+class _DataUnpickler(pickle.Unpickler):
+    """Unpickles plain data only: any other global (a class, `os.system`, ...) is refused, so a
+    dataset file cannot run code."""
+
+    def find_class(self, module, name):
+        if (module, name) in _SAFE_GLOBALS:
+            return super().find_class(module, name)
+        raise pickle.UnpicklingError(f"refused pickle: it references {module}.{name} (only NumPy arrays, "
+                                     "dicts, lists and numbers are read)")
+
+
 def list_trajectories(root: str | Path) -> list[str]:
     """Every sub-directory holding a `traj_data.pkl`, sorted by name."""
     root = Path(root)
@@ -40,9 +58,11 @@ def read_trajectory(traj_dir: str | Path, verify_frames: bool = True) -> dict:
     traj_dir = Path(traj_dir)
     try:
         with open(traj_dir / "traj_data.pkl", "rb") as f:
-            data = pickle.load(f)
+            data = _DataUnpickler(f).load()
+    except pickle.UnpicklingError as e:
+        raise TrajectoryError(f"traj_data.pkl: {e}") from e
     except Exception as e:
-        raise TrajectoryError(f"unreadable traj_data.pkl ({e})") from e
+        raise TrajectoryError(f"unreadable traj_data.pkl ({type(e).__name__}: {e})") from e
     if not isinstance(data, dict) or "position" not in data or "yaw" not in data:
         raise TrajectoryError("traj_data.pkl lacks 'position' or 'yaw'")
     pos, yaw = np.asarray(data["position"], np.float64), np.asarray(data["yaw"], np.float64)
@@ -51,6 +71,8 @@ def read_trajectory(traj_dir: str | Path, verify_frames: bool = True) -> dict:
     if pos.ndim != 2 or pos.shape[1] < 2 or yaw.ndim != 1 or len(yaw) != len(pos):
         raise TrajectoryError(f"pose shapes position {pos.shape} / yaw {np.shape(data['yaw'])} do not match")
     pos = pos[:, :2]
+    if len(pos) == 0:
+        raise TrajectoryError("no frames (0 poses)")
     if not (np.isfinite(pos).all() and np.isfinite(yaw).all()):
         raise TrajectoryError("NaN or Inf in position / yaw")
     frames = sorted((int(p.stem) for p in traj_dir.glob("*.jpg") if p.stem.isdigit()))

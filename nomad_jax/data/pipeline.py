@@ -29,6 +29,9 @@ Batch layout (B = host-local batch size, T = context_size + 1, (H, W) = image_si
 from __future__ import annotations
 
 import dataclasses
+import gc
+import threading
+import time
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -115,19 +118,34 @@ def label_episode(cfg: DataConfig, model: ModelConfig, spec: DatasetSpec, seed: 
     return fn
 
 
-def trajectories(spec: DatasetSpec, split: str, process_index: int = 0, process_count: int = 1) -> Episodes:
-    """Stage 1: this process's episodes. A split with fewer episodes than processes (a small test
-    split) is read whole by every process, which then keep disjoint samples (`samples`)."""
-    tf, tfds = import_tf()
+def _split(spec: DatasetSpec, split: str):
+    """(builder, split expression, episode count), refused with the splits the dataset has."""
+    _, tfds = import_tf()
     builder = tfds.builder_from_directory(spec.path)
     expr = spec.split(split)
     base = expr.split("[")[0]
     if base not in builder.info.splits:
         raise ValueError(f"dataset {spec.name!r} at {spec.path} has no split {base!r} "
-                         f"(it has {sorted(builder.info.splits)})")
+                         f"(it has {', '.join(sorted(builder.info.splits))})")
     n_episodes = builder.info.splits[expr].num_examples
     if n_episodes == 0:
         raise ValueError(f"split {expr!r} of dataset {spec.name!r} at {spec.path} has no episodes")
+    return builder, expr, n_episodes
+
+
+def check_datasets(cfg: DataConfig, splits: tuple[str, ...]) -> None:
+    """Refuses, before any work, a dataset that cannot be found or lacks one of `splits`."""
+    for d in cfg.datasets:
+        spec = resolve(d)
+        for split in splits:
+            _split(spec, split)
+
+
+def trajectories(spec: DatasetSpec, split: str, process_index: int = 0, process_count: int = 1) -> Episodes:
+    """Stage 1: this process's episodes. A split with fewer episodes than processes (a small test
+    split) is read whole by every process, which then keep disjoint samples (`samples`)."""
+    tf, tfds = import_tf()
+    builder, expr, n_episodes = _split(spec, split)
     by_sample = n_episodes < process_count
     sub = expr if by_sample else tfds.even_splits(expr, n=process_count)[process_index]
     ds = builder.as_dataset(split=sub, shuffle_files=False,
@@ -161,7 +179,8 @@ def samples(cfg: DataConfig, model: ModelConfig, spec: DatasetSpec, dataset_inde
     out_types = [tf.as_dtype(dt) for _, dt, _ in LABEL_FIELDS]
 
     def expand(visit, tr):
-        arrays = dict(zip(names, tf.numpy_function(label_fn, [tr["position"], tr["yaw"], visit], out_types)))
+        arrays = dict(zip(names, tf.numpy_function(_ACTIVITY.track(label_fn), [tr["position"], tr["yaw"], visit],
+                                                   out_types)))
         s = tf.shape(arrays["time"])[0]
         return tf.data.Dataset.from_tensor_slices({
             **{k: v for k, v in arrays.items() if k != "ctx"},
@@ -199,7 +218,7 @@ def frame_transform(model: ModelConfig):
         return obs, crop_and_resize(decode_jpeg(goal_jpeg), size)
 
     def fn(s):
-        obs, goal = tf.numpy_function(decode, [s["obs_jpeg"], s["goal_jpeg"]], (tf.uint8, tf.uint8))
+        obs, goal = tf.numpy_function(_ACTIVITY.track(decode), [s["obs_jpeg"], s["goal_jpeg"]], (tf.uint8, tf.uint8))
         out = {k: v for k, v in s.items() if not k.endswith("_jpeg")}
         out["obs"] = tf.ensure_shape(obs, (T,) + size + (3,))
         out["goal"] = tf.ensure_shape(goal, size + (3,))
@@ -245,6 +264,68 @@ def make_dataset(cfg: DataConfig, model: ModelConfig, split: str, batch_size: in
     return ds.with_options(opts)
 
 
-def iterate(cfg: DataConfig, model: ModelConfig, split: str, batch_size: int, **kw):
-    """NumPy batches (dicts of np.ndarray)."""
-    return make_dataset(cfg, model, split, batch_size, **kw).as_numpy_iterator()
+class _Activity:
+    """In-flight NumPy calls of every pipeline (labels, decoding) and when the last one started."""
+
+    def __init__(self):
+        self.lock, self.inflight, self.last = threading.Lock(), 0, 0.0
+
+    def track(self, fn):
+        def wrapped(*args):
+            with self.lock:
+                self.inflight += 1
+                self.last = time.monotonic()
+            try:
+                return fn(*args)
+            finally:
+                with self.lock:
+                    self.inflight -= 1
+
+        return wrapped
+
+    def quiet_for(self, seconds: float) -> bool:
+        with self.lock:
+            return self.inflight == 0 and time.monotonic() - self.last >= seconds
+
+
+_ACTIVITY = _Activity()
+
+
+class Batches:
+    """NumPy batches (dicts of np.ndarray) of a pipeline, closable on any exit path.
+
+    Destroying a tf.data iterator waits for its in-flight map calls while holding the GIL, and those
+    calls (`tf.numpy_function`) need the GIL to finish: dropping an iterator mid-stream (an error, an
+    early stop) can hang the process forever. `close()` first waits, with the GIL released, until no
+    pipeline's NumPy work is running (its buffers are full), then drops the iterator."""
+
+    def __init__(self, dataset):
+        self._it = dataset.as_numpy_iterator()
+
+    def __iter__(self):
+        return self
+
+    def __next__(self) -> dict:
+        if self._it is None:
+            raise StopIteration
+        return next(self._it)
+
+    def close(self, timeout_s: float = 30.0) -> None:
+        if self._it is None:
+            return
+        deadline = time.monotonic() + timeout_s
+        while not _ACTIVITY.quiet_for(0.2) and time.monotonic() < deadline:
+            time.sleep(0.02)
+        self._it = None
+        gc.collect()
+
+    def __enter__(self) -> "Batches":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def iterate(cfg: DataConfig, model: ModelConfig, split: str, batch_size: int, **kw) -> Batches:
+    """NumPy batches (dicts of np.ndarray); close them (or use `with`) when done before the end."""
+    return Batches(make_dataset(cfg, model, split, batch_size, **kw))

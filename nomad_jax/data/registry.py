@@ -30,7 +30,16 @@ class DatasetSpec:
 
 
 def load_registry(path: Path = REGISTRY_FILE) -> dict[str, dict]:
-    return {k: v for k, v in json.loads(Path(path).read_text()).items() if not k.startswith("_")}
+    """Entries by name; a relative `path` is relative to the registry file, not to the current directory."""
+    out = {}
+    for k, v in json.loads(Path(path).read_text()).items():
+        if k.startswith("_"):
+            continue
+        p = v.get("path")
+        if p and "://" not in p and not Path(p).is_absolute():
+            v = {**v, "path": str((Path(path).resolve().parent / p).resolve())}
+        out[k] = v
+    return out
 
 
 def _is_tfds_dir(path: str) -> bool:
@@ -61,9 +70,12 @@ def resolve(name_or_path: str) -> DatasetSpec:
             path = str(Path(os.environ["NOMAD_DATA_DIR"]) / name_or_path)
         path = path if path and _is_tfds_dir(path) else entry.get("path")
         if not path or not _is_tfds_dir(path):
+            looked = [str(Path(os.environ["NOMAD_DATA_DIR"]) / name_or_path)] if os.environ.get("NOMAD_DATA_DIR") else []
+            looked += [entry["path"]] if entry.get("path") else []
             raise FileNotFoundError(
-                f"dataset {name_or_path!r} is registered but not found (looked in $NOMAD_DATA_DIR/{name_or_path} "
-                f"and {entry.get('path')!r}); convert it with `python -m nomad_jax.data.convert` or pass --data PATH")
+                f"dataset {name_or_path!r} is registered but not found (looked in {' and '.join(looked) or 'no place: '
+                'set $NOMAD_DATA_DIR or give the entry a path'}); convert it with `python -m nomad_jax.data.convert` "
+                "or pass --data PATH")
         return _spec(name_or_path, path, _with_conversion_meta(path, entry))
     if _is_tfds_dir(name_or_path):
         conv = Path(name_or_path) / CONVERSION_FILE

@@ -11,10 +11,13 @@ from __future__ import annotations
 
 import argparse
 import io
+import sys
 from pathlib import Path
 
 import numpy as np
 from PIL import Image
+
+from nomad_jax.cli import non_negative_int, positive_int
 
 
 def episode_frames(dataset: str, split: str = "test", episode: int = 0) -> list[np.ndarray]:
@@ -41,19 +44,28 @@ def write_map(frames: list[np.ndarray], out: str | Path, every: int = 1) -> Path
     return out
 
 
-def main(argv=None) -> None:
+def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m nomad_jax.data.topomap", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("dataset")
     ap.add_argument("--out", required=True)
     ap.add_argument("--split", default="test")
-    ap.add_argument("--episode", type=int, default=0)
-    ap.add_argument("--every", type=int, default=1)
+    ap.add_argument("--episode", type=non_negative_int, default=0)
+    ap.add_argument("--every", type=positive_int, default=1)
     a = ap.parse_args(argv)
-    frames = episode_frames(a.dataset, a.split, a.episode)
-    out = write_map(frames, a.out, a.every)
+    try:
+        from nomad_jax.artifacts import check_output
+        from nomad_jax.data.registry import resolve
+
+        check_output(a.out, flag="--out", inputs=(resolve(a.dataset).path,))
+        frames = episode_frames(a.dataset, a.split, a.episode)
+        out = write_map(frames, a.out, a.every)
+    except (FileNotFoundError, FileExistsError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     print(f"{len(list(out.glob('*.png')))} nodes from {len(frames)} frames -> {out}")
+    return 0
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -12,6 +12,8 @@ import argparse
 import json
 import sys
 
+from nomad_jax.cli import positive_float, positive_int
+
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m nomad_jax.export", description=__doc__,
@@ -19,10 +21,10 @@ def main(argv=None) -> int:
     ap.add_argument("checkpoint")
     ap.add_argument("--format", choices=("onnx", "stablehlo"), default="onnx")
     ap.add_argument("--out", required=True)
-    ap.add_argument("--num-samples", type=int, default=8, help="K used for the check (K is dynamic in the graph)")
-    ap.add_argument("--num-inference-steps", type=int, default=None,
+    ap.add_argument("--num-samples", type=positive_int, default=8, help="K used for the check (K is dynamic in the graph)")
+    ap.add_argument("--num-inference-steps", type=positive_int, default=None,
                     help="denoising steps built into the sampler (default: all training steps)")
-    ap.add_argument("--tolerance", type=float, default=1e-4)
+    ap.add_argument("--tolerance", type=positive_float, default=1e-4)
     ap.add_argument("--overwrite", action="store_true")
     args = ap.parse_args(argv)
 

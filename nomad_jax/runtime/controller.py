@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
+
+log = logging.getLogger(__name__)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -14,6 +17,12 @@ class RobotProfile:
     max_w: float = 0.4  # rad/s
     rate: float = 4.0  # policy ticks per second (the reference's DT = 1 / rate)
 
+    def __post_init__(self):
+        for name in ("max_v", "max_w", "rate"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"RobotProfile.{name} must be a finite number > 0, got {v!r}")
+
 
 PROFILES = {"locobot": RobotProfile(), "sim": RobotProfile(max_v=0.4, max_w=1.2, rate=4.0)}
 
@@ -23,7 +32,12 @@ def waypoint_to_command(dx: float, dy: float, profile: RobotProfile = RobotProfi
 
     The reference `pd_controller.py`: v = dx / DT, omega = atan(dy / dx) / DT; a waypoint straight
     sideways turns in place at pi / (2 DT); v is clipped to [0, max_v], omega to [-max_w, max_w].
+    A non-finite waypoint (NaN or inf from a broken model) gives the stop command (0, 0) and a logged
+    warning: a raised error would end a control loop and leave many bases driving on their last command.
     """
+    if not (math.isfinite(dx) and math.isfinite(dy)):
+        log.warning("non-finite waypoint (%s, %s): sending the stop command", dx, dy)
+        return 0.0, 0.0
     dt = 1.0 / profile.rate
     if abs(dx) < 1e-8 and abs(dy) < 1e-8:
         v, w = 0.0, 0.0

@@ -22,7 +22,7 @@ import dataclasses
 
 import numpy as np
 
-from nomad_jax.runtime.topomap import TopoNavigator
+from nomad_jax.runtime.topomap import TopoNavigator, window_distances
 
 
 @dataclasses.dataclass
@@ -148,7 +148,7 @@ class Explorer:
             else:
                 return p.explore(), "explore"
         start = self.nav.nodes().start
-        c, dg, d = p.map_distances(self.nav, [g.frames[i] for i in self.route], extra=[goal_frame])
+        c, dg, d = window_distances(p, self.nav, [g.frames[i] for i in self.route], extra=[goal_frame])
         if dg[0] < self.detect:
             self.route = self.nav = None
             return p.toward(c, np.concatenate([dg, d]), 0), "goal"

@@ -42,7 +42,11 @@ class OnnxGraphs:
         # No busy-waiting between runs: the two sessions alternate every tick (and share a robot's CPU
         # with other nodes); spinning pools then compete (measured 5-10% slower ticks here).
         opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
-        providers = providers or ["CPUExecutionProvider"]
+        providers = list(providers or ["CPUExecutionProvider"])
+        missing = [p for p in providers if p not in ort.get_available_providers()]
+        if missing:
+            raise ValueError(f"ONNX Runtime providers {missing} are not available in this onnxruntime build "
+                             f"(available: {', '.join(ort.get_available_providers())})")
         self._sessions = {}
         for name, (ins, outs) in (("encoder", ENCODER_IO), ("sampler", SAMPLER_IO)):
             path = directory / meta["graphs"]["onnx"][name]

@@ -98,9 +98,16 @@ class Policy:
     def __init__(self, graphs, normalization: Normalization = Normalization(), *, num_samples: int = 8,
                  waypoint_index: int = 2, context_spacing_s: float | None = None, seed: int = 0):
         self.graphs, self.config, self.norm = graphs, graphs.config, normalization
+        if not (isinstance(num_samples, int) and num_samples >= 1):
+            raise ValueError(f"num_samples must be an integer >= 1, got {num_samples!r}")
+        if not (isinstance(waypoint_index, int) and 0 <= waypoint_index < self.config.len_traj_pred):
+            raise ValueError(f"waypoint_index must be in 0 ... {self.config.len_traj_pred - 1} (the model predicts "
+                             f"{self.config.len_traj_pred} waypoints), got {waypoint_index!r}")
+        spacing = normalization.context_spacing_s if context_spacing_s is None else context_spacing_s
+        if not (isinstance(spacing, (int, float)) and np.isfinite(spacing) and spacing > 0):
+            raise ValueError(f"context_spacing_s must be a finite number of seconds > 0, got {spacing!r}")
         self.k, self.waypoint_index = num_samples, waypoint_index
-        self.queue = ContextQueue(self.config.num_frames, context_spacing_s or normalization.context_spacing_s,
-                                  self.config.image_size)
+        self.queue = ContextQueue(self.config.num_frames, spacing, self.config.image_size)
         self.n_steps = graphs.num_steps
         self.rng, self._t = np.random.default_rng(seed), 0.0
 
@@ -179,6 +186,8 @@ class Policy:
         `pad_to`: encode that many candidates, repeating the last, so a caller whose candidate count
         varies tick to tick (a map window, an exploration neighbourhood) runs one compiled shape; the
         distances returned are the real candidates' only (contexts keep the padded rows)."""
+        if isinstance(goal_frames, np.ndarray) and goal_frames.ndim == 3:
+            raise ValueError("goal_frames is one image; pass a list of (H, W, 3) frames, e.g. [frame]")
         goals = [crop_and_resize(check_frame(g), self.config.image_size) for g in goal_frames]
         if not goals:
             raise ValueError("navigate needs at least one goal image")
@@ -198,25 +207,21 @@ class Policy:
         c, d = self.distances(goal_frames)
         return self.toward(c, d, pick(d, 0, close_threshold) if subgoal is None else int(subgoal))
 
-    def map_distances(self, navigator, images, extra=()) -> tuple[object, np.ndarray, np.ndarray]:
-        """Contexts, and distances from the current context to the `extra` frames (e.g. an exploration
-        goal) and to the navigator's current window of map `images`, encoded at one shape for a whole
-        route: len(extra) + navigator.max_nodes candidates. Returns (contexts, extra distances,
-        window distances); the contexts' rows are extra first, then the window."""
-        extra = list(extra)
-        c, d = self.distances(extra + [images[i] for i in navigator.nodes()], pad_to=len(extra) + navigator.max_nodes)
-        return c, d[:len(extra)], d[len(extra):]
-
     def navigate_map(self, navigator, images) -> tuple[PolicyOutput, bool]:
         """One tick along a topological map (simulator, ROS node and exploration routes alike): localise
         in the window, pick the subgoal, sample toward it. Returns (output, reached the goal node)."""
+        from nomad_jax.runtime.topomap import window_distances
+
         start = navigator.nodes().start
-        c, _, d = self.map_distances(navigator, images)
+        c, _, d = window_distances(self, navigator, images)
         _, sg, reached = navigator.update(d)
         return self.toward(c, d, sg - start), reached
 
     def toward(self, contexts, distances: np.ndarray, subgoal: int) -> PolicyOutput:
         """Trajectories toward candidate `subgoal`, from contexts already computed by `distances`
         (so a tick that localises first encodes its frames once)."""
+        if not 0 <= subgoal < len(distances):
+            raise ValueError(f"subgoal {subgoal} is not one of the {len(distances)} goal candidates (0 ... "
+                             f"{len(distances) - 1})")
         out = self.graphs.sample(contexts[subgoal:subgoal + 1], *self._noise())
         return self._output(out, distances=distances, subgoal=subgoal)

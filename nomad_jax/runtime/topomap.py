@@ -48,6 +48,16 @@ def subgoal(dists: np.ndarray, start: int, threshold: float) -> int:
     return start + i
 
 
+def window_distances(policy, navigator: "TopoNavigator", images, extra=()) -> tuple[object, np.ndarray, np.ndarray]:
+    """Contexts, and the distances `policy.distances` predicts from the current context to the `extra`
+    frames (e.g. an exploration goal) and to the navigator's current window of map `images`, encoded at
+    one shape for a whole route: len(extra) + navigator.max_nodes candidates. Returns (contexts, extra
+    distances, window distances); the contexts' rows are extra first, then the window."""
+    extra = list(extra)
+    c, d = policy.distances(extra + [images[i] for i in navigator.nodes()], pad_to=len(extra) + navigator.max_nodes)
+    return c, d[:len(extra)], d[len(extra):]
+
+
 @dataclasses.dataclass
 class TopoNavigator:
     """The localisation state over ticks: `nodes()` is the window of map nodes to compare the current

@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from nomad_jax.cli import positive_int
 from nomad_jax.sim import TEST_SEEDS
 from nomad_jax.sim.layout import make_layout
 from nomad_jax.sim.planner import PathFollower, Planner
@@ -142,10 +143,13 @@ def run_benchmark(name: str, policy, out_dir: str | Path | None = None, episodes
     if name not in BENCHMARKS:
         raise KeyError(f"unknown benchmark {name!r}; choose from {sorted(BENCHMARKS)}")
     spec = BENCHMARKS[name]
+    episodes = spec.episodes if episodes is None else episodes
+    if episodes < 1:
+        raise ValueError(f"--episodes must be >= 1, got {episodes}")
     out = Path(out_dir) if out_dir is not None else None
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
-    results = [run_episode(spec, k, policy, out) for k in tqdm(range(episodes or spec.episodes),
+    results = [run_episode(spec, k, policy, out) for k in tqdm(range(episodes),
                                                                 desc=name, unit="ep", disable=not progress)]
     report = {"benchmark": name, "spec": dataclasses.asdict(spec), "summary": summarize(results),
               "episodes": results}
@@ -172,11 +176,15 @@ def main(argv=None) -> int:
     ap.add_argument("name", choices=sorted(BENCHMARKS))
     ap.add_argument("--policy", default="expert", help="expert | random | CHECKPOINT_DIR")
     ap.add_argument("--out", required=True)
-    ap.add_argument("--episodes", type=int, help="override the episode count (numbers then not comparable)")
+    ap.add_argument("--episodes", type=positive_int, help="override the episode count (numbers then not comparable)")
     args = ap.parse_args(argv)
     try:
         policy = load_policy(args.policy)
-    except (FileNotFoundError, ImportError) as e:
+        if Path(args.policy).exists():
+            from nomad_jax.artifacts import check_output
+
+            check_output(args.out, flag="--out", inputs=(args.policy,), overwrite=True)
+    except (FileNotFoundError, ImportError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     rep = run_benchmark(args.name, policy, args.out, args.episodes)

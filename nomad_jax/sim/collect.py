@@ -14,6 +14,7 @@ import time
 
 import numpy as np
 
+from nomad_jax.cli import non_negative_int, positive_int
 from nomad_jax.sim import TEST_SEEDS, TRAIN_SEEDS
 
 DATASET_NAME = "minisim"
@@ -71,17 +72,17 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m nomad_jax.sim.collect", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("out_dir")
-    ap.add_argument("--episodes", type=int, default=40, help="train episodes")
-    ap.add_argument("--test-episodes", type=int, help="test episodes (default: episodes / 5)")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--frames", type=int, default=100, help="frames per episode (4 Hz)")
-    ap.add_argument("--image-size", type=int, nargs=2, default=(120, 160), metavar=("H", "W"))
+    ap.add_argument("--episodes", type=positive_int, default=40, help="train episodes")
+    ap.add_argument("--test-episodes", type=positive_int, help="test episodes (default: episodes / 5)")
+    ap.add_argument("--seed", type=non_negative_int, default=0)
+    ap.add_argument("--frames", type=positive_int, default=100, help="frames per episode (4 Hz)")
+    ap.add_argument("--image-size", type=positive_int, nargs=2, default=(120, 160), metavar=("H", "W"))
     ap.add_argument("--overwrite", action="store_true")
     args = ap.parse_args(argv)
     try:
         rep = collect(args.out_dir, episodes=args.episodes, seed=args.seed, test_episodes=args.test_episodes,
                       frames=args.frames, image_size=tuple(args.image_size), overwrite=args.overwrite)
-    except FileExistsError as e:
+    except (FileExistsError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print(json.dumps({k: rep[k] for k in ("num_steps", "metric_waypoint_spacing", "collisions", "total_s")}

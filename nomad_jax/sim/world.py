@@ -51,6 +51,21 @@ def _fast_texture_loading(pyglet):
         pyglet.image.load = original
 
 
+@contextlib.contextmanager
+def _drop_lines(prefix: str):
+    """Drops stdout lines that start with `prefix` (a library's unconditional print); the rest pass."""
+    import io
+    import sys
+
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        try:
+            yield
+        finally:
+            kept = [line for line in buf.getvalue().splitlines(True) if not line.startswith(prefix)]
+            sys.stdout.write("".join(kept))
+
+
 def _env_class():
     pyglet = _headless()
     with _fast_texture_loading(pyglet):
@@ -67,8 +82,11 @@ def _env_class():
     class LayoutEnv(MiniWorldEnv):
         def __init__(self, layout: Layout, width: int, height: int):
             self.layout = layout
-            super().__init__(max_episode_steps=10**9, obs_width=width, obs_height=height,
-                             window_width=width, window_height=height, domain_rand=False)
+            # MiniWorld asks for 8x / 16x multisampled frame buffers and prints a line for every buffer
+            # when the driver offers fewer (Mesa's llvmpipe: 4); the fallback is fine, the line is noise.
+            with _drop_lines("Falling back to num_samples="):
+                super().__init__(max_episode_steps=10**9, obs_width=width, obs_height=height,
+                                 window_width=width, window_height=height, domain_rand=False)
 
         def _gen_world(self):
             made = []

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import difflib
+import math
 from typing import Any
 
 from nomad_jax.config import ModelConfig, from_dict, get_model_config
@@ -32,6 +34,24 @@ class TrainConfig:
     checkpoint_every: int = 1000
     keep_checkpoints: int = 3
     init_from: str | None = None  # a model directory (e.g. converted from nomad.pth): fine-tune from it
+
+    def __post_init__(self):
+        positive = ("batch_size", "steps", "log_every", "eval_every", "eval_batches", "checkpoint_every",
+                    "keep_checkpoints", "fsdp")
+        bad = [f"{k}={getattr(self, k)!r} (must be an integer >= 1)" for k in positive
+               if not (isinstance(getattr(self, k), int) and getattr(self, k) >= 1)]
+        if not (isinstance(self.lr, (int, float)) and math.isfinite(self.lr) and self.lr > 0):
+            bad.append(f"lr={self.lr!r} (must be a finite number > 0)")
+        if not 0 <= self.goal_mask_prob <= 1:
+            bad.append(f"goal_mask_prob={self.goal_mask_prob!r} (must be in [0, 1])")
+        if not 0 <= self.alpha <= 1:
+            bad.append(f"alpha={self.alpha!r} (must be in [0, 1])")
+        if self.warmup_steps < 0 or self.seed < 0:
+            bad.append(f"warmup_steps={self.warmup_steps}, seed={self.seed} (must be >= 0)")
+        if not self.data.datasets:
+            bad.append("data.datasets is empty")
+        if bad:
+            raise ValueError("invalid training config: " + "; ".join(bad))
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -65,20 +85,53 @@ PRESETS: dict[str, TrainConfig] = {
 
 def get_train_config(name: str, **overrides: Any) -> TrainConfig:
     if name not in PRESETS:
-        raise KeyError(f"unknown training preset {name!r}; choose from {sorted(PRESETS)}")
+        near = difflib.get_close_matches(name, PRESETS, n=1)
+        hint = f" (did you mean {near[0]!r}?)" if near else ""
+        raise ValueError(f"--config {name!r} is not a preset{hint}; choose from {', '.join(sorted(PRESETS))}")
     return apply_overrides(PRESETS[name], overrides)
 
 
-def apply_overrides(cfg: TrainConfig, overrides: dict[str, Any]) -> TrainConfig:
-    """Dotted overrides: {'lr': 3e-4, 'data.shuffle_buffer': 100, 'model.num_layers': 2}."""
+def _coerce(key: str, current: Any, value: Any) -> Any:
+    """`value` as the type of the field it replaces, or a one-line error naming the key."""
+    if current is None or (isinstance(current, str) and value is None):
+        return value  # optional fields (init_from, clip_norm) take what they are given
+    if isinstance(current, bool):
+        ok = isinstance(value, bool)
+    elif isinstance(current, int):
+        ok = isinstance(value, int) and not isinstance(value, bool)
+    elif isinstance(current, float):
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+        value = float(value) if ok else value
+    elif isinstance(current, tuple):
+        ok = isinstance(value, (tuple, list)) and (not current or len(value) == len(current) or key.endswith(
+            ("datasets", "weights", "down_dims")))
+        value = tuple(value) if ok else value
+    else:
+        ok = isinstance(value, type(current))
+    if not ok:
+        raise ValueError(f"override {key}={value!r}: expected {type(current).__name__} like {current!r}")
+    return value
+
+
+def apply_overrides(cfg, overrides: dict[str, Any], prefix: str = ""):
+    """Dotted overrides: {'lr': 3e-4, 'data.shuffle_buffer': 100, 'model.num_layers': 2}. An unknown key
+    or a value of the wrong type is refused naming the key (and the nearest known one)."""
+    fields = [f.name for f in dataclasses.fields(cfg)]
     nested: dict[str, dict[str, Any]] = {}
     flat = {}
     for k, v in overrides.items():
-        if "." in k:
-            head, tail = k.split(".", 1)
+        head, _, tail = k.partition(".")
+        sub = getattr(cfg, head, None)
+        if head not in fields or (tail and not dataclasses.is_dataclass(sub)):
+            known = fields + [f"{f}.{g.name}" for f in fields if dataclasses.is_dataclass(getattr(cfg, f))
+                              for g in dataclasses.fields(getattr(cfg, f))]
+            near = difflib.get_close_matches(k, known, n=1)
+            raise ValueError(f"unknown override key {prefix + k!r}" + (f" (did you mean {prefix + near[0]!r}?)"
+                                                                        if near else ""))
+        if tail:
             nested.setdefault(head, {})[tail] = v
         else:
-            flat[k] = v
+            flat[head] = _coerce(prefix + k, sub, v)
     for head, sub in nested.items():
-        flat[head] = dataclasses.replace(getattr(cfg, head), **sub)
+        flat[head] = apply_overrides(flat.get(head, getattr(cfg, head)), sub, f"{prefix}{head}.")
     return dataclasses.replace(cfg, **flat)

@@ -37,17 +37,17 @@ def run_check(cfg, steps: int) -> dict:
     from nomad_jax.training.batches import synthetic_batch, to_global
     from nomad_jax.training.mesh import batch_sharding, make_mesh
     from nomad_jax.training.processes import process_barrier
-    from nomad_jax.training.state import create_state, lr_schedule, make_optimizer
-    from nomad_jax.training.step import make_train_step
+    from nomad_jax.training.state import create_state, lr_schedule
+    from nomad_jax.training.step import compile_train_step
 
-    mesh, tx = make_mesh(cfg.fsdp), make_optimizer(cfg)
-    state, shardings = create_state(cfg, mesh, tx)
+    mesh = make_mesh(cfg.fsdp)
+    state, shardings = create_state(cfg, mesh)
     n, i = jax.process_count(), jax.process_index()
     rows = cfg.batch_size // n
     local = {k: v[i * rows:(i + 1) * rows] for k, v in synthetic_batch(cfg, cfg.batch_size).items()}
     batch = to_global(local, batch_sharding(mesh))
     sched = lr_schedule(cfg)
-    step = make_train_step(cfg, tx, mesh, shardings).lower(state, batch, jnp.float32(0)).compile()
+    step = compile_train_step(cfg, mesh, shardings, state, batch)
     process_barrier("distributed_check_compiled")
     sharded = sum(not s.is_fully_replicated for s in jax.tree.leaves(shardings.params))
     out = {"processes": n, "devices": jax.device_count(), "fsdp": cfg.fsdp, "sharded_param_leaves": sharded,

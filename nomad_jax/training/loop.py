@@ -20,15 +20,15 @@ from typing import Callable, Iterator
 import jax
 import jax.numpy as jnp
 
-from nomad_jax.artifacts import RUN_CONFIG, RUN_FORMAT, RUN_METRICS, checkpoint_dir
-from nomad_jax.config import Normalization
+from nomad_jax.artifacts import RUN_CONFIG, RUN_FORMAT, RUN_METRICS, checkpoint_dir, restore_numpy
+from nomad_jax.config import ModelConfig, Normalization
 from nomad_jax.training.batches import make_batches, to_global
 from nomad_jax.training.checkpoints import Checkpointer
 from nomad_jax.training.config import TrainConfig
 from nomad_jax.training.mesh import batch_sharding, make_mesh
 from nomad_jax.training.processes import Preemption, all_processes, process_barrier
-from nomad_jax.training.state import abstract_state, create_state, lr_schedule, make_optimizer
-from nomad_jax.training.step import Objective, make_train_step
+from nomad_jax.training.state import abstract_state, check_same_model, create_state, lr_schedule
+from nomad_jax.training.step import Objective, compile_train_step
 
 log = logging.getLogger(__name__)
 
@@ -86,14 +86,14 @@ def evaluate(cfg: TrainConfig, params, sharding) -> dict:
 
     losses_ev = DiffusionEvalLosses(Objective.of(cfg))
     sampling = SamplingMetrics(cfg.model) if cfg.eval_sampling and jax.process_count() == 1 else None
-    batches = make_batches(cfg, "test", train=False)
-    for _ in range(cfg.eval_batches):
-        batch = next(batches, None)
-        if not all_processes(batch is not None):
-            break
-        losses_ev.update(params, to_global(batch, sharding))
-        if sampling is not None:
-            sampling.update(params, batch)
+    with make_batches(cfg, "test", train=False) as batches:
+        for _ in range(cfg.eval_batches):
+            batch = next(batches, None)
+            if not all_processes(batch is not None):
+                break
+            losses_ev.update(params, to_global(batch, sharding))
+            if sampling is not None:
+                sampling.update(params, batch)
     out = {**losses_ev.result(), **(sampling.result() if sampling is not None else {})}
     return {f"{k} (test)": v for k, v in out.items() if k != "num_samples"}
 
@@ -180,9 +180,11 @@ def train(cfg: TrainConfig, workdir: str | Path, resume: bool, use_wandb: bool =
     from tqdm import tqdm
 
     workdir = Path(workdir)
+    if resume and checkpoint_dir(workdir).is_dir() and any(p.name.isdigit() for p in checkpoint_dir(workdir).iterdir()):
+        saved = ModelConfig.from_dict(restore_numpy(workdir, state=False)[1]["model"])
+        check_same_model(saved, cfg.model, f"--resume {workdir}")
     mesh = make_mesh(cfg.fsdp)
-    tx = make_optimizer(cfg)
-    state, shardings = create_state(cfg, mesh, tx)
+    state, shardings = create_state(cfg, mesh)
     ckpt = None
     if resume and checkpoint_dir(workdir).is_dir():
         ckpt = Checkpointer(workdir, cfg.keep_checkpoints, cfg.checkpoint_every)
@@ -192,30 +194,31 @@ def train(cfg: TrainConfig, workdir: str | Path, resume: bool, use_wandb: bool =
     start = int(state.step)
     sharding = batch_sharding(mesh)
     local = make_batches(cfg, "train", train=True, skip=start)
-    first = next(local)
-    compiled = make_train_step(cfg, tx, mesh, shardings).lower(state, to_global(first, sharding),
-                                                               jnp.float32(0)).compile()
-    process_barrier("train_step_compiled")  # compile everywhere first, then line up (see process_barrier)
-    # Only now that state, data and step exist does the run write anything: a failed start leaves no
-    # half-made run behind to refuse the retry.
-    ckpt = ckpt or Checkpointer(workdir, cfg.keep_checkpoints, cfg.checkpoint_every)
-    if jax.process_index() == 0:
-        (workdir / RUN_CONFIG).write_text(json.dumps(cfg.to_dict(), indent=2, default=list))
-
-    def batches():
-        yield to_global(first, sharding)
-        for b in local:
-            yield to_global(b, sharding)
-
-    stop = Preemption()
-    logger = Logger(workdir, cfg, use_wandb)
-    bar = tqdm(total=cfg.steps, initial=start, desc="train", unit="step", disable=jax.process_index() != 0)
-    run = Run(cfg, compiled, batches(), ckpt, run_meta(cfg), logger, stop,
-              lambda s: evaluate(cfg, s.ema_params, sharding), bar)
+    logger = stop = bar = None
     try:
+        first = next(local)
+        compiled = compile_train_step(cfg, mesh, shardings, state, to_global(first, sharding))
+        process_barrier("train_step_compiled")  # compile everywhere first, then line up (see process_barrier)
+        # Only now that state, data and step exist does the run write anything: a failed start leaves no
+        # half-made run behind to refuse the retry.
+        ckpt = ckpt or Checkpointer(workdir, cfg.keep_checkpoints, cfg.checkpoint_every)
+        if jax.process_index() == 0:
+            workdir.mkdir(parents=True, exist_ok=True)
+            (workdir / RUN_CONFIG).write_text(json.dumps(cfg.to_dict(), indent=2, default=list))
+
+        def batches():
+            yield to_global(first, sharding)
+            for b in local:
+                yield to_global(b, sharding)
+
+        stop = Preemption()
+        logger = Logger(workdir, cfg, use_wandb)
+        bar = tqdm(total=cfg.steps, initial=start, desc="train", unit="step", disable=jax.process_index() != 0)
+        run = Run(cfg, compiled, batches(), ckpt, run_meta(cfg), logger, stop,
+                  lambda s: evaluate(cfg, s.ema_params, sharding), bar)
         return loop(run, state, start, min(stop_at or cfg.steps, cfg.steps))
-    finally:
-        bar.close()
-        ckpt.close()
-        logger.close()
-        stop.close()
+    finally:  # every exit path, error or not: the input pipeline is shut down before anything else
+        local.close()
+        for closer in (bar, ckpt, logger, stop):
+            if closer is not None:
+                closer.close()

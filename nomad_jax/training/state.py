@@ -79,9 +79,10 @@ def check_same_model(theirs, ours, what: str) -> None:
         raise ValueError(f"{what}: " + "; ".join(diff) + " (override those keys or pick a matching preset)")
 
 
-def create_state(cfg: TrainConfig, mesh, tx) -> tuple[TrainState, TrainState]:
-    """(state, its shardings): parameters drawn on the host and placed shard by shard; the rest created
-    sharded by jit(init) from its `eval_shape`."""
+def create_state(cfg: TrainConfig, mesh) -> tuple[TrainState, TrainState]:
+    """(state, its shardings): parameters drawn on the host and placed shard by shard; the rest (the
+    `make_optimizer(cfg)` state) created sharded by jit(init) from its `eval_shape`."""
+    tx = make_optimizer(cfg)
     host = initial_params(cfg)
     p_shard = param_sharding(mesh, host)
     params = jax.tree.map(lambda x, s: jax.make_array_from_callback(x.shape, s, lambda i: x[i]), host, p_shard)

@@ -23,7 +23,7 @@ from nomad_jax.diffusion import DDPM
 from nomad_jax.models.nomad import NoMaD
 from nomad_jax.training.config import TrainConfig
 from nomad_jax.training.mesh import batch_sharding, replicated
-from nomad_jax.training.state import TrainState, ema_decay, ema_update
+from nomad_jax.training.state import TrainState, ema_decay, ema_update, make_optimizer
 
 
 def masked_mean(values: jax.Array, mask: jax.Array) -> jax.Array:
@@ -89,13 +89,29 @@ def train_step(state: TrainState, batch: dict, lr: jax.Array, objective: Objecti
     return TrainState(state.step + 1, params, ema, opt_state, jax.random.key_data(rng)), metrics
 
 
-def make_train_step(cfg: TrainConfig, tx, mesh, shardings: TrainState):
-    """The jitted, sharded step `(state, global batch, lr) -> (state, metrics)`, state donated. Training,
-    the benchmark and the distributed check all run this one."""
-    objective = Objective.of(cfg)
+def make_train_step(cfg: TrainConfig, mesh, shardings: TrainState):
+    """The jitted, sharded step `(state, global batch, lr) -> (state, metrics)`, state donated."""
+    objective, tx = Objective.of(cfg), make_optimizer(cfg)
 
     def step(state, batch, lr):
         return train_step(state, batch, lr, objective, tx, cfg.ema_power, cfg.ema_max_decay)
 
     return jax.jit(step, donate_argnums=0, in_shardings=(shardings, batch_sharding(mesh), replicated(mesh)),
                    out_shardings=(shardings, replicated(mesh)))
+
+
+_COMPILED: dict = {}
+
+
+def compile_train_step(cfg: TrainConfig, mesh, shardings: TrainState, state: TrainState, batch: dict):
+    """`make_train_step` compiled ahead of time for the shapes of `state` and `batch` (so the processes
+    of a job can line up after compiling). Training, the benchmark and the distributed check all run
+    this. Memoised in the process by what the program depends on (objective, optimizer, EMA, mesh,
+    shardings, shapes): runs that differ in schedule, data, logging or checkpointing reuse one executable."""
+    avals = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), (state, batch))
+    leaves, treedef = jax.tree.flatten((shardings, avals))
+    key = (Objective.of(cfg), cfg.weight_decay, cfg.clip_norm, cfg.ema_power, cfg.ema_max_decay, mesh, treedef,
+           tuple(leaves))
+    if key not in _COMPILED:
+        _COMPILED[key] = make_train_step(cfg, mesh, shardings).lower(state, batch, jnp.float32(0)).compile()
+    return _COMPILED[key]
