@@ -18,6 +18,8 @@ NumPy alone.
 
 from __future__ import annotations
 
+import contextlib
+import gc
 import json
 import logging
 import os
@@ -169,6 +171,20 @@ def read_run_config(workdir: str | Path) -> dict:
     return meta["train_config"]
 
 
+@contextlib.contextmanager
+def _quiet_asyncio():
+    """A damaged step makes orbax leave failed asyncio tasks behind, each logged as a page-long
+    "exception was never retrieved" when collected; the one-line warning below says it all."""
+    logger = logging.getLogger("asyncio")
+    level = logger.level
+    logger.setLevel(logging.CRITICAL)
+    try:
+        yield
+    finally:
+        gc.collect()
+        logger.setLevel(level)
+
+
 def restore_readable(manager, restore, where: Path, step: int | None = None):
     """(step, restore(step)) for the newest checkpoint of an orbax `manager` that reads back (or exactly
     `step`). An unreadable one (a truncated array file, a missing _METADATA) is named in a warning and
@@ -179,7 +195,8 @@ def restore_readable(manager, restore, where: Path, step: int | None = None):
     errors = []
     for s in steps:
         try:
-            return s, restore(s)
+            with _quiet_asyncio():
+                return s, restore(s)
         except Exception as e:  # orbax / tensorstore raise many types for a damaged step
             first = (str(e).strip().splitlines() or [type(e).__name__])[0][:200]
             errors.append(f"step {s}: {type(e).__name__}: {first}")

@@ -80,7 +80,7 @@ def minisim_tiny(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def tiny_run(tiny_run_config, tmp_path_factory) -> Path:
-    """A tiny training run stopped after step 4 of 6 (checkpoints at 2 and 4), with a data setting of its
+    """A tiny training run stopped after step 4 of 6 (checkpoints at 1, 2 and 4: orbax also keeps the first step), with a data setting of its
     own (`data.max_goal_distance` 15) and the resume test's model and objective (one compiled step).
     Read-only: tests that damage or continue it work on a copy."""
     from nomad_jax.training.loop import train

@@ -434,7 +434,8 @@ def test_resume_with_another_model_config_changes_nothing(tiny_run, tmp_path, ca
 
     wd = tmp_path / "run"
     shutil.copytree(tiny_run, wd)
-    before = (wd / "config.json").read_text()
+    before, saved = (wd / "config.json").read_text(), _saved_steps(wd)
     data = json.loads(before)["data"]["datasets"][0]
     assert main(["--config", "tiny", "--workdir", str(wd), "--data", data, "--resume", "model.num_layers=2"]) == 2
-    assert (wd / "config.json").read_text() == before and _saved_steps(wd) == [2, 4]
+    assert "model.num_layers is 1 there but 2 in this run" in capsys.readouterr().err
+    assert (wd / "config.json").read_text() == before and _saved_steps(wd) == saved
