@@ -30,11 +30,13 @@ def parse_args(argv=None):
     ap.add_argument("--num-batches", type=positive_int, default=4)
     ap.add_argument("--batch-size", type=positive_int, default=16)
     ap.add_argument("--pictures", type=int, default=4, help="examples drawn with 30 + 30 samples (0: none)")
-    from nomad_jax.sim.benchmark import BENCHMARKS
+    from nomad_jax.sim.benchmark import BENCHMARKS, WORLD_BLOCKS
 
     ap.add_argument("--sim", action="append", choices=sorted(BENCHMARKS),
                     help="simulator benchmark(s) to run closed-loop")
     ap.add_argument("--sim-episodes", type=positive_int)
+    ap.add_argument("--worlds", type=int, default=0, choices=range(WORLD_BLOCKS), metavar="BLOCK",
+                    help="block of unseen simulator worlds for --sim (0: the fixed benchmark worlds; docs/simulator.md)")
     ap.add_argument("--out", default="eval_out")
     return ap.parse_args(argv)
 
@@ -123,7 +125,7 @@ def closed_loop(args, checkpoint: Path, out: Path, report: dict, write) -> None:
         res[name] = {}
         for label, policy in (("checkpoint", NoMaDSimPolicy.from_checkpoint(checkpoint)),
                               ("expert", builtin_policy("expert")), ("random", builtin_policy("random"))):
-            rep = run_benchmark(name, policy, out / "sim" / name / label, args.sim_episodes)
+            rep = run_benchmark(name, policy, out / "sim" / name / label, args.sim_episodes, worlds=args.worlds)
             res[name][label] = rep["summary"]
             write()
 
@@ -152,7 +154,7 @@ def main(argv=None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     out.mkdir(parents=True, exist_ok=True)
-    report = {"checkpoint": str(ckpt), "split": args.split, "datasets": list(cfg.data.datasets),
+    report = {"checkpoint": str(ckpt), "split": args.split, "worlds": args.worlds, "datasets": list(cfg.data.datasets),
               "config": source, "goal_mask_prob": cfg.goal_mask_prob, "alpha": cfg.alpha,
               "data": json.loads(json.dumps(cfg.data.__dict__, default=list)), "offline": {}}
 

@@ -77,16 +77,21 @@ def check_resume(cfg: TrainConfig, workdir: Path) -> None:
 
 
 def ensure_default_data(cfg: TrainConfig) -> None:
-    """The bundled dataset is generated on first use, so a fresh machine trains with no download."""
+    """Simulator datasets of the registry (`"format": "sim"`, with their `collect` settings) are generated
+    on first use, so a fresh machine trains with no download."""
     from nomad_jax.data.registry import load_registry
 
-    entry = load_registry().get("minisim", {})
-    path = Path(entry.get("path", ""))
-    if "minisim" in cfg.data.datasets and not (path / "dataset_info.json").is_file() and jax.process_index() == 0:
-        from nomad_jax.sim.collect import collect
+    for name, entry in load_registry().items():
+        path = Path(entry.get("path", ""))
+        if entry.get("format") != "sim" or name not in cfg.data.datasets or (path / "dataset_info.json").is_file():
+            continue
+        if jax.process_index() == 0:
+            from nomad_jax.sim.collect import collect
 
-        print(f"generating the bundled simulator dataset at {path} (about half a minute)...", flush=True)
-        collect(path, episodes=40, seed=0)
+            settings = {"episodes": 40, "seed": 0, **entry.get("collect", {})}
+            print(f"generating the simulator dataset {name!r} at {path} ({settings['episodes']} episodes, about "
+                  f"{max(1, round(settings['episodes'] * 0.8 / 60))} min)...", flush=True)
+            collect(path, **settings)
     process_barrier("default_data_ready")  # the others read what process 0 wrote (a shared filesystem)
 
 

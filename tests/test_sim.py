@@ -15,6 +15,27 @@ def test_seed_ranges_disjoint():
     assert TEST_DATA_SEED_OFFSET >= 20_000  # dataset test worlds never overlap benchmark worlds (< 20k)
 
 
+def test_world_blocks_are_disjoint_held_out_sets():
+    """`--worlds B`: every (benchmark, block) uses its own unseen worlds, none shared with another block,
+    the other benchmark or the dataset's test worlds."""
+    from nomad_jax.sim import TEST_SEEDS, TRAIN_SEEDS
+    from nomad_jax.sim.benchmark import WORLD_BLOCK, WORLD_BLOCKS, benchmark_spec
+    from nomad_jax.sim.collect import TEST_DATA_SEED_OFFSET
+
+    seen = {}
+    for name in ("navigation", "exploration"):
+        for b in range(WORLD_BLOCKS):
+            off = benchmark_spec(name, b).seed_offset
+            block = {TEST_SEEDS[off + k] for k in range(WORLD_BLOCK)}
+            assert off + WORLD_BLOCK <= TEST_DATA_SEED_OFFSET and not block & set(TRAIN_SEEDS)
+            for other, seeds in seen.items():
+                assert not block & seeds, (name, b, other)
+            seen[(name, b)] = block
+    assert benchmark_spec("navigation", 0) == benchmark_spec("navigation")
+    with pytest.raises(ValueError, match="--worlds must be a block"):
+        benchmark_spec("navigation", WORLD_BLOCKS)
+
+
 def test_same_seed_same_frames_and_poses():
     from nomad_jax.sim.expert import expert_episode
 
@@ -55,6 +76,15 @@ def test_benchmark_tells_expert_from_random(name, tmp_path):
     assert good["success_rate"] == 1.0 and good["collisions_per_episode"] == 0
     assert bad["success_rate"] <= 0.5
     assert (tmp_path / "e" / "report.json").is_file() and (tmp_path / "e" / "episode_000.png").is_file()
+
+
+def test_benchmark_on_a_second_block_of_worlds(tmp_path):
+    from nomad_jax.sim.benchmark import main
+
+    assert main(["navigation-tiny", "--policy", "expert", "--episodes", "1", "--worlds", "1", "--out", str(tmp_path)]) == 0
+    rep = json.loads((tmp_path / "report.json").read_text())
+    assert rep["worlds"] == 1 and rep["summary"]["success_rate"] == 1.0
+    assert rep["episodes"][0]["world_seed"] != 1_000_000  # block 0's first world
 
 
 def test_collected_dataset_loads_with_correct_labels(tmp_path):

@@ -151,14 +151,14 @@ def test_workdir_that_is_a_file_is_refused(tmp_path, capsys):
     assert "is a file" in capsys.readouterr().err
 
 
-def _fake_run(tmp_path, cfg, step_fn, evaluate=lambda s: {}):
+def _fake_run(tmp_path, cfg, step_fn, evaluators=()):
     """A Run around a stand-in step: the real loop, checkpointer and logger, no model."""
     from nomad_jax.training.checkpoints import Checkpointer
     from nomad_jax.training.loop import Logger, Run
 
     ckpt = Checkpointer(tmp_path, keep=10, every=cfg.checkpoint_every)
     return Run(cfg, step_fn, iter(lambda: {}, None), ckpt, {"format": "test"}, Logger(tmp_path, cfg, False),
-               SimpleNamespace(reached=lambda step: False, notice=None), evaluate)
+               SimpleNamespace(reached=lambda step: False, notice=None), tuple(evaluators))
 
 
 def test_init_from_another_models_contract_is_refused_naming_both_values(tiny_model, tmp_path):
@@ -206,7 +206,7 @@ def test_evaluates_every_eval_every_steps_whatever_log_every(tmp_path):
         seen.append(int(state["w"][0]))
         return {"eval_metric": 1.0}
 
-    run = _fake_run(tmp_path, cfg, step_fn, evaluate)
+    run = _fake_run(tmp_path, cfg, step_fn, [(cfg.eval_every, evaluate)])
     loop(run, {"w": jnp.zeros(1), "lr": jnp.float32(0)}, 0, 12)
     run.ckpt.close()
     run.logger.close()
@@ -439,3 +439,20 @@ def test_resume_with_another_model_config_changes_nothing(tiny_run, tmp_path, ca
     assert main(["--config", "tiny", "--workdir", str(wd), "--data", data, "--resume", "model.num_layers=2"]) == 2
     assert "model.num_layers is 1 there but 2 in this run" in capsys.readouterr().err
     assert (wd / "config.json").read_text() == before and _saved_steps(wd) == saved
+
+
+def test_periodic_closed_loop_evaluation_is_logged(tiny_run_config, tmp_path):
+    """sim_eval_every: the simulator benchmark runs on the EMA weights during training (its own block of
+    unseen worlds) and its scores land in metrics.jsonl beside the offline metrics, with episode pictures."""
+    import dataclasses
+
+    from nomad_jax.training.loop import train
+
+    cfg = dataclasses.replace(tiny_run_config, sim_eval_every=4, sim_eval_benchmarks=("navigation-tiny",),
+                              sim_eval_episodes=1)
+    train(cfg, tmp_path / "run", resume=False)
+    records = {r["step"]: r for r in map(json.loads, (tmp_path / "run" / "metrics.jsonl").read_text().splitlines())}
+    sim = {s: r["sim navigation-tiny success_rate"] for s, r in records.items() if "sim navigation-tiny success_rate" in r}
+    assert sorted(sim) == [4, 6] and all(0 <= v <= 1 for v in sim.values())
+    assert "sim navigation-tiny spl" in records[4] and "diffusion_eval_loss (no masking) (test)" in records[6]
+    assert (tmp_path / "run" / "sim_eval" / "4" / "navigation-tiny" / "episode_000.png").is_file()

@@ -68,13 +68,16 @@ class Episodes(NamedTuple):
     split_by_sample: bool  # fewer episodes than processes: every process reads all, samples are dealt out
 
 
-# Per-sample labels drawn from one episode, in the order `tf.numpy_function` returns them:
-# (name, dtype, shape given (context frames T, horizon L)).
-LABEL_FIELDS = (("time", np.int32, lambda T, L: ()), ("goal_time", np.int32, lambda T, L: ()),
-                ("goal_is_negative", np.bool_, lambda T, L: ()), ("ctx", np.int32, lambda T, L: (T,)),
-                ("actions", np.float32, lambda T, L: (L, 2)), ("normalized_deltas", np.float32, lambda T, L: (L, 2)),
-                ("distance", np.int32, lambda T, L: ()), ("action_mask", np.bool_, lambda T, L: ()),
-                ("goal_pos", np.float32, lambda T, L: (2,)))
+# Per-sample labels drawn from one episode, in the order `tf.numpy_function` returns them: (name, dtype,
+# shape), where "T" stands for the context frames and "L" for the predicted waypoints.
+LABEL_FIELDS = (("time", np.int32, ()), ("goal_time", np.int32, ()), ("goal_is_negative", np.bool_, ()),
+                ("ctx", np.int32, ("T",)), ("actions", np.float32, ("L", 2)), ("normalized_deltas", np.float32, ("L", 2)),
+                ("distance", np.int32, ()), ("action_mask", np.bool_, ()), ("goal_pos", np.float32, (2,)))
+
+
+def _shape(template: tuple, model: ModelConfig) -> tuple[int, ...]:
+    sizes = {"T": model.num_frames, "L": model.len_traj_pred}
+    return tuple(sizes.get(d, d) for d in template)
 
 
 def _get(tree, key: str):
@@ -92,7 +95,7 @@ def _nested(key: str, leaf):
 
 def label_episode(cfg: DataConfig, model: ModelConfig, spec: DatasetSpec, seed: int, dataset_index: int):
     """NumPy: one episode's (position, yaw, visit) -> the `LABEL_FIELDS` arrays of its samples."""
-    T, L = model.num_frames, model.len_traj_pred
+    L = model.len_traj_pred
 
     def fn(position, yaw, visit):
         n = len(position)
@@ -112,7 +115,7 @@ def label_episode(cfg: DataConfig, model: ModelConfig, spec: DatasetSpec, seed: 
         for r, t, g, neg in zip(rows, times, goal_times, negative):
             r.update(time=t, goal_time=g, goal_is_negative=neg,
                      ctx=context_times(int(t), context_size=model.context_size, waypoint_spacing=cfg.waypoint_spacing))
-        return tuple(np.array([r[k] for r in rows], dt).reshape((len(rows),) + shape(T, L))
+        return tuple(np.array([r[k] for r in rows], dt).reshape((len(rows),) + _shape(shape, model))
                      for k, dt, shape in LABEL_FIELDS)
 
     return fn
@@ -150,7 +153,7 @@ def trajectories(spec: DatasetSpec, split: str, process_index: int = 0, process_
     sub = expr if by_sample else tfds.even_splits(expr, n=process_count)[process_index]
     ds = builder.as_dataset(split=sub, shuffle_files=False,
                             decoders={"steps": _nested(spec.image_key, tfds.decode.SkipDecoding())},
-                            read_config=tfds.ReadConfig(add_tfds_id=True, shuffle_seed=0))
+                            read_config=tfds.ReadConfig(add_tfds_id=True, shuffle_seed=0, try_autocache=False))
     has_id = "episode_metadata" in builder.info.features and \
         "episode_id" in builder.info.features["episode_metadata"]
 
@@ -211,7 +214,7 @@ def samples(cfg: DataConfig, model: ModelConfig, spec: DatasetSpec, dataset_inde
 def frame_transform(model: ModelConfig):
     """Stage 3: an encoded sample -> decoded, cropped and resized frames (the robot's `crop_and_resize`)."""
     tf, _ = import_tf()
-    size, T, L = tuple(model.image_size), model.num_frames, model.len_traj_pred
+    size, T = tuple(model.image_size), model.num_frames
 
     def decode(obs_jpegs, goal_jpeg):
         obs = np.stack([crop_and_resize(decode_jpeg(b), size) for b in obs_jpegs])
@@ -222,9 +225,9 @@ def frame_transform(model: ModelConfig):
         out = {k: v for k, v in s.items() if not k.endswith("_jpeg")}
         out["obs"] = tf.ensure_shape(obs, (T,) + size + (3,))
         out["goal"] = tf.ensure_shape(goal, size + (3,))
-        for k, dt, shape in LABEL_FIELDS:
+        for k, _, shape in LABEL_FIELDS:
             if k in out:
-                out[k] = tf.ensure_shape(out[k], shape(T, L))
+                out[k] = tf.ensure_shape(out[k], _shape(shape, model))
         return out
 
     return fn

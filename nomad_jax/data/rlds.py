@@ -7,6 +7,8 @@ Each episode: `steps` with `observation/{image (JPEG, original size), position (
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import shutil
 import tempfile
@@ -73,9 +75,10 @@ def write_rlds(out_dir: str | Path, dataset_name: str, splits: dict[str, Iterabl
     staging = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
     try:
         keyed = {split: _keyed(eps) for split, eps in splits.items()}
-        tfds.dataset_builders.store_as_tfds_dataset(
-            name=_builder_name(dataset_name), version=VERSION, features=episode_features(), split_datasets=keyed,
-            data_dir=str(staging), description=description, disable_shuffling=True)
+        with contextlib.redirect_stdout(io.StringIO()):  # TFDS prints "Downloading and preparing ..."
+            tfds.dataset_builders.store_as_tfds_dataset(
+                name=_builder_name(dataset_name), version=VERSION, features=episode_features(), split_datasets=keyed,
+                data_dir=str(staging), description=description, disable_shuffling=True)
         built = staging / _builder_name(dataset_name) / VERSION
         meta = conversion_meta() if callable(conversion_meta) else conversion_meta
         (built / CONVERSION_FILE).write_text(json.dumps(meta, indent=2))

@@ -66,6 +66,10 @@ class JaxGraphs:
 
         self._encode, self._sample, self._explore = jax.jit(enc), jax.jit(samp), jax.jit(explore)
 
+    def update(self, variables: dict) -> None:
+        """New weights of the same model, keeping the compiled programs (e.g. evaluation during training)."""
+        self.params = jax.device_put(variables)
+
     def encode(self, obs: np.ndarray, goals: np.ndarray, goal_mask: np.ndarray):
         """Contexts stay on the device (they feed `sample`); distances come back as NumPy."""
         c, d = self._encode(self.params, obs, goals, goal_mask)

@@ -7,7 +7,10 @@
   `success_radius` of the goal before the budget ends. SPL = success * shortest / max(shortest, driven).
 - exploration: the robot starts in an unseen floor and must find the place shown by a goal image (in
   another room) within the budget; success when it comes within `success_radius` (the given detector).
-Episodes, seeds and budgets are fixed per benchmark. Writes DIR/report.json and DIR/episode_XXX.png.
+Episodes, seeds and budgets are fixed per benchmark. `--worlds B` runs the same benchmark in block B of
+unseen worlds (block 0, the default, is the fixed one; each block holds `WORLD_BLOCK` world seeds, all
+disjoint from the training worlds and from the other blocks), so results can be checked on worlds nothing
+was tuned on. Writes DIR/report.json and DIR/episode_XXX.png.
 """
 
 from __future__ import annotations
@@ -45,6 +48,9 @@ class BenchmarkSpec:
     image_size: tuple[int, int] = (120, 160)
     seed_offset: int = 0
 
+
+WORLD_BLOCK = 1000  # unseen world seeds per block; navigation uses TEST_SEEDS[0:10k), exploration [10k:20k)
+WORLD_BLOCKS = 10
 
 BENCHMARKS = {
     "navigation": BenchmarkSpec("navigation", episodes=20),
@@ -136,22 +142,30 @@ def summarize(results: list[dict]) -> dict:
             "mean_path_length_m": float(np.mean([r["path_length_m"] for r in results]))}
 
 
-def run_benchmark(name: str, policy, out_dir: str | Path | None = None, episodes: int | None = None,
-                  progress: bool = True) -> dict:
-    from tqdm import tqdm
-
+def benchmark_spec(name: str, worlds: int = 0) -> BenchmarkSpec:
+    """The benchmark `name` in block `worlds` of unseen worlds."""
     if name not in BENCHMARKS:
         raise KeyError(f"unknown benchmark {name!r}; choose from {sorted(BENCHMARKS)}")
+    if not 0 <= worlds < WORLD_BLOCKS:
+        raise ValueError(f"--worlds must be a block in 0 ... {WORLD_BLOCKS - 1}, got {worlds}")
     spec = BENCHMARKS[name]
+    return dataclasses.replace(spec, seed_offset=spec.seed_offset + worlds * WORLD_BLOCK)
+
+
+def run_benchmark(name: str, policy, out_dir: str | Path | None = None, episodes: int | None = None,
+                  progress: bool = True, worlds: int = 0) -> dict:
+    from tqdm import tqdm
+
+    spec = benchmark_spec(name, worlds)
     episodes = spec.episodes if episodes is None else episodes
-    if episodes < 1:
-        raise ValueError(f"--episodes must be >= 1, got {episodes}")
+    if not 1 <= episodes <= WORLD_BLOCK:
+        raise ValueError(f"--episodes must be in 1 ... {WORLD_BLOCK}, got {episodes}")
     out = Path(out_dir) if out_dir is not None else None
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
     results = [run_episode(spec, k, policy, out) for k in tqdm(range(episodes),
                                                                 desc=name, unit="ep", disable=not progress)]
-    report = {"benchmark": name, "spec": dataclasses.asdict(spec), "summary": summarize(results),
+    report = {"benchmark": name, "worlds": worlds, "spec": dataclasses.asdict(spec), "summary": summarize(results),
               "episodes": results}
     if out is not None:
         (out / "report.json").write_text(json.dumps(report, indent=2))
@@ -177,6 +191,8 @@ def main(argv=None) -> int:
     ap.add_argument("--policy", default="expert", help="expert | random | CHECKPOINT_DIR")
     ap.add_argument("--out", required=True)
     ap.add_argument("--episodes", type=positive_int, help="override the episode count (numbers then not comparable)")
+    ap.add_argument("--worlds", type=int, default=0, choices=range(WORLD_BLOCKS), metavar="BLOCK",
+                    help=f"block of unseen worlds, 0 ... {WORLD_BLOCKS - 1} (0: the fixed benchmark worlds)")
     args = ap.parse_args(argv)
     try:
         policy = load_policy(args.policy)
@@ -187,8 +203,13 @@ def main(argv=None) -> int:
     except (FileNotFoundError, ImportError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    rep = run_benchmark(args.name, policy, args.out, args.episodes)
-    print(json.dumps({"benchmark": args.name, "policy": args.policy, **rep["summary"]}, indent=2))
+    try:
+        rep = run_benchmark(args.name, policy, args.out, args.episodes, worlds=args.worlds)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(json.dumps({"benchmark": args.name, "policy": args.policy, "worlds": args.worlds, **rep["summary"]},
+                     indent=2))
     return 0
 
 

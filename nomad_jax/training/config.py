@@ -31,13 +31,20 @@ class TrainConfig:
     eval_every: int = 1000
     eval_batches: int = 4
     eval_sampling: bool = True  # also the sampled-trajectory metrics (uc_/gc_*), as the reference logs
+    # Closed loop during training: every `sim_eval_every` steps (0: never) run these simulator benchmarks
+    # for `sim_eval_episodes` episodes each, in block `sim_eval_worlds` of unseen worlds (not the
+    # benchmark's block 0 or the second held-out block 1; docs/simulator.md).
+    sim_eval_every: int = 0
+    sim_eval_benchmarks: tuple[str, ...] = ("navigation", "exploration")
+    sim_eval_episodes: int = 4
+    sim_eval_worlds: int = 9
     checkpoint_every: int = 1000
     keep_checkpoints: int = 3
     init_from: str | None = None  # a model directory (e.g. converted from nomad.pth): fine-tune from it
 
     def __post_init__(self):
         positive = ("batch_size", "steps", "log_every", "eval_every", "eval_batches", "checkpoint_every",
-                    "keep_checkpoints", "fsdp")
+                    "keep_checkpoints", "fsdp", "sim_eval_episodes")
         bad = [f"{k}={getattr(self, k)!r} (must be an integer >= 1)" for k in positive
                if not (isinstance(getattr(self, k), int) and getattr(self, k) >= 1)]
         if not (isinstance(self.lr, (int, float)) and math.isfinite(self.lr) and self.lr > 0):
@@ -48,6 +55,8 @@ class TrainConfig:
             bad.append(f"alpha={self.alpha!r} (must be in [0, 1])")
         if self.warmup_steps < 0 or self.seed < 0:
             bad.append(f"warmup_steps={self.warmup_steps}, seed={self.seed} (must be >= 0)")
+        if self.sim_eval_every < 0:
+            bad.append(f"sim_eval_every={self.sim_eval_every} (must be >= 0)")
         if not self.data.datasets:
             bad.append("data.datasets is empty")
         if bad:

@@ -98,6 +98,19 @@ def evaluate(cfg: TrainConfig, params, sharding) -> dict:
     return {f"{k} (test)": v for k, v in out.items() if k != "num_samples"}
 
 
+def closed_loop_evaluator(cfg: TrainConfig, meta: dict, workdir: Path):
+    """state -> short closed-loop benchmark metrics on the EMA weights (`evaluation.closed_loop`); the
+    episode pictures go to WORKDIR/sim_eval/<step>/<benchmark>/. Single-process runs only."""
+    from nomad_jax.evaluation.closed_loop import ClosedLoop
+
+    if jax.process_count() > 1:
+        log.warning("sim_eval_every is ignored in multi-process runs (the benchmark runs in one process)")
+        return lambda state: {}
+    ev = ClosedLoop(cfg.model, Normalization.from_dict(meta["normalization"]), cfg.sim_eval_benchmarks,
+                    cfg.sim_eval_episodes, cfg.sim_eval_worlds)
+    return lambda state: ev(jax.device_get(state.ema_params), workdir / "sim_eval" / str(int(state.step)))
+
+
 @dataclasses.dataclass
 class Run:
     """What the loop needs besides the state: the compiled step and everything it reports to."""
@@ -109,14 +122,14 @@ class Run:
     meta: dict
     logger: Logger
     preemption: Preemption
-    evaluate: Callable[[object], dict]  # state -> test metrics
+    evaluators: tuple = ()  # (every, state -> metrics): run every `every` steps and at the last step
     progress: object = None  # tqdm-like: update(n), set_postfix(**kw)
 
 
 def loop(run: Run, state, start: int, end: int) -> dict:
-    """Steps start..end. Logs every `log_every`, evaluates every `eval_every` and at the last step,
-    checkpoints every `checkpoint_every` and at `end`; stops cleanly on preemption, loudly on NaN.
-    Returns the last logged record."""
+    """Steps start..end. Logs every `log_every`, runs each evaluator every its own `every` steps and at
+    the last step, checkpoints every `checkpoint_every` and at `end`; stops cleanly on preemption, loudly
+    on NaN. Returns the last logged record."""
     cfg, last = run.cfg, {}
     sched = lr_schedule(cfg)
     nonfinite = jnp.zeros((), bool)
@@ -126,7 +139,8 @@ def loop(run: Run, state, start: int, end: int) -> dict:
         done = step + 1
         nonfinite = nonfinite | ~jnp.isfinite(metrics["loss"])
         logging_ = done % cfg.log_every == 0 or done == cfg.steps
-        evaluating = done % cfg.eval_every == 0 or done == cfg.steps
+        due = [fn for every, fn in run.evaluators if done % every == 0 or done == cfg.steps]
+        evaluating = bool(due)
         preempted = run.preemption.reached(done)
         saving = run.ckpt.should_save(done) or done == end or preempted
         timed_steps += 1
@@ -141,8 +155,8 @@ def loop(run: Run, state, start: int, end: int) -> dict:
             rec = {k: float(v) for k, v in metrics.items()} | {"lr": float(sched(step))}
             rec["samples_per_s"] = cfg.batch_size * timed_steps / max(timed_s, 1e-9)
             timed_s, timed_steps = 0.0, 0
-            if evaluating:
-                rec |= run.evaluate(state)
+            for fn in due:
+                rec |= fn(state)
             run.logger.log(done, rec)
             last = rec
             if run.progress is not None:
@@ -214,8 +228,11 @@ def train(cfg: TrainConfig, workdir: str | Path, resume: bool, use_wandb: bool =
         stop = Preemption()
         logger = Logger(workdir, cfg, use_wandb)
         bar = tqdm(total=cfg.steps, initial=start, desc="train", unit="step", disable=jax.process_index() != 0)
-        run = Run(cfg, compiled, batches(), ckpt, run_meta(cfg), logger, stop,
-                  lambda s: evaluate(cfg, s.ema_params, sharding), bar)
+        meta = run_meta(cfg)
+        evaluators = [(cfg.eval_every, lambda s: evaluate(cfg, s.ema_params, sharding))]
+        if cfg.sim_eval_every:
+            evaluators.append((cfg.sim_eval_every, closed_loop_evaluator(cfg, meta, workdir)))
+        run = Run(cfg, compiled, batches(), ckpt, meta, logger, stop, tuple(evaluators), bar)
         return loop(run, state, start, min(stop_at or cfg.steps, cfg.steps))
     finally:  # every exit path, error or not: the input pipeline is shut down before anything else
         local.close()
