@@ -38,14 +38,16 @@ def test_lr_schedule_per_step():
 
 
 def test_resume_reproduces_uninterrupted_run(minisim_tiny, tmp_path):
+    import signal
+
     from nomad_jax.training.loop import train
 
     full, part = tmp_path / "full", tmp_path / "part"
-    for d in (full, part):
-        d.mkdir()
+    handlers = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)
     train(_cfg(minisim_tiny), full, resume=False)
     train(_cfg(minisim_tiny), part, resume=False, stop_at=3)  # "killed" right after saving step 3
     train(_cfg(minisim_tiny), part, resume=True)
+    assert (signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)) == handlers  # given back
     a, b = _losses(full), _losses(part)
     assert sorted(a) == list(range(1, 7)) and sorted(b) == list(range(1, 7))
     for step in range(1, 7):
