@@ -66,14 +66,19 @@ def check_workdir(workdir: Path, resume: bool) -> None:
     raise ValueError(f"--workdir {workdir} is not empty; pass --resume to continue that run or choose another workdir")
 
 
-def check_resume(cfg: TrainConfig, workdir: Path) -> None:
-    """A resumed run must have steps left: say so instead of silently doing nothing."""
+def saved_step(workdir: Path) -> int | None:
     from nomad_jax.artifacts import checkpoint_dir
 
     steps = [int(p.name) for p in checkpoint_dir(workdir).glob("*") if p.name.isdigit()]
-    if steps and max(steps) >= cfg.steps:
-        raise ValueError(f"--resume: {workdir} is already at step {max(steps)}; pass --steps above it to "
-                         f"train on (it has {cfg.steps})")
+    return max(steps) if steps else None
+
+
+def check_resume(cfg: TrainConfig, workdir: Path) -> None:
+    """A resumed run must not be asked for fewer steps than it has already made."""
+    step = saved_step(workdir)
+    if step is not None and step > cfg.steps:
+        raise ValueError(f"--resume: {workdir} is already at step {step}, past --steps {cfg.steps}; pass --steps "
+                         f"above {step} to train on")
 
 
 def ensure_default_data(cfg: TrainConfig) -> None:
@@ -106,6 +111,10 @@ def main(argv=None) -> int:
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    if args.resume and saved_step(workdir) == cfg.steps:
+        print(f"{workdir} is already at step {cfg.steps} of {cfg.steps}: nothing to train (pass --steps above it "
+              "to train on)", file=sys.stderr)
+        return 0
     init_distributed(args.coordinator_address, args.num_processes, args.process_id)
     workdir.mkdir(parents=True, exist_ok=True)
     ensure_default_data(cfg)

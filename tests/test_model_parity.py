@@ -96,6 +96,11 @@ def test_depthwise_implementations_agree():
         shift, conv = DepthwiseConv2D(k, s, "shift"), DepthwiseConv2D(k, s, "conv")
         p = shift.init(jax.random.key(1), x)
         np.testing.assert_allclose(shift.apply(p, x), conv.apply(p, x), atol=1e-5)
+        # the shifted form's hand-written backward: the same gradients as autodiff of the grouped conv
+        w = jax.random.normal(jax.random.key(2), conv.apply(p, x).shape)
+        grads = [jax.grad(lambda p, x, m=m: jnp.sum(m.apply(p, x) * w), argnums=(0, 1))(p, x) for m in (shift, conv)]
+        for a, b in zip(jax.tree.leaves(grads[0]), jax.tree.leaves(grads[1])):
+            np.testing.assert_allclose(a, b, atol=1e-4, rtol=1e-5)
 
 
 def test_init_follows_pytorch_defaults():

@@ -372,19 +372,23 @@ def test_ctrl_c_saves_and_stops_promptly(minisim_tiny, tmp_path):
 
 
 def test_a_failure_with_the_pipeline_running_ends_the_process(minisim_tiny, tmp_path):
-    """An error raised while the input pipeline is in full flight (here: compiling the step) ends the
-    process with the error and a non-zero status, instead of hanging in the tf.data iterator's teardown."""
+    """An error raised while the input pipeline is in full flight (here: placing the third batch) ends
+    the process with the error and a non-zero status, instead of hanging in the tf.data iterator's
+    teardown (its in-flight `numpy_function` calls need the GIL the teardown holds)."""
     code = textwrap.dedent(f"""
         import nomad_jax.training.loop as L
         from nomad_jax.training.config import get_train_config
-        def fail(*a, **k):
-            raise RuntimeError("step failed on purpose")
-        L.compile_train_step = fail
+        place, calls = L.to_global, []
+        def fail(batch, sharding):
+            calls.append(1)
+            if len(calls) == 3:
+                raise RuntimeError("batch failed on purpose")
+            return place(batch, sharding)
+        L.to_global = fail
         L.train(get_train_config("tiny", **{{"data.datasets": ("{minisim_tiny}",)}}), "{tmp_path / 'run'}", False)
     """)
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, timeout=180)
-    assert r.returncode != 0 and "step failed on purpose" in r.stderr, r.stderr[-2000:]
-    assert not (tmp_path / "run").exists()  # nothing written by a start that failed
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, timeout=420)
+    assert r.returncode != 0 and "batch failed on purpose" in r.stderr, r.stderr[-2000:]
 
 
 def _damage(run: Path, dst: Path, how: str) -> Path:
@@ -402,6 +406,7 @@ def _damage(run: Path, dst: Path, how: str) -> Path:
     return dst
 
 
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")  # orbax's abandoned reads
 @pytest.mark.parametrize("how", ["truncated array file", "missing _METADATA"])
 def test_an_unreadable_newest_checkpoint_falls_back_with_a_warning(tiny_run, tmp_path, how, caplog):
     """Evaluation and export readers (`load_model` on a workdir) name the unreadable step and use the
@@ -415,6 +420,7 @@ def test_an_unreadable_newest_checkpoint_falls_back_with_a_warning(tiny_run, tmp
     assert "checkpoint step 4" in caplog.text and "unreadable" in caplog.text
 
 
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")  # orbax's abandoned reads
 def test_resume_past_an_unreadable_checkpoint(tiny_run, tiny_run_config, tmp_path, caplog):
     """--resume restores step 2, moves the damaged step 4 aside (not deleted) and trains to the end."""
     from nomad_jax.training.loop import train
@@ -429,7 +435,8 @@ def test_resume_past_an_unreadable_checkpoint(tiny_run, tiny_run_config, tmp_pat
 
 
 def test_resume_with_another_model_config_changes_nothing(tiny_run, tmp_path, capsys):
-    """A --resume whose model config differs from the run's fails before writing: config.json kept."""
+    """A --resume whose model config differs from the run's, or that asks for fewer steps than were made,
+    fails before writing (config.json and the checkpoints kept); one at the saved step says so."""
     import shutil
 
     from nomad_jax.train import main
@@ -440,6 +447,10 @@ def test_resume_with_another_model_config_changes_nothing(tiny_run, tmp_path, ca
     data = json.loads(before)["data"]["datasets"][0]
     assert main(["--config", "tiny", "--workdir", str(wd), "--data", data, "--resume", "model.num_layers=2"]) == 2
     assert "model.num_layers is 1 there but 2 in this run" in capsys.readouterr().err
+    assert main(["--config", "tiny", "--workdir", str(wd), "--data", data, "--resume", "--steps", "2"]) == 2
+    assert "already at step 4, past --steps 2" in capsys.readouterr().err
+    assert main(["--config", "tiny", "--workdir", str(wd), "--data", data, "--resume", "--steps", "4"]) == 0
+    assert "nothing to train" in capsys.readouterr().err
     assert (wd / "config.json").read_text() == before and _saved_steps(wd) == saved
 
 

@@ -31,6 +31,17 @@ def to_global(batch: dict, sharding) -> dict:
     return {k: jax.make_array_from_process_local_data(sharding, batch[k]) for k in MODEL_KEYS}
 
 
+def batch_spec(cfg: TrainConfig, sharding) -> dict:
+    """Shapes, dtypes and sharding of a global batch of the model's inputs (what `to_global` makes), for
+    compiling the step before the input pipeline starts."""
+    h, w = cfg.model.image_size
+    b, t, n = cfg.batch_size, cfg.model.num_frames, cfg.model.len_traj_pred
+    shapes = {"obs": ((b, t, h, w, 3), np.uint8), "goal": ((b, h, w, 3), np.uint8),
+              "normalized_deltas": ((b, n, 2), np.float32), "action_mask": ((b,), np.bool_),
+              "distance": ((b,), np.int32)}
+    return {k: jax.ShapeDtypeStruct(shape, dt, sharding=sharding) for k, (shape, dt) in shapes.items()}
+
+
 def synthetic_batch(cfg: TrainConfig, batch_size: int, seed: int = 0) -> dict:
     """A fixed random batch of the model's inputs (benchmarks, the distributed check)."""
     h, w = cfg.model.image_size

@@ -22,7 +22,7 @@ import jax.numpy as jnp
 
 from nomad_jax.artifacts import RUN_CONFIG, RUN_FORMAT, RUN_METRICS, checkpoint_dir, restore_numpy
 from nomad_jax.config import ModelConfig, Normalization
-from nomad_jax.training.batches import make_batches, to_global
+from nomad_jax.training.batches import batch_spec, make_batches, to_global
 from nomad_jax.training.checkpoints import Checkpointer
 from nomad_jax.training.config import TrainConfig
 from nomad_jax.training.mesh import batch_sharding, make_mesh
@@ -207,13 +207,15 @@ def train(cfg: TrainConfig, workdir: str | Path, resume: bool, use_wandb: bool =
             _set_aside_unreadable(ckpt, restored)
     start = int(state.step)
     sharding = batch_sharding(mesh)
+    # Compiled before the input pipeline starts: its buffers would otherwise sit full for the whole
+    # compile, and a failing compile never has to tear a running pipeline down.
+    compiled = compile_train_step(cfg, mesh, shardings, state, batch_spec(cfg, sharding))
+    process_barrier("train_step_compiled")  # compile everywhere first, then line up (see process_barrier)
     local = make_batches(cfg, "train", train=True, skip=start)
     logger = stop = bar = None
     try:
         first = next(local)
-        compiled = compile_train_step(cfg, mesh, shardings, state, to_global(first, sharding))
-        process_barrier("train_step_compiled")  # compile everywhere first, then line up (see process_barrier)
-        # Only now that state, data and step exist does the run write anything: a failed start leaves no
+        # Only now that state, step and data exist does the run write anything: a failed start leaves no
         # half-made run behind to refuse the retry.
         ckpt = ckpt or Checkpointer(workdir, cfg.keep_checkpoints, cfg.checkpoint_every)
         if jax.process_index() == 0:
