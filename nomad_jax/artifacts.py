@@ -165,6 +165,12 @@ def checkpoint_dir(workdir: str | Path) -> Path:
     return Path(workdir).absolute() / CHECKPOINTS
 
 
+def saved_steps(workdir: str | Path) -> list[int]:
+    """The step numbers a run directory holds checkpoints for (committed or not), ascending."""
+    d = checkpoint_dir(workdir)
+    return sorted(int(p.name) for p in d.iterdir() if p.name.isdigit()) if d.is_dir() else []
+
+
 def read_run_config(workdir: str | Path) -> dict:
     """The TrainConfig (as a dict) that trained the latest checkpoint of a run."""
     _, meta = restore_numpy(workdir, state=False)

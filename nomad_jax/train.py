@@ -67,10 +67,10 @@ def check_workdir(workdir: Path, resume: bool) -> None:
 
 
 def saved_step(workdir: Path) -> int | None:
-    from nomad_jax.artifacts import checkpoint_dir
+    from nomad_jax.artifacts import saved_steps
 
-    steps = [int(p.name) for p in checkpoint_dir(workdir).glob("*") if p.name.isdigit()]
-    return max(steps) if steps else None
+    steps = saved_steps(workdir)
+    return steps[-1] if steps else None
 
 
 def check_resume(cfg: TrainConfig, workdir: Path) -> None:

@@ -20,7 +20,7 @@ from typing import Callable, Iterator
 import jax
 import jax.numpy as jnp
 
-from nomad_jax.artifacts import RUN_CONFIG, RUN_FORMAT, RUN_METRICS, checkpoint_dir, restore_numpy
+from nomad_jax.artifacts import RUN_CONFIG, RUN_FORMAT, RUN_METRICS, restore_numpy, saved_steps
 from nomad_jax.config import ModelConfig, Normalization
 from nomad_jax.training.batches import batch_spec, make_batches, to_global
 from nomad_jax.training.checkpoints import Checkpointer
@@ -194,13 +194,14 @@ def train(cfg: TrainConfig, workdir: str | Path, resume: bool, use_wandb: bool =
     from tqdm import tqdm
 
     workdir = Path(workdir)
-    if resume and checkpoint_dir(workdir).is_dir() and any(p.name.isdigit() for p in checkpoint_dir(workdir).iterdir()):
+    resume = resume and bool(saved_steps(workdir))
+    if resume:
         saved = ModelConfig.from_dict(restore_numpy(workdir, state=False)[1]["model"])
         check_same_model(saved, cfg.model, f"--resume {workdir}")
     mesh = make_mesh(cfg.fsdp)
     state, shardings = create_state(cfg, mesh)
     ckpt = None
-    if resume and checkpoint_dir(workdir).is_dir():
+    if resume:
         ckpt = Checkpointer(workdir, cfg.keep_checkpoints, cfg.checkpoint_every)
         if ckpt.latest_step() is not None:
             restored, state, _ = ckpt.restore(abstract_state(state, shardings))
