@@ -78,6 +78,29 @@ def test_benchmark_tells_expert_from_random(name, tmp_path):
     assert (tmp_path / "e" / "report.json").is_file() and (tmp_path / "e" / "episode_000.png").is_file()
 
 
+def test_episode_picture_shows_localisation_and_collisions(tmp_path):
+    """A policy that drives straight into a wall while claiming to be at the goal node: the picture has the
+    per-tick localisation links (light blue) and a red X where the contact began."""
+    import cv2
+
+    from nomad_jax.sim.benchmark import benchmark_spec, run_episode
+    from nomad_jax.sim.topdown import TopDown
+
+    class Straight:
+        def reset(self, task):
+            self.localised_node = len(task.map_images) - 1
+
+        def act(self, frame, pose):
+            return 0.5, 0.0
+
+    result = run_episode(benchmark_spec("navigation-tiny"), 0, Straight(), tmp_path)
+    assert result["collisions"] >= 1
+    picture = cv2.imread(str(tmp_path / "episode_000.png"))[:, :, ::-1].reshape(-1, 3)
+    colours = {tuple(c) for c in picture}
+    assert (120, 170, 230) in colours and (220, 0, 0) in colours
+    assert TopDown.links.__doc__ and TopDown.crosses.__doc__
+
+
 def test_benchmark_on_a_second_block_of_worlds(tmp_path):
     from nomad_jax.sim.benchmark import main
 

@@ -37,6 +37,25 @@ def test_lr_schedule_per_step():
     assert float(s(0)) == 0 and abs(float(s(10)) - 1e-3) < 1e-9 and float(s(100)) < 1e-9
 
 
+def test_distance_bias_init_starts_the_head_at_the_mean_label():
+    """`distance_bias_init` (the sim recipes) moves only the distance head's output bias, to
+    data.max_goal_distance / 2; without it the weights are PyTorch's init, bias U(+-1/sqrt(fan_in))."""
+    import jax
+
+    from nomad_jax.training.state import initial_params
+
+    cfg = get_train_config("tiny", **{"data.max_goal_distance": 16})
+    plain = initial_params(cfg)
+    moved = initial_params(get_train_config("tiny", distance_bias_init=True, **{"data.max_goal_distance": 16}))
+    head = lambda v: v["params"]["dist_pred_net"]["network_4"]  # noqa: E731
+    fan_in = head(plain)["kernel"].shape[0]
+    assert abs(float(head(plain)["bias"][0])) <= 1 / np.sqrt(fan_in)
+    assert float(head(moved)["bias"][0]) == 8.0
+    head(moved)["bias"] = head(plain)["bias"]
+    assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(plain), jax.tree.leaves(moved)))
+    assert get_train_config("sim").distance_bias_init and not get_train_config("nomad").distance_bias_init
+
+
 def test_resume_reproduces_uninterrupted_run(minisim_tiny, tmp_path):
     import signal
 

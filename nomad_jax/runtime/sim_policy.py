@@ -29,7 +29,7 @@ class NoMaDSimPolicy:
         return cls(Policy.from_checkpoint(path), **kw)
 
     def reset(self, task) -> None:
-        self.task, self.tick = task, 0
+        self.task, self.tick, self.localised_node = task, 0, None
         self.policy.reset()
         self.nav = TopoNavigator(len(task.map_images), self.radius, self.close) if task.map_images else None
         self.explorer = None if task.map_images else Explorer(self.policy, ExplorationGraph(),
@@ -40,6 +40,7 @@ class NoMaDSimPolicy:
         self.policy.observe(frame, self.tick * self.task.dt)
         if self.nav is not None:
             out, _ = self.policy.navigate_map(self.nav, self.task.map_images)
+            self.localised_node = self.nav.closest  # drawn in the benchmark's episode pictures
         else:
             out, _ = self.explorer.tick(frame, self.task.goal_image)
         return waypoint_to_command(float(out.waypoint[0]), float(out.waypoint[1]), self.profile)

@@ -107,13 +107,20 @@ def run_episode(spec: BenchmarkSpec, k: int, policy, out_dir: Path | None = None
         world.set_pose(start)
         world.reset_counters()
         trail, success, t0 = [start.xy], False, time.perf_counter()
+        localised, hits = [], []  # (robot xy, map node it localised to) per tick; where contacts began
         for tick in range(budget):
             pose = world.pose
             if np.linalg.norm(pose.xy - goal) < spec.success_radius:
                 success = True
                 break
             v, w = policy.act(world.render(), pose)
+            node = getattr(policy, "localised_node", None)
+            if node is not None and map_poses:
+                localised.append((pose.xy, map_poses[node].xy))
+            before = world.collisions
             world.step(float(v), float(w))
+            if world.collisions > before:
+                hits.append(world.pose.xy)
             trail.append(world.pose.xy)
         shortest = planner.path_length(start.xy, goal)
         driven = world.path_length
@@ -126,7 +133,8 @@ def run_episode(spec: BenchmarkSpec, k: int, policy, out_dir: Path | None = None
             td = TopDown(layout)
             if map_poses:
                 td.nodes([p.xy for p in map_poses])
-            td.path(trail).marker(start.xy, (0, 150, 0), "start").marker(goal, (200, 0, 0), "goal")
+            td.links(localised).path(trail).marker(start.xy, (0, 150, 0), "start").marker(goal, (200, 0, 0), "goal")
+            td.crosses(hits)
             td.save(out_dir / f"episode_{k:03d}.png")
         return result
     finally:

@@ -30,6 +30,9 @@ class Task:
 
 
 class Policy(Protocol):
+    """A policy may also expose `localised_node` (int or None): the map node it localised to on its
+    last tick, which the benchmark's episode pictures draw."""
+
     def reset(self, task: Task) -> None: ...
 
     def act(self, frame: np.ndarray, pose: Pose) -> tuple[float, float]:

@@ -38,6 +38,20 @@ class TopDown:
             cv2.circle(self.image, self.px(p), radius, colour, -1, cv2.LINE_AA)
         return self
 
+    def links(self, pairs, colour=(120, 170, 230)) -> "TopDown":
+        """Thin lines from each robot position to the map node it localised to that tick."""
+        for a, b in pairs:
+            cv2.line(self.image, self.px(a), self.px(b), colour, 1)
+        return self
+
+    def crosses(self, points, colour=(220, 0, 0), size=6) -> "TopDown":
+        """An X where each collision began."""
+        for p in points:
+            x, y = self.px(p)
+            cv2.line(self.image, (x - size, y - size), (x + size, y + size), colour, 2)
+            cv2.line(self.image, (x - size, y + size), (x + size, y - size), colour, 2)
+        return self
+
     def marker(self, xy, colour, label: str = "", radius=7) -> "TopDown":
         cv2.circle(self.image, self.px(xy), radius, colour, 2, cv2.LINE_AA)
         if label:

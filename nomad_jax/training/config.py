@@ -25,6 +25,10 @@ class TrainConfig:
     ema_max_decay: float = 0.9999
     goal_mask_prob: float = 0.5
     alpha: float = 1e-4  # loss = alpha * distance + (1 - alpha) * diffusion
+    # Start the distance head's output bias at the mean label (data.max_goal_distance / 2) instead of
+    # PyTorch's U(+-1/4): with a weighted-up distance loss, the first steps' error of ~10 frames otherwise
+    # drives every image to one encoding (docs/results.md, docs/deviations.md). Fresh weights only.
+    distance_bias_init: bool = False
     fsdp: int = 1  # devices per parameter shard (1: replicate parameters)
     seed: int = 0
     log_every: int = 50
@@ -89,12 +93,12 @@ PRESETS: dict[str, TrainConfig] = {
     # reference's 1e-4 (docs/deviations.md) and a short navigation / exploration benchmark every 1000
     # steps on held-out worlds. About an hour on 2 CPU cores.
     "sim": TrainConfig(model=_small_model(), data=DataConfig(datasets=("minisim_nav",)), batch_size=32, steps=3000,
-                       lr=3e-4, warmup_steps=100, alpha=0.1, log_every=25, eval_every=500, eval_batches=4,
+                       lr=3e-4, warmup_steps=100, alpha=0.1, distance_bias_init=True, log_every=25, eval_every=500, eval_batches=4,
                        checkpoint_every=250, sim_eval_every=1000, sim_eval_episodes=4),
     # The same recipe at accelerator scale (launch/sim_gpu.sh): the reference-size model at 96 px on 1000
     # generated episodes, batch 256.
     "sim_large": TrainConfig(data=DataConfig(datasets=("minisim_large",), shuffle_buffer=20000), batch_size=256,
-                             steps=20000, lr=3e-4, warmup_steps=500, alpha=0.1, log_every=50, eval_every=1000,
+                             steps=20000, lr=3e-4, warmup_steps=500, alpha=0.1, distance_bias_init=True, log_every=50, eval_every=1000,
                              eval_batches=8, checkpoint_every=1000, sim_eval_every=2000, sim_eval_episodes=8),
     # Seconds: the tests' configuration.
     "tiny": TrainConfig(model=get_model_config("tiny"),

@@ -12,6 +12,7 @@ from typing import Any
 import flax.struct
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 
 from nomad_jax.training.config import TrainConfig
@@ -61,7 +62,11 @@ def initial_params(cfg: TrainConfig) -> dict:
     from nomad_jax.models.nomad import init_variables
 
     if not cfg.init_from:
-        return init_variables(cfg.model, cfg.seed)
+        variables = init_variables(cfg.model, cfg.seed)
+        if cfg.distance_bias_init:
+            head = variables["params"]["dist_pred_net"]["network_4"]
+            head["bias"] = np.full_like(head["bias"], cfg.data.max_goal_distance / 2)
+        return variables
     from nomad_jax.artifacts import load_model
 
     model_cfg, variables, _ = load_model(cfg.init_from)
