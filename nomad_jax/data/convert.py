@@ -1,23 +1,29 @@
 """python -m nomad_jax.data.convert gnm INPUT_DIR OUTPUT_DIR --dataset-name NAME
        [--metric-waypoint-spacing M] [--split-seed S] [--train-fraction F] [--overwrite]
+python -m nomad_jax.data.convert rosbag BAG [BAG ...] OUTPUT_DIR --dataset-name NAME
+       (--robot NAME | --image-topic T --odom-topic T [--angle-offset RAD]) [--rate HZ] [...]
 
-Converts a GNM-layout dataset into an RLDS/TFDS directory (`tfds.builder_from_directory` loads it), with
-a seeded train/test split recorded in `nomad_conversion.json`. Unreadable trajectories are skipped and
-reported by name; the output appears only once complete.
+Converts a GNM-layout dataset, or ROS 1 / ROS 2 bags (data/rosbag.py says what is kept), into an
+RLDS/TFDS directory (`tfds.builder_from_directory` loads it), with a seeded train/test split recorded in
+`nomad_conversion.json`. Unreadable trajectories or bags are skipped and reported by name; the output
+appears only once complete.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from nomad_jax.artifacts import check_output
 from nomad_jax.data.gnm import TrajectoryError, list_trajectories, read_trajectory, split_trajectories
 from nomad_jax.data.registry import load_registry
-from nomad_jax.data.rlds import make_episode, write_rlds
+from nomad_jax.data.rlds import encode_jpeg, make_episode, write_rlds
 
 # A trajectory shorter than this yields no training sample at the reference settings (context 3,
 # 8 waypoints, end_slack 0); it is kept, since its frames still serve as goals.
@@ -94,6 +100,72 @@ def convert_gnm(input_dir: str | Path, output_dir: str | Path, *, dataset_name: 
     return report
 
 
+def convert_bags(bags: list[str | Path], output_dir: str | Path, *, dataset_name: str, topics,
+                 sampling=None, split_seed: int = 0, train_fraction: float = 0.8, overwrite: bool = False,
+                 progress: bool = True) -> dict:
+    """ROS bags -> RLDS (`rosbag.Topics` says where the camera and odometry are). Pass 1 plans every bag
+    (odometry and image times only), pass 2 decodes the chosen frames while writing. A bag that fails is
+    reported by name and skipped; the spacing is measured from the kept trajectories."""
+    from tqdm import tqdm
+
+    from nomad_jax.data.rosbag import BagError, Sampling, plan_bag, segment_frames
+
+    sampling = sampling or Sampling()
+    if not 0 < train_fraction <= 1:
+        raise ValueError(f"--train-fraction must be in (0, 1], got {train_fraction}")
+    bags = [Path(b) for b in bags]
+    if not bags:
+        raise ValueError("no bags given")
+    check_output(output_dir, flag="OUT", inputs=tuple(bags), overwrite=overwrite)
+    report = {"dataset_name": dataset_name, "end_slack": 0, "split_seed": split_seed, "train_fraction": train_fraction,
+              "topics": dataclasses.asdict(topics), "sampling": dataclasses.asdict(sampling),
+              "sources": [str(b.absolute()) for b in bags], "splits": {}, "num_steps": {}, "skipped": {},
+              "warnings": {}, "metric_waypoint_spacing": None}
+    plans = {}
+    for bag in tqdm(bags, desc=f"reading {dataset_name} bags", unit="bag", disable=not progress):
+        try:
+            plans[bag] = plan_bag(bag, topics, sampling)
+        except BagError as e:
+            report["skipped"][str(bag)] = str(e)
+            print(f"skipping {e}", file=sys.stderr)
+            continue
+        if not plans[bag]:
+            report["warnings"][str(bag)] = "no stretch of forward driving: nothing kept"
+    names = {f"{b.stem}_{i}" if len(bags) == len({x.stem for x in bags}) else f"{b.parent.name}_{b.stem}_{i}": (b, seg)
+             for b, segs in plans.items() for i, seg in enumerate(segs)}
+    if not names:
+        raise ValueError(f"nothing to convert: {report['skipped'] or report['warnings']}")
+    steps = [np.linalg.norm(np.diff(seg.position, axis=0), axis=1) for _, seg in names.values()]
+    spacing = float(np.mean(np.concatenate(steps)))
+    if not spacing > 0:
+        raise ValueError(f"the robot did not move in {', '.join(str(b) for b in plans)}: no spacing to measure")
+    report["metric_waypoint_spacing"] = spacing
+    splits = split_trajectories(sorted(names), split_seed, train_fraction)
+    splits = {s: m for s, m in splits.items() if m}
+    report["splits"], ids = splits, {n: i for i, n in enumerate(sorted(names))}
+    bar = tqdm(total=len(names), desc=f"writing {dataset_name}", unit="traj", disable=not progress)
+
+    def episodes(split):
+        members = set(splits[split])
+        report["num_steps"][split] = 0
+        for bag, segs in plans.items():
+            chosen = [(n, seg) for n, (b, seg) in names.items() if b == bag and n in members]
+            if not chosen:
+                continue
+            for (name, _), (seg, frames) in zip(chosen, segment_frames(bag, [seg for _, seg in chosen], topics)):
+                report["num_steps"][split] += len(frames)
+                bar.update(1)
+                yield make_episode([encode_jpeg(f) for f in frames], seg.position, seg.yaw, trajectory=name,
+                                   dataset_name=dataset_name, metric_waypoint_spacing=spacing, episode_id=ids[name])
+
+    try:
+        write_rlds(output_dir, dataset_name, {s: episodes(s) for s in splits}, conversion_meta=report,
+                   overwrite=overwrite, inputs=tuple(bags), description=f"{dataset_name} converted from ROS bags by nomad_jax")
+    finally:
+        bar.close()
+    return report
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m nomad_jax.data.convert", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -106,11 +178,29 @@ def main(argv: list[str] | None = None) -> int:
     g.add_argument("--split-seed", type=int, default=0)
     g.add_argument("--train-fraction", type=float, default=0.8)
     g.add_argument("--overwrite", action="store_true")
+    r = sub.add_parser("rosbag", help="ROS 1 .bag files or ROS 2 bag directories (sqlite3 or MCAP)")
+    r.add_argument("bags", nargs="+", metavar="BAG")
+    r.add_argument("output_dir", metavar="OUT")
+    r.add_argument("--dataset-name", required=True)
+    r.add_argument("--robot", help="a row of data/robots.json (topics, angle offset, image processing)")
+    r.add_argument("--image-topic", action="append", help="instead of --robot (repeat for alternatives)")
+    r.add_argument("--odom-topic", action="append", help="instead of --robot (repeat for alternatives)")
+    r.add_argument("--angle-offset", type=float, default=0.0, help="radians added to the odometry yaw")
+    r.add_argument("--rate", type=float, default=4.0, help="frames per second kept (default 4)")
+    r.add_argument("--max-gap", type=float, default=1.0, help="s between frames that cuts a trajectory")
+    r.add_argument("--split-seed", type=int, default=0)
+    r.add_argument("--train-fraction", type=float, default=0.8)
+    r.add_argument("--overwrite", action="store_true")
     args = ap.parse_args(argv)
     try:
-        rep = convert_gnm(args.input_dir, args.output_dir, dataset_name=args.dataset_name,
-                          metric_waypoint_spacing=args.metric_waypoint_spacing, split_seed=args.split_seed,
-                          train_fraction=args.train_fraction, overwrite=args.overwrite)
+        if args.fmt == "gnm":
+            rep = convert_gnm(args.input_dir, args.output_dir, dataset_name=args.dataset_name,
+                              metric_waypoint_spacing=args.metric_waypoint_spacing, split_seed=args.split_seed,
+                              train_fraction=args.train_fraction, overwrite=args.overwrite)
+        else:
+            rep = convert_bags(args.bags, args.output_dir, dataset_name=args.dataset_name, topics=_bag_topics(args),
+                               sampling=_sampling(args), split_seed=args.split_seed,
+                               train_fraction=args.train_fraction, overwrite=args.overwrite)
     except (FileNotFoundError, FileExistsError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -118,6 +208,24 @@ def main(argv: list[str] | None = None) -> int:
                      | {"episodes": {s: len(v) for s, v in rep["splits"].items()}, "output": str(args.output_dir)},
                      indent=2))
     return 0
+
+
+def _bag_topics(args):
+    from nomad_jax.data.rosbag import Topics, robot_topics
+
+    if args.robot and (args.image_topic or args.odom_topic):
+        raise ValueError("give --robot or --image-topic/--odom-topic, not both")
+    if args.robot:
+        return robot_topics(args.robot)
+    if not (args.image_topic and args.odom_topic):
+        raise ValueError("--robot NAME, or both --image-topic and --odom-topic, are needed")
+    return Topics(tuple(args.image_topic), tuple(args.odom_topic), args.angle_offset)
+
+
+def _sampling(args):
+    from nomad_jax.data.rosbag import Sampling
+
+    return Sampling(rate_hz=args.rate, max_gap_s=args.max_gap)
 
 
 if __name__ == "__main__":

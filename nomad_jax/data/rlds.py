@@ -47,6 +47,15 @@ def episode_features():
     })
 
 
+def encode_jpeg(frame: np.ndarray, quality: int = 95) -> bytes:
+    """uint8 RGB (H, W, 3) -> the JPEG bytes an episode stores."""
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(np.ascontiguousarray(frame)).save(buf, format="JPEG", quality=quality)
+    return buf.getvalue()
+
+
 def make_episode(jpegs: list[bytes], positions: np.ndarray, yaws: np.ndarray, *, trajectory: str,
                  dataset_name: str, metric_waypoint_spacing: float, episode_id: int) -> dict:
     n = len(jpegs)

@@ -1,10 +1,12 @@
 """python -m nomad_jax.data.topomap DATASET --out DIR [--split test] [--episode 0] [--every 1]
+python -m nomad_jax.data.topomap --bag BAG --image-topic TOPIC [--every-s 1.0] --out DIR
 
-A topological map from a recorded RLDS episode: every `every`-th frame written as DIR/0.png ... N-1.png,
-the layout `runtime.topomap.load_map` and the ROS 2 node read (the reference's `create_topomap.py` does the
-same from a ROS bag). DATASET is a registry name or a TFDS directory. The spacing matters: the navigator's
-distances are in steps of the training data, so `every` should match how far apart the training
-`distance` labels count frames (1 for the same frame rate).
+A topological map from a recorded RLDS episode, or from a ROS 1 / ROS 2 bag of one drive along the route
+(as the reference's `create_topomap.py`): every `every`-th frame (or one frame per `every-s` seconds)
+written as DIR/0.png ... N-1.png, the layout `runtime.topomap.load_map` and the ROS 2 node read. DATASET
+is a registry name or a TFDS directory. The spacing matters: the navigator's distances are in steps of
+the training data, so the nodes should be about as far apart as the training `distance` labels count
+frames (1 frame at the same frame rate).
 """
 
 from __future__ import annotations
@@ -47,19 +49,31 @@ def write_map(frames: list[np.ndarray], out: str | Path, every: int = 1) -> Path
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m nomad_jax.data.topomap", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("dataset")
+    ap.add_argument("dataset", nargs="?", help="a registry name or TFDS directory (or use --bag)")
+    ap.add_argument("--bag", help="a ROS 1 .bag file or ROS 2 bag directory instead of a dataset")
+    ap.add_argument("--image-topic", help="with --bag: the camera topic")
+    ap.add_argument("--every-s", type=float, default=1.0, help="with --bag: seconds between nodes")
     ap.add_argument("--out", required=True)
     ap.add_argument("--split", default="test")
     ap.add_argument("--episode", type=non_negative_int, default=0)
     ap.add_argument("--every", type=positive_int, default=1)
     a = ap.parse_args(argv)
+    if (a.dataset is None) == (a.bag is None) or (a.bag and not a.image_topic):
+        ap.error("give a DATASET, or --bag with --image-topic")
     try:
         from nomad_jax.artifacts import check_output
-        from nomad_jax.data.registry import resolve
 
-        check_output(a.out, flag="--out", inputs=(resolve(a.dataset).path,))
-        frames = episode_frames(a.dataset, a.split, a.episode)
-        out = write_map(frames, a.out, a.every)
+        if a.bag:
+            from nomad_jax.data.rosbag import bag_images
+
+            check_output(a.out, flag="--out", inputs=(a.bag,))
+            frames = bag_images(a.bag, a.image_topic, a.every_s)
+        else:
+            from nomad_jax.data.registry import resolve
+
+            check_output(a.out, flag="--out", inputs=(resolve(a.dataset).path,))
+            frames = episode_frames(a.dataset, a.split, a.episode)
+        out = write_map(frames, a.out, a.every if a.dataset else 1)
     except (FileNotFoundError, FileExistsError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

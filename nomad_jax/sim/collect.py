@@ -25,8 +25,8 @@ def collect(out_dir, *, episodes: int, seed: int = 0, test_episodes: int | None 
             image_size=(120, 160), overwrite: bool = False, progress: bool = True) -> dict:
     from tqdm import tqdm
 
-    from nomad_jax.data.rlds import make_episode, write_rlds
-    from nomad_jax.sim.expert import encode_jpeg, expert_episode
+    from nomad_jax.data.rlds import encode_jpeg, make_episode, write_rlds
+    from nomad_jax.sim.expert import expert_episode
 
     test_episodes = max(1, episodes // 5) if test_episodes is None else test_episodes
     plan = {"train": [TRAIN_SEEDS[(seed * 7919 + i) % len(TRAIN_SEEDS)] for i in range(episodes)],

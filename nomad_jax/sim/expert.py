@@ -3,21 +3,13 @@ with per-episode speed and steering noise so the data covers a spread of behavio
 
 from __future__ import annotations
 
-import io
 import math
 
 import numpy as np
-from PIL import Image
 
 from nomad_jax.sim.layout import make_layout
 from nomad_jax.sim.planner import PathFollower, Planner
 from nomad_jax.sim.world import Pose, World
-
-
-def encode_jpeg(frame: np.ndarray, quality: int = 95) -> bytes:
-    buf = io.BytesIO()
-    Image.fromarray(frame).save(buf, format="JPEG", quality=quality)
-    return buf.getvalue()
 
 
 def expert_episode(world_seed: int, episode_seed: int, num_frames: int, image_size=(120, 160),

@@ -1,0 +1,301 @@
+"""ROS 1 / ROS 2 bags -> trajectories of (frame, position, yaw), through `rosbags` (pure Python, no ROS).
+
+A bag is read in two passes. `plan_bag` reads the odometry and only the *timestamps* of the image
+messages, picks one image per 1/rate s (by the bag's receive time), pairs it with the nearest odometry
+message and cuts the result into trajectories (`Segment`s). `segment_frames` then reads the chosen images
+and decodes them. What is kept (docs/data.md):
+
+- frame times: the first image at or after each tick of a 1/rate grid (a gap in the image stream skips
+  ticks rather than repeating a frame);
+- pose: the odometry message nearest in time; a frame with no odometry within `max_odom_gap_s` is dropped;
+- yaw: from the odometry quaternion, plus the robot's `angle_offset` (radians), wrapped to [-pi, pi);
+- cuts: wherever consecutive kept frames are more than `max_gap_s` apart, and wherever the robot did not
+  move forward (displacement along the previous heading < `min_forward_m`, the reference's
+  `filter_backwards`); trajectories shorter than `min_frames` are dropped.
+
+Bags: a ROS 1 `.bag` file, or a ROS 2 bag directory (sqlite3 `.db3` or MCAP, with its `metadata.yaml`;
+a `.db3` / `.mcap` file inside one also works). Errors name the bag and the topic.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
+ODOM_TYPE = "nav_msgs/msg/Odometry"
+ROBOTS_FILE = Path(__file__).resolve().parents[2] / "data" / "robots.json"
+
+
+class BagError(ValueError):
+    """A bag that cannot be converted; the message names the bag and what is wrong."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Topics:
+    """Where a robot's bags keep the camera and the odometry, and how to read them.
+
+    image_topics / odom_topics: candidates, the first one a bag has is used. angle_offset: radians added
+    to the odometry yaw (the camera's heading in the odometry frame). crop: centre crop to this aspect
+    (width / height) before resizing; resize: (height, width) of the stored frames, or None for as recorded.
+    """
+
+    image_topics: tuple[str, ...]
+    odom_topics: tuple[str, ...]
+    angle_offset: float = 0.0
+    crop: float | None = None
+    resize: tuple[int, int] | None = (120, 160)
+
+    def __post_init__(self):
+        if not self.image_topics or not self.odom_topics:
+            raise ValueError("an image topic and an odometry topic are needed (--image-topic, --odom-topic)")
+        if not math.isfinite(self.angle_offset):
+            raise ValueError(f"angle_offset must be a finite number of radians, got {self.angle_offset}")
+
+
+@dataclasses.dataclass(frozen=True)
+class Sampling:
+    rate_hz: float = 4.0
+    max_gap_s: float = 1.0
+    max_odom_gap_s: float = 0.25
+    min_forward_m: float = 1e-5
+    min_frames: int = 2
+
+    def __post_init__(self):
+        if not (math.isfinite(self.rate_hz) and self.rate_hz > 0):
+            raise ValueError(f"--rate must be a finite number of Hz > 0, got {self.rate_hz}")
+
+
+def load_robots(path: str | Path = ROBOTS_FILE) -> dict[str, Topics]:
+    """The robot table (data/robots.json): name -> Topics. Users add rows there, no code needed."""
+    table = json.loads(Path(path).read_text())
+    fields = {f.name for f in dataclasses.fields(Topics)}
+    out = {}
+    for name, row in table.items():
+        if name.startswith("_"):
+            continue
+        unknown = set(row) - fields
+        if unknown:
+            raise ValueError(f"{path}: robot {name!r} has unknown keys {sorted(unknown)}; known: {sorted(fields)}")
+        row = dict(row)
+        row["image_topics"], row["odom_topics"] = tuple(row["image_topics"]), tuple(row["odom_topics"])
+        if row.get("resize") is not None:
+            row["resize"] = tuple(row["resize"])
+        out[name] = Topics(**row)
+    return out
+
+
+def robot_topics(name: str, path: str | Path = ROBOTS_FILE) -> Topics:
+    robots = load_robots(path)
+    if name not in robots:
+        raise ValueError(f"--robot {name!r} is not in {path}; choose from {', '.join(sorted(robots))} or pass "
+                         "--image-topic and --odom-topic")
+    return robots[name]
+
+
+@dataclasses.dataclass(frozen=True)
+class Segment:
+    """One trajectory cut from a bag: the receive times (ns) of its image messages and their poses."""
+
+    stamps: np.ndarray  # int64 (N,)
+    position: np.ndarray  # float64 (N, 2), metres in the odometry frame
+    yaw: np.ndarray  # float64 (N,), radians
+
+
+def _bag_path(path: Path) -> Path:
+    """What AnyReader opens: a ROS 1 file, or a ROS 2 bag directory."""
+    if path.is_file() and path.suffix in (".db3", ".mcap"):
+        return path.parent
+    return path
+
+
+def _open(path: Path):
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    if not path.exists():
+        raise BagError(f"{path}: no such bag")
+    return AnyReader([_bag_path(path)], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
+
+
+def _connection(reader, path: Path, candidates: tuple[str, ...], types: tuple[str, ...], what: str):
+    by_topic = {c.topic: c for c in reader.connections}
+    for topic in candidates:
+        if topic in by_topic:
+            conn = by_topic[topic]
+            if conn.msgtype not in types:
+                raise BagError(f"{path}: {what} topic {topic} carries {conn.msgtype}, expected {' or '.join(types)}")
+            return conn
+    have = ", ".join(f"{c.topic} ({c.msgtype})" for c in sorted(reader.connections, key=lambda c: c.topic)) or "none"
+    raise BagError(f"{path}: no {what} topic {' or '.join(candidates)}; the bag has: {have}")
+
+
+def yaw_from_quaternion(x: float, y: float, z: float, w: float) -> float:
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+def _wrap(a: np.ndarray) -> np.ndarray:
+    return (a + np.pi) % (2 * np.pi) - np.pi
+
+
+def _reader_errors() -> tuple[type[Exception], ...]:
+    from rosbags.highlevel import AnyReaderError
+    from rosbags.rosbag1 import ReaderError as Ros1Error
+    from rosbags.rosbag2 import ReaderError as Ros2Error
+
+    return AnyReaderError, Ros1Error, Ros2Error, KeyError, EOFError, OSError, ValueError, AssertionError
+
+
+def plan_bag(path: str | Path, topics: Topics, sampling: Sampling = Sampling()) -> list[Segment]:
+    """Pass 1: the bag's trajectories (frame times and poses), without decoding any image."""
+    path = Path(path)
+    try:
+        with _open(path) as reader:
+            image = _connection(reader, path, topics.image_topics, IMAGE_TYPES, "image")
+            odom = _connection(reader, path, topics.odom_topics, (ODOM_TYPE,), "odometry")
+            image_t, odom_t, odom_pose = [], [], []
+            for conn, t, raw in reader.messages(connections=[image, odom]):
+                if conn.id == image.id:
+                    image_t.append(t)
+                    continue
+                msg = reader.deserialize(raw, conn.msgtype)
+                p, q = msg.pose.pose.position, msg.pose.pose.orientation
+                odom_t.append(t)
+                odom_pose.append((p.x, p.y, yaw_from_quaternion(q.x, q.y, q.z, q.w)))
+    except BagError:
+        raise
+    except _reader_errors() as e:
+        raise BagError(f"{path}: unreadable bag ({type(e).__name__}: {e})") from None
+    if not image_t:
+        raise BagError(f"{path}: image topic {image.topic} has no messages")
+    if not odom_t:
+        raise BagError(f"{path}: odometry topic {odom.topic} has no messages")
+    poses = np.asarray(odom_pose, np.float64)
+    if not np.isfinite(poses).all():
+        raise BagError(f"{path}: odometry topic {odom.topic} has NaN or infinite poses")
+    return _segments(np.asarray(image_t, np.int64), np.asarray(odom_t, np.int64), poses, topics, sampling)
+
+
+def _segments(image_t, odom_t, poses, topics: Topics, s: Sampling) -> list[Segment]:
+    period = int(round(1e9 / s.rate_hz))
+    chosen, next_t = [], image_t[0]
+    for t in image_t:  # the first image at or after each grid tick
+        if t >= next_t:
+            chosen.append(t)
+            next_t = next_t + period * max(1, int((t - next_t) // period) + 1)
+    chosen = np.asarray(chosen, np.int64)
+    order = np.argsort(odom_t, kind="stable")
+    odom_t, poses = odom_t[order], poses[order]
+    j = np.clip(np.searchsorted(odom_t, chosen), 1, len(odom_t) - 1) if len(odom_t) > 1 else np.zeros(len(chosen), int)
+    if len(odom_t) > 1:
+        j = np.where(np.abs(odom_t[j - 1] - chosen) <= np.abs(odom_t[j] - chosen), j - 1, j)
+    keep = np.abs(odom_t[j] - chosen) <= s.max_odom_gap_s * 1e9
+    t, pose = chosen[keep], poses[j[keep]]
+    yaw = _wrap(pose[:, 2] + topics.angle_offset)
+    cuts = [0]
+    for i in range(1, len(t)):
+        step = pose[i, :2] - pose[i - 1, :2]
+        forward = step[0] * math.cos(yaw[i - 1]) + step[1] * math.sin(yaw[i - 1])
+        if t[i] - t[i - 1] > s.max_gap_s * 1e9 or forward < s.min_forward_m:
+            cuts.append(i)
+    cuts.append(len(t))
+    out = []
+    for a, b in zip(cuts[:-1], cuts[1:]):
+        if b - a >= s.min_frames:
+            out.append(Segment(t[a:b], pose[a:b, :2].copy(), yaw[a:b].copy()))
+    return out
+
+
+def decode_image(msg, msgtype: str) -> np.ndarray:
+    """A sensor_msgs Image or CompressedImage -> uint8 RGB (H, W, 3)."""
+    import cv2
+
+    if msgtype.endswith("CompressedImage"):
+        bgr = cv2.imdecode(np.frombuffer(bytes(msg.data), np.uint8), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise ValueError(f"undecodable compressed image (format {msg.format!r})")
+        return bgr[:, :, ::-1]
+    channels = {"rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4, "mono8": 1}
+    enc = msg.encoding.lower()
+    if enc not in channels:
+        raise ValueError(f"image encoding {msg.encoding!r} is not supported ({', '.join(channels)})")
+    c = channels[enc]
+    rows = np.frombuffer(bytes(msg.data), np.uint8).reshape(msg.height, msg.step)
+    img = rows[:, :msg.width * c].reshape(msg.height, msg.width, c)
+    if enc == "mono8":
+        return np.repeat(img, 3, axis=2)
+    img = img[:, :, :3]
+    return img[:, :, ::-1] if enc.startswith("bgr") else img
+
+
+def process_image(rgb: np.ndarray, topics: Topics) -> np.ndarray:
+    import cv2
+
+    if topics.crop:
+        h, w = rgb.shape[:2]
+        if w / h > topics.crop:
+            cw = int(round(h * topics.crop))
+            rgb = rgb[:, (w - cw) // 2:(w - cw) // 2 + cw]
+        else:
+            ch = int(round(w / topics.crop))
+            rgb = rgb[(h - ch) // 2:(h - ch) // 2 + ch]
+    if topics.resize:
+        rgb = cv2.resize(rgb, (topics.resize[1], topics.resize[0]), interpolation=cv2.INTER_AREA)
+    return np.ascontiguousarray(rgb)
+
+
+def segment_frames(path: str | Path, segments: list[Segment], topics: Topics) -> Iterator[tuple[Segment, list[np.ndarray]]]:
+    """Pass 2: the frames of each planned segment, in order (uint8 RGB, processed), one segment at a time."""
+    path = Path(path)
+    wanted = {int(t): k for k, seg in enumerate(segments) for t in seg.stamps}
+    frames: list[dict[int, np.ndarray]] = [{} for _ in segments]
+    done = 0
+    try:
+        with _open(path) as reader:
+            image = _connection(reader, path, topics.image_topics, IMAGE_TYPES, "image")
+            for _, t, raw in reader.messages(connections=[image]):
+                k = wanted.get(int(t))
+                if k is None or int(t) in frames[k]:
+                    continue
+                try:
+                    frames[k][int(t)] = process_image(decode_image(reader.deserialize(raw, image.msgtype), image.msgtype), topics)
+                except ValueError as e:
+                    raise BagError(f"{path}: image topic {image.topic}: {e}") from None
+                while done < len(segments) and len(frames[done]) == len(segments[done].stamps):
+                    yield segments[done], [frames[done][int(s)] for s in segments[done].stamps]
+                    frames[done] = {}
+                    done += 1
+    except BagError:
+        raise
+    except _reader_errors() as e:
+        raise BagError(f"{path}: unreadable bag ({type(e).__name__}: {e})") from None
+    if done < len(segments):
+        raise BagError(f"{path}: image topic {image.topic} changed between the two passes")
+
+
+def bag_images(path: str | Path, image_topic: str, every_s: float, topics: Topics | None = None) -> list[np.ndarray]:
+    """Frames of one image topic, one per `every_s` seconds of receive time (a topological map's nodes)."""
+    if not (math.isfinite(every_s) and every_s > 0):
+        raise ValueError(f"--every-s must be a finite number of seconds > 0, got {every_s}")
+    path = Path(path)
+    topics = topics or Topics((image_topic,), ("-",), resize=None)
+    out, next_t = [], None
+    try:
+        with _open(path) as reader:
+            image = _connection(reader, path, (image_topic,), IMAGE_TYPES, "image")
+            for _, t, raw in reader.messages(connections=[image]):
+                if next_t is None or t >= next_t:
+                    out.append(process_image(decode_image(reader.deserialize(raw, image.msgtype), image.msgtype), topics))
+                    next_t = t + int(round(every_s * 1e9))
+    except BagError:
+        raise
+    except _reader_errors() as e:
+        raise BagError(f"{path}: unreadable bag ({type(e).__name__}: {e})") from None
+    if not out:
+        raise BagError(f"{path}: image topic {image_topic} has no messages")
+    return out
