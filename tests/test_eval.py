@@ -95,3 +95,27 @@ def test_eval_refuses_typos_before_any_work(tiny_run, tmp_path, capsys):
     assert not (tmp_path / "e").exists()
     assert main(["--checkpoint", str(tiny_run), "--out", str(tiny_run / "eval")]) == 2  # inside its input
     assert "overlaps the input" in capsys.readouterr().err and not (tiny_run / "eval").exists()
+
+
+def test_probe_reports_a_collapsed_encoder(tiny_run, capsys):
+    """`evaluation.probe` on a run: finite statistics; zeroing the observation encoder's last GroupNorm
+    (every image -> the same features) reads as a feature std of 0."""
+    import jax
+
+    from nomad_jax.artifacts import restore_numpy
+    from nomad_jax.evaluation.probe import main, representation_stats
+    from nomad_jax.training.batches import make_batches
+    from nomad_jax.training.config import TrainConfig
+
+    assert main([str(tiny_run), "--split", "train", "--batch-size", "8"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert rep["step"] == 4 and rep["obs_feature_std"] > 1e-3 and np.isfinite(rep["distance_corr"])
+    tree, meta = restore_numpy(tiny_run)
+    params = jax.tree.map(np.array, tree["ema_params"])
+    norm = params["params"]["vision_encoder"]["obs_encoder"]["_bn1"]
+    norm["scale"][:] = 0
+    norm["bias"][:] = 0
+    cfg = TrainConfig.from_dict(meta["train_config"])
+    with make_batches(cfg, "train", False) as batches:
+        stats = representation_stats(cfg.model, params, next(batches))
+    assert stats["obs_feature_std"] == 0 and stats["goal_feature_std"] > 1e-3
