@@ -34,11 +34,16 @@ def _frame(i: int) -> np.ndarray:
     return np.stack([xx * 3, yy * 4, np.full_like(xx, 20 + i)], -1).astype(np.uint8)  # i < 230
 
 
+def _jpeg(i: int) -> bytes:
+    import cv2
+
+    return cv2.imencode(".jpg", np.ascontiguousarray(_frame(i)[:, :, ::-1]))[1].tobytes()
+
+
 def write_bag(path: Path, *, kind: str = "ros2", compressed: bool = False, n: int = 200, gap: tuple[int, int] | None = None,
               still: tuple[int, int] | None = None, odom: bool = True, odom_type: str = "nav_msgs/msg/Odometry"):
     """A bag with /camera (Image or CompressedImage) and /odom, both at RATE Hz; no messages at all over
     the ticks in `gap`. Returns the poses written."""
-    import cv2
     from rosbags.typesys import Stores, get_typestore
 
     ts = get_typestore(Stores.ROS1_NOETIC if kind == "ros1" else Stores.ROS2_HUMBLE)
@@ -65,8 +70,8 @@ def write_bag(path: Path, *, kind: str = "ros2", compressed: bool = False, n: in
             header = T["std_msgs/msg/Header"](**({"seq": i} if kind == "ros1" else {}), stamp=stamp, frame_id="cam")
             rgb = _frame(i)
             if compressed:
-                data = np.frombuffer(cv2.imencode(".png", rgb[:, :, ::-1])[1].tobytes(), np.uint8)
-                msg = T[img_type](header=header, format="png", data=data)
+                data = np.frombuffer(_jpeg(i), np.uint8)
+                msg = T[img_type](header=header, format="rgb8; jpeg compressed bgr8", data=data)
             else:
                 bgr = np.ascontiguousarray(rgb[:, :, ::-1])
                 msg = T[img_type](header=header, height=48, width=64, encoding="bgr8", is_bigendian=0, step=64 * 3,
@@ -92,8 +97,9 @@ def write_bag(path: Path, *, kind: str = "ros2", compressed: bool = False, n: in
 
 @pytest.mark.parametrize("kind,compressed", [("ros1", False), ("ros2", True), ("mcap", False)])
 def test_round_trip_through_conversion_and_pipeline(kind, compressed, tmp_path):
-    """Frames at 4 Hz, poses within 1 mm, yaw within 1e-6 rad, images equal after decoding, and the
-    pipeline's labels recomputed from the recorded odometry."""
+    """Frames at 4 Hz, poses within 1 mm, yaw within 1e-6 rad, images equal after decoding (a JPEG
+    CompressedImage is stored byte for byte; a raw Image within JPEG quality 95), and the pipeline's
+    labels recomputed from the recorded odometry."""
     from nomad_jax.data.convert import convert_bags
     from nomad_jax.data.pipeline import trajectories
     from nomad_jax.data.registry import resolve
@@ -116,6 +122,8 @@ def test_round_trip_through_conversion_and_pipeline(kind, compressed, tmp_path):
     import cv2
 
     for k in (0, 17, 39):
+        if compressed:
+            assert ep["images"][k] == _jpeg(int(kept[k]))
         got = cv2.imdecode(np.frombuffer(ep["images"][k], np.uint8), cv2.IMREAD_COLOR)[:, :, ::-1]
         err = lambda i: np.abs(got.astype(int) - _frame(i)).mean()  # noqa: E731
         assert err(int(kept[k])) < 1.0 < err(int(kept[k]) + RATE // 4)  # this frame, not the next one

@@ -23,7 +23,7 @@ import numpy as np
 from nomad_jax.artifacts import check_output
 from nomad_jax.data.gnm import TrajectoryError, list_trajectories, read_trajectory, split_trajectories
 from nomad_jax.data.registry import load_registry
-from nomad_jax.data.rlds import encode_jpeg, make_episode, write_rlds
+from nomad_jax.data.rlds import make_episode, write_rlds
 
 # A trajectory shorter than this yields no training sample at the reference settings (context 3,
 # 8 waypoints, end_slack 0); it is kept, since its frames still serve as goals.
@@ -155,7 +155,7 @@ def convert_bags(bags: list[str | Path], output_dir: str | Path, *, dataset_name
             for (name, _), (seg, frames) in zip(chosen, segment_frames(bag, [seg for _, seg in chosen], topics)):
                 report["num_steps"][split] += len(frames)
                 bar.update(1)
-                yield make_episode([encode_jpeg(f) for f in frames], seg.position, seg.yaw, trajectory=name,
+                yield make_episode(frames, seg.position, seg.yaw, trajectory=name,
                                    dataset_name=dataset_name, metric_waypoint_spacing=spacing, episode_id=ids[name])
 
     try:

@@ -249,11 +249,24 @@ def process_image(rgb: np.ndarray, topics: Topics) -> np.ndarray:
     return np.ascontiguousarray(rgb)
 
 
-def segment_frames(path: str | Path, segments: list[Segment], topics: Topics) -> Iterator[tuple[Segment, list[np.ndarray]]]:
-    """Pass 2: the frames of each planned segment, in order (uint8 RGB, processed), one segment at a time."""
+def frame_jpeg(msg, msgtype: str, topics: Topics) -> bytes:
+    """The JPEG an episode stores for one image message: a CompressedImage already in JPEG that needs
+    no crop or resize is kept byte for byte; anything else is decoded, processed and encoded (quality 95)."""
+    from nomad_jax.data.rlds import encode_jpeg
+
+    if msgtype.endswith("CompressedImage") and "jpeg" in msg.format.lower() and not topics.crop:
+        data = bytes(msg.data)
+        if topics.resize is None or decode_image(msg, msgtype).shape[:2] == tuple(topics.resize):
+            return data
+    return encode_jpeg(process_image(decode_image(msg, msgtype), topics))
+
+
+def segment_frames(path: str | Path, segments: list[Segment], topics: Topics) -> Iterator[tuple[Segment, list[bytes]]]:
+    """Pass 2: the frames of each planned segment, in order, as the JPEG bytes an episode stores
+    (`frame_jpeg`), one segment at a time."""
     path = Path(path)
     wanted = {int(t): k for k, seg in enumerate(segments) for t in seg.stamps}
-    frames: list[dict[int, np.ndarray]] = [{} for _ in segments]
+    frames: list[dict[int, bytes]] = [{} for _ in segments]
     done = 0
     try:
         with _open(path) as reader:
@@ -263,7 +276,7 @@ def segment_frames(path: str | Path, segments: list[Segment], topics: Topics) ->
                 if k is None or int(t) in frames[k]:
                     continue
                 try:
-                    frames[k][int(t)] = process_image(decode_image(reader.deserialize(raw, image.msgtype), image.msgtype), topics)
+                    frames[k][int(t)] = frame_jpeg(reader.deserialize(raw, image.msgtype), image.msgtype, topics)
                 except ValueError as e:
                     raise BagError(f"{path}: image topic {image.topic}: {e}") from None
                 while done < len(segments) and len(frames[done]) == len(segments[done].stamps):
