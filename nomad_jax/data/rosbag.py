@@ -19,6 +19,7 @@ a `.db3` / `.mcap` file inside one also works). Errors name the bag and the topi
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
@@ -114,13 +115,29 @@ def _bag_path(path: Path) -> Path:
     return path
 
 
-def _open(path: Path):
+@contextlib.contextmanager
+def _reading(path: Path):
+    """An open AnyReader on `path`; whatever the reader fails with becomes one BagError naming the bag."""
     from rosbags.highlevel import AnyReader
     from rosbags.typesys import Stores, get_typestore
 
     if not path.exists():
         raise BagError(f"{path}: no such bag")
-    return AnyReader([_bag_path(path)], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
+    try:
+        with AnyReader([_bag_path(path)], default_typestore=get_typestore(Stores.ROS2_HUMBLE)) as reader:
+            yield reader
+    except BagError:
+        raise
+    except _reader_errors() as e:
+        raise BagError(f"{path}: unreadable bag ({type(e).__name__}: {e})") from None
+
+
+def _image(reader, path: Path, conn, raw: bytes, topics: Topics, jpeg: bool):
+    try:
+        msg = reader.deserialize(raw, conn.msgtype)
+        return frame_jpeg(msg, conn.msgtype, topics) if jpeg else process_image(decode_image(msg, conn.msgtype), topics)
+    except ValueError as e:
+        raise BagError(f"{path}: image topic {conn.topic}: {e}") from None
 
 
 def _connection(reader, path: Path, candidates: tuple[str, ...], types: tuple[str, ...], what: str):
@@ -154,23 +171,18 @@ def _reader_errors() -> tuple[type[Exception], ...]:
 def plan_bag(path: str | Path, topics: Topics, sampling: Sampling = Sampling()) -> list[Segment]:
     """Pass 1: the bag's trajectories (frame times and poses), without decoding any image."""
     path = Path(path)
-    try:
-        with _open(path) as reader:
-            image = _connection(reader, path, topics.image_topics, IMAGE_TYPES, "image")
-            odom = _connection(reader, path, topics.odom_topics, (ODOM_TYPE,), "odometry")
-            image_t, odom_t, odom_pose = [], [], []
-            for conn, t, raw in reader.messages(connections=[image, odom]):
-                if conn.id == image.id:
-                    image_t.append(t)
-                    continue
-                msg = reader.deserialize(raw, conn.msgtype)
-                p, q = msg.pose.pose.position, msg.pose.pose.orientation
-                odom_t.append(t)
-                odom_pose.append((p.x, p.y, yaw_from_quaternion(q.x, q.y, q.z, q.w)))
-    except BagError:
-        raise
-    except _reader_errors() as e:
-        raise BagError(f"{path}: unreadable bag ({type(e).__name__}: {e})") from None
+    with _reading(path) as reader:
+        image = _connection(reader, path, topics.image_topics, IMAGE_TYPES, "image")
+        odom = _connection(reader, path, topics.odom_topics, (ODOM_TYPE,), "odometry")
+        image_t, odom_t, odom_pose = [], [], []
+        for conn, t, raw in reader.messages(connections=[image, odom]):
+            if conn.id == image.id:
+                image_t.append(t)
+                continue
+            msg = reader.deserialize(raw, conn.msgtype)
+            p, q = msg.pose.pose.position, msg.pose.pose.orientation
+            odom_t.append(t)
+            odom_pose.append((p.x, p.y, yaw_from_quaternion(q.x, q.y, q.z, q.w)))
     if not image_t:
         raise BagError(f"{path}: image topic {image.topic} has no messages")
     if not odom_t:
@@ -268,25 +280,17 @@ def segment_frames(path: str | Path, segments: list[Segment], topics: Topics) ->
     wanted = {int(t): k for k, seg in enumerate(segments) for t in seg.stamps}
     frames: list[dict[int, bytes]] = [{} for _ in segments]
     done = 0
-    try:
-        with _open(path) as reader:
-            image = _connection(reader, path, topics.image_topics, IMAGE_TYPES, "image")
-            for _, t, raw in reader.messages(connections=[image]):
-                k = wanted.get(int(t))
-                if k is None or int(t) in frames[k]:
-                    continue
-                try:
-                    frames[k][int(t)] = frame_jpeg(reader.deserialize(raw, image.msgtype), image.msgtype, topics)
-                except ValueError as e:
-                    raise BagError(f"{path}: image topic {image.topic}: {e}") from None
-                while done < len(segments) and len(frames[done]) == len(segments[done].stamps):
-                    yield segments[done], [frames[done][int(s)] for s in segments[done].stamps]
-                    frames[done] = {}
-                    done += 1
-    except BagError:
-        raise
-    except _reader_errors() as e:
-        raise BagError(f"{path}: unreadable bag ({type(e).__name__}: {e})") from None
+    with _reading(path) as reader:
+        image = _connection(reader, path, topics.image_topics, IMAGE_TYPES, "image")
+        for _, t, raw in reader.messages(connections=[image]):
+            k = wanted.get(int(t))
+            if k is None or int(t) in frames[k]:
+                continue
+            frames[k][int(t)] = _image(reader, path, image, raw, topics, jpeg=True)
+            while done < len(segments) and len(frames[done]) == len(segments[done].stamps):
+                yield segments[done], [frames[done][int(s)] for s in segments[done].stamps]
+                frames[done] = {}
+                done += 1
     if done < len(segments):
         raise BagError(f"{path}: image topic {image.topic} changed between the two passes")
 
@@ -298,17 +302,12 @@ def bag_images(path: str | Path, image_topic: str, every_s: float, topics: Topic
     path = Path(path)
     topics = topics or Topics((image_topic,), ("-",), resize=None)
     out, next_t = [], None
-    try:
-        with _open(path) as reader:
-            image = _connection(reader, path, (image_topic,), IMAGE_TYPES, "image")
-            for _, t, raw in reader.messages(connections=[image]):
-                if next_t is None or t >= next_t:
-                    out.append(process_image(decode_image(reader.deserialize(raw, image.msgtype), image.msgtype), topics))
-                    next_t = t + int(round(every_s * 1e9))
-    except BagError:
-        raise
-    except _reader_errors() as e:
-        raise BagError(f"{path}: unreadable bag ({type(e).__name__}: {e})") from None
+    with _reading(path) as reader:
+        image = _connection(reader, path, (image_topic,), IMAGE_TYPES, "image")
+        for _, t, raw in reader.messages(connections=[image]):
+            if next_t is None or t >= next_t:
+                out.append(_image(reader, path, image, raw, topics, jpeg=False))
+                next_t = t + int(round(every_s * 1e9))
     if not out:
         raise BagError(f"{path}: image topic {image_topic} has no messages")
     return out
