@@ -27,13 +27,19 @@ def representation_stats(model_cfg, params, batch: dict) -> dict[str, float]:
     from nomad_jax.models.nomad import NoMaD
 
     model = NoMaD(model_cfg)
-    obs, goal = to_model_input(batch["obs"]), to_model_input(batch["goal"])
-    current = obs[:, -1]
-    feats = model.apply(params, current, method=lambda m, x: m.vision_encoder.obs_encoder(x))
-    fused = jnp.concatenate([current, goal], axis=-1)
-    goal_feats = model.apply(params, fused, method=lambda m, x: m.vision_encoder.goal_encoder(x))
-    c = model.apply(params, obs, goal, jnp.zeros((obs.shape[0],), bool), method=NoMaD.encode)
-    d = np.asarray(model.apply(params, c, method=NoMaD.predict_distance))
+
+    @jax.jit  # one program, not op-by-op dispatch of two encoders
+    def outputs(params, obs, goal):
+        obs, goal = to_model_input(obs), to_model_input(goal)
+        current = obs[:, -1]
+        feats = model.apply(params, current, method=lambda m, x: m.vision_encoder.obs_encoder(x))
+        fused = jnp.concatenate([current, goal], axis=-1)
+        goal_feats = model.apply(params, fused, method=lambda m, x: m.vision_encoder.goal_encoder(x))
+        c = model.apply(params, obs, goal, jnp.zeros((obs.shape[0],), bool), method=NoMaD.encode)
+        return feats, goal_feats, c, model.apply(params, c, method=NoMaD.predict_distance)
+
+    feats, goal_feats, c, d = outputs(params, batch["obs"], batch["goal"])
+    d = np.asarray(d)
     labels = np.asarray(batch["distance"], np.float64)
     corr = float(np.corrcoef(d, labels)[0, 1]) if d.std() > 0 and labels.std() > 0 else float("nan")
     return {"obs_feature_std": float(feats.std(0).mean()), "goal_feature_std": float(goal_feats.std(0).mean()),
