@@ -131,7 +131,8 @@ def convert_bags(bags: list[str | Path], output_dir: str | Path, *, dataset_name
             continue
         if not plans[bag]:
             report["warnings"][str(bag)] = "no stretch of forward driving: nothing kept"
-    names = {f"{b.stem}_{i}" if len(bags) == len({x.stem for x in bags}) else f"{b.parent.name}_{b.stem}_{i}": (b, seg)
+    unique_stems = len({b.stem for b in bags}) == len(bags)  # else prefix the parent directory
+    names = {f"{b.stem if unique_stems else b.parent.name + '_' + b.stem}_{i}": (b, seg)
              for b, segs in plans.items() for i, seg in enumerate(segs)}
     if not names:
         raise ValueError(f"nothing to convert: {report['skipped'] or report['warnings']}")

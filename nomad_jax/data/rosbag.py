@@ -203,9 +203,9 @@ def _segments(image_t, odom_t, poses, topics: Topics, s: Sampling) -> list[Segme
     chosen = np.asarray(chosen, np.int64)
     order = np.argsort(odom_t, kind="stable")
     odom_t, poses = odom_t[order], poses[order]
-    j = np.clip(np.searchsorted(odom_t, chosen), 1, len(odom_t) - 1) if len(odom_t) > 1 else np.zeros(len(chosen), int)
-    if len(odom_t) > 1:
-        j = np.where(np.abs(odom_t[j - 1] - chosen) <= np.abs(odom_t[j] - chosen), j - 1, j)
+    after = np.searchsorted(odom_t, chosen)  # nearest odometry: the message before or the one after
+    lo, hi = np.clip(after - 1, 0, len(odom_t) - 1), np.clip(after, 0, len(odom_t) - 1)
+    j = np.where(np.abs(odom_t[lo] - chosen) <= np.abs(odom_t[hi] - chosen), lo, hi)
     keep = np.abs(odom_t[j] - chosen) <= s.max_odom_gap_s * 1e9
     t, pose = chosen[keep], poses[j[keep]]
     yaw = _wrap(pose[:, 2] + topics.angle_offset)
@@ -266,11 +266,13 @@ def frame_jpeg(msg, msgtype: str, topics: Topics) -> bytes:
     no crop or resize is kept byte for byte; anything else is decoded, processed and encoded (quality 95)."""
     from nomad_jax.data.rlds import encode_jpeg
 
-    if msgtype.endswith("CompressedImage") and "jpeg" in msg.format.lower() and not topics.crop:
-        data = bytes(msg.data)
-        if topics.resize is None or decode_image(msg, msgtype).shape[:2] == tuple(topics.resize):
-            return data
-    return encode_jpeg(process_image(decode_image(msg, msgtype), topics))
+    keep = msgtype.endswith("CompressedImage") and "jpeg" in msg.format.lower() and not topics.crop
+    if keep and topics.resize is None:
+        return bytes(msg.data)
+    rgb = decode_image(msg, msgtype)
+    if keep and rgb.shape[:2] == tuple(topics.resize):
+        return bytes(msg.data)
+    return encode_jpeg(process_image(rgb, topics))
 
 
 def segment_frames(path: str | Path, segments: list[Segment], topics: Topics) -> Iterator[tuple[Segment, list[bytes]]]:

@@ -9,6 +9,7 @@ to the labels. docs/results.md uses it to find where a run's encoder collapses.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 
@@ -56,8 +57,6 @@ def main(argv=None) -> int:
     ap.add_argument("--weights", default="ema_params", choices=("params", "ema_params"))
     ap.add_argument("--batch-size", type=positive_int, default=64)
     a = ap.parse_args(argv)
-    import dataclasses
-
     from nomad_jax.artifacts import is_run_dir, restore_numpy, saved_steps
     from nomad_jax.training.batches import make_batches
     from nomad_jax.training.config import TrainConfig
