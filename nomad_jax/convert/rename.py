@@ -50,12 +50,23 @@ def torch_key(flax_path: tuple[str, ...]) -> str:
     return ".".join(torch_module_name(m) for m in modules) + "." + name
 
 
+_KERNEL_PERM = {4: (2, 3, 1, 0), 3: (2, 1, 0), 2: (1, 0)}  # torch layout -> Flax layout, by rank
+
+
 def to_flax(leaf: str, ndim: int) -> Callable[[np.ndarray], np.ndarray]:
     """The transform from the torch tensor to the Flax leaf of that kind and rank."""
     if leaf != "kernel":
         return lambda w: w
-    perm = {4: (2, 3, 1, 0), 3: (2, 1, 0), 2: (1, 0)}[ndim]
+    perm = _KERNEL_PERM[ndim]
     return lambda w: np.ascontiguousarray(np.transpose(w, perm))
+
+
+def to_torch(leaf: str, ndim: int) -> Callable[[np.ndarray], np.ndarray]:
+    """The inverse of `to_flax`: a Flax leaf of that kind and rank in the torch tensor's layout."""
+    if leaf != "kernel":
+        return lambda w: w
+    inverse = tuple(int(i) for i in np.argsort(_KERNEL_PERM[ndim]))
+    return lambda w: np.ascontiguousarray(np.transpose(w, inverse))
 
 
 def iter_leaves(tree: dict, prefix: tuple[str, ...] = ()) -> Iterator[tuple[tuple[str, ...], object]]:

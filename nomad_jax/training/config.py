@@ -25,6 +25,9 @@ class TrainConfig:
     ema_max_decay: float = 0.9999
     goal_mask_prob: float = 0.5
     alpha: float = 1e-4  # loss = alpha * distance + (1 - alpha) * diffusion
+    # "per_sample": the distance loss over goal-shown samples only; "reference": the reference's formula,
+    # whose mask is a no-op (docs/deviations.md row 16), for reproducing its training exactly.
+    distance_reduction: str = "per_sample"
     # Start the distance head's output bias at the mean label (data.max_goal_distance / 2) instead of
     # PyTorch's U(+-1/4): with a weighted-up distance loss, the first steps' error of ~10 frames otherwise
     # drives every image to one encoding (docs/results.md, docs/deviations.md). Fresh weights only.
@@ -59,6 +62,8 @@ class TrainConfig:
             bad.append(f"alpha={self.alpha!r} (must be in [0, 1])")
         if self.warmup_steps < 0 or self.seed < 0:
             bad.append(f"warmup_steps={self.warmup_steps}, seed={self.seed} (must be >= 0)")
+        if self.distance_reduction not in ("per_sample", "reference"):
+            bad.append(f"distance_reduction={self.distance_reduction!r} (must be 'per_sample' or 'reference')")
         if self.sim_eval_every < 0:
             bad.append(f"sim_eval_every={self.sim_eval_every} (must be >= 0)")
         if not self.data.datasets:

@@ -5,7 +5,9 @@ value does not depend on how many devices or processes share it:
   goal_mask_b ~ Bernoulli(goal_mask_prob); c = encode(obs, goal, goal_mask) in train mode;
   diffusion = sum_b(action_mask_b * mse_b(eps_hat, eps)) / (sum_b action_mask_b + 0.01 B);
   distance  = sum_b(shown_b * (d_hat_b - d_b)^2) / (sum_b shown_b + 0.01 B), shown = ~goal_mask
-  (per-sample masking: the reference's mask multiplies an already-reduced scalar, a no-op we fix);
+  (per-sample masking: the reference's mask multiplies an already-reduced scalar, a no-op we fix;
+  `distance_reduction="reference"` selects its formula, mean_b(d_hat_b - d_b)^2 * m / (m + 0.01) with m
+  the shown fraction, for the train-step parity check);
   loss = alpha * distance + (1 - alpha) * diffusion.
 """
 
@@ -40,15 +42,17 @@ class Objective:
     model: ModelConfig
     goal_mask_prob: float = 0.5
     alpha: float = 1e-4
+    distance_reduction: str = "per_sample"  # or "reference" (its no-op mask; module docstring)
 
     @classmethod
     def of(cls, cfg: TrainConfig) -> "Objective":
-        return cls(cfg.model, cfg.goal_mask_prob, cfg.alpha)
+        return cls(cfg.model, cfg.goal_mask_prob, cfg.alpha, cfg.distance_reduction)
 
-    def __call__(self, params, batch: dict, rng: jax.Array, train: bool = True,
-                 goal_mask: jax.Array | None = None) -> dict[str, jax.Array]:
+    def __call__(self, params, batch: dict, rng: jax.Array, train: bool = True, goal_mask: jax.Array | None = None,
+                 noise: jax.Array | None = None, timesteps: jax.Array | None = None) -> dict[str, jax.Array]:
         """batch: obs uint8 (B, T, H, W, 3), goal uint8 (B, H, W, 3), normalized_deltas (B, L, 2),
-        action_mask bool (B,), distance int (B,). goal_mask (B,), True hides the goal (default: drawn)."""
+        action_mask bool (B,), distance int (B,). goal_mask (B,), True hides the goal; noise (B, L, 2) and
+        timesteps (B,) int of the diffusion loss. Each is drawn from `rng` unless given."""
         model, ddpm = NoMaD(self.model), DDPM(self.model.num_diffusion_iters)
         b = batch["obs"].shape[0]
         k_mask, k_noise, k_t, k_drop = jax.random.split(rng, 4)
@@ -58,25 +62,31 @@ class Objective:
         c = model.apply(params, obs, goal, goal_mask, train, method=NoMaD.encode, rngs={"dropout": k_drop})
         d_hat = model.apply(params, c, method=NoMaD.predict_distance)
         x0 = batch["normalized_deltas"]
-        noise = jax.random.normal(k_noise, x0.shape, x0.dtype)
-        t = jax.random.randint(k_t, (b,), 0, self.model.num_diffusion_iters)
+        noise = jax.random.normal(k_noise, x0.shape, x0.dtype) if noise is None else noise
+        t = jax.random.randint(k_t, (b,), 0, self.model.num_diffusion_iters) if timesteps is None else timesteps
         eps_hat = model.apply(params, ddpm.add_noise(x0, noise, t), t, c, method=NoMaD.predict_noise)
         per_sample = jnp.mean((eps_hat - noise) ** 2, axis=(1, 2))
         diffusion = masked_mean(per_sample, batch["action_mask"])
         dist_sq = (d_hat - batch["distance"].astype(d_hat.dtype)) ** 2
-        distance = masked_mean(dist_sq, ~goal_mask)
+        if self.distance_reduction == "reference":
+            shown = jnp.mean((~goal_mask).astype(dist_sq.dtype))
+            distance = jnp.mean(dist_sq) * shown / (shown + 0.01)
+        else:
+            distance = masked_mean(dist_sq, ~goal_mask)
         return {"loss": self.alpha * distance + (1 - self.alpha) * diffusion, "diffusion_loss": diffusion,
                 "dist_loss": distance, "diffusion_mse_unmasked": jnp.mean(per_sample), "dist_sq": dist_sq}
 
 
 def train_step(state: TrainState, batch: dict, lr: jax.Array, objective: Objective, tx, ema_power: float = 0.75,
-               ema_max_decay: float = 0.9999) -> tuple[TrainState, dict]:
+               ema_max_decay: float = 0.9999, draws: dict | None = None) -> tuple[TrainState, dict]:
+    """One AdamW + EMA step. `draws` ({goal_mask, noise, timesteps}) replaces the step's own random
+    draws, for replaying another implementation's."""
     rng = jax.random.wrap_key_data(state.rng)
     rng, step_rng = jax.random.split(rng)
     step_rng = jax.random.fold_in(step_rng, state.step)
 
     def loss_fn(params):
-        out = objective(params, batch, step_rng)
+        out = objective(params, batch, step_rng, **(draws or {}))
         return out["loss"], out
 
     grads, metrics = jax.grad(loss_fn, has_aux=True)(state.params)
