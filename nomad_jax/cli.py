@@ -4,6 +4,7 @@ line naming the flag, before any work starts."""
 from __future__ import annotations
 
 import argparse
+import ast
 import math
 
 
@@ -26,3 +27,17 @@ def positive_float(text: str) -> float:
     if not (math.isfinite(v) and v > 0):
         raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
     return v
+
+
+def parse_overrides(items: list[str]) -> dict:
+    """["lr=3e-4", "data.datasets=('a',)"] -> {"lr": 3e-4, ...}: values as Python literals, else strings."""
+    over = {}
+    for kv in items:
+        k, eq, v = kv.partition("=")
+        if not eq or not k:
+            raise ValueError(f"override {kv!r} is not key=value (e.g. lr=3e-4 data.shuffle_buffer=100)")
+        try:
+            over[k] = ast.literal_eval(v)
+        except (ValueError, SyntaxError):
+            over[k] = v
+    return over

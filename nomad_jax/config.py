@@ -52,6 +52,11 @@ class ModelConfig:
     efficientnet_dropout: float = 0.2
     drop_connect_rate: float = 0.2
     transformer_dropout: float = 0.1
+    # What c_t is read from the transformer's output tokens: "mean" (the reference) or "goal" (the goal
+    # token's output when the goal is shown; VisionEncoder).
+    readout: str = "mean"
+    # Factor on the sinusoidal position table added to the tokens (1: the reference).
+    position_scale: float = 1.0
     # "shift": depthwise convs as k*k shifted multiply-adds (7x faster on XLA:CPU than a grouped conv);
     # "conv": feature_group_count conv (what accelerators are tuned for); "auto": shift on CPU only.
     depthwise_impl: str = "auto"
@@ -61,6 +66,13 @@ class ModelConfig:
     # Same result (GroupNorm is per frame).
     encoder_chunk: int = -1
     action_stats: ActionStats = ActionStats()
+
+    def __post_init__(self):
+        if self.readout not in ("mean", "goal"):
+            raise ValueError(f"model readout={self.readout!r}: must be 'mean' or 'goal'")
+        if not (isinstance(self.position_scale, (int, float)) and math.isfinite(self.position_scale)
+                and self.position_scale >= 0):
+            raise ValueError(f"model position_scale={self.position_scale!r}: must be a finite number >= 0")
 
     @property
     def num_frames(self) -> int:

@@ -10,13 +10,13 @@ and calls it.
 from __future__ import annotations
 
 import argparse
-import ast
 import json
 import sys
 from pathlib import Path
 
 import jax
 
+from nomad_jax.cli import parse_overrides
 from nomad_jax.training.config import TrainConfig, apply_overrides, get_train_config
 from nomad_jax.training.loop import train
 from nomad_jax.training.processes import init_distributed, process_barrier
@@ -40,15 +40,7 @@ def parse_args(argv=None):
 
 
 def build_config(args) -> TrainConfig:
-    over = {}
-    for kv in args.overrides:
-        k, eq, v = kv.partition("=")
-        if not eq or not k:
-            raise ValueError(f"override {kv!r} is not key=value (e.g. lr=3e-4 data.shuffle_buffer=100)")
-        try:
-            over[k] = ast.literal_eval(v)
-        except (ValueError, SyntaxError):
-            over[k] = v
+    over = parse_overrides(args.overrides)
     if args.steps is not None:
         over["steps"] = args.steps
     if args.data:

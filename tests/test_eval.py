@@ -119,3 +119,24 @@ def test_probe_reports_a_collapsed_encoder(tiny_run, capsys):
     with make_batches(cfg, "train", False) as batches:
         stats = representation_stats(cfg.model, params, next(batches))
     assert stats["obs_feature_std"] == 0 and stats["goal_feature_std"] > 1e-3
+
+
+def test_distance_probe_starts_at_the_mean_label():
+    """`evaluation.distance_probe --path full`: it predicts one distance per sample from the batch's current
+    frame and goal, starting near the mean label (the head's bias, as `distance_bias_init`), and the
+    prediction depends on the goal image."""
+    import jax
+
+    from nomad_jax.evaluation.distance_probe import distance_fn
+    from nomad_jax.training.batches import synthetic_batch
+    from nomad_jax.training.config import get_train_config
+
+    cfg = get_train_config("tiny")
+    batch = synthetic_batch(cfg, 4)
+    init, apply = distance_fn("full", cfg.model, max_distance=20)
+    params = init(jax.random.key(0), batch)
+    predict = jax.jit(lambda b: apply(params, b, jax.random.key(1), False))
+    d = np.asarray(predict(batch))
+    assert d.shape == (4,) and np.all(np.abs(d - 10.0) < 3.0), d
+    other = dict(batch, goal=batch["goal"][::-1])
+    assert np.abs(np.asarray(predict(other)) - d).max() > 1e-6

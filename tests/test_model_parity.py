@@ -58,6 +58,51 @@ def test_goal_hidden_context_ignores_goal(reference_model, model_cases):
     assert (np.abs(enc(goal, shown) - enc(other, shown)).max(axis=1) > 1e-3).all()  # used when shown
 
 
+def test_goal_readout_is_the_goal_token_when_shown_and_the_mean_when_hidden(tiny_model):
+    """`readout="goal"` (the sim recipe): same parameters as the reference's mean readout; goal hidden,
+    the two readouts agree (the mean over the observation tokens), goal shown they differ, and the
+    goal readout still ignores a hidden goal."""
+    import dataclasses
+
+    cfg, v = tiny_model
+    h, w = cfg.image_size
+    rng = np.random.default_rng(2)
+    obs = rng.normal(size=(4, cfg.num_frames, h, w, 3)).astype(np.float32)
+    goal, other = rng.normal(size=(2, 4, h, w, 3)).astype(np.float32)
+    mask = jnp.array([True, False, True, False])
+    encoders = {r: jax.jit(lambda g, r=r: NoMaD(dataclasses.replace(cfg, readout=r)).apply(
+        v, obs, g, mask, method=NoMaD.encode)) for r in ("mean", "goal")}
+    c_mean, c_goal = encoders["mean"](goal), encoders["goal"](goal)
+    np.testing.assert_allclose(c_goal[mask], c_mean[mask], rtol=1e-6, atol=1e-6)
+    assert (np.abs(c_goal[~mask] - c_mean[~mask]).max(axis=1) > 1e-3).all()
+    c_other = encoders["goal"](other)
+    np.testing.assert_array_equal(c_other[mask], c_goal[mask])
+    with pytest.raises(ValueError, match="readout='max'"):
+        dataclasses.replace(cfg, readout="max")
+
+
+def test_without_the_position_table_the_mean_context_ignores_frame_order(tiny_model):
+    """`position_scale` scales the only thing that tells the transformer which frame is which: at 0 the
+    mean readout is invariant to permuting the past frames (the current one, which the goal-fusion
+    encoder also sees, stays last), at the reference's 1 it is not."""
+    import dataclasses
+
+    cfg, v = tiny_model
+    h, w = cfg.image_size
+    rng = np.random.default_rng(3)
+    obs = rng.normal(size=(2, cfg.num_frames, h, w, 3)).astype(np.float32)
+    goal = rng.normal(size=(2, h, w, 3)).astype(np.float32)
+    shown = jnp.zeros(2, bool)
+    reversed_obs = np.concatenate([obs[:, -2::-1], obs[:, -1:]], axis=1)
+    for scale, same in ((0.0, True), (1.0, False)):
+        model = NoMaD(dataclasses.replace(cfg, position_scale=scale))
+        enc = jax.jit(lambda o: model.apply(v, o, goal, shown, method=NoMaD.encode))  # noqa: B023
+        diff = float(np.abs(enc(obs) - enc(reversed_obs)).max())
+        assert (diff < 1e-5) == same, (scale, diff)
+    with pytest.raises(ValueError, match="position_scale"):
+        dataclasses.replace(cfg, position_scale=-1.0)
+
+
 def test_nomad_preset_parameter_count():
     cfg = get_model_config("nomad")
     shapes = param_shapes(cfg)

@@ -28,8 +28,12 @@ class Layers(nn.Module):
 class VisionEncoder(nn.Module):
     """obs (B, T, H, W, 3) + goal (B, H, W, 3) + goal_mask (B,) -> context c_t (B, D).
 
-    Tokens are [o_{t-T+1}, ..., o_t, g] plus a sinusoidal position table. `goal_mask=True` hides the goal
-    token as a key in every layer and from the mean pool, so c_t then does not depend on the goal image.
+    Tokens are [o_{t-T+1}, ..., o_t, g] plus a sinusoidal position table times `config.position_scale`
+    (1 in the reference, whose table of amplitude 1 then outweighs tokens of std ~0.2). `goal_mask=True` hides the goal
+    token as a key in every layer and from the readout, so c_t then does not depend on the goal image.
+    Readout (`config.readout`): "mean", the reference's masked mean over the output tokens; "goal", the
+    goal token's output where the goal is shown and the mean over the observation tokens where it is
+    hidden (the goal is then not one fifth of a mean; docs/deviations.md).
     """
 
     config: ModelConfig
@@ -66,10 +70,13 @@ class VisionEncoder(nn.Module):
         # Goal-fusion token: current frame and goal stacked on channels (current first).
         goal_tok = self.compress_goal_enc(self.goal_encoder(jnp.concatenate([current, goal], axis=-1), train))[:, None]
         tokens = jnp.concatenate([obs_tok, goal_tok], axis=1)
-        tokens = tokens + sinusoidal_table(t + 1, cfg.encoding_size)[None].astype(tokens.dtype)
+        tokens = tokens + cfg.position_scale * sinusoidal_table(t + 1, cfg.encoding_size)[None].astype(tokens.dtype)
         goal_mask = jnp.asarray(goal_mask, bool).reshape(b)
         key_valid = jnp.concatenate([jnp.ones((b, t), bool), ~goal_mask[:, None]], axis=1)
         tokens = self.sa_encoder(tokens, key_valid, train)
         # Masked mean pool (the reference's 5/4-rescaled mean is exactly this).
         w = key_valid.astype(tokens.dtype)[..., None]
-        return jnp.sum(tokens * w, axis=1) / jnp.sum(w, axis=1)
+        pooled = jnp.sum(tokens * w, axis=1) / jnp.sum(w, axis=1)
+        if cfg.readout == "mean":
+            return pooled
+        return jnp.where(goal_mask[:, None], pooled, tokens[:, -1])

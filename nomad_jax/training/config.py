@@ -95,14 +95,16 @@ PRESETS: dict[str, TrainConfig] = {
                         eval_batches=2, checkpoint_every=100),
     # The closed-loop recipe (issue 14; docs/results.md): the demo's small model trained from scratch on a
     # larger generated set (160 simulator episodes), with the distance loss weighted up from the
-    # reference's 1e-4 (docs/deviations.md) and a short navigation / exploration benchmark every 1000
-    # steps on held-out worlds. About an hour on 2 CPU cores.
-    "sim": TrainConfig(model=_small_model(), data=DataConfig(datasets=("minisim_nav",)), batch_size=32, steps=3000,
-                       lr=3e-4, warmup_steps=100, alpha=0.1, distance_bias_init=True, log_every=25, eval_every=500, eval_batches=4,
-                       checkpoint_every=250, sim_eval_every=1000, sim_eval_episodes=4),
+    # reference's 1e-4, c_t read from the goal token and the position table scaled down (both found with
+    # `evaluation.distance_probe`; docs/deviations.md), and a short navigation / exploration benchmark
+    # every 600 steps on held-out worlds. About an hour on 2 CPU cores.
+    "sim": TrainConfig(model=_small_model(readout="goal", position_scale=0.1), data=DataConfig(datasets=("minisim_nav",)), batch_size=32, steps=1800,
+                       lr=3e-4, warmup_steps=100, alpha=0.1, distance_bias_init=True, log_every=25, eval_every=300, eval_batches=4,
+                       checkpoint_every=150, sim_eval_every=600, sim_eval_episodes=4),
     # The same recipe at accelerator scale (launch/sim_gpu.sh): the reference-size model at 96 px on 1000
     # generated episodes, batch 256.
-    "sim_large": TrainConfig(data=DataConfig(datasets=("minisim_large",), shuffle_buffer=20000), batch_size=256,
+    "sim_large": TrainConfig(model=get_model_config("nomad", readout="goal", position_scale=0.1),
+                             data=DataConfig(datasets=("minisim_large",), shuffle_buffer=20000), batch_size=256,
                              steps=20000, lr=3e-4, warmup_steps=500, alpha=0.1, distance_bias_init=True, log_every=50, eval_every=1000,
                              eval_batches=8, checkpoint_every=1000, sim_eval_every=2000, sim_eval_episodes=8),
     # Seconds: the tests' configuration.

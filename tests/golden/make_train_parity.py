@@ -68,8 +68,9 @@ def no_dropout(model: nn.Module) -> None:
             m.p = 0.0
         if isinstance(m, nn.MultiheadAttention):
             m.dropout = 0.0
+    # efficientnet_pytorch reads the drop-connect rate only from its private global params
     for enc in (model.vision_encoder.obs_encoder, model.vision_encoder.goal_encoder):
-        enc._global_params = enc._global_params._replace(drop_connect_rate=None)
+        enc._global_params = enc._global_params._replace(drop_connect_rate=None)  # noqa: SLF001
 
 
 def main(argv=None) -> int:

@@ -1,0 +1,156 @@
+"""python -m nomad_jax.evaluation.distance_probe --path {full,goal_encoder,convnet} [--steps N] [KEY=VALUE ...]
+
+A learning-speed experiment for the distance head alone (docs/results.md, "Which part learns distance"):
+trains only the temporal-distance objective (goal always shown, MSE, the head's bias at the mean label)
+on the `sim` preset's data for `--steps` AdamW steps (warmup 100, cosine), and prints one JSON line every
+100 steps with the rank correlation of predicted and true distance on 8 test batches (held-out worlds).
+
+--path full          NoMaD's encoder as configured (context + goal-fusion EfficientNets, transformer,
+                     readout) and its distance head;
+--path goal_encoder  only the goal-fusion EfficientNet (current frame + goal on channels) -> Dense ->
+                     the same head: the path without the context tokens and the transformer;
+--path convnet       a plain 4-layer ConvNet (GroupNorm, ReLU) in place of that EfficientNet.
+
+KEY=VALUE overrides the model config (e.g. readout=goal num_layers=0 transformer_dropout=0.0).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from nomad_jax.cli import parse_overrides, positive_int
+
+
+class GoalPath(nn.Module):
+    """(current, goal) (B, H, W, 3) each -> distance (B,), through the goal-fusion encoder only."""
+
+    config: object
+    convnet: bool = False
+
+    @nn.compact
+    def __call__(self, current, goal, train: bool = False):
+        from nomad_jax.models.efficientnet import EfficientNet
+        from nomad_jax.models.nomad import DistanceHead
+
+        cfg = self.config
+        x = jnp.concatenate([current, goal], axis=-1)
+        if self.convnet:
+            for f in (32, 64, 128, 128):
+                x = nn.relu(nn.GroupNorm(8)(nn.Conv(f, (3, 3), strides=2)(x)))
+            x = x.mean(axis=(1, 2))
+        else:
+            x = EfficientNet(width=cfg.width_coefficient, depth=cfg.depth_coefficient,
+                             drop_connect_rate=cfg.drop_connect_rate, dropout_rate=cfg.efficientnet_dropout,
+                             depthwise_impl=cfg.depthwise_impl, chunk=cfg.encoder_chunk)(x, train)
+        return DistanceHead(cfg.encoding_size)(nn.Dense(cfg.encoding_size)(x))
+
+
+def distance_fn(path: str, model_cfg, max_distance: int, torch_init: bool = True):
+    """(init(key, batch) -> params, apply(params, batch, rng, train) -> predicted distance (B,)).
+    `torch_init`: NoMaD's PyTorch-default initialisation (`init_variables`, as training uses), else
+    Flax's defaults (LeCun normal kernels, zero biases); the other paths always use Flax's."""
+    from nomad_jax.data.preprocess import to_model_input
+    from nomad_jax.models.nomad import NoMaD, dummy_inputs, init_variables
+
+    def with_bias(params):  # the head starts at the mean label (TrainConfig.distance_bias_init)
+        return jax.tree_util.tree_map_with_path(
+            lambda p, x: x + max_distance / 2 if "network_4" in jax.tree_util.keystr(p) and
+            jax.tree_util.keystr(p).endswith("['bias']") else x, params)
+
+    if path == "full":
+        model = NoMaD(model_cfg)
+
+        def apply(params, batch, rng, train):
+            obs, goal = to_model_input(batch["obs"]), to_model_input(batch["goal"])
+            shown = jnp.zeros((obs.shape[0],), bool)
+            c = model.apply(params, obs, goal, shown, train, method=NoMaD.encode, rngs={"dropout": rng})
+            return model.apply(params, c, method=NoMaD.predict_distance)
+
+        def init(key, batch):
+            if torch_init:
+                return with_bias(init_variables(model_cfg, 0))
+            return with_bias(jax.jit(model.init)(key, *dummy_inputs(model_cfg)))
+
+        return init, apply
+    module = GoalPath(model_cfg, convnet=path == "convnet")
+
+    def apply(params, batch, rng, train):
+        current, goal = to_model_input(batch["obs"][:, -1]), to_model_input(batch["goal"])
+        return module.apply(params, current, goal, train, rngs={"dropout": rng})
+
+    def init(key, batch):
+        current, goal = to_model_input(batch["obs"][:, -1]), to_model_input(batch["goal"])
+        return with_bias(module.init(key, current, goal))
+
+    return init, apply
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m nomad_jax.evaluation.distance_probe", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--path", required=True, choices=("full", "goal_encoder", "convnet"))
+    ap.add_argument("--steps", type=positive_int, default=300)
+    ap.add_argument("--lr", type=float, default=3e-4)
+    ap.add_argument("--init", default="torch", choices=("torch", "flax"),
+                    help="--path full: PyTorch-default initialisation (as training) or Flax's defaults")
+    ap.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="model config overrides")
+    a = ap.parse_args(argv)
+    from scipy.stats import spearmanr
+
+    from nomad_jax.training.batches import make_batches
+    from nomad_jax.training.config import apply_overrides, get_train_config
+
+    try:
+        cfg = get_train_config("sim")
+        cfg = apply_overrides(cfg, {f"model.{k}": v for k, v in parse_overrides(a.overrides).items()})
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    init, apply = distance_fn(a.path, cfg.model, cfg.data.max_goal_distance, a.init == "torch")
+    tx = optax.adamw(optax.warmup_cosine_decay_schedule(0.0, a.lr, 100, max(a.steps, 101)), weight_decay=0.01)
+
+    def loss(params, batch, rng):
+        return jnp.mean((apply(params, batch, rng, True) - batch["distance"]) ** 2)
+
+    @jax.jit
+    def step(params, opt, batch, rng):
+        value, grads = jax.value_and_grad(loss)(params, batch, rng)
+        updates, opt = tx.update(grads, opt, params)
+        return optax.apply_updates(params, updates), opt, value
+
+    predict = jax.jit(lambda p, b: apply(p, b, jax.random.key(0), False))
+    keep = ("obs", "goal", "distance")
+    with make_batches(cfg, "train", True) as train, make_batches(cfg, "test", False) as test:
+        tests = [{k: np.asarray(b[k]) for k in keep} for b, _ in zip(test, range(8))]
+        first = {k: np.asarray(v) for k, v in next(train).items() if k in keep}
+        params = init(jax.random.key(cfg.seed), first)
+        opt, rng, losses, t0 = tx.init(params), jax.random.key(1), [], time.perf_counter()
+        for i in range(1, a.steps + 1):
+            batch = {k: np.asarray(v) for k, v in next(train).items() if k in keep}
+            batch["distance"] = batch["distance"].astype(np.float32)
+            rng, k = jax.random.split(rng)
+            params, opt, value = step(params, opt, batch, k)
+            losses.append(float(value))
+            if i % 100 == 0 or i == a.steps:
+                pred = np.concatenate([np.asarray(predict(params, b)) for b in tests])
+                label = np.concatenate([b["distance"] for b in tests]).astype(np.float64)
+                print(json.dumps({"path": a.path, "init": a.init, "overrides": a.overrides, "lr": a.lr, "step": i,
+                                  "train_mse": round(float(np.mean(losses[-100:])), 3),
+                                  "test_mse": round(float(np.mean((pred - label) ** 2)), 3),
+                                  "test_spearman": round(float(spearmanr(pred, label).correlation), 3),
+                                  "prediction_std": round(float(pred.std()), 3),
+                                  "seconds": round(time.perf_counter() - t0)}), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
