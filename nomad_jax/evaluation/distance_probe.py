@@ -1,7 +1,8 @@
 """python -m nomad_jax.evaluation.distance_probe --path {full,goal_encoder,convnet} [--steps N] [KEY=VALUE ...]
 
 A learning-speed experiment for the distance head alone (docs/results.md, "Which part learns distance"):
-trains only the temporal-distance objective (goal always shown, MSE, the head's bias at the mean label)
+trains only the temporal-distance objective (goal always shown, MSE, the mean label added to the head's
+initial output bias)
 on the `sim` preset's data for `--steps` AdamW steps (warmup 100, cosine), and prints one JSON line every
 100 steps with the rank correlation of predicted and true distance on 8 test batches (held-out worlds).
 
@@ -17,6 +18,7 @@ KEY=VALUE overrides the model config (e.g. readout=goal num_layers=0 transformer
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -61,7 +63,7 @@ def distance_fn(path: str, model_cfg, max_distance: int, torch_init: bool = True
     from nomad_jax.data.preprocess import to_model_input
     from nomad_jax.models.nomad import NoMaD, dummy_inputs, init_variables
 
-    def with_bias(params):  # the head starts at the mean label (TrainConfig.distance_bias_init)
+    def with_bias(params):  # the mean label added to the head's initial bias (near distance_bias_init's start)
         return jax.tree_util.tree_map_with_path(
             lambda p, x: x + max_distance / 2 if "network_4" in jax.tree_util.keystr(p) and
             jax.tree_util.keystr(p).endswith("['bias']") else x, params)
@@ -108,6 +110,7 @@ def main(argv=None) -> int:
 
     from nomad_jax.training.batches import make_batches
     from nomad_jax.training.config import apply_overrides, get_train_config
+    from nomad_jax.training.state import lr_schedule
 
     try:
         cfg = get_train_config("sim")
@@ -116,7 +119,8 @@ def main(argv=None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     init, apply = distance_fn(a.path, cfg.model, cfg.data.max_goal_distance, a.init == "torch")
-    tx = optax.adamw(optax.warmup_cosine_decay_schedule(0.0, a.lr, 100, max(a.steps, 101)), weight_decay=0.01)
+    schedule = lr_schedule(dataclasses.replace(cfg, lr=a.lr, warmup_steps=100, steps=a.steps))
+    tx = optax.adamw(schedule, weight_decay=cfg.weight_decay)
 
     def loss(params, batch, rng):
         return jnp.mean((apply(params, batch, rng, True) - batch["distance"]) ** 2)

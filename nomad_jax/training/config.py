@@ -86,6 +86,9 @@ def _small_model(**kw) -> ModelConfig:
                             depth_coefficient=0.5, **kw)
 
 
+# The closed-loop recipe's deviations from the reference model (docs/deviations.md rows 29-30).
+_SIM_MODEL = dict(readout="goal", position_scale=0.1)
+
 PRESETS: dict[str, TrainConfig] = {
     # The reference recipe at batch 256 (per-step warmup + cosine; see docs/training.md).
     "nomad": TrainConfig(data=DataConfig(datasets=("recon", "go_stanford", "cory_hall", "tartan_drive", "sacson"))),
@@ -98,12 +101,12 @@ PRESETS: dict[str, TrainConfig] = {
     # reference's 1e-4, c_t read from the goal token and the position table scaled down (both found with
     # `evaluation.distance_probe`; docs/deviations.md), and a short navigation / exploration benchmark
     # every 600 steps on held-out worlds. About an hour on 2 CPU cores.
-    "sim": TrainConfig(model=_small_model(readout="goal", position_scale=0.1), data=DataConfig(datasets=("minisim_nav",)), batch_size=32, steps=1800,
+    "sim": TrainConfig(model=_small_model(**_SIM_MODEL), data=DataConfig(datasets=("minisim_nav",)), batch_size=32, steps=1800,
                        lr=3e-4, warmup_steps=100, alpha=0.1, distance_bias_init=True, log_every=25, eval_every=300, eval_batches=4,
                        checkpoint_every=150, sim_eval_every=600, sim_eval_episodes=4),
     # The same recipe at accelerator scale (launch/sim_gpu.sh): the reference-size model at 96 px on 1000
     # generated episodes, batch 256.
-    "sim_large": TrainConfig(model=get_model_config("nomad", readout="goal", position_scale=0.1),
+    "sim_large": TrainConfig(model=get_model_config("nomad", **_SIM_MODEL),
                              data=DataConfig(datasets=("minisim_large",), shuffle_buffer=20000), batch_size=256,
                              steps=20000, lr=3e-4, warmup_steps=500, alpha=0.1, distance_bias_init=True, log_every=50, eval_every=1000,
                              eval_batches=8, checkpoint_every=1000, sim_eval_every=2000, sim_eval_episodes=8),
