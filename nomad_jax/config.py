@@ -57,6 +57,9 @@ class ModelConfig:
     readout: str = "mean"
     # Factor on the sinusoidal position table added to the tokens (1: the reference).
     position_scale: float = 1.0
+    # Slope of the distance head's hidden activations below zero: 0 is the reference's ReLU; > 0 a leaky
+    # ReLU, whose units cannot all switch off for good (docs/deviations.md row 31).
+    distance_negative_slope: float = 0.0
     # "shift": depthwise convs as k*k shifted multiply-adds (7x faster on XLA:CPU than a grouped conv);
     # "conv": feature_group_count conv (what accelerators are tuned for); "auto": shift on CPU only.
     depthwise_impl: str = "auto"
@@ -73,6 +76,8 @@ class ModelConfig:
         if not (isinstance(self.position_scale, (int, float)) and math.isfinite(self.position_scale)
                 and self.position_scale >= 0):
             raise ValueError(f"model position_scale={self.position_scale!r}: must be a finite number >= 0")
+        if not (isinstance(self.distance_negative_slope, (int, float)) and 0 <= self.distance_negative_slope < 1):
+            raise ValueError(f"model distance_negative_slope={self.distance_negative_slope!r}: must be in [0, 1)")
 
     @property
     def num_frames(self) -> int:

@@ -17,9 +17,10 @@ from pathlib import Path
 import jax
 
 from nomad_jax.cli import parse_overrides
+from nomad_jax.training.batches import ensure_default_data
 from nomad_jax.training.config import TrainConfig, apply_overrides, get_train_config
 from nomad_jax.training.loop import train
-from nomad_jax.training.processes import init_distributed, process_barrier
+from nomad_jax.training.processes import init_distributed
 
 
 def parse_args(argv=None):
@@ -71,25 +72,6 @@ def check_resume(cfg: TrainConfig, workdir: Path) -> None:
     if step is not None and step > cfg.steps:
         raise ValueError(f"--resume: {workdir} is already at step {step}, past --steps {cfg.steps}; pass --steps "
                          f"above {step} to train on")
-
-
-def ensure_default_data(cfg: TrainConfig) -> None:
-    """Simulator datasets of the registry (`"format": "sim"`, with their `collect` settings) are generated
-    on first use, so a fresh machine trains with no download."""
-    from nomad_jax.data.registry import load_registry
-
-    for name, entry in load_registry().items():
-        path = Path(entry.get("path", ""))
-        if entry.get("format") != "sim" or name not in cfg.data.datasets or (path / "dataset_info.json").is_file():
-            continue
-        if jax.process_index() == 0:
-            from nomad_jax.sim.collect import collect
-
-            settings = {"episodes": 40, "seed": 0, **entry.get("collect", {})}
-            print(f"generating the simulator dataset {name!r} at {path} ({settings['episodes']} episodes, about "
-                  f"{max(1, round(settings['episodes'] * 0.8 / 60))} min)...", flush=True)
-            collect(path, **settings)
-    process_barrier("default_data_ready")  # the others read what process 0 wrote (a shared filesystem)
 
 
 def main(argv=None) -> int:

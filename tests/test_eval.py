@@ -140,3 +140,28 @@ def test_distance_probe_starts_at_the_mean_label():
     assert d.shape == (4,) and np.all(np.abs(d - 10.0) < 3.0), d
     other = dict(batch, goal=batch["goal"][::-1])
     assert np.abs(np.asarray(predict(other)) - d).max() > 1e-6
+
+
+def test_distance_probe_counts_the_head_units_that_died():
+    """The probe's `head_units_alive`: a hidden layer whose units are all pushed below zero (here: a bias
+    of -1e3) reads 0 live units, and then the prediction no longer depends on the input."""
+    import jax
+
+    from nomad_jax.evaluation.distance_probe import active_units, distance_fn
+    from nomad_jax.training.batches import synthetic_batch
+    from nomad_jax.training.config import get_train_config
+
+    cfg = get_train_config("tiny")
+    batch = synthetic_batch(cfg, 4)
+    init, apply = distance_fn("goal_encoder", cfg.model, max_distance=20)
+    params = init(jax.random.key(0), batch)
+    count = jax.jit(lambda p, b: active_units(*apply(p, b, jax.random.key(1), False, capture=True)))
+    _, alive = count(params, batch)
+    assert [a.shape[0] for a in alive] == [cfg.model.encoding_size // 4, cfg.model.encoding_size // 16]
+    assert all(int(a.sum()) > 0 for a in alive)
+    head = params["params"]["DistanceHead_0"]
+    dead = jax.tree.map(lambda x: x, params)
+    dead["params"]["DistanceHead_0"] = dict(head, network_2=dict(head["network_2"], bias=head["network_2"]["bias"] - 1e3))
+    pred, alive = count(dead, batch)
+    assert int(alive[0].sum()) > 0 and int(alive[1].sum()) == 0
+    assert np.ptp(np.asarray(pred)) == 0

@@ -103,6 +103,30 @@ def test_without_the_position_table_the_mean_context_ignores_frame_order(tiny_mo
         dataclasses.replace(cfg, position_scale=-1.0)
 
 
+def test_a_leaky_distance_head_passes_gradient_through_units_that_are_off(tiny_model):
+    """`distance_negative_slope`: 0 is the reference head (ReLU) exactly; with a hidden unit pushed below
+    zero for every input, ReLU gives its weights no gradient (it is dead for good), a leaky slope does."""
+    import dataclasses
+
+    from nomad_jax.models.nomad import DistanceHead
+
+    cfg, v = tiny_model
+    head = v["params"]["dist_pred_net"]
+    c = jnp.asarray(np.random.default_rng(4).normal(size=(6, cfg.encoding_size)), jnp.float32)
+    off = dict(head, network_2=dict(head["network_2"], bias=jnp.asarray(head["network_2"]["bias"]).at[0].set(-1e3)))
+    grads = {}
+    for slope in (0.0, 0.1):
+        model = NoMaD(dataclasses.replace(cfg, distance_negative_slope=slope))
+        d = model.apply({"params": dict(v["params"], dist_pred_net=off)}, c, method=NoMaD.predict_distance)
+        ref = DistanceHead(cfg.encoding_size).apply({"params": off}, c)
+        assert (np.array_equal(d, ref)) == (slope == 0.0)
+        grads[slope] = jax.grad(lambda p, s=slope: DistanceHead(cfg.encoding_size, s).apply({"params": p}, c).sum())(off)
+    assert float(jnp.abs(grads[0.0]["network_2"]["kernel"][:, 0]).max()) == 0.0
+    assert float(jnp.abs(grads[0.1]["network_2"]["kernel"][:, 0]).max()) > 0.0
+    with pytest.raises(ValueError, match="distance_negative_slope"):
+        dataclasses.replace(cfg, distance_negative_slope=1.5)
+
+
 def test_nomad_preset_parameter_count():
     cfg = get_model_config("nomad")
     shapes = param_shapes(cfg)

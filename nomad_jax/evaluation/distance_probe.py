@@ -53,11 +53,12 @@ class GoalPath(nn.Module):
             x = EfficientNet(width=cfg.width_coefficient, depth=cfg.depth_coefficient,
                              drop_connect_rate=cfg.drop_connect_rate, dropout_rate=cfg.efficientnet_dropout,
                              depthwise_impl=cfg.depthwise_impl, chunk=cfg.encoder_chunk)(x, train)
-        return DistanceHead(cfg.encoding_size)(nn.Dense(cfg.encoding_size)(x))
+        return DistanceHead(cfg.encoding_size, cfg.distance_negative_slope)(nn.Dense(cfg.encoding_size)(x))
 
 
 def distance_fn(path: str, model_cfg, max_distance: int, torch_init: bool = True):
-    """(init(key, batch) -> params, apply(params, batch, rng, train) -> predicted distance (B,)).
+    """(init(key, batch) -> params, apply(params, batch, rng, train, capture=False) -> predicted distance
+    (B,), with `capture`: (prediction, Flax's captured intermediates)).
     `torch_init`: NoMaD's PyTorch-default initialisation (`init_variables`, as training uses), else
     Flax's defaults (LeCun normal kernels, zero biases); the other paths always use Flax's."""
     from nomad_jax.data.preprocess import to_model_input
@@ -71,11 +72,11 @@ def distance_fn(path: str, model_cfg, max_distance: int, torch_init: bool = True
     if path == "full":
         model = NoMaD(model_cfg)
 
-        def apply(params, batch, rng, train):
+        def apply(params, batch, rng, train, capture=False):
             obs, goal = to_model_input(batch["obs"]), to_model_input(batch["goal"])
             shown = jnp.zeros((obs.shape[0],), bool)
             c = model.apply(params, obs, goal, shown, train, method=NoMaD.encode, rngs={"dropout": rng})
-            return model.apply(params, c, method=NoMaD.predict_distance)
+            return model.apply(params, c, method=NoMaD.predict_distance, capture_intermediates=capture)
 
         def init(key, batch):
             if torch_init:
@@ -85,15 +86,32 @@ def distance_fn(path: str, model_cfg, max_distance: int, torch_init: bool = True
         return init, apply
     module = GoalPath(model_cfg, convnet=path == "convnet")
 
-    def apply(params, batch, rng, train):
+    def apply(params, batch, rng, train, capture=False):
         current, goal = to_model_input(batch["obs"][:, -1]), to_model_input(batch["goal"])
-        return module.apply(params, current, goal, train, rngs={"dropout": rng})
+        return module.apply(params, current, goal, train, rngs={"dropout": rng}, capture_intermediates=capture)
 
     def init(key, batch):
         current, goal = to_model_input(batch["obs"][:, -1]), to_model_input(batch["goal"])
         return with_bias(module.init(key, current, goal))
 
     return init, apply
+
+
+def active_units(prediction, state) -> tuple[jax.Array, list[jax.Array]]:
+    """(prediction, per hidden layer of the distance head: which units are positive for some sample (U,)).
+    A layer with no live unit gives the same distance for every input (ReLU units pushed below zero for
+    the whole batch get no gradient again)."""
+    hidden = [v["__call__"][0] for k, v in _find_head(state["intermediates"]).items() if k in ("network_0", "network_2")]
+    return prediction, [jnp.any(h > 0, axis=0) for h in hidden]
+
+
+def _find_head(tree: dict) -> dict:
+    for k, v in tree.items():
+        if k in ("dist_pred_net", "DistanceHead_0"):
+            return v
+        if isinstance(v, dict) and (found := _find_head(v)):
+            return found
+    return {}
 
 
 def main(argv=None) -> int:
@@ -108,7 +126,7 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     from scipy.stats import spearmanr
 
-    from nomad_jax.training.batches import make_batches
+    from nomad_jax.training.batches import ensure_default_data, make_batches
     from nomad_jax.training.config import apply_overrides, get_train_config
     from nomad_jax.training.state import lr_schedule
 
@@ -118,6 +136,7 @@ def main(argv=None) -> int:
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    ensure_default_data(cfg)
     init, apply = distance_fn(a.path, cfg.model, cfg.data.max_goal_distance, a.init == "torch")
     schedule = lr_schedule(dataclasses.replace(cfg, lr=a.lr, warmup_steps=100, steps=a.steps))
     tx = optax.adamw(schedule, weight_decay=cfg.weight_decay)
@@ -131,7 +150,7 @@ def main(argv=None) -> int:
         updates, opt = tx.update(grads, opt, params)
         return optax.apply_updates(params, updates), opt, value
 
-    predict = jax.jit(lambda p, b: apply(p, b, jax.random.key(0), False))
+    predict = jax.jit(lambda p, b: active_units(*apply(p, b, jax.random.key(0), False, capture=True)))
     keep = ("obs", "goal", "distance")
     with make_batches(cfg, "train", True) as train, make_batches(cfg, "test", False) as test:
         tests = [{k: np.asarray(b[k]) for k in keep} for b, _ in zip(test, range(8))]
@@ -145,13 +164,16 @@ def main(argv=None) -> int:
             params, opt, value = step(params, opt, batch, k)
             losses.append(float(value))
             if i % 100 == 0 or i == a.steps:
-                pred = np.concatenate([np.asarray(predict(params, b)) for b in tests])
+                out = [jax.device_get(predict(params, b)) for b in tests]
+                pred = np.concatenate([o[0] for o in out])
+                alive = [int(np.any(np.stack([o[1][i] for o in out]), axis=0).sum()) for i in range(2)]
                 label = np.concatenate([b["distance"] for b in tests]).astype(np.float64)
                 print(json.dumps({"path": a.path, "init": a.init, "overrides": a.overrides, "lr": a.lr, "step": i,
                                   "train_mse": round(float(np.mean(losses[-100:])), 3),
                                   "test_mse": round(float(np.mean((pred - label) ** 2)), 3),
                                   "test_spearman": round(float(spearmanr(pred, label).correlation), 3),
                                   "prediction_std": round(float(pred.std()), 3),
+                                  "head_units_alive": alive,
                                   "seconds": round(time.perf_counter() - t0)}), flush=True)
     return 0
 

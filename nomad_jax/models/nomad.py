@@ -18,16 +18,20 @@ from nomad_jax.models.vision_encoder import VisionEncoder
 
 
 class DistanceHead(nn.Module):
-    """`dist_pred_net`: Linear(D, D/4) ReLU Linear(D/4, D/16) ReLU Linear(D/16, 1); (B, D) -> (B,)."""
+    """`dist_pred_net`: Linear(D, D/4) ReLU Linear(D/4, D/16) ReLU Linear(D/16, 1); (B, D) -> (B,).
+    `negative_slope` > 0 makes the ReLUs leaky (0: the reference)."""
 
     encoding_size: int
+    negative_slope: float = 0.0
 
     @nn.compact
     def __call__(self, c: jax.Array) -> jax.Array:
         d = self.encoding_size
         x = c.reshape(-1, d)
+        slope = self.negative_slope
+        act = jax.nn.relu if slope == 0 else (lambda z: jax.nn.leaky_relu(z, slope))
         for i, f in ((0, d // 4), (2, d // 16)):
-            x = jax.nn.relu(nn.Dense(f, name=f"network_{i}")(x))
+            x = act(nn.Dense(f, name=f"network_{i}")(x))
         return nn.Dense(1, name="network_4")(x)[:, 0]
 
 
@@ -37,7 +41,7 @@ class NoMaD(nn.Module):
     def setup(self):
         self.vision_encoder = VisionEncoder(self.config)
         self.noise_pred_net = ConditionalUnet1D(self.config)
-        self.dist_pred_net = DistanceHead(self.config.encoding_size)
+        self.dist_pred_net = DistanceHead(self.config.encoding_size, self.config.distance_negative_slope)
 
     def encode(self, obs: jax.Array, goal: jax.Array, goal_mask: jax.Array, train: bool = False) -> jax.Array:
         """obs (B, T, H, W, 3), goal (B, H, W, 3): ImageNet-normalised float; goal_mask (B,) bool,

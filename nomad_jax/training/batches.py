@@ -51,3 +51,26 @@ def synthetic_batch(cfg: TrainConfig, batch_size: int, seed: int = 0) -> dict:
             "normalized_deltas": rng.uniform(-1, 1, (batch_size, cfg.model.len_traj_pred, 2)).astype(np.float32),
             "action_mask": rng.random(batch_size) < 0.8,
             "distance": rng.integers(1, 21, batch_size).astype(np.int32)}
+
+
+def ensure_default_data(cfg: TrainConfig) -> None:
+    """Simulator datasets of the registry (`"format": "sim"`, with their `collect` settings) are generated
+    on first use, so a fresh machine trains with no download."""
+    import sys
+    from pathlib import Path
+
+    from nomad_jax.data.registry import load_registry
+    from nomad_jax.training.processes import process_barrier
+
+    for name, entry in load_registry().items():
+        path = Path(entry.get("path", ""))
+        if entry.get("format") != "sim" or name not in cfg.data.datasets or (path / "dataset_info.json").is_file():
+            continue
+        if jax.process_index() == 0:
+            from nomad_jax.sim.collect import collect
+
+            settings = {"episodes": 40, "seed": 0, **entry.get("collect", {})}
+            print(f"generating the simulator dataset {name!r} at {path} ({settings['episodes']} episodes, about "
+                  f"{max(1, round(settings['episodes'] * 0.8 / 60))} min)...", file=sys.stderr, flush=True)
+            collect(path, **settings)
+    process_barrier("default_data_ready")  # the others read what process 0 wrote (a shared filesystem)
