@@ -142,26 +142,24 @@ def test_distance_probe_starts_at_the_mean_label():
     assert np.abs(np.asarray(predict(other)) - d).max() > 1e-6
 
 
-def test_distance_probe_counts_the_head_units_that_died():
+def test_distance_probe_counts_the_head_units_that_died(tiny_model):
     """The probe's `head_units_alive`: a hidden layer whose units are all pushed below zero (here: a bias
     of -1e3) reads 0 live units, and then the prediction no longer depends on the input."""
     import jax
+    import jax.numpy as jnp
 
-    from nomad_jax.evaluation.distance_probe import active_units, distance_fn
-    from nomad_jax.training.batches import synthetic_batch
-    from nomad_jax.training.config import get_train_config
+    from nomad_jax.evaluation.distance_probe import active_units
+    from nomad_jax.models.nomad import NoMaD
 
-    cfg = get_train_config("tiny")
-    batch = synthetic_batch(cfg, 4)
-    init, apply = distance_fn("goal_encoder", cfg.model, max_distance=20)
-    params = init(jax.random.key(0), batch)
-    count = jax.jit(lambda p, b: active_units(*apply(p, b, jax.random.key(1), False, capture=True)))
-    _, alive = count(params, batch)
-    assert [a.shape[0] for a in alive] == [cfg.model.encoding_size // 4, cfg.model.encoding_size // 16]
+    cfg, v = tiny_model
+    c = jnp.asarray(np.random.default_rng(5).normal(size=(6, cfg.encoding_size)), jnp.float32)
+    count = jax.jit(lambda p: active_units(*NoMaD(cfg).apply(p, c, method=NoMaD.predict_distance,
+                                                             capture_intermediates=True)))
+    _, alive = count(v)
+    assert [a.shape[0] for a in alive] == [cfg.encoding_size // 4, cfg.encoding_size // 16]
     assert all(int(a.sum()) > 0 for a in alive)
-    head = params["params"]["DistanceHead_0"]
-    dead = jax.tree.map(lambda x: x, params)
-    dead["params"]["DistanceHead_0"] = dict(head, network_2=dict(head["network_2"], bias=head["network_2"]["bias"] - 1e3))
-    pred, alive = count(dead, batch)
+    head = v["params"]["dist_pred_net"]
+    off = dict(head, network_2=dict(head["network_2"], bias=jnp.asarray(head["network_2"]["bias"]) - 1e3))
+    pred, alive = count({"params": dict(v["params"], dist_pred_net=off)})
     assert int(alive[0].sum()) > 0 and int(alive[1].sum()) == 0
     assert np.ptp(np.asarray(pred)) == 0
