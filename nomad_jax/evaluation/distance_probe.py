@@ -53,7 +53,8 @@ class GoalPath(nn.Module):
             x = EfficientNet(width=cfg.width_coefficient, depth=cfg.depth_coefficient,
                              drop_connect_rate=cfg.drop_connect_rate, dropout_rate=cfg.efficientnet_dropout,
                              depthwise_impl=cfg.depthwise_impl, chunk=cfg.encoder_chunk)(x, train)
-        return DistanceHead(cfg.encoding_size, cfg.distance_negative_slope)(nn.Dense(cfg.encoding_size)(x))
+        head = DistanceHead(cfg.encoding_size, cfg.distance_negative_slope, name="dist_pred_net")  # as in NoMaD
+        return head(nn.Dense(cfg.encoding_size)(x))
 
 
 def distance_fn(path: str, model_cfg, max_distance: int, torch_init: bool = True):
@@ -100,18 +101,10 @@ def distance_fn(path: str, model_cfg, max_distance: int, torch_init: bool = True
 def active_units(prediction, state) -> tuple[jax.Array, list[jax.Array]]:
     """(prediction, per hidden layer of the distance head: which units are positive for some sample (U,)).
     A layer with no live unit gives the same distance for every input (ReLU units pushed below zero for
-    the whole batch get no gradient again)."""
-    hidden = [v["__call__"][0] for k, v in _find_head(state["intermediates"]).items() if k in ("network_0", "network_2")]
-    return prediction, [jnp.any(h > 0, axis=0) for h in hidden]
-
-
-def _find_head(tree: dict) -> dict:
-    for k, v in tree.items():
-        if k in ("dist_pred_net", "DistanceHead_0"):
-            return v
-        if isinstance(v, dict) and (found := _find_head(v)):
-            return found
-    return {}
+    the whole batch get no gradient again). `state`: what `apply(..., capture=True)` captured; both paths
+    name the head `dist_pred_net`."""
+    head = state["intermediates"]["dist_pred_net"]
+    return prediction, [jnp.any(head[k]["__call__"][0] > 0, axis=0) for k in ("network_0", "network_2")]
 
 
 def main(argv=None) -> int:
@@ -166,7 +159,7 @@ def main(argv=None) -> int:
             if i % 100 == 0 or i == a.steps:
                 out = [jax.device_get(predict(params, b)) for b in tests]
                 pred = np.concatenate([o[0] for o in out])
-                alive = [int(np.any(np.stack([o[1][i] for o in out]), axis=0).sum()) for i in range(2)]
+                alive = [int(np.any(np.stack([o[1][layer] for o in out]), axis=0).sum()) for layer in range(2)]
                 label = np.concatenate([b["distance"] for b in tests]).astype(np.float64)
                 print(json.dumps({"path": a.path, "init": a.init, "overrides": a.overrides, "lr": a.lr, "step": i,
                                   "train_mse": round(float(np.mean(losses[-100:])), 3),

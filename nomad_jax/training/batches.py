@@ -3,10 +3,14 @@ into global arrays over the mesh."""
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
 import jax
 import numpy as np
 
 from nomad_jax.training.config import TrainConfig
+from nomad_jax.training.processes import process_barrier
 
 MODEL_KEYS = ("obs", "goal", "normalized_deltas", "action_mask", "distance")
 
@@ -56,11 +60,7 @@ def synthetic_batch(cfg: TrainConfig, batch_size: int, seed: int = 0) -> dict:
 def ensure_default_data(cfg: TrainConfig) -> None:
     """Simulator datasets of the registry (`"format": "sim"`, with their `collect` settings) are generated
     on first use, so a fresh machine trains with no download."""
-    import sys
-    from pathlib import Path
-
     from nomad_jax.data.registry import load_registry
-    from nomad_jax.training.processes import process_barrier
 
     for name, entry in load_registry().items():
         path = Path(entry.get("path", ""))
