@@ -92,6 +92,9 @@ class ModelConfig:
         return from_dict(cls, d)
 
 
+# How fresh weights are drawn (`models.nomad.init_variables`): PyTorch's layer defaults or Flax's.
+INIT_SCHEMES = ("torch", "flax")
+
 # Fields that older checkpoints still carry and nothing reads any more.
 _REMOVED_FIELDS = frozenset({"max_goal_distance"})
 

@@ -56,6 +56,27 @@ def test_distance_bias_init_starts_the_head_at_the_mean_label():
     assert get_train_config("sim").distance_bias_init and not get_train_config("nomad").distance_bias_init
 
 
+def test_init_scheme_draws_flax_defaults_for_the_sim_recipes():
+    """`init_scheme="flax"` (the sim recipes) draws LeCun-normal kernels and zero biases; "torch" (the
+    default, `nomad`) PyTorch's uniform kernels and biases, the reference's parameter tree either way."""
+    import jax
+
+    from nomad_jax.training.state import initial_params
+
+    torch_init = initial_params(get_train_config("tiny"))
+    flax_init = initial_params(get_train_config("tiny", init_scheme="flax"))
+    assert jax.tree.structure(torch_init) == jax.tree.structure(flax_init)
+    t, f = torch_init["params"]["dist_pred_net"]["network_0"], flax_init["params"]["dist_pred_net"]["network_0"]
+    bound = 1 / np.sqrt(t["kernel"].shape[0])
+    assert np.abs(t["kernel"]).max() <= bound and np.abs(t["bias"]).max() > 0
+    assert np.all(f["bias"] == 0) and np.abs(f["kernel"]).max() > bound  # a normal's tails pass the bound
+    assert abs(float(np.std(f["kernel"])) - bound) < 0.25 * bound  # LeCun normal: std 1/sqrt(fan_in)
+    assert [get_train_config(n).init_scheme for n in ("nomad", "demo", "sim", "sim_large")] == \
+        ["torch", "torch", "flax", "flax"]
+    with pytest.raises(ValueError, match="init_scheme='xavier'"):
+        get_train_config("tiny", init_scheme="xavier")
+
+
 def test_resume_reproduces_uninterrupted_run(minisim_tiny, tmp_path):
     import signal
 

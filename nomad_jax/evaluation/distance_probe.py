@@ -30,6 +30,7 @@ import numpy as np
 import optax
 
 from nomad_jax.cli import parse_overrides, positive_int
+from nomad_jax.config import INIT_SCHEMES
 
 
 class GoalPath(nn.Module):
@@ -57,13 +58,13 @@ class GoalPath(nn.Module):
         return head(nn.Dense(cfg.encoding_size)(x))
 
 
-def distance_fn(path: str, model_cfg, max_distance: int, torch_init: bool = True):
+def distance_fn(path: str, model_cfg, max_distance: int, init_scheme: str = "torch"):
     """(init(key, batch) -> params, apply(params, batch, rng, train, capture=False) -> predicted distance
     (B,), with `capture`: (prediction, Flax's captured intermediates)).
-    `torch_init`: NoMaD's PyTorch-default initialisation (`init_variables`, as training uses), else
-    Flax's defaults (LeCun normal kernels, zero biases); the other paths always use Flax's."""
+    `init_scheme`: how `--path full` draws NoMaD's weights (`init_variables`, as training does); the other
+    paths always use Flax's defaults."""
     from nomad_jax.data.preprocess import to_model_input
-    from nomad_jax.models.nomad import NoMaD, dummy_inputs, init_variables
+    from nomad_jax.models.nomad import NoMaD, init_variables
 
     def with_bias(params):  # the mean label added to the head's initial bias (near distance_bias_init's start)
         return jax.tree_util.tree_map_with_path(
@@ -80,9 +81,7 @@ def distance_fn(path: str, model_cfg, max_distance: int, torch_init: bool = True
             return model.apply(params, c, method=NoMaD.predict_distance, capture_intermediates=capture)
 
         def init(key, batch):
-            if torch_init:
-                return with_bias(init_variables(model_cfg, 0))
-            return with_bias(jax.jit(model.init)(key, *dummy_inputs(model_cfg)))
+            return with_bias(init_variables(model_cfg, 0, init_scheme))  # seed 0, as a fresh `sim` run
 
         return init, apply
     module = GoalPath(model_cfg, convnet=path == "convnet")
@@ -113,8 +112,8 @@ def main(argv=None) -> int:
     ap.add_argument("--path", required=True, choices=("full", "goal_encoder", "convnet"))
     ap.add_argument("--steps", type=positive_int, default=300)
     ap.add_argument("--lr", type=float, default=3e-4)
-    ap.add_argument("--init", default="torch", choices=("torch", "flax"),
-                    help="--path full: PyTorch-default initialisation (as training) or Flax's defaults")
+    ap.add_argument("--init", choices=INIT_SCHEMES,
+                    help="--path full: how fresh weights are drawn (default: the sim preset's init_scheme)")
     ap.add_argument("overrides", nargs="*", metavar="KEY=VALUE", help="model config overrides")
     a = ap.parse_args(argv)
     from scipy.stats import spearmanr
@@ -130,7 +129,7 @@ def main(argv=None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     ensure_default_data(cfg)
-    init, apply = distance_fn(a.path, cfg.model, cfg.data.max_goal_distance, a.init == "torch")
+    init, apply = distance_fn(a.path, cfg.model, cfg.data.max_goal_distance, a.init or cfg.init_scheme)
     schedule = lr_schedule(dataclasses.replace(cfg, lr=a.lr, warmup_steps=100, steps=a.steps))
     tx = optax.adamw(schedule, weight_decay=cfg.weight_decay)
 
@@ -161,7 +160,7 @@ def main(argv=None) -> int:
                 pred = np.concatenate([o[0] for o in out])
                 alive = [int(np.any(np.stack([o[1][layer] for o in out]), axis=0).sum()) for layer in range(2)]
                 label = np.concatenate([b["distance"] for b in tests]).astype(np.float64)
-                print(json.dumps({"path": a.path, "init": a.init, "overrides": a.overrides, "lr": a.lr, "step": i,
+                print(json.dumps({"path": a.path, "init": a.init or cfg.init_scheme, "overrides": a.overrides, "lr": a.lr, "step": i,
                                   "train_mse": round(float(np.mean(losses[-100:])), 3),
                                   "test_mse": round(float(np.mean((pred - label) ** 2)), 3),
                                   "test_spearman": round(float(spearmanr(pred, label).correlation), 3),

@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from nomad_jax.config import ModelConfig
+from nomad_jax.config import INIT_SCHEMES, ModelConfig
 from nomad_jax.models.unet1d import ConditionalUnet1D
 from nomad_jax.models.vision_encoder import VisionEncoder
 
@@ -88,16 +88,23 @@ def param_shapes(config: ModelConfig) -> dict:
     return jax.eval_shape(lambda: NoMaD(config).init(jax.random.key(0), *dummy_inputs(config)))
 
 
-def init_variables(config: ModelConfig, seed: int | jax.Array = 0) -> dict:
-    """{'params': NumPy tree} with PyTorch's default initialisation, as the reference trains from.
+def init_variables(config: ModelConfig, seed: int | jax.Array = 0, scheme: str = "torch") -> dict:
+    """{'params': NumPy tree} with PyTorch's default initialisation, as the reference trains from
+    (`scheme="torch"`), or Flax's layer defaults (`"flax"`: LeCun-normal kernels, zero biases; the
+    closed-loop recipe's deviation, docs/deviations.md row 31).
 
     Conv / Linear / ConvTranspose kernels and their biases U(+-1/sqrt(fan_in)) (kaiming_uniform, a=sqrt(5));
     attention in_proj xavier_uniform, attention biases 0; norm scales 1, biases 0. Drawn on the host with
     NumPy: identical on every process of a multi-host job, and free of the ~20 s XLA:CPU compile that
     `jit(model.init)` costs. `seed` may be an int or a JAX key.
     """
+    if scheme not in INIT_SCHEMES:
+        raise ValueError(f"init scheme {scheme!r}: must be one of {INIT_SCHEMES}")
     if not isinstance(seed, int):
         seed = int(jax.random.randint(seed, (), 0, 2**31 - 1))
+    if scheme == "flax":  # deterministic in the seed: identical on every process of a multi-host job
+        variables = jax.jit(NoMaD(config).init)(jax.random.key(seed), *dummy_inputs(config))
+        return {"params": jax.device_get(variables["params"])}
     rng = np.random.default_rng(seed)
     shapes = param_shapes(config)["params"]
 

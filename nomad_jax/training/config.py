@@ -7,7 +7,7 @@ import difflib
 import math
 from typing import Any
 
-from nomad_jax.config import ModelConfig, from_dict, get_model_config
+from nomad_jax.config import INIT_SCHEMES, ModelConfig, from_dict, get_model_config
 from nomad_jax.data.pipeline import DataConfig
 
 
@@ -32,6 +32,10 @@ class TrainConfig:
     # PyTorch's U(+-1/4): with a weighted-up distance loss, the first steps' error of ~10 frames otherwise
     # drives every image to one encoding (docs/results.md, docs/deviations.md). Fresh weights only.
     distance_bias_init: bool = False
+    # Fresh weights: "torch", PyTorch's layer defaults as the reference trains from; "flax", Flax's
+    # (LeCun-normal kernels, zero biases), under which the distance head learns from scratch instead of
+    # settling on a constant (docs/deviations.md row 31). Ignored with `init_from`.
+    init_scheme: str = "torch"
     fsdp: int = 1  # devices per parameter shard (1: replicate parameters)
     seed: int = 0
     log_every: int = 50
@@ -64,6 +68,8 @@ class TrainConfig:
             bad.append(f"warmup_steps={self.warmup_steps}, seed={self.seed} (must be >= 0)")
         if self.distance_reduction not in ("per_sample", "reference"):
             bad.append(f"distance_reduction={self.distance_reduction!r} (must be 'per_sample' or 'reference')")
+        if self.init_scheme not in INIT_SCHEMES:
+            bad.append(f"init_scheme={self.init_scheme!r} (must be one of {', '.join(INIT_SCHEMES)})")
         if self.sim_eval_every < 0:
             bad.append(f"sim_eval_every={self.sim_eval_every} (must be >= 0)")
         if not self.data.datasets:
@@ -102,13 +108,13 @@ PRESETS: dict[str, TrainConfig] = {
     # `evaluation.distance_probe`; docs/deviations.md), and a short navigation / exploration benchmark
     # every 600 steps on held-out worlds. About an hour on 2 CPU cores.
     "sim": TrainConfig(model=_small_model(**_SIM_MODEL), data=DataConfig(datasets=("minisim_nav",)), batch_size=32, steps=1800,
-                       lr=3e-4, warmup_steps=100, alpha=0.1, distance_bias_init=True, log_every=25, eval_every=300, eval_batches=4,
+                       lr=3e-4, warmup_steps=100, alpha=0.1, distance_bias_init=True, init_scheme="flax", log_every=25, eval_every=300, eval_batches=4,
                        checkpoint_every=150, sim_eval_every=600, sim_eval_episodes=4),
     # The same recipe at accelerator scale (launch/sim_gpu.sh): the reference-size model at 96 px on 1000
     # generated episodes, batch 256.
     "sim_large": TrainConfig(model=get_model_config("nomad", **_SIM_MODEL),
                              data=DataConfig(datasets=("minisim_large",), shuffle_buffer=20000), batch_size=256,
-                             steps=20000, lr=3e-4, warmup_steps=500, alpha=0.1, distance_bias_init=True, log_every=50, eval_every=1000,
+                             steps=20000, lr=3e-4, warmup_steps=500, alpha=0.1, distance_bias_init=True, init_scheme="flax", log_every=50, eval_every=1000,
                              eval_batches=8, checkpoint_every=1000, sim_eval_every=2000, sim_eval_episodes=8),
     # Seconds: the tests' configuration.
     "tiny": TrainConfig(model=get_model_config("tiny"),

@@ -62,7 +62,7 @@ def initial_params(cfg: TrainConfig) -> dict:
     from nomad_jax.models.nomad import init_variables
 
     if not cfg.init_from:
-        variables = init_variables(cfg.model, cfg.seed)
+        variables = init_variables(cfg.model, cfg.seed, cfg.init_scheme)
         if cfg.distance_bias_init:
             head = variables["params"]["dist_pred_net"]["network_4"]
             head["bias"] = np.full_like(head["bias"], cfg.data.max_goal_distance / 2)
