@@ -66,6 +66,12 @@ def pytest_configure(config):
     cache = REPO / ".jax_cache"
     os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(cache))
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
+    # The tests' tiny programs run for milliseconds; LLVM's optimisation is half of each XLA:CPU compile
+    # (the tiny encoder's gradient: 66 -> 33 s on 2 cores), so they compile without it. Results move
+    # by float32 rounding only (6e-7 on the tiny model's outputs). Inherited by the tests' subprocesses.
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_backend_optimization_level" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_backend_optimization_level=0".strip()
 
 
 @pytest.fixture(scope="session")
