@@ -89,22 +89,20 @@ def param_shapes(config: ModelConfig) -> dict:
 
 
 def init_variables(config: ModelConfig, seed: int | jax.Array = 0, scheme: str = "torch") -> dict:
-    """{'params': NumPy tree} with PyTorch's default initialisation, as the reference trains from
-    (`scheme="torch"`), or Flax's layer defaults (`"flax"`: LeCun-normal kernels, zero biases; the
-    closed-loop recipe's deviation, docs/deviations.md row 31).
+    """{'params': NumPy tree} of fresh weights, drawn on the host with NumPy: identical on every process
+    of a multi-host job, and free of the ~20 s XLA:CPU compile that `jit(model.init)` costs. `seed` may
+    be an int or a JAX key.
 
-    Conv / Linear / ConvTranspose kernels and their biases U(+-1/sqrt(fan_in)) (kaiming_uniform, a=sqrt(5));
-    attention in_proj xavier_uniform, attention biases 0; norm scales 1, biases 0. Drawn on the host with
-    NumPy: identical on every process of a multi-host job, and free of the ~20 s XLA:CPU compile that
-    `jit(model.init)` costs. `seed` may be an int or a JAX key.
+    `scheme="torch"`: PyTorch's defaults, as the reference trains from: Conv / Linear / ConvTranspose
+    kernels and their biases U(+-1/sqrt(fan_in)) (kaiming_uniform, a=sqrt(5)); attention in_proj
+    xavier_uniform, attention biases 0. `"flax"`: Flax's layer defaults, every kernel LeCun normal
+    (truncated at 2 sigma, variance 1/fan_in) and every bias 0 (the closed-loop recipe's, docs/deviations.md
+    row 31). Norm scales 1, biases 0 in both.
     """
     if scheme not in INIT_SCHEMES:
         raise ValueError(f"init scheme {scheme!r}: must be one of {INIT_SCHEMES}")
     if not isinstance(seed, int):
         seed = int(jax.random.randint(seed, (), 0, 2**31 - 1))
-    if scheme == "flax":  # deterministic in the seed: identical on every process of a multi-host job
-        variables = jax.jit(NoMaD(config).init)(jax.random.key(seed), *dummy_inputs(config))
-        return {"params": jax.device_get(variables["params"])}
     rng = np.random.default_rng(seed)
     shapes = param_shapes(config)["params"]
 
@@ -114,15 +112,31 @@ def init_variables(config: ModelConfig, seed: int | jax.Array = 0, scheme: str =
         siblings = _node(shapes, names[:-1])
         if "kernel" not in siblings:  # a norm layer
             return (np.ones if leafname == "scale" else np.zeros)(shape, np.float32)
+        fan_in = max(int(np.prod(siblings["kernel"].shape[:-1])), 1)
+        if scheme == "flax":
+            if leafname != "kernel":
+                return np.zeros(shape, np.float32)
+            return (_truncated_normal(rng, shape) * (1.0 / np.sqrt(fan_in) / _TRUNCATED_STD)).astype(np.float32)
         if "self_attn" in names and leafname == "bias":
             return np.zeros(shape, np.float32)
         if parent == "in_proj":  # torch xavier_uniform on the (3D, D) in_proj_weight
             bound = np.sqrt(6.0 / (shape[0] + shape[1]))
         else:
-            bound = 1.0 / np.sqrt(max(int(np.prod(siblings["kernel"].shape[:-1])), 1))
+            bound = 1.0 / np.sqrt(fan_in)
         return rng.uniform(-bound, bound, shape).astype(np.float32)
 
     return {"params": jax.tree_util.tree_map_with_path(init, shapes)}
+
+
+# The standard deviation of a unit normal truncated to [-2, 2] (what jax.nn.initializers divides by).
+_TRUNCATED_STD = 0.87962566103423978
+
+
+def _truncated_normal(rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
+    z = rng.standard_normal(shape)
+    while (out := np.abs(z) > 2).any():
+        z[out] = rng.standard_normal(int(out.sum()))
+    return z
 
 
 def _node(tree: dict, names: list[str]) -> dict:
