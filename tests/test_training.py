@@ -16,10 +16,6 @@ from nomad_jax.training.state import ema_decay, lr_schedule
 REPO = Path(__file__).resolve().parents[1]
 
 
-def _cfg(data_dir, **kw):
-    return get_train_config("tiny", **{"data.datasets": (str(data_dir),), **kw})
-
-
 def _losses(workdir):
     return {r["step"]: r["loss"] for r in map(json.loads, (workdir / "metrics.jsonl").read_text().splitlines())}
 
@@ -77,18 +73,35 @@ def test_init_scheme_draws_flax_defaults_for_the_sim_recipes():
         get_train_config("tiny", init_scheme="xavier")
 
 
-def test_resume_reproduces_uninterrupted_run(minisim_tiny, tmp_path):
+@pytest.fixture(scope="module")
+def uninterrupted_run(tiny_run_config, tmp_path_factory) -> Path:
+    """`tiny_run`'s configuration trained to its last step without a stop, with the closed-loop benchmark
+    every 4 steps (navigation-tiny, one episode), which must not change what training computes."""
+    import dataclasses
+
+    from nomad_jax.training.loop import train
+
+    cfg = dataclasses.replace(tiny_run_config, sim_eval_every=4, sim_eval_benchmarks=("navigation-tiny",),
+                              sim_eval_episodes=1)
+    wd = tmp_path_factory.mktemp("uninterrupted") / "run"
+    train(cfg, wd, resume=False)
+    return wd
+
+
+def test_resume_reproduces_uninterrupted_run(tiny_run, tiny_run_config, uninterrupted_run, tmp_path):
+    """`tiny_run` ("killed" right after saving step 4) resumed to the end has the uninterrupted run's losses
+    at every step, and the signal handlers training installed are given back."""
+    import shutil
     import signal
 
     from nomad_jax.training.loop import train
 
-    full, part = tmp_path / "full", tmp_path / "part"
+    part = tmp_path / "part"
+    shutil.copytree(tiny_run, part)
     handlers = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)
-    train(_cfg(minisim_tiny), full, resume=False)
-    train(_cfg(minisim_tiny), part, resume=False, stop_at=3)  # "killed" right after saving step 3
-    train(_cfg(minisim_tiny), part, resume=True)
+    train(tiny_run_config, part, resume=True)
     assert (signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)) == handlers  # given back
-    a, b = _losses(full), _losses(part)
+    a, b = _losses(uninterrupted_run), _losses(part)
     assert sorted(a) == list(range(1, 7)) and sorted(b) == list(range(1, 7))
     for step in range(1, 7):
         assert a[step] == pytest.approx(b[step], rel=1e-5), step
@@ -425,6 +438,9 @@ def test_a_failure_with_the_pipeline_running_ends_the_process(minisim_tiny, tmp_
                 raise RuntimeError("batch failed on purpose")
             return place(batch, sharding)
         L.to_global = fail
+        # A stand-in for the compiled step: the failure is about the pipeline, not the model.
+        zero = dict.fromkeys(("loss", "diffusion_loss", "dist_loss"), 0.0)
+        L.compile_train_step = lambda *a, **k: lambda state, batch, lr: (state, zero)
         L.train(get_train_config("tiny", **{{"data.datasets": ("{minisim_tiny}",)}}), "{tmp_path / 'run'}", False)
     """)
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, timeout=420)
@@ -494,18 +510,11 @@ def test_resume_with_another_model_config_changes_nothing(tiny_run, tmp_path, ca
     assert (wd / "config.json").read_text() == before and _saved_steps(wd) == saved
 
 
-def test_periodic_closed_loop_evaluation_is_logged(tiny_run_config, tmp_path):
+def test_periodic_closed_loop_evaluation_is_logged(uninterrupted_run):
     """sim_eval_every: the simulator benchmark runs on the EMA weights during training (its own block of
     unseen worlds) and its scores land in metrics.jsonl beside the offline metrics, with episode pictures."""
-    import dataclasses
-
-    from nomad_jax.training.loop import train
-
-    cfg = dataclasses.replace(tiny_run_config, sim_eval_every=4, sim_eval_benchmarks=("navigation-tiny",),
-                              sim_eval_episodes=1)
-    train(cfg, tmp_path / "run", resume=False)
-    records = {r["step"]: r for r in map(json.loads, (tmp_path / "run" / "metrics.jsonl").read_text().splitlines())}
+    records = {r["step"]: r for r in map(json.loads, (uninterrupted_run / "metrics.jsonl").read_text().splitlines())}
     sim = {s: r["sim navigation-tiny success_rate"] for s, r in records.items() if "sim navigation-tiny success_rate" in r}
     assert sorted(sim) == [4, 6] and all(0 <= v <= 1 for v in sim.values())
     assert "sim navigation-tiny spl" in records[4] and "diffusion_eval_loss (no masking) (test)" in records[6]
-    assert (tmp_path / "run" / "sim_eval" / "4" / "navigation-tiny" / "episode_000.png").is_file()
+    assert (uninterrupted_run / "sim_eval" / "4" / "navigation-tiny" / "episode_000.png").is_file()
