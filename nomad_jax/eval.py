@@ -130,6 +130,17 @@ def closed_loop(args, checkpoint: Path, out: Path, report: dict, write) -> None:
             write()
 
 
+def learning_curve(checkpoint: Path, cfg, out: Path) -> None:
+    """OUT/learning_curve.png from a training run's metrics.jsonl (nothing for a model directory)."""
+    from nomad_jax.artifacts import RUN_METRICS
+    from nomad_jax.evaluation.pictures import learning_curve as draw
+
+    metrics = checkpoint / RUN_METRICS
+    if metrics.is_file():
+        records = [json.loads(line) for line in metrics.read_text().splitlines() if line.strip()]
+        draw(out / "learning_curve.png", records, cfg.batch_size)
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
     ckpt, out = Path(args.checkpoint), Path(args.out)
@@ -164,6 +175,7 @@ def main(argv=None) -> int:
     for tag, (model_cfg, variables, _) in variants.items():
         report["offline"][tag] = offline(args, cfg, variables, out, tag)
     write()
+    learning_curve(ckpt, cfg, out)
     if args.sim:
         closed_loop(args, ckpt, out, report, write)
     print(json.dumps({"report": str(out / "report.json"), **{t: {k: v for k, v in r.items() if k != "per_dataset"}

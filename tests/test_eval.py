@@ -80,6 +80,7 @@ def test_eval_closed_loop_on_a_trained_run(tiny_run, tmp_path):
     loop = rep["closed_loop"]["navigation-tiny"]
     assert set(loop) == {"checkpoint", "expert", "random"} and loop["expert"]["success_rate"] == 1.0
     assert (out / "sim" / "navigation-tiny" / "checkpoint" / "episode_000.png").is_file()
+    assert (out / "learning_curve.png").stat().st_size > 10_000  # the run's curves, from its metrics.jsonl
     assert not (out / "pictures_ema").exists()  # --pictures 0 (the other eval test draws them)
 
 
@@ -163,3 +164,15 @@ def test_distance_probe_counts_the_head_units_that_died(tiny_model):
     pred, alive = count({"params": dict(v["params"], dist_pred_net=off)})
     assert int(alive[0].sum()) > 0 and int(alive[1].sum()) == 0
     assert np.ptp(np.asarray(pred)) == 0
+
+
+def test_learning_curve_draws_offline_and_closed_loop_metrics(tmp_path):
+    """The curve of a run's metrics.jsonl records: drawn when it has an evaluation, nothing otherwise."""
+    from nomad_jax.evaluation.pictures import learning_curve
+
+    train_only = [{"step": s, "loss": 1.0 / s} for s in range(1, 5)]
+    assert not learning_curve(tmp_path / "none.png", train_only, 32) and not (tmp_path / "none.png").exists()
+    evals = [{"step": s, "dist_spearman (test)": s / 10, "diffusion_eval_loss (no masking) (test)": 1 / s,
+              "sim navigation success_rate": s / 10, "sim navigation collisions_per_episode": 1.0} for s in (3, 6)]
+    assert learning_curve(tmp_path / "curve.png", train_only + evals, 32)
+    assert (tmp_path / "curve.png").stat().st_size > 10_000

@@ -61,3 +61,43 @@ def distance_histogram(path: Path, pred: np.ndarray, true: np.ndarray) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=80)
     plt.close(fig)
+
+
+def learning_curve(path: Path, records: list[dict], batch_size: int) -> bool:
+    """A training run's curves against samples trained, from its metrics.jsonl records: the distance
+    head (test Spearman, closer-than accuracy), the test diffusion loss with the goal hidden and shown,
+    and every periodic closed-loop benchmark's success rate and collisions. False (nothing drawn) when
+    the run has no evaluation yet."""
+    evals = [r for r in records if any(k.endswith("(test)") for k in r)]
+    sims = sorted({k[4:-len(" success_rate")] for r in records for k in r
+                   if k.startswith("sim ") and k.endswith(" success_rate")})
+    if not evals and not sims:
+        return False
+    plt = _plt()
+    fig, ax = plt.subplots(1, 3, figsize=(15, 4))
+
+    def curve(a, key, rows, **kw):
+        rows = [r for r in rows if key in r]
+        return a.plot([r["step"] * batch_size for r in rows], [r[key] for r in rows], **{"marker": "o", **kw})[0]
+
+    curve(ax[0], "dist_spearman (test)", evals, label="Spearman (test)")
+    curve(ax[0], "dist_closer_than_accuracy (test)", evals, label="closer-than accuracy (test)")
+    ax[0].set_title("distance head")
+    ax[0].set_ylim(-0.2, 1.0)
+    curve(ax[1], "diffusion_eval_loss (goal masking) (test)", evals, label="goal hidden")
+    curve(ax[1], "diffusion_eval_loss (no masking) (test)", evals, label="goal shown")
+    ax[1].set_yscale("log")
+    ax[1].set_title("diffusion loss (test)")
+    for name in sims:
+        line = curve(ax[2], f"sim {name} success_rate", records, label=f"{name} success")
+        curve(ax[2], f"sim {name} collisions_per_episode", records, ls="--", color=line.get_color(),
+              label=f"{name} collisions / episode")
+    ax[2].set_title("closed loop (periodic, held-out worlds)")
+    for a in ax:
+        a.set_xlabel("samples trained")
+        a.grid(alpha=0.3)
+        a.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+    return True
