@@ -129,7 +129,8 @@ def main(argv=None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     ensure_default_data(cfg)
-    init, apply = distance_fn(a.path, cfg.model, cfg.data.max_goal_distance, a.init or cfg.init_scheme)
+    scheme = a.init or cfg.init_scheme
+    init, apply = distance_fn(a.path, cfg.model, cfg.data.max_goal_distance, scheme)
     schedule = lr_schedule(dataclasses.replace(cfg, lr=a.lr, warmup_steps=100, steps=a.steps))
     tx = optax.adamw(schedule, weight_decay=cfg.weight_decay)
 
@@ -160,7 +161,7 @@ def main(argv=None) -> int:
                 pred = np.concatenate([o[0] for o in out])
                 alive = [int(np.any(np.stack([o[1][layer] for o in out]), axis=0).sum()) for layer in range(2)]
                 label = np.concatenate([b["distance"] for b in tests]).astype(np.float64)
-                print(json.dumps({"path": a.path, "init": a.init or cfg.init_scheme, "overrides": a.overrides, "lr": a.lr, "step": i,
+                print(json.dumps({"path": a.path, "init": scheme, "overrides": a.overrides, "lr": a.lr, "step": i,
                                   "train_mse": round(float(np.mean(losses[-100:])), 3),
                                   "test_mse": round(float(np.mean((pred - label) ** 2)), 3),
                                   "test_spearman": round(float(spearmanr(pred, label).correlation), 3),

@@ -92,8 +92,10 @@ def _small_model(**kw) -> ModelConfig:
                             depth_coefficient=0.5, **kw)
 
 
-# The closed-loop recipe's deviations from the reference model (docs/deviations.md rows 29-30).
+# The closed-loop recipe's deviations from the reference model (docs/deviations.md rows 29-30) and from
+# its training (rows 26, 28, 31), shared by `sim` and `sim_large`.
 _SIM_MODEL = dict(readout="goal", position_scale=0.1)
+_SIM_TRAIN = dict(lr=3e-4, alpha=0.1, distance_bias_init=True, init_scheme="flax")
 
 PRESETS: dict[str, TrainConfig] = {
     # The reference recipe at batch 256 (per-step warmup + cosine; see docs/training.md).
@@ -104,17 +106,17 @@ PRESETS: dict[str, TrainConfig] = {
                         eval_batches=2, checkpoint_every=100),
     # The closed-loop recipe (issue 14; docs/results.md): the demo's small model trained from scratch on a
     # larger generated set (160 simulator episodes), with the distance loss weighted up from the
-    # reference's 1e-4, c_t read from the goal token and the position table scaled down (both found with
-    # `evaluation.distance_probe`; docs/deviations.md), and a short navigation / exploration benchmark
-    # every 600 steps on held-out worlds. About an hour on 2 CPU cores.
+    # reference's 1e-4, c_t read from the goal token and the position table scaled down, from Flax's
+    # initialisation (all found with `evaluation.distance_probe`; docs/deviations.md), and a short
+    # navigation / exploration benchmark every 600 steps on held-out worlds. ~70 min on 2 CPU cores.
     "sim": TrainConfig(model=_small_model(**_SIM_MODEL), data=DataConfig(datasets=("minisim_nav",)), batch_size=32, steps=1800,
-                       lr=3e-4, warmup_steps=100, alpha=0.1, distance_bias_init=True, init_scheme="flax", log_every=25, eval_every=300, eval_batches=4,
+                       warmup_steps=100, log_every=25, eval_every=300, eval_batches=4, **_SIM_TRAIN,
                        checkpoint_every=150, sim_eval_every=600, sim_eval_episodes=4),
     # The same recipe at accelerator scale (launch/sim_gpu.sh): the reference-size model at 96 px on 1000
     # generated episodes, batch 256.
     "sim_large": TrainConfig(model=get_model_config("nomad", **_SIM_MODEL),
                              data=DataConfig(datasets=("minisim_large",), shuffle_buffer=20000), batch_size=256,
-                             steps=20000, lr=3e-4, warmup_steps=500, alpha=0.1, distance_bias_init=True, init_scheme="flax", log_every=50, eval_every=1000,
+                             steps=20000, warmup_steps=500, log_every=50, eval_every=1000, **_SIM_TRAIN,
                              eval_batches=8, checkpoint_every=1000, sim_eval_every=2000, sim_eval_episodes=8),
     # Seconds: the tests' configuration.
     "tiny": TrainConfig(model=get_model_config("tiny"),
