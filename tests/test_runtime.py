@@ -1,12 +1,13 @@
 """Robot runtime: topological navigation logic, the context queue, bad input, units end to end."""
 
+import math
 import subprocess
 import sys
 
 import numpy as np
 import pytest
 
-from nomad_jax.runtime.controller import RobotProfile, waypoint_to_command
+from nomad_jax.runtime.controller import RobotProfile, choose_waypoint, waypoint_to_command
 from nomad_jax.runtime.policy import ContextQueue, Policy, choose_sample
 from nomad_jax.runtime.topomap import TopoNavigator, localize, subgoal, window
 
@@ -47,6 +48,28 @@ def test_controller_reference_rule_and_limits():
     assert waypoint_to_command(0.02, 0.005, prof)[1] == 0.4
     assert waypoint_to_command(0.0, 0.1, prof) == (0.0, 0.4)  # sideways: turn in place, clipped
     assert waypoint_to_command(-0.1, 0.0, prof)[0] == 0.0  # never backwards
+
+
+def test_controller_turns_toward_a_waypoint_behind_and_keeps_the_reference_rule_ahead():
+    prof = RobotProfile(max_v=10, max_w=10, rate=4.0)
+    for dx, dy in ((0.3, 0.1), (0.05, -0.2), (1.0, 0.0), (0.2, 0.2)):  # ahead: the reference's atan rule
+        assert waypoint_to_command(dx, dy, prof) == pytest.approx((dx * 4, math.atan(dy / dx) * 4))
+    assert waypoint_to_command(-0.2, 0.05, prof)[1] > 2.0  # behind-left: turn left (atan would turn right)
+    assert waypoint_to_command(-0.2, -0.05, prof)[1] < -2.0
+    assert waypoint_to_command(-0.2, 0.05, prof)[0] == 0.0
+
+
+def test_choose_waypoint_skips_a_turn_in_place():
+    moving = np.stack([np.linspace(0.1, 0.8, 8), np.zeros(8)], -1)
+    np.testing.assert_array_equal(choose_waypoint(moving, 2, 0.05), moving[2])  # the reference's pick
+    turning = np.zeros((8, 2))
+    turning[4:] = [[0.0, 0.08], [0.0, 0.16], [-0.02, 0.24], [-0.04, 0.3]]  # turns first, then leaves to the left
+    np.testing.assert_array_equal(choose_waypoint(turning, 2, 0.05), turning[4])
+    assert waypoint_to_command(*choose_waypoint(turning, 2, 0.05))[1] > 0
+    assert waypoint_to_command(*turning[2]) == (0.0, 0.0)  # what waypoint 2 alone would command
+    still = np.full((8, 2), 0.001)
+    np.testing.assert_array_equal(choose_waypoint(still, 2, 0.05), still[-1])  # none far enough: the last
+    np.testing.assert_array_equal(choose_waypoint(turning, 2, 0.0), turning[2])
 
 
 def test_context_queue_keeps_training_spacing_at_camera_rate():
@@ -95,7 +118,7 @@ def test_bad_input_is_refused(tiny_policy):
     p.observe(frame)  # still usable
     cfg, graphs = p.config, p.graphs
     for kw, msg in (({"num_samples": 0}, "num_samples"), ({"waypoint_index": cfg.len_traj_pred}, "waypoint_index"),
-                    ({"context_spacing_s": 0.0}, "context_spacing_s")):
+                    ({"context_spacing_s": 0.0}, "context_spacing_s"), ({"min_waypoint_m": -1.0}, "min_waypoint_m")):
         with pytest.raises(ValueError, match=msg):
             Policy(graphs, **kw)
 
@@ -119,7 +142,7 @@ def test_explore_and_navigate_outputs(tiny_policy):
         p.observe(rng.integers(0, 255, (90, 200, 3), np.uint8))  # any frame size: the shared crop applies
     out = p.explore()
     assert out.trajectories.shape == (4, 8, 2) and out.waypoint.shape == (2,)
-    np.testing.assert_array_equal(out.waypoint, out.trajectories[out.chosen, 2])
+    np.testing.assert_array_equal(out.waypoint, choose_waypoint(out.trajectories[out.chosen], 2, 0.05))
     goals = [rng.integers(0, 255, (120, 160, 3), np.uint8) for _ in range(3)]
     nav = p.navigate(goals)
     assert nav.distances.shape == (3,) and 0 <= nav.subgoal < 3

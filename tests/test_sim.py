@@ -1,6 +1,7 @@
 """Simulator: determinism, seed ranges, the expert, benchmarks that tell good from bad, collected data."""
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -76,6 +77,42 @@ def test_benchmark_tells_expert_from_random(name, tmp_path):
     assert good["success_rate"] == 1.0 and good["collisions_per_episode"] == 0
     assert bad["success_rate"] <= 0.5
     assert (tmp_path / "e" / "report.json").is_file() and (tmp_path / "e" / "episode_000.png").is_file()
+
+
+def test_oracle_waypoints_reach_the_goal_through_the_runtime_controller():
+    """The expert's future as a predicted trajectory, through the runtime's waypoint choice and controller,
+    from a start facing away from the way: turning in place moves the early waypoints by nothing, which
+    the controller reads as "stop"; skipping to a later waypoint turns the robot and reaches the goal."""
+    from nomad_jax.sim.layout import make_layout
+    from nomad_jax.sim.planner import Planner
+    from nomad_jax.sim.policies import Task, WaypointOraclePolicy
+    from nomad_jax.sim.world import Pose, World
+
+    layout = make_layout(TEST_SEEDS[3], 1, 2)
+    planner = Planner(layout)
+    rng = np.random.default_rng(0)
+    start, goal = planner.random_free_point(rng), planner.random_free_point(rng)
+    while layout.room_at(start) == layout.room_at(goal):
+        goal = planner.random_free_point(rng)
+    path = planner.plan(start, goal)
+    away = math.atan2(*(path[1] - path[0])[::-1]) + math.pi
+    w = World(layout, (24, 32))
+    driven = {}
+    try:
+        for min_wp in (0.0, 0.05):
+            policy = WaypointOraclePolicy(min_waypoint_m=min_wp)
+            policy.reset(Task("navigation", None, [], w.dt, layout, np.asarray(goal)))
+            w.set_pose(Pose(float(start[0]), float(start[1]), away))
+            w.reset_counters()
+            for _ in range(150):
+                if np.linalg.norm(w.pose.xy - goal) < 0.5:
+                    break
+                w.step(*policy.act(None, w.pose))
+            driven[min_wp] = (w.path_length, float(np.linalg.norm(w.pose.xy - goal)), w.collisions)
+    finally:
+        w.close()
+    assert driven[0.0][0] < 0.05, driven  # stalls at the start, turned away
+    assert driven[0.05][1] < 0.5 and driven[0.05][2] == 0, driven
 
 
 def test_episode_picture_shows_localisation_and_collisions(tmp_path):

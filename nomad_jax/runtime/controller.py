@@ -1,10 +1,13 @@
-"""Waypoint -> (v, omega): the reference deployment's controller, within a robot profile's limits."""
+"""Waypoint -> (v, omega): the reference deployment's controller, within a robot profile's limits, and
+which waypoint of a sampled trajectory it drives to."""
 
 from __future__ import annotations
 
 import dataclasses
 import logging
 import math
+
+import numpy as np
 
 log = logging.getLogger(__name__)
 
@@ -32,6 +35,8 @@ def waypoint_to_command(dx: float, dy: float, profile: RobotProfile = RobotProfi
 
     The reference `pd_controller.py`: v = dx / DT, omega = atan(dy / dx) / DT; a waypoint straight
     sideways turns in place at pi / (2 DT); v is clipped to [0, max_v], omega to [-max_w, max_w].
+    Here omega = atan2(dy, dx) / DT: the same for a waypoint ahead or sideways, and for one behind the
+    robot a turn toward it, where the reference's atan turns away from it (docs/deviations.md).
     A non-finite waypoint (NaN or inf from a broken model) gives the stop command (0, 0) and a logged
     warning: a raised error would end a control loop and leave many bases driving on their last command.
     """
@@ -41,8 +46,16 @@ def waypoint_to_command(dx: float, dy: float, profile: RobotProfile = RobotProfi
     dt = 1.0 / profile.rate
     if abs(dx) < 1e-8 and abs(dy) < 1e-8:
         v, w = 0.0, 0.0
-    elif abs(dx) < 1e-8:
-        v, w = 0.0, math.copysign(math.pi / (2 * dt), dy)
     else:
-        v, w = dx / dt, math.atan(dy / dx) / dt
+        v, w = dx / dt, math.atan2(dy, dx) / dt
     return min(max(v, 0.0), profile.max_v), min(max(w, -profile.max_w), profile.max_w)
+
+
+def choose_waypoint(trajectory: np.ndarray, index: int, min_distance: float = 0.0) -> np.ndarray:
+    """The waypoint (2,) of a trajectory (L, 2) m to drive to: `trajectory[index]` (the reference's 2),
+    or, when that lies within `min_distance` m of the robot, the first later one beyond it (the last if
+    none is). A trajectory that turns in place first (what the data shows where the way on is behind
+    the robot) moves its early waypoints by millimetres, which the controller reads as "stop"; its later
+    waypoints say which way to turn (docs/deviations.md)."""
+    far = np.flatnonzero(np.linalg.norm(trajectory[index:], axis=-1) >= min_distance)
+    return trajectory[index + (int(far[0]) if len(far) else len(trajectory) - 1 - index)]

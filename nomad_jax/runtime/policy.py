@@ -19,6 +19,7 @@ import numpy as np
 from nomad_jax.actions import normalized_to_positions, to_metres
 from nomad_jax.config import ModelConfig, Normalization
 from nomad_jax.data.preprocess import crop_and_resize
+from nomad_jax.runtime.controller import choose_waypoint
 
 
 def check_frame(frame) -> np.ndarray:
@@ -82,7 +83,7 @@ def choose_sample(trajectories: np.ndarray) -> int:
 class PolicyOutput:
     trajectories: np.ndarray  # (K, L, 2) m, robot frame
     chosen: int
-    waypoint: np.ndarray  # (2,) m: trajectories[chosen, waypoint_index]
+    waypoint: np.ndarray  # (2,) m: trajectories[chosen, waypoint_index], or a later one (choose_waypoint)
     distances: np.ndarray | None = None  # (M,) predicted temporal distances to the goal candidates
     subgoal: int | None = None  # index into the goal candidates
 
@@ -96,17 +97,20 @@ class Policy:
     """
 
     def __init__(self, graphs, normalization: Normalization = Normalization(), *, num_samples: int = 8,
-                 waypoint_index: int = 2, context_spacing_s: float | None = None, seed: int = 0):
+                 waypoint_index: int = 2, min_waypoint_m: float = 0.05, context_spacing_s: float | None = None,
+                 seed: int = 0):
         self.graphs, self.config, self.norm = graphs, graphs.config, normalization
         if not (isinstance(num_samples, int) and num_samples >= 1):
             raise ValueError(f"num_samples must be an integer >= 1, got {num_samples!r}")
         if not (isinstance(waypoint_index, int) and 0 <= waypoint_index < self.config.len_traj_pred):
             raise ValueError(f"waypoint_index must be in 0 ... {self.config.len_traj_pred - 1} (the model predicts "
                              f"{self.config.len_traj_pred} waypoints), got {waypoint_index!r}")
+        if not (isinstance(min_waypoint_m, (int, float)) and np.isfinite(min_waypoint_m) and min_waypoint_m >= 0):
+            raise ValueError(f"min_waypoint_m must be a finite number of metres >= 0, got {min_waypoint_m!r}")
         spacing = normalization.context_spacing_s if context_spacing_s is None else context_spacing_s
         if not (isinstance(spacing, (int, float)) and np.isfinite(spacing) and spacing > 0):
             raise ValueError(f"context_spacing_s must be a finite number of seconds > 0, got {spacing!r}")
-        self.k, self.waypoint_index = num_samples, waypoint_index
+        self.k, self.waypoint_index, self.min_waypoint = num_samples, waypoint_index, float(min_waypoint_m)
         self.queue = ContextQueue(self.config.num_frames, spacing, self.config.image_size)
         self.n_steps = graphs.num_steps
         self.rng, self._t = np.random.default_rng(seed), 0.0
@@ -171,7 +175,7 @@ class Policy:
         pos = normalized_to_positions(np.asarray(normalized, np.float64), self.config.action_stats)
         traj = to_metres(pos, self.norm.metric_waypoint_spacing, self.norm.waypoint_spacing).astype(np.float32)
         i = choose_sample(traj)
-        return PolicyOutput(traj, i, traj[i, self.waypoint_index], **extra)
+        return PolicyOutput(traj, i, choose_waypoint(traj[i], self.waypoint_index, self.min_waypoint), **extra)
 
     # -- modes --------------------------------------------------------------------------------------
     def explore(self, frame: np.ndarray | None = None, t: float | None = None) -> PolicyOutput:

@@ -1,6 +1,6 @@
 """Closed-loop benchmarks in unseen simulated floors.
 
-    python -m nomad_jax.sim.benchmark NAME --policy expert|random|CHECKPOINT --out DIR [--episodes N]
+    python -m nomad_jax.sim.benchmark NAME --policy expert|oracle|random|CHECKPOINT --out DIR [--episodes N]
 
 - navigation: an expert traversal from start to goal records a topological map (a node image every
   `node_every` ticks); the robot restarts at the start and must reach the goal. Success: within
@@ -186,7 +186,7 @@ def load_policy(name: str, seed: int = 0):
     except KeyError:
         pass
     if not Path(name).exists():
-        raise FileNotFoundError(f"--policy {name!r} is neither 'expert', 'random' nor a checkpoint directory")
+        raise FileNotFoundError(f"--policy {name!r} is neither 'expert', 'oracle', 'random' nor a checkpoint directory")
     from nomad_jax.runtime.sim_policy import NoMaDSimPolicy  # the robot runtime's policy
 
     return NoMaDSimPolicy.from_checkpoint(name)
@@ -196,7 +196,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m nomad_jax.sim.benchmark", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("name", choices=sorted(BENCHMARKS))
-    ap.add_argument("--policy", default="expert", help="expert | random | CHECKPOINT_DIR")
+    ap.add_argument("--policy", default="expert", help="expert | oracle | random | CHECKPOINT_DIR")
     ap.add_argument("--out", required=True)
     ap.add_argument("--episodes", type=positive_int, help="override the episode count (numbers then not comparable)")
     ap.add_argument("--worlds", type=int, default=0, choices=range(WORLD_BLOCKS), metavar="BLOCK",

@@ -10,7 +10,7 @@ import numpy as np
 from scipy import ndimage
 
 from nomad_jax.sim.layout import Layout, occupancy
-from nomad_jax.sim.world import ROBOT_RADIUS, Pose
+from nomad_jax.sim.world import ROBOT_RADIUS, SUBSTEPS, Pose, advance
 
 RES = 0.1
 
@@ -107,3 +107,15 @@ class PathFollower:
         if j == len(self.path) - 1:
             v = min(v, 1.5 * float(np.linalg.norm(target - pose.xy)) + 0.05)
         return float(v), float(np.clip(omega, -self.max_omega, self.max_omega))
+
+    def rollout(self, pose: Pose, ticks: int, dt: float) -> np.ndarray:
+        """(ticks, 2) world positions this follower would reach from `pose`, one per control period of dt s,
+        without noise or walls (kinematics only); the follower itself does not advance."""
+        f = dataclasses.replace(self, noise=0.0, rng=None)
+        out = []
+        for _ in range(ticks):
+            v, w = f.command(pose)
+            for _ in range(SUBSTEPS):
+                pose = advance(pose, v, w, dt / SUBSTEPS)
+            out.append(pose.xy)
+        return np.array(out)

@@ -13,6 +13,8 @@ from typing import Protocol
 
 import numpy as np
 
+from nomad_jax.actions import to_robot_frame
+from nomad_jax.runtime.controller import PROFILES, choose_waypoint, waypoint_to_command
 from nomad_jax.sim.layout import Layout
 from nomad_jax.sim.planner import PathFollower, Planner
 from nomad_jax.sim.world import Pose
@@ -58,6 +60,29 @@ class ExpertPolicy:
         return self.follower.command(pose)
 
 
+class WaypointOraclePolicy:
+    """The expert's own next `horizon` positions, as the trajectory a model would predict (metres, robot
+    frame), driven through the robot runtime's waypoint choice and controller: what a model that
+    predicted the expert's future exactly would score, the ceiling the deployment side allows."""
+
+    def __init__(self, max_v: float = 0.4, horizon: int = 8, waypoint_index: int = 2, min_waypoint_m: float = 0.05):
+        self.max_v, self.horizon, self.index, self.min_waypoint = max_v, horizon, waypoint_index, min_waypoint_m
+
+    def reset(self, task: Task) -> None:
+        self.task, self.follower, self.planner = task, None, Planner(task.layout)
+
+    def act(self, frame, pose: Pose) -> tuple[float, float]:
+        if self.follower is None:
+            path = self.planner.plan(pose.xy, self.task.goal_xy)
+            if path is None:
+                return 0.0, 0.0
+            self.follower = PathFollower(path, max_v=self.max_v)
+        future = to_robot_frame(self.follower.rollout(pose, self.horizon, self.task.dt), pose.xy, pose.yaw)
+        self.follower.command(pose)  # advances its progress along the path
+        wp = choose_waypoint(future, self.index, self.min_waypoint)
+        return waypoint_to_command(float(wp[0]), float(wp[1]), PROFILES["sim"])
+
+
 class RandomWalkPolicy:
     """Drives straight at a random speed and turns by a random amount every couple of seconds."""
 
@@ -80,4 +105,6 @@ def builtin_policy(name: str, seed: int = 0):
         return ExpertPolicy()
     if name == "random":
         return RandomWalkPolicy(seed)
+    if name == "oracle":
+        return WaypointOraclePolicy()
     raise KeyError(name)

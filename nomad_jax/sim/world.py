@@ -137,6 +137,13 @@ class Pose:
         return np.array([self.x, self.y])
 
 
+def advance(pose: Pose, v: float, omega: float, h: float) -> Pose:
+    """One integration sub-step of the unicycle (h s): turn by omega * h, then move v * h along the new
+    heading. Walls are the caller's (`World.step`)."""
+    yaw = pose.yaw + omega * h
+    return Pose(pose.x + v * h * math.cos(yaw), pose.y + v * h * math.sin(yaw), yaw)
+
+
 class World:
     """One simulated floor with a robot. Frames are uint8 (H, W, 3); poses in the world frame."""
 
@@ -174,14 +181,13 @@ class World:
         h = self.dt / SUBSTEPS
         pose, hit = self.pose, False
         for _ in range(SUBSTEPS):
-            yaw = pose.yaw + omega * h
-            nx, ny = pose.x + v * h * math.cos(yaw), pose.y + v * h * math.sin(yaw)
-            if v != 0 and not self.is_free((nx, ny)):
+            nxt = advance(pose, v, omega, h)
+            if v != 0 and not self.is_free(nxt.xy):
                 hit = True
-                pose = Pose(pose.x, pose.y, yaw)
+                pose = Pose(pose.x, pose.y, nxt.yaw)
                 break
             self.path_length += abs(v) * h
-            pose = Pose(nx, ny, yaw)
+            pose = nxt
         if hit and not self._in_contact:
             self.collisions += 1
         self._in_contact = hit
