@@ -18,7 +18,7 @@ import jax
 
 from nomad_jax.cli import parse_overrides
 from nomad_jax.training.batches import ensure_default_data
-from nomad_jax.training.config import TrainConfig, apply_overrides, get_train_config
+from nomad_jax.training.config import PRESETS, TrainConfig, apply_overrides, get_train_config
 from nomad_jax.training.loop import train
 from nomad_jax.training.processes import init_distributed
 
@@ -26,7 +26,7 @@ from nomad_jax.training.processes import init_distributed
 def parse_args(argv=None):
     ap = argparse.ArgumentParser(prog="python -m nomad_jax.train", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--config", default="demo", help="preset: nomad | demo | tiny")
+    ap.add_argument("--config", default="demo", help="preset: " + " | ".join(PRESETS))
     ap.add_argument("--workdir", required=True)
     ap.add_argument("--steps", type=int)
     ap.add_argument("--resume", action="store_true", help="continue the run in WORKDIR")

@@ -51,34 +51,33 @@ class ExpertPolicy:
     def reset(self, task: Task) -> None:
         self.task, self.follower, self.planner = task, None, Planner(task.layout)
 
-    def act(self, frame, pose: Pose) -> tuple[float, float]:
+    def follow(self, pose: Pose) -> PathFollower | None:
+        """The follower of the path to the goal, planned on the first tick; None while it is unreachable."""
         if self.follower is None:
             path = self.planner.plan(pose.xy, self.task.goal_xy)
-            if path is None:
-                return 0.0, 0.5
-            self.follower = PathFollower(path, max_v=self.max_v)
-        return self.follower.command(pose)
+            self.follower = None if path is None else PathFollower(path, max_v=self.max_v)
+        return self.follower
+
+    def act(self, frame, pose: Pose) -> tuple[float, float]:
+        follower = self.follow(pose)
+        return (0.0, 0.5) if follower is None else follower.command(pose)
 
 
-class WaypointOraclePolicy:
+class WaypointOraclePolicy(ExpertPolicy):
     """The expert's own next `horizon` positions, as the trajectory a model would predict (metres, robot
     frame), driven through the robot runtime's waypoint choice and controller: what a model that
     predicted the expert's future exactly would score, the ceiling the deployment side allows."""
 
     def __init__(self, max_v: float = 0.4, horizon: int = 8, waypoint_index: int = 2, min_waypoint_m: float = 0.05):
-        self.max_v, self.horizon, self.index, self.min_waypoint = max_v, horizon, waypoint_index, min_waypoint_m
-
-    def reset(self, task: Task) -> None:
-        self.task, self.follower, self.planner = task, None, Planner(task.layout)
+        super().__init__(max_v)
+        self.horizon, self.index, self.min_waypoint = horizon, waypoint_index, min_waypoint_m
 
     def act(self, frame, pose: Pose) -> tuple[float, float]:
-        if self.follower is None:
-            path = self.planner.plan(pose.xy, self.task.goal_xy)
-            if path is None:
-                return 0.0, 0.0
-            self.follower = PathFollower(path, max_v=self.max_v)
-        future = to_robot_frame(self.follower.rollout(pose, self.horizon, self.task.dt), pose.xy, pose.yaw)
-        self.follower.command(pose)  # advances its progress along the path
+        follower = self.follow(pose)
+        if follower is None:
+            return 0.0, 0.0
+        future = to_robot_frame(follower.rollout(pose, self.horizon, self.task.dt), pose.xy, pose.yaw)
+        follower.command(pose)  # advances its progress along the path
         wp = choose_waypoint(future, self.index, self.min_waypoint)
         return waypoint_to_command(float(wp[0]), float(wp[1]), PROFILES["sim"])
 
