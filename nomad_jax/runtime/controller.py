@@ -11,6 +11,9 @@ import numpy as np
 
 log = logging.getLogger(__name__)
 
+WAYPOINT_INDEX = 2  # the reference deployment's `--waypoint`: the third predicted waypoint
+MIN_WAYPOINT_M = 0.05  # a waypoint nearer than this says "turn in place", not "stop" (choose_waypoint)
+
 
 @dataclasses.dataclass(frozen=True)
 class RobotProfile:
@@ -58,4 +61,4 @@ def choose_waypoint(trajectory: np.ndarray, index: int, min_distance: float = 0.
     the robot) moves its early waypoints by millimetres, which the controller reads as "stop"; its later
     waypoints say which way to turn (docs/deviations.md)."""
     far = np.flatnonzero(np.linalg.norm(trajectory[index:], axis=-1) >= min_distance)
-    return trajectory[index + (int(far[0]) if len(far) else len(trajectory) - 1 - index)]
+    return trajectory[index + int(far[0])] if len(far) else trajectory[-1]

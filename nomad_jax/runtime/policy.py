@@ -19,7 +19,7 @@ import numpy as np
 from nomad_jax.actions import normalized_to_positions, to_metres
 from nomad_jax.config import ModelConfig, Normalization
 from nomad_jax.data.preprocess import crop_and_resize
-from nomad_jax.runtime.controller import choose_waypoint
+from nomad_jax.runtime.controller import MIN_WAYPOINT_M, WAYPOINT_INDEX, choose_waypoint
 
 
 def check_frame(frame) -> np.ndarray:
@@ -97,8 +97,8 @@ class Policy:
     """
 
     def __init__(self, graphs, normalization: Normalization = Normalization(), *, num_samples: int = 8,
-                 waypoint_index: int = 2, min_waypoint_m: float = 0.05, context_spacing_s: float | None = None,
-                 seed: int = 0):
+                 waypoint_index: int = WAYPOINT_INDEX, min_waypoint_m: float = MIN_WAYPOINT_M,
+                 context_spacing_s: float | None = None, seed: int = 0):
         self.graphs, self.config, self.norm = graphs, graphs.config, normalization
         if not (isinstance(num_samples, int) and num_samples >= 1):
             raise ValueError(f"num_samples must be an integer >= 1, got {num_samples!r}")

@@ -14,7 +14,8 @@ from typing import Protocol
 import numpy as np
 
 from nomad_jax.actions import to_robot_frame
-from nomad_jax.runtime.controller import PROFILES, choose_waypoint, waypoint_to_command
+from nomad_jax.config import ModelConfig
+from nomad_jax.runtime.controller import MIN_WAYPOINT_M, PROFILES, WAYPOINT_INDEX, choose_waypoint, waypoint_to_command
 from nomad_jax.sim.layout import Layout
 from nomad_jax.sim.planner import PathFollower, Planner
 from nomad_jax.sim.world import Pose
@@ -68,7 +69,8 @@ class WaypointOraclePolicy(ExpertPolicy):
     frame), driven through the robot runtime's waypoint choice and controller: what a model that
     predicted the expert's future exactly would score, the ceiling the deployment side allows."""
 
-    def __init__(self, max_v: float = 0.4, horizon: int = 8, waypoint_index: int = 2, min_waypoint_m: float = 0.05):
+    def __init__(self, max_v: float = 0.4, horizon: int = ModelConfig.len_traj_pred,
+                 waypoint_index: int = WAYPOINT_INDEX, min_waypoint_m: float = MIN_WAYPOINT_M):
         super().__init__(max_v)
         self.horizon, self.index, self.min_waypoint = horizon, waypoint_index, min_waypoint_m
 
