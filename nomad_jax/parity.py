@@ -6,6 +6,9 @@ PyTorch layouts in, ours out: obs (B, 3T, H, W) with frames stacked on channels 
 
 from __future__ import annotations
 
+import functools
+from typing import Callable
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -26,20 +29,34 @@ def image_from_torch(img_nchw: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(img_nchw.transpose(0, 2, 3, 1))
 
 
+@functools.lru_cache(maxsize=4)
+def programs(config: ModelConfig) -> dict[str, Callable]:
+    """The model's jitted pieces with the weights as an argument (not baked in as constants), shared by
+    every parity check of one config in the process:
+    encode(v, obs, goal, goal_mask) -> c; distance(v, c) -> (B,); noise(v, x, t, c) -> eps;
+    sample(v, c, init_noise, step_noise) -> x_0 (the full reverse chain, one sample per context)."""
+    model, ddpm = NoMaD(config), DDPM(config.num_diffusion_iters)
+
+    def sample(v, c, init, z):
+        return ddpm.sample(lambda x, t: model.apply(v, x, t, c, method=NoMaD.predict_noise), init, z)
+
+    return {"encode": jax.jit(lambda v, o, g, m: model.apply(v, o, g, m, method=NoMaD.encode)),
+            "distance": jax.jit(lambda v, c: model.apply(v, c, method=NoMaD.predict_distance)),
+            "noise": jax.jit(lambda v, x, t, c: model.apply(v, x, t, c, method=NoMaD.predict_noise)),
+            "sample": jax.jit(sample)}
+
+
 def reference_outputs(config: ModelConfig, variables: dict, cases: dict) -> dict[str, np.ndarray]:
     """Our outputs for the inputs of a golden case file, keyed like the file's outputs."""
-    model = NoMaD(config)
+    f = programs(config)
     obs, goal = obs_from_torch(cases["obs_img"]), image_from_torch(cases["goal_img"])
-    encode = jax.jit(lambda v, o, g, m: model.apply(v, o, g, m, method=NoMaD.encode))
     c_ref = jnp.asarray(cases["encoder_out"])  # each head is checked on the reference's own input
-    eps_fn = lambda x, t: model.apply(variables, x, t, c_ref, method=NoMaD.predict_noise)  # noqa: E731
     return {
-        "encoder_out": np.asarray(encode(variables, obs, goal, cases["goal_hidden"])),
-        "distance_out": np.asarray(model.apply(variables, c_ref, method=NoMaD.predict_distance))[:, None],
-        "unet_out": np.asarray(model.apply(variables, cases["unet_sample"], cases["unet_timestep"], c_ref,
-                                           method=NoMaD.predict_noise)),
-        "sampling_out": np.asarray(jax.jit(lambda a, b: DDPM(config.num_diffusion_iters).sample(eps_fn, a, b))(
-            cases["sampling_init_noise"], cases["sampling_step_noise"])),
+        "encoder_out": np.asarray(f["encode"](variables, obs, goal, cases["goal_hidden"])),
+        "distance_out": np.asarray(f["distance"](variables, c_ref))[:, None],
+        "unet_out": np.asarray(f["noise"](variables, cases["unet_sample"], cases["unet_timestep"], c_ref)),
+        "sampling_out": np.asarray(f["sample"](variables, c_ref, cases["sampling_init_noise"],
+                                               cases["sampling_step_noise"])),
     }
 
 

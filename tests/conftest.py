@@ -61,6 +61,31 @@ def gnm_tiny_rlds(reference_dir, tmp_path_factory) -> Path:
     return out
 
 
+# Fixtures whose tests must share one pytest-xdist worker (`-n`, `--dist loadgroup`): they are costly to
+# build, or their tests reuse programs compiled in-process (`uninterrupted_run` reuses `tiny_run`'s step,
+# the parity tests `parity.programs`).
+# Every other test is scheduled on its own, so the workers stay balanced.
+SHARED_FIXTURES = {"tiny_run": "tiny_run", "uninterrupted_run": "tiny_run", "tiny_dir": "tiny_export",
+                   "tiny_onnx": "tiny_export", "tiny_policy": "tiny_policy", "one_process": "one_process",
+                   # the full reference model's programs (`parity.programs`), compiled once per worker
+                   "reference_model": "reference_model", "model_cases": "reference_model", "ours": "reference_model"}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        groups = {SHARED_FIXTURES[f] for f in getattr(item, "fixturenames", ()) if f in SHARED_FIXTURES}
+        if len(groups) > 1:
+            raise pytest.UsageError(f"{item.nodeid} uses fixtures of two worker groups {sorted(groups)}")
+        if groups:
+            item.add_marker(pytest.mark.xdist_group(groups.pop()))
+
+
+def pytest_xdist_auto_num_workers(config):
+    """`-n auto`: one worker per core, at most 4 (a test compiles on one core; more workers than that only
+    repeat the session fixtures)."""
+    return max(1, min(4, len(os.sched_getaffinity(0))))
+
+
 def pytest_configure(config):
     """XLA:CPU compiles of the train step take tens of seconds: share them across tests and processes."""
     cache = REPO / ".jax_cache"

@@ -44,10 +44,9 @@ def _diffusion_eval_fn(objective):
         b = batch["obs"].shape[0]
         masks = {"random masking": jax.random.uniform(jax.random.fold_in(key, 1), (b,)) < objective.goal_mask_prob,
                  "no masking": jnp.zeros(b, bool), "goal masking": jnp.ones(b, bool)}
-        out = {f"diffusion_eval_loss ({k})": objective(params, batch, key, False, m)["diffusion_mse_unmasked"]
-               for k, m in masks.items()}
-        shown = objective(params, batch, key, False, masks["no masking"])
-        out["gc_dist_loss"] = jnp.mean(shown["dist_sq"])
+        losses = {k: objective(params, batch, key, False, m) for k, m in masks.items()}
+        out = {f"diffusion_eval_loss ({k})": v["diffusion_mse_unmasked"] for k, v in losses.items()}
+        out["gc_dist_loss"] = jnp.mean(losses["no masking"]["dist_sq"])  # the goal shown to every sample
         return out
 
     return jax.jit(fn)
@@ -72,16 +71,27 @@ class SamplingMetrics:
 
     def samples(self, params, batch, goal_hidden: bool, repeats: int = 1):
         """(B, repeats, L, 2) trajectories in dataset units and (B, repeats) distances."""
+        return self._draw(params, batch, [(goal_hidden, repeats)])[0]
+
+    def _draw(self, params, batch, plan: list[tuple[bool, int]]):
+        """`samples` for each (goal_hidden, repeats) of `plan`, run as one batch through one program (the
+        noise is drawn part by part, in order, as separate calls would draw it)."""
         b = len(batch["obs"])
-        rep = lambda x: np.repeat(np.asarray(x), repeats, axis=0)  # noqa: E731
-        pos, d = self._run(params, rep(batch["obs"]), rep(batch["goal"]), np.full(b * repeats, goal_hidden),
-                           *self._noise(b * repeats))
-        return np.asarray(pos).reshape(b, repeats, *pos.shape[1:]), np.asarray(d).reshape(b, repeats)
+        rep = lambda x, r: np.repeat(np.asarray(x), r, axis=0)  # noqa: E731
+        obs = np.concatenate([rep(batch["obs"], r) for _, r in plan])
+        goal = np.concatenate([rep(batch["goal"], r) for _, r in plan])
+        hidden = np.concatenate([np.full(b * r, h) for h, r in plan])
+        noise = [self._noise(b * r) for _, r in plan]
+        init, z = np.concatenate([n[0] for n in noise]), np.concatenate([n[1] for n in noise], axis=1)
+        pos, d = (np.asarray(x) for x in self._run(params, obs, goal, hidden, init, z))
+        out, start = [], 0
+        for _, r in plan:
+            out.append((pos[start:start + b * r].reshape(b, r, *pos.shape[1:]), d[start:start + b * r].reshape(b, r)))
+            start += b * r
+        return out
 
     def update(self, params, batch) -> None:
-        uc, _ = self.samples(params, batch, True)
-        gc, dist = self.samples(params, batch, False)
-        spread, _ = self.samples(params, batch, True, self.k)
+        (uc, _), (gc, dist), (spread, _) = self._draw(params, batch, [(True, 1), (False, 1), (True, self.k)])
         for i in range(len(batch["obs"])):
             self.rows.append({"uc": uc[i, 0], "gc": gc[i, 0], "dist_pred": float(dist[i, 0]),
                               "spread": spread[i], "actions": batch["actions"][i],

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import json
 import sys
 
@@ -24,12 +25,24 @@ def representation_stats(model_cfg, params, batch: dict) -> dict[str, float]:
     """Std over the batch (mean over channels) of the observation encoder's pooled features, the
     goal-fusion encoder's, and the context c_t (goal shown); the distance predictions' std and their
     Pearson correlation with `distance`."""
+    feats, goal_feats, c, d = _outputs_fn(model_cfg)(params, batch["obs"], batch["goal"])
+    d = np.asarray(d)
+    labels = np.asarray(batch["distance"], np.float64)
+    corr = float(np.corrcoef(d, labels)[0, 1]) if d.std() > 0 and labels.std() > 0 else float("nan")
+    return {"obs_feature_std": float(feats.std(0).mean()), "goal_feature_std": float(goal_feats.std(0).mean()),
+            "context_std": float(c.std(0).mean()), "distance_std": float(d.std()), "distance_mean": float(d.mean()),
+            "distance_label_std": float(labels.std()), "distance_corr": corr}
+
+
+@functools.lru_cache(maxsize=8)
+def _outputs_fn(model_cfg):
+    """(params, obs, goal) -> both encoders' features, c_t and the distance, as one program per model."""
     from nomad_jax.data.preprocess import to_model_input
     from nomad_jax.models.nomad import NoMaD
 
     model = NoMaD(model_cfg)
 
-    @jax.jit  # one program, not op-by-op dispatch of two encoders
+    @jax.jit
     def outputs(params, obs, goal):
         obs, goal = to_model_input(obs), to_model_input(goal)
         current = obs[:, -1]
@@ -39,13 +52,7 @@ def representation_stats(model_cfg, params, batch: dict) -> dict[str, float]:
         c = model.apply(params, obs, goal, jnp.zeros((obs.shape[0],), bool), method=NoMaD.encode)
         return feats, goal_feats, c, model.apply(params, c, method=NoMaD.predict_distance)
 
-    feats, goal_feats, c, d = outputs(params, batch["obs"], batch["goal"])
-    d = np.asarray(d)
-    labels = np.asarray(batch["distance"], np.float64)
-    corr = float(np.corrcoef(d, labels)[0, 1]) if d.std() > 0 and labels.std() > 0 else float("nan")
-    return {"obs_feature_std": float(feats.std(0).mean()), "goal_feature_std": float(goal_feats.std(0).mean()),
-            "context_std": float(c.std(0).mean()), "distance_std": float(d.std()), "distance_mean": float(d.mean()),
-            "distance_label_std": float(labels.std()), "distance_corr": corr}
+    return outputs
 
 
 def main(argv=None) -> int:

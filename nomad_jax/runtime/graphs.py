@@ -11,6 +11,7 @@ inside the encoder graph, so an edge runtime only resizes.
 
 from __future__ import annotations
 
+import functools
 from typing import Callable
 
 import jax
@@ -50,21 +51,34 @@ def num_steps(config: ModelConfig, num_inference_steps: int | None = None) -> in
     return len(DDPM(config.num_diffusion_iters).timesteps(num_inference_steps))
 
 
+def jit_graphs(enc: Callable, samp: Callable) -> tuple[Callable, Callable, Callable]:
+    """`jax.jit` of the encoder, the sampler and `explore` (encode with the goal hidden, then sample)."""
+
+    def explore(params, obs, goal, init, z):
+        c, _ = enc(params, obs, goal, jnp.ones((1,), bool))
+        return samp(params, c, init, z)
+
+    return jax.jit(enc), jax.jit(samp), jax.jit(explore)
+
+
+@functools.lru_cache(maxsize=16)
+def model_graphs(config: ModelConfig, num_inference_steps: int | None = None) -> tuple[Callable, Callable, Callable]:
+    """The jitted graphs of one model, shared by every `JaxGraphs` of it in the process: the weights are an
+    argument, so a second policy of the same model (periodic closed-loop evaluation, a benchmark's
+    episodes, tests) reuses the programs compiled for the first instead of tracing and compiling again."""
+    return jit_graphs(encoder_fn(config), sampler_fn(config, num_inference_steps))
+
+
 class JaxGraphs:
     """The graphs compiled with `jax.jit` (once per input shape) over device-resident parameters."""
 
     def __init__(self, config: ModelConfig, variables: dict, num_inference_steps: int | None = None):
         self._setup(config, num_steps(config, num_inference_steps), jax.device_put(variables),
-                    encoder_fn(config), sampler_fn(config, num_inference_steps))
+                    model_graphs(config, num_inference_steps))
 
-    def _setup(self, config: ModelConfig, n_steps: int, params, enc: Callable, samp: Callable) -> None:
+    def _setup(self, config: ModelConfig, n_steps: int, params, graphs: tuple[Callable, Callable, Callable]) -> None:
         self.config, self.num_steps, self.params = config, n_steps, params
-
-        def explore(params, obs, goal, init, z):
-            c, _ = enc(params, obs, goal, jnp.ones((1,), bool))
-            return samp(params, c, init, z)
-
-        self._encode, self._sample, self._explore = jax.jit(enc), jax.jit(samp), jax.jit(explore)
+        self._encode, self._sample, self._explore = graphs
 
     def update(self, variables: dict) -> None:
         """New weights of the same model, keeping the compiled programs (e.g. evaluation during training)."""
@@ -93,4 +107,4 @@ class StableHLOGraphs(JaxGraphs):
         files = meta["graphs"]["stablehlo"]
         enc, samp = (jax.export.deserialize((Path(directory) / files[k]).read_bytes()) for k in ("encoder", "sampler"))
         self._setup(ModelConfig.from_dict(meta["model"]), int(meta["num_steps"]), None,
-                    lambda _, *a: tuple(enc.call(*a)), lambda _, *a: samp.call(*a)[0])
+                    jit_graphs(lambda _, *a: tuple(enc.call(*a)), lambda _, *a: samp.call(*a)[0]))
