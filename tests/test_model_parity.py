@@ -5,9 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from nomad_jax.diffusion import DDPM
 from nomad_jax.models import NoMaD, count_params, get_model_config, init_variables, param_shapes
-from nomad_jax.parity import image_from_torch, obs_from_torch, reference_outputs
+from nomad_jax.parity import image_from_torch, obs_from_torch, programs, reference_outputs
 
 
 @pytest.fixture(scope="module")
@@ -31,31 +30,24 @@ def test_fixture_covers_both_mask_values(model_cases):
 def test_chained_heads_match_reference(reference_model, model_cases):
     """Distance and sampling fed with *our* encoder output, not the reference's: the chain holds too."""
     cfg, v = reference_model
-    model = NoMaD(cfg)
-
-    @jax.jit
-    def chain(obs, goal, mask, init, z):
-        c = model.apply(v, obs, goal, mask, method=NoMaD.encode)
-        eps_fn = lambda x, t: model.apply(v, x, t, c, method=NoMaD.predict_noise)  # noqa: E731
-        return model.apply(v, c, method=NoMaD.predict_distance), DDPM(10).sample(eps_fn, init, z)
-
-    d, x0 = chain(obs_from_torch(model_cases["obs_img"]), image_from_torch(model_cases["goal_img"]),
-                  model_cases["goal_hidden"], model_cases["sampling_init_noise"], model_cases["sampling_step_noise"])
+    f = programs(cfg)
+    c = f["encode"](v, obs_from_torch(model_cases["obs_img"]), image_from_torch(model_cases["goal_img"]),
+                    model_cases["goal_hidden"])
+    d, x0 = f["distance"](v, c), f["sample"](v, c, model_cases["sampling_init_noise"], model_cases["sampling_step_noise"])
     np.testing.assert_allclose(d, model_cases["distance_out"][:, 0], atol=1e-4)
     np.testing.assert_allclose(x0, model_cases["sampling_out"], atol=1e-3)
 
 
 def test_goal_hidden_context_ignores_goal(reference_model, model_cases):
     cfg, v = reference_model
-    model = NoMaD(cfg)
+    encode = programs(cfg)["encode"]
     obs = obs_from_torch(model_cases["obs_img"])
     goal = image_from_torch(model_cases["goal_img"])
     other = np.random.default_rng(0).normal(size=goal.shape).astype(np.float32) * 3
-    enc = jax.jit(lambda g, m: model.apply(v, obs, g, m, method=NoMaD.encode))
-    hidden = jnp.ones(3, bool)
-    np.testing.assert_array_equal(enc(goal, hidden), enc(other, hidden))
-    shown = jnp.zeros(3, bool)
-    assert (np.abs(enc(goal, shown) - enc(other, shown)).max(axis=1) > 1e-3).all()  # used when shown
+    hidden = np.ones(3, bool)
+    np.testing.assert_array_equal(encode(v, obs, goal, hidden), encode(v, obs, other, hidden))
+    shown = np.zeros(3, bool)
+    assert (np.abs(encode(v, obs, goal, shown) - encode(v, obs, other, shown)).max(axis=1) > 1e-3).all()  # used
 
 
 def test_goal_readout_is_the_goal_token_when_shown_and_the_mean_when_hidden(tiny_model):
@@ -79,6 +71,32 @@ def test_goal_readout_is_the_goal_token_when_shown_and_the_mean_when_hidden(tiny
     np.testing.assert_array_equal(c_other[mask], c_goal[mask])
     with pytest.raises(ValueError, match="readout='max'"):
         dataclasses.replace(cfg, readout="max")
+
+
+def test_convnet_backbone_replaces_both_efficientnets_behind_the_same_interface():
+    """`backbone="convnet"` (the CPU sim recipe): both encoders become `models.convnet.ConvNet` (no
+    EfficientNet parameters left), the context keeps its shape, a hidden goal is still ignored and a shown
+    one used; an unknown backbone is refused by name."""
+    import dataclasses
+
+    cfg = get_model_config("tiny", backbone="convnet", convnet_widths=(8, 16))
+    v = init_variables(cfg, 0)
+    enc = v["params"]["vision_encoder"]
+    for name in ("obs_encoder", "goal_encoder"):
+        assert sorted(enc[name]) == ["conv_0", "conv_1", "norm_0", "norm_1"]
+    assert enc["goal_encoder"]["conv_0"]["kernel"].shape == (3, 3, 6, 8)  # current + goal on channels
+    h, w = cfg.image_size
+    rng = np.random.default_rng(3)
+    obs = rng.normal(size=(2, cfg.num_frames, h, w, 3)).astype(np.float32)
+    goal, other = rng.normal(size=(2, 2, h, w, 3)).astype(np.float32)
+    mask = jnp.array([True, False])
+    encode = jax.jit(lambda g: NoMaD(cfg).apply(v, obs, g, mask, method=NoMaD.encode))
+    c, c_other = encode(goal), encode(other)
+    assert c.shape == (2, cfg.encoding_size)
+    np.testing.assert_array_equal(c[0], c_other[0])
+    assert np.abs(c[1] - c_other[1]).max() > 1e-4
+    with pytest.raises(ValueError, match="backbone='resnet'"):
+        dataclasses.replace(cfg, backbone="resnet")
 
 
 def test_without_the_position_table_the_mean_context_ignores_frame_order(tiny_model):

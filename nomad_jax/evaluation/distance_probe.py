@@ -10,7 +10,8 @@ on the `sim` preset's data for `--steps` AdamW steps (warmup 100, cosine), and p
                      readout) and its distance head;
 --path goal_encoder  only the goal-fusion EfficientNet (current frame + goal on channels) -> Dense ->
                      the same head: the path without the context tokens and the transformer;
---path convnet       a plain 4-layer ConvNet (GroupNorm, ReLU) in place of that EfficientNet.
+--path convnet       the `convnet` backbone (models.convnet: 4 stride-2 convs, GroupNorm, ReLU) in place of
+                     that EfficientNet.
 
 KEY=VALUE overrides the model config (e.g. readout=goal num_layers=0 transformer_dropout=0.0).
 """
@@ -41,15 +42,14 @@ class GoalPath(nn.Module):
 
     @nn.compact
     def __call__(self, current, goal, train: bool = False):
+        from nomad_jax.models.convnet import ConvNet
         from nomad_jax.models.efficientnet import EfficientNet
         from nomad_jax.models.nomad import DistanceHead
 
         cfg = self.config
         x = jnp.concatenate([current, goal], axis=-1)
         if self.convnet:
-            for f in (32, 64, 128, 128):
-                x = nn.relu(nn.GroupNorm(8)(nn.Conv(f, (3, 3), strides=2)(x)))
-            x = x.mean(axis=(1, 2))
+            x = ConvNet(cfg.convnet_widths)(x)
         else:
             x = EfficientNet(width=cfg.width_coefficient, depth=cfg.depth_coefficient,
                              drop_connect_rate=cfg.drop_connect_rate, dropout_rate=cfg.efficientnet_dropout,

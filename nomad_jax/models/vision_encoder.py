@@ -7,6 +7,7 @@ import jax
 import jax.numpy as jnp
 
 from nomad_jax.config import ModelConfig
+from nomad_jax.models.convnet import ConvNet
 from nomad_jax.models.efficientnet import EfficientNet
 from nomad_jax.models.transformer import EncoderLayer, sinusoidal_table
 
@@ -40,11 +41,14 @@ class VisionEncoder(nn.Module):
 
     def setup(self):
         cfg = self.config
-        enc = dict(width=cfg.width_coefficient, depth=cfg.depth_coefficient,
-                   drop_connect_rate=cfg.drop_connect_rate, dropout_rate=cfg.efficientnet_dropout,
-                   depthwise_impl=cfg.depthwise_impl, chunk=cfg.encoder_chunk)
-        self.obs_encoder = EfficientNet(**enc)
-        self.goal_encoder = EfficientNet(**enc)
+        if cfg.backbone == "convnet":
+            backbone = lambda: ConvNet(cfg.convnet_widths)  # noqa: E731
+        else:
+            backbone = lambda: EfficientNet(  # noqa: E731
+                width=cfg.width_coefficient, depth=cfg.depth_coefficient, drop_connect_rate=cfg.drop_connect_rate,
+                dropout_rate=cfg.efficientnet_dropout, depthwise_impl=cfg.depthwise_impl, chunk=cfg.encoder_chunk)
+        self.obs_encoder = backbone()
+        self.goal_encoder = backbone()
         dense = lambda: nn.Dense(cfg.encoding_size)  # noqa: E731
         self.compress_obs_enc = dense()
         self.compress_goal_enc = dense()

@@ -1,0 +1,26 @@
+"""A plain ConvNet backbone: the simulator recipe's cheaper alternative to EfficientNet-B0 (ModelConfig
+`backbone="convnet"`; docs/deviations.md). In the distance probe it learns temporal distance from
+simulator frames within 100 steps where the scaled-down EfficientNet needs 300 (docs/results.md)."""
+
+from __future__ import annotations
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from nomad_jax.models.layers import MatmulConv2D
+
+
+class ConvNet(nn.Module):
+    """(N, H, W, C) in [0, 1]-normalised pixels -> (N, widths[-1]) features: per width a 3x3 stride-2
+    convolution (TF-SAME, bias), GroupNorm(8, eps 1e-5) and ReLU, then the spatial mean. `train` is
+    accepted for EfficientNet's signature; the network has no dropout."""
+
+    widths: tuple[int, ...] = (32, 64, 128, 128)
+
+    @nn.compact
+    def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
+        for i, f in enumerate(self.widths):
+            x = MatmulConv2D(f, 3, 2, use_bias=True, name=f"conv_{i}")(x)
+            x = nn.relu(nn.GroupNorm(num_groups=min(8, f), epsilon=1e-5, name=f"norm_{i}")(x))
+        return jnp.mean(x, axis=(1, 2))
