@@ -274,8 +274,9 @@ def test_exploration_graph_links_a_loop_closure():
 
 
 class _LinePolicy:
-    """A policy double on a 1-D corridor: frames are positions, predicted distance = |a - b|; `toward`
-    returns the index it was asked to head for, so the Explorer's decisions are visible."""
+    """A policy double on a 1-D corridor: frames are positions, predicted distance = |a - b|, contexts the
+    candidates' positions (padded rows kept, as Policy's); `toward` returns the index it was asked to head
+    for, so the Explorer's decisions are visible."""
 
     def __init__(self):
         self.pos, self.pads = 0.0, []
@@ -285,9 +286,12 @@ class _LinePolicy:
 
     def distances(self, images, pad_to=None):
         self.pads.append(pad_to)
-        return None, np.array([abs(self.pos - float(im)) for im in images])
+        m, images = len(images), list(images) + [images[-1]] * max(0, (pad_to or 0) - len(images))
+        return np.array([float(im) for im in images]), np.array([abs(self.pos - float(im)) for im in images[:m]])
 
     def toward(self, contexts, distances, subgoal):
+        """Policy.toward's contract: `subgoal` indexes `distances`, whose rows are the contexts' first."""
+        assert 0 <= subgoal < len(distances) and np.array_equal(np.abs(self.pos - contexts[:len(distances)]), distances)
         return ("toward", subgoal)
 
     def explore(self):
@@ -311,6 +315,8 @@ def test_explorer_returns_to_the_frontier_then_takes_the_goal():
     out, mode = step(10, far_goal)
     assert mode == "frontier" and out[0] == "toward"
     assert ex.policy.pads[-2:] == [1 + ex.nav.max_nodes] * 2  # route ticks: goal + one padded window shape
+    out, mode = step(7, far_goal)  # on route node 1: its successor, the window's last node, is the subgoal
+    assert mode == "frontier" and out == ("toward", 1 + 2)  # context row 3: the goal's row comes first
     out, mode = step(0, far_goal)  # at the frontier node: back to exploring from there
     assert mode == "explore" and ex.route is None and ex.graph.current == 0
     out, mode = step(-3, np.array(-5.0))  # the goal image is predicted 2 steps away

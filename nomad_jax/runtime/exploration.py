@@ -157,4 +157,4 @@ class Explorer:
             g.arrived(self.route[-1])
             self.route = self.nav = None
             return p.explore(), "explore"
-        return p.toward(c, d, 1 + sg - start), "frontier"
+        return p.toward(c, np.concatenate([dg, d]), 1 + sg - start), "frontier"  # rows: the goal, then the window

@@ -151,6 +151,8 @@ def loop(run: Run, state, start: int, end: int) -> dict:
                     f"loss is {float(metrics['loss'])} at step {done} (non-finite since the last check); stopped "
                     f"without saving. The last good checkpoint is step {run.ckpt.latest_step()} in {run.ckpt.dir}")
             timed_s += time.perf_counter() - t0
+        if saving:  # before the evaluators: a failing evaluation does not cost the step's checkpoint
+            run.ckpt.save(done, state, run.meta, force=done == end or preempted)
         if logging_ or evaluating:
             rec = {k: float(v) for k, v in metrics.items()} | {"lr": float(sched(step))}
             rec["samples_per_s"] = cfg.batch_size * timed_steps / max(timed_s, 1e-9)
@@ -162,8 +164,6 @@ def loop(run: Run, state, start: int, end: int) -> dict:
             if run.progress is not None:
                 run.progress.set_postfix(loss=f"{rec['loss']:.4f}", diff=f"{rec['diffusion_loss']:.4f}",
                                          dist=f"{rec['dist_loss']:.2f}", sps=f"{rec['samples_per_s']:.1f}")
-        if saving:
-            run.ckpt.save(done, state, run.meta, force=done == end or preempted)
         if logging_ or evaluating or saving:
             t0 = time.perf_counter()
         if run.progress is not None:
