@@ -97,6 +97,10 @@ def test_convnet_backbone_replaces_both_efficientnets_behind_the_same_interface(
     assert np.abs(c[1] - c_other[1]).max() > 1e-4
     with pytest.raises(ValueError, match="backbone='resnet'"):
         dataclasses.replace(cfg, backbone="resnet")
+    from nomad_jax.training.config import get_train_config  # deviation 34: the CPU recipe only
+
+    assert [get_train_config(n).model.backbone for n in ("sim", "sim_large", "nomad", "demo")] == \
+        ["convnet", "efficientnet", "efficientnet", "efficientnet"]
 
 
 def test_without_the_position_table_the_mean_context_ignores_frame_order(tiny_model):

@@ -95,9 +95,11 @@ def _small_model(**kw) -> ModelConfig:
 # The closed-loop recipe's deviations from the reference model (docs/deviations.md rows 29-30) and from
 # its training (rows 26, 28, 31), shared by `sim` and `sim_large`. On the CPU budget `sim` also drops the
 # transformer layers and the position table, so c_t is the goal-fusion token itself when the goal is
-# shown (docs/results.md, run 8: distance Spearman 0.39 at the end against 0.20 with them).
+# shown (docs/results.md, run 8: distance Spearman 0.39 at the end against 0.20 with them), and replaces
+# both EfficientNets with the plain ConvNet backbone (row 34; run 10: 3x the samples per second, Spearman
+# 0.70 at step 1500).
 _SIM_MODEL = dict(readout="goal", position_scale=0.1)
-_SIM_CPU_MODEL = {**_SIM_MODEL, "position_scale": 0.0, "num_layers": 0}
+_SIM_CPU_MODEL = {**_SIM_MODEL, "position_scale": 0.0, "num_layers": 0, "backbone": "convnet"}
 _SIM_TRAIN = dict(lr=3e-4, alpha=0.1, distance_bias_init=True, init_scheme="flax")
 
 PRESETS: dict[str, TrainConfig] = {
@@ -107,14 +109,15 @@ PRESETS: dict[str, TrainConfig] = {
     "demo": TrainConfig(model=_small_model(), data=DataConfig(datasets=("minisim",)),
                         batch_size=32, steps=300, lr=3e-4, warmup_steps=30, log_every=10, eval_every=150,
                         eval_batches=2, checkpoint_every=100),
-    # The closed-loop recipe (issue 14; docs/results.md): the demo's small model trained from scratch on a
-    # larger generated set (160 simulator episodes), with the distance loss weighted up from the
-    # reference's 1e-4, c_t read from the goal token, no transformer layers or position table, from Flax's
-    # initialisation (all found with `evaluation.distance_probe`; docs/deviations.md), and a short
-    # navigation / exploration benchmark every 600 steps on held-out worlds. ~70 min on 2 CPU cores.
-    "sim": TrainConfig(model=_small_model(**_SIM_CPU_MODEL), data=DataConfig(datasets=("minisim_nav",)), batch_size=32, steps=1800,
-                       warmup_steps=100, log_every=25, eval_every=300, eval_batches=4, **_SIM_TRAIN,
-                       checkpoint_every=150, sim_eval_every=600, sim_eval_episodes=4),
+    # The closed-loop recipe (issue 14; docs/results.md): the demo's small model with ConvNet encoders,
+    # trained from scratch on a larger generated set (160 simulator episodes), with the distance loss
+    # weighted up from the reference's 1e-4, c_t read from the goal token, no transformer layers or
+    # position table, from Flax's initialisation (found with `evaluation.distance_probe` and runs 8-10;
+    # docs/deviations.md), offline evaluation on 512 test samples every 500 steps and a short navigation /
+    # exploration benchmark every 1000 steps on held-out worlds. About an hour on 2 CPU cores.
+    "sim": TrainConfig(model=_small_model(**_SIM_CPU_MODEL), data=DataConfig(datasets=("minisim_nav",)), batch_size=32,
+                       steps=5000, warmup_steps=100, log_every=25, eval_every=500, eval_batches=16, **_SIM_TRAIN,
+                       checkpoint_every=500, sim_eval_every=1000, sim_eval_episodes=4),
     # The same recipe at accelerator scale (launch/sim_gpu.sh): the reference-size model at 96 px on 1000
     # generated episodes, batch 256.
     "sim_large": TrainConfig(model=get_model_config("nomad", **_SIM_MODEL),
