@@ -42,18 +42,12 @@ class GoalPath(nn.Module):
 
     @nn.compact
     def __call__(self, current, goal, train: bool = False):
-        from nomad_jax.models.convnet import ConvNet
-        from nomad_jax.models.efficientnet import EfficientNet
         from nomad_jax.models.nomad import DistanceHead
+        from nomad_jax.models.vision_encoder import backbone
 
         cfg = self.config
         x = jnp.concatenate([current, goal], axis=-1)
-        if self.convnet:
-            x = ConvNet(cfg.convnet_widths)(x)
-        else:
-            x = EfficientNet(width=cfg.width_coefficient, depth=cfg.depth_coefficient,
-                             drop_connect_rate=cfg.drop_connect_rate, dropout_rate=cfg.efficientnet_dropout,
-                             depthwise_impl=cfg.depthwise_impl, chunk=cfg.encoder_chunk)(x, train)
+        x = backbone(dataclasses.replace(cfg, backbone="convnet" if self.convnet else "efficientnet"))(x, train)
         head = DistanceHead(cfg.encoding_size, cfg.distance_negative_slope, name="dist_pred_net")  # as in NoMaD
         return head(nn.Dense(cfg.encoding_size)(x))
 

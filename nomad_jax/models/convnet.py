@@ -12,8 +12,8 @@ from nomad_jax.models.layers import MatmulConv2D
 
 
 class ConvNet(nn.Module):
-    """(N, H, W, C) in [0, 1]-normalised pixels -> (N, widths[-1]) features: per width a 3x3 stride-2
-    convolution (TF-SAME, bias), GroupNorm(8, eps 1e-5) and ReLU, then the spatial mean. `train` is
+    """(N, H, W, C) ImageNet-normalised pixels -> (N, widths[-1]) features: per width a 3x3 stride-2
+    convolution (TF-SAME, bias), GroupNorm(min(8, width), eps 1e-5) and ReLU, then the spatial mean. `train` is
     accepted for EfficientNet's signature; the network has no dropout."""
 
     widths: tuple[int, ...] = (32, 64, 128, 128)

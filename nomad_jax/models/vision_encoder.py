@@ -12,6 +12,14 @@ from nomad_jax.models.efficientnet import EfficientNet
 from nomad_jax.models.transformer import EncoderLayer, sinusoidal_table
 
 
+def backbone(cfg: ModelConfig) -> nn.Module:
+    """The image backbone `cfg.backbone` names, unbound: (N, H, W, C) -> (N, features)."""
+    if cfg.backbone == "convnet":
+        return ConvNet(cfg.convnet_widths)
+    return EfficientNet(width=cfg.width_coefficient, depth=cfg.depth_coefficient, drop_connect_rate=cfg.drop_connect_rate,
+                        dropout_rate=cfg.efficientnet_dropout, depthwise_impl=cfg.depthwise_impl, chunk=cfg.encoder_chunk)
+
+
 class Layers(nn.Module):
     """`sa_encoder`: a stack of pre-LN layers, no final norm (torch nn.TransformerEncoder, norm=None)."""
 
@@ -41,14 +49,8 @@ class VisionEncoder(nn.Module):
 
     def setup(self):
         cfg = self.config
-        if cfg.backbone == "convnet":
-            backbone = lambda: ConvNet(cfg.convnet_widths)  # noqa: E731
-        else:
-            backbone = lambda: EfficientNet(  # noqa: E731
-                width=cfg.width_coefficient, depth=cfg.depth_coefficient, drop_connect_rate=cfg.drop_connect_rate,
-                dropout_rate=cfg.efficientnet_dropout, depthwise_impl=cfg.depthwise_impl, chunk=cfg.encoder_chunk)
-        self.obs_encoder = backbone()
-        self.goal_encoder = backbone()
+        self.obs_encoder = backbone(cfg)
+        self.goal_encoder = backbone(cfg)
         dense = lambda: nn.Dense(cfg.encoding_size)  # noqa: E731
         self.compress_obs_enc = dense()
         self.compress_goal_enc = dense()

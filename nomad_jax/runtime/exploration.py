@@ -149,12 +149,13 @@ class Explorer:
                 return p.explore(), "explore"
         start = self.nav.nodes().start
         c, dg, d = window_distances(p, self.nav, [g.frames[i] for i in self.route], extra=[goal_frame])
+        rows = np.concatenate([dg, d])  # the contexts' rows: the goal, then the window
         if dg[0] < self.detect:
             self.route = self.nav = None
-            return p.toward(c, np.concatenate([dg, d]), 0), "goal"
+            return p.toward(c, rows, 0), "goal"
         _, sg, reached = self.nav.update(d)
         if reached:
             g.arrived(self.route[-1])
             self.route = self.nav = None
             return p.explore(), "explore"
-        return p.toward(c, np.concatenate([dg, d]), 1 + sg - start), "frontier"  # rows: the goal, then the window
+        return p.toward(c, rows, 1 + sg - start), "frontier"
