@@ -201,6 +201,57 @@ def test_runtime_drives_the_simulator_benchmark(tiny_model, tmp_path):
         assert ep["ticks"] > 0 and ep["collisions"] >= 0 and (tmp_path / name / "episode_000.png").is_file()
 
 
+def test_oracle_localisation_follows_the_true_position_and_heads_for_the_next_node(tiny_model):
+    """`localize="oracle"` (the diagnostic that leaves only the action head to the model): the robot
+    localises to the window's map node nearest to its true position and samples toward the node after it."""
+    from nomad_jax.runtime.sim_policy import NoMaDSimPolicy
+    from nomad_jax.sim.benchmark import load_policy
+    from nomad_jax.sim.policies import Task
+    from nomad_jax.sim.world import Pose
+
+    cfg, v = tiny_model
+    policy = Policy.from_variables(cfg, v, num_samples=2)
+    heads = []
+    toward = policy.toward
+    policy.toward = lambda c, d, sg: heads.append((sg, len(d))) or toward(c, d, sg)
+    sim = NoMaDSimPolicy(policy, radius=2, localize="oracle")
+    images = [np.full((24, 32, 3), 10 * i, np.uint8) for i in range(8)]
+    map_xy = np.stack([np.arange(8) * 0.4, np.zeros(8)], axis=1)  # a straight route, a node every 0.4 m
+    sim.reset(Task("navigation", images[-1], images, 0.25, map_xy=map_xy))
+    frame = np.zeros((24, 32, 3), np.uint8)
+    for x, node in [(0.0, 0), (0.5, 1), (1.3, 3), (2.9, 6)]:  # the window bounds a jump: 7 is nearer
+        sim.act(frame, Pose(x, 0.05, 0.0))
+        start = sim.nav.nodes().start
+        assert sim.localised_node == node and start + heads[-1][0] == node + 1, (x, sim.localised_node, heads[-1])
+    sim.act(frame, Pose(2.8, 0.0, 0.0))
+    assert sim.localised_node == 7 and sim.nav.nodes().start + heads[-1][0] == 7  # the goal: no node after it
+    with pytest.raises(ValueError, match="map node positions"):
+        sim.reset(Task("navigation", images[-1], images, 0.25))
+    with pytest.raises(ValueError, match="--localize oracle"):
+        load_policy("expert", localize="oracle")
+
+
+def test_localization_replays_navigator_rules_on_recorded_distances(tiny_model, tmp_path):
+    """`sim.localization`: a head whose distances grow with the node gap localises on the true node
+    (and a window keeps a far false minimum out); a recorded episode scores and draws (tiny weights)."""
+    from nomad_jax.sim.localization import replay, run, score
+
+    true = np.repeat(np.arange(6), 3)  # 18 ticks along 6 nodes
+    good = 4.0 * np.abs(np.arange(6)[None] - true[:, None]) + 1.0
+    assert np.array_equal(replay(good), true) and score(replay(good), true)["on_node"] == 1.0
+    fooled = good.copy()
+    fooled[:, 5] = 0.5  # the goal node always looks nearest
+    assert replay(fooled, radius=1)[:10].tolist() == true[:10].tolist()  # out of the window until node 3
+    assert score(replay(fooled, radius=8), true)["ahead_by_more_than_2"] > 0.4
+
+    cfg, v = tiny_model
+    rep = run(Policy.from_variables(cfg, v, num_samples=1), tmp_path, benchmark="navigation-tiny", episodes=1,
+              progress=False)
+    assert rep["ticks"] > 0 and set(rep["rules"]) >= {"reference"}
+    assert 0 <= rep["rules"]["reference"]["on_node"] <= rep["rules"]["reference"]["within_1"] <= 1
+    assert (tmp_path / "distances_000.png").is_file() and (tmp_path / "report.json").is_file()
+
+
 class _ShapeRecorder:
     """A graphs backend around another one that records the goal-candidate shape of every encode."""
 

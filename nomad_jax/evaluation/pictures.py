@@ -101,3 +101,21 @@ def learning_curve(path: Path, records: list[dict], batch_size: int) -> bool:
     fig.savefig(path, dpi=80)
     plt.close(fig)
     return True
+
+
+def distance_matrix(path: Path, distances: np.ndarray, true: np.ndarray, chosen: np.ndarray, title: str = "") -> None:
+    """Predicted temporal distance (T ticks, N map nodes) as an image, with the true node and the
+    localised one per tick drawn over it: a good head shows a dark valley along the true line."""
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    im = ax.imshow(distances.T, aspect="auto", origin="lower", cmap="viridis", interpolation="nearest")
+    ax.plot(true, "w-", lw=1.5, label="true node")
+    ax.plot(chosen, "r.", ms=3, label="localised")
+    ax.set_xlabel("tick (0.25 s)")
+    ax.set_ylabel("map node")
+    ax.set_title(title)
+    ax.legend(loc="upper left", fontsize=8)
+    fig.colorbar(im, ax=ax, label="predicted distance (frames)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)

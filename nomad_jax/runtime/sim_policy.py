@@ -6,6 +6,10 @@ closed-loop benchmarks exercise exactly the code a robot runs.
 - exploration: `Explorer`: undirected samples while a topological graph grows online, a return to the
   frontier node when the surroundings are exhausted; the distance head watches the goal image, and once
   the predicted distance drops under `detect_threshold` the robot samples toward the goal instead.
+
+`localize="oracle"` is a diagnostic that splits a navigation failure in two: the robot localises to the
+window's map node nearest to its true position (the simulator's privileged node positions) and heads for
+the node after it, so only the action head is the model's.
 """
 
 from __future__ import annotations
@@ -15,13 +19,17 @@ import numpy as np
 from nomad_jax.runtime.controller import PROFILES, RobotProfile, waypoint_to_command
 from nomad_jax.runtime.exploration import ExplorationGraph, Explorer
 from nomad_jax.runtime.policy import Policy
-from nomad_jax.runtime.topomap import TopoNavigator
+from nomad_jax.runtime.topomap import TopoNavigator, window_distances
+
+LOCALIZERS = ("model", "oracle")
 
 
 class NoMaDSimPolicy:
     def __init__(self, policy: Policy, profile: RobotProfile = PROFILES["sim"], radius: int = 4,
-                 close_threshold: float = 3.0, detect_threshold: float = 4.0):
-        self.policy, self.profile = policy, profile
+                 close_threshold: float = 3.0, detect_threshold: float = 4.0, localize: str = "model"):
+        if localize not in LOCALIZERS:
+            raise ValueError(f"localize must be one of {LOCALIZERS}, got {localize!r}")
+        self.policy, self.profile, self.localize = policy, profile, localize
         self.radius, self.close, self.detect = radius, close_threshold, detect_threshold
 
     @classmethod
@@ -29,6 +37,8 @@ class NoMaDSimPolicy:
         return cls(Policy.from_checkpoint(path), **kw)
 
     def reset(self, task) -> None:
+        if self.localize == "oracle" and task.map_images and task.map_xy is None:
+            raise ValueError("localize='oracle' needs the task's map node positions (Task.map_xy)")
         self.task, self.tick, self.localised_node = task, 0, None
         self.policy.reset()
         self.nav = TopoNavigator(len(task.map_images), self.radius, self.close) if task.map_images else None
@@ -38,9 +48,20 @@ class NoMaDSimPolicy:
     def act(self, frame: np.ndarray, pose) -> tuple[float, float]:
         self.tick += 1
         self.policy.observe(frame, self.tick * self.task.dt)
-        if self.nav is not None:
+        if self.nav is not None and self.localize == "oracle":
+            out = self._toward_true_next_node(pose)
+        elif self.nav is not None:
             out, _ = self.policy.navigate_map(self.nav, self.task.map_images)
-            self.localised_node = self.nav.closest  # drawn in the benchmark's episode pictures
         else:
             out, _ = self.explorer.tick(frame, self.task.goal_image)
+        if self.nav is not None:
+            self.localised_node = self.nav.closest  # drawn in the benchmark's episode pictures
         return waypoint_to_command(float(out.waypoint[0]), float(out.waypoint[1]), self.profile)
+
+    def _toward_true_next_node(self, pose):
+        """The window's node nearest to the true position becomes the localisation; sample toward the next."""
+        nodes = self.nav.nodes()
+        near = np.linalg.norm(self.task.map_xy[nodes.start:nodes.stop] - np.asarray(pose.xy), axis=1)
+        self.nav.closest = nodes.start + int(np.argmin(near))
+        c, _, d = window_distances(self.policy, self.nav, self.task.map_images)
+        return self.policy.toward(c, d, min(self.nav.closest + 1, self.nav.goal) - self.nav.nodes().start)

@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from nomad_jax.cli import positive_int
+from nomad_jax.runtime.sim_policy import LOCALIZERS, NoMaDSimPolicy  # the robot runtime's policy
 from nomad_jax.sim import TEST_SEEDS
 from nomad_jax.sim.layout import make_layout
 from nomad_jax.sim.planner import PathFollower, Planner
@@ -61,7 +62,7 @@ BENCHMARKS = {
 }
 
 
-def _episode_setup(spec: BenchmarkSpec, k: int):
+def episode_setup(spec: BenchmarkSpec, k: int):
     ws = TEST_SEEDS[spec.seed_offset + k]
     layout = make_layout(ws, spec.rows, spec.cols)
     planner = Planner(layout)
@@ -75,7 +76,7 @@ def _episode_setup(spec: BenchmarkSpec, k: int):
     return ws, layout, planner, Pose(float(start[0]), float(start[1]), float(rng.uniform(-math.pi, math.pi))), goal
 
 
-def _prior_traversal(world: World, planner: Planner, start: Pose, goal, spec: BenchmarkSpec):
+def prior_traversal(world: World, planner: Planner, start: Pose, goal, spec: BenchmarkSpec):
     """Expert drive start -> goal; map nodes every `node_every` ticks plus the goal view."""
     world.set_pose(start)
     follower = PathFollower(planner.plan(start.xy, goal), max_v=0.4)
@@ -92,18 +93,19 @@ def _prior_traversal(world: World, planner: Planner, start: Pose, goal, spec: Be
 
 
 def run_episode(spec: BenchmarkSpec, k: int, policy, out_dir: Path | None = None) -> dict:
-    ws, layout, planner, start, goal = _episode_setup(spec, k)
+    ws, layout, planner, start, goal = episode_setup(spec, k)
     world = World(layout, spec.image_size)
     try:
         if spec.kind == "navigation":
-            map_images, map_poses, expert_ticks = _prior_traversal(world, planner, start, goal, spec)
+            map_images, map_poses, expert_ticks = prior_traversal(world, planner, start, goal, spec)
             budget = int(spec.budget_factor * expert_ticks) + 20
             goal_image = map_images[-1]
         else:
             yaw = float(np.random.default_rng(ws).uniform(-math.pi, math.pi))
             map_images, map_poses, budget = [], [], spec.budget_ticks
             goal_image = world.render_at(Pose(float(goal[0]), float(goal[1]), yaw))
-        policy.reset(Task(spec.kind, goal_image, map_images, world.dt, layout, np.asarray(goal)))
+        policy.reset(Task(spec.kind, goal_image, map_images, world.dt, layout, np.asarray(goal),
+                          np.array([p.xy for p in map_poses]) if map_poses else None))
         world.set_pose(start)
         world.reset_counters()
         trail, success, t0 = [start.xy], False, time.perf_counter()
@@ -180,16 +182,18 @@ def run_benchmark(name: str, policy, out_dir: str | Path | None = None, episodes
     return report
 
 
-def load_policy(name: str, seed: int = 0):
+def load_policy(name: str, seed: int = 0, localize: str = "model"):
     try:
-        return builtin_policy(name, seed)
+        policy = builtin_policy(name, seed)
     except KeyError:
         pass
+    else:
+        if localize != "model":
+            raise ValueError(f"--localize {localize} is for a checkpoint's policy, not the built-in {name!r}")
+        return policy
     if not Path(name).exists():
         raise FileNotFoundError(f"--policy {name!r} is neither 'expert', 'oracle', 'random' nor a checkpoint directory")
-    from nomad_jax.runtime.sim_policy import NoMaDSimPolicy  # the robot runtime's policy
-
-    return NoMaDSimPolicy.from_checkpoint(name)
+    return NoMaDSimPolicy.from_checkpoint(name, localize=localize)
 
 
 def main(argv=None) -> int:
@@ -201,9 +205,12 @@ def main(argv=None) -> int:
     ap.add_argument("--episodes", type=positive_int, help="override the episode count (numbers then not comparable)")
     ap.add_argument("--worlds", type=int, default=0, choices=range(WORLD_BLOCKS), metavar="BLOCK",
                     help=f"block of unseen worlds, 0 ... {WORLD_BLOCKS - 1} (0: the fixed benchmark worlds)")
+    ap.add_argument("--localize", choices=LOCALIZERS, default="model",
+                    help="a checkpoint's navigation: 'oracle' localises from the true position (a diagnostic: "
+                         "only the action head is the model's)")
     args = ap.parse_args(argv)
     try:
-        policy = load_policy(args.policy)
+        policy = load_policy(args.policy, localize=args.localize)
         if Path(args.policy).exists():
             from nomad_jax.artifacts import check_output
 

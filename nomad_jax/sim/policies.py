@@ -30,6 +30,7 @@ class Task:
     # Privileged, for the expert and for scoring only:
     layout: Layout | None = None
     goal_xy: np.ndarray | None = None
+    map_xy: np.ndarray | None = None  # navigation: (N, 2) m, world frame: where each map node was taken
 
 
 class Policy(Protocol):
