@@ -70,14 +70,18 @@ class ModelConfig:
     encoder_chunk: int = -1
     # The image backbone of both encoders: "efficientnet" (the reference's EfficientNet-B0, scaled by the
     # coefficients above) or "convnet" (models.convnet: 3x3 stride-2 convs of `convnet_widths`, GroupNorm,
-    # ReLU; the CPU simulator recipe, docs/deviations.md).
+    # ReLU; the CPU simulator recipe, docs/deviations.md), pooled by `convnet_pool`: "mean" over space or
+    # "flatten" (keeps where a feature is in the view).
     backbone: str = "efficientnet"
     convnet_widths: tuple[int, ...] = (32, 64, 128, 128)
+    convnet_pool: str = "mean"
     action_stats: ActionStats = ActionStats()
 
     def __post_init__(self):
         if self.backbone not in ("efficientnet", "convnet"):
             raise ValueError(f"model backbone={self.backbone!r}: must be 'efficientnet' or 'convnet'")
+        if self.convnet_pool not in ("mean", "flatten"):
+            raise ValueError(f"model convnet_pool={self.convnet_pool!r}: must be 'mean' or 'flatten'")
         if self.readout not in ("mean", "goal"):
             raise ValueError(f"model readout={self.readout!r}: must be 'mean' or 'goal'")
         if not (isinstance(self.position_scale, (int, float)) and math.isfinite(self.position_scale)

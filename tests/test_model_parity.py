@@ -100,7 +100,28 @@ def test_convnet_backbone_replaces_both_efficientnets_behind_the_same_interface(
     from nomad_jax.training.config import get_train_config  # deviation 34: the CPU recipe only
 
     assert [get_train_config(n).model.backbone for n in ("sim", "sim_large", "nomad", "demo")] == \
-        ["convnet", "efficientnet", "efficientnet", "efficientnet"]
+        ["convnet", "efficientnet", "efficientnet", "convnet"]
+
+
+def test_convnet_flatten_pool_sees_where_a_feature_is_and_the_mean_does_not():
+    """A turn shifts the view sideways. Shifted by a multiple of the total stride, away from the borders,
+    a pattern gives the same spatially-meaned features (`convnet_pool="mean"`), while "flatten" tells the
+    two apart; an unknown pool is refused by name."""
+    import dataclasses
+
+    from nomad_jax.models.convnet import ConvNet
+
+    img = np.zeros((2, 32, 32, 3), np.float32)
+    img[0, 12:16, 8:12] = img[1, 12:16, 16:20] = 1.0  # the same blob, 8 px (2 cells at stride 4) apart
+    feats = {}
+    for pool in ("mean", "flatten"):
+        net = ConvNet((8, 16), pool)
+        feats[pool] = np.asarray(net.apply(net.init(jax.random.PRNGKey(0), img[:1]), img))
+    assert feats["mean"].shape == (2, 16) and feats["flatten"].shape == (2, 8 * 8 * 16)
+    np.testing.assert_allclose(feats["mean"][0], feats["mean"][1], atol=1e-5)
+    assert np.abs(feats["flatten"][0] - feats["flatten"][1]).max() > 0.1
+    with pytest.raises(ValueError, match="convnet_pool='max'"):
+        dataclasses.replace(get_model_config("tiny"), convnet_pool="max")
 
 
 def test_without_the_position_table_the_mean_context_ignores_frame_order(tiny_model):

@@ -175,3 +175,27 @@ def test_collected_dataset_loads_with_correct_labels(tmp_path):
                              metric_waypoint_spacing=meta["metric_waypoint_spacing"])
         np.testing.assert_allclose(b["actions"][i], lab["actions"], atol=1e-5)
         assert b["distance"][i] == lab["distance"]
+
+
+def test_sim_action_stats_cover_the_expert_and_spread_its_deltas():
+    """Deviation 35: the simulator presets' action statistics hold the expert's labels inside [-1, 1]
+    (all but the tail of a U-turn's backward steps, which the sampler's clip caps at -0.5 units) and
+    spread the normalised deltas at least 3x wider than the reference's GNM ones."""
+    from nomad_jax.config import ActionStats
+    from nomad_jax.data.labels import compute_labels
+    from nomad_jax.sim.expert import expert_episode
+    from nomad_jax.training.config import SIM_ACTION_STATS, get_train_config
+
+    assert {get_train_config(n).model.action_stats for n in ("sim", "sim_large", "demo")} == {SIM_ACTION_STATS}
+    assert get_train_config("nomad").model.action_stats == ActionStats()
+    ours, reference = [], []
+    for k, ws in enumerate(TRAIN_SEEDS[:2]):
+        ep = expert_episode(ws, k, 80, (24, 32))
+        spacing = float(np.linalg.norm(np.diff(ep["position"], axis=0), axis=1).mean())  # as sim.collect
+        for t in range(len(ep["position"]) - 8):
+            for stats, out in ((SIM_ACTION_STATS, ours), (ActionStats(), reference)):
+                out.append(compute_labels(ep["position"], ep["yaw"], t, t + 5, False, metric_waypoint_spacing=spacing,
+                                          action_stats=stats)["normalized_deltas"])
+    ours, reference = np.array(ours), np.array(reference)
+    assert np.mean(np.abs(ours) <= 1.0) >= 0.99 and np.abs(ours[..., 1]).max() <= 1.0
+    assert np.all(ours.std(axis=(0, 1)) >= 3 * reference.std(axis=(0, 1))), (ours.std((0, 1)), reference.std((0, 1)))

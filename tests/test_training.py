@@ -68,7 +68,7 @@ def test_init_scheme_draws_flax_defaults_for_the_sim_recipes():
     assert np.all(f["bias"] == 0) and np.abs(f["kernel"]).max() > bound  # a normal's tails pass the bound
     assert abs(float(np.std(f["kernel"])) - bound) < 0.25 * bound  # LeCun normal: std 1/sqrt(fan_in)
     assert [get_train_config(n).init_scheme for n in ("nomad", "demo", "sim", "sim_large")] == \
-        ["torch", "torch", "flax", "flax"]
+        ["torch", "flax", "flax", "flax"]
     with pytest.raises(ValueError, match="init_scheme='xavier'"):
         get_train_config("tiny", init_scheme="xavier")
 

@@ -12,15 +12,18 @@ from nomad_jax.models.layers import MatmulConv2D
 
 
 class ConvNet(nn.Module):
-    """(N, H, W, C) ImageNet-normalised pixels -> (N, widths[-1]) features: per width a 3x3 stride-2
-    convolution (TF-SAME, bias), GroupNorm(min(8, width), eps 1e-5) and ReLU, then the spatial mean. `train` is
-    accepted for EfficientNet's signature; the network has no dropout."""
+    """(N, H, W, C) ImageNet-normalised pixels -> (N, F) features: per width a 3x3 stride-2 convolution
+    (TF-SAME, bias), GroupNorm(min(8, width), eps 1e-5) and ReLU, then `pool`: "mean" over space (F =
+    widths[-1]) or "flatten" (F = h * w * widths[-1], h = ceil(H / 2^len(widths))), which keeps where in
+    the view a feature is: a turn shifts the view sideways, and a spatial mean cannot see a shift.
+    `train` is accepted for EfficientNet's signature; the network has no dropout."""
 
     widths: tuple[int, ...] = (32, 64, 128, 128)
+    pool: str = "mean"
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
         for i, f in enumerate(self.widths):
             x = MatmulConv2D(f, 3, 2, use_bias=True, name=f"conv_{i}")(x)
             x = nn.relu(nn.GroupNorm(num_groups=min(8, f), epsilon=1e-5, name=f"norm_{i}")(x))
-        return jnp.mean(x, axis=(1, 2))
+        return jnp.mean(x, axis=(1, 2)) if self.pool == "mean" else x.reshape(x.shape[0], -1)

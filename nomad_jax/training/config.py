@@ -7,7 +7,7 @@ import difflib
 import math
 from typing import Any
 
-from nomad_jax.config import INIT_SCHEMES, ModelConfig, from_dict, get_model_config
+from nomad_jax.config import INIT_SCHEMES, ActionStats, ModelConfig, from_dict, get_model_config
 from nomad_jax.data.pipeline import DataConfig
 
 
@@ -92,23 +92,32 @@ def _small_model(**kw) -> ModelConfig:
     return get_model_config("nomad", **{**small, **kw})
 
 
-# The closed-loop recipe's deviations from the reference model (docs/deviations.md rows 29-30) and from
-# its training (rows 26, 28, 31), shared by `sim` and `sim_large`. On the CPU budget `sim` also drops the
-# transformer layers and the position table, so c_t is the goal-fusion token itself when the goal is
+# The closed-loop recipe's deviations from the reference model (docs/deviations.md rows 29-30, 35) and
+# from its training (rows 26, 28, 31), shared by `sim` and `sim_large`. On the CPU budget `sim` also drops
+# the transformer layers and the position table, so c_t is the goal-fusion token itself when the goal is
 # shown (docs/results.md, run 8: distance Spearman 0.39 at the end against 0.20 with them), and replaces
 # both EfficientNets with the plain ConvNet backbone (row 34; run 10: 3x the samples per second, Spearman
-# 0.70 at step 1500).
-_SIM_MODEL = dict(readout="goal", position_scale=0.1)
-_SIM_CPU_MODEL = {**_SIM_MODEL, "position_scale": 0.0, "num_layers": 0, "backbone": "convnet"}
+# 0.70 at step 1500), flattened rather than mean-pooled so the features keep where things are in the
+# view (row 36; run 12).
+#
+# The simulator expert's per-step deltas, in units of each episode's mean step (0.3-0.5 m/s at 4 Hz):
+# forward -0.30 ... 1.38, lateral -1.02 ... 1.02 (0.5 and 99.5 percentiles over 1280 training samples of
+# minisim_nav). The reference's min-max (-2.5, -4) ... (5, 4), set for the GNM datasets, leaves them a
+# normalised std of ~0.08 and the denoiser a lateral signal it hardly sees; these give ~0.3 (row 35).
+SIM_ACTION_STATS = ActionStats(min=(-0.5, -1.25), max=(1.5, 1.25))
+_SIM_MODEL = dict(readout="goal", position_scale=0.1, action_stats=SIM_ACTION_STATS)
+_SIM_CPU_MODEL = {**_SIM_MODEL, "position_scale": 0.0, "num_layers": 0, "backbone": "convnet",
+                  "convnet_pool": "flatten"}
 _SIM_TRAIN = dict(lr=3e-4, alpha=0.1, distance_bias_init=True, init_scheme="flax")
 
 PRESETS: dict[str, TrainConfig] = {
     # The reference recipe at batch 256 (per-step warmup + cosine; see docs/training.md).
     "nomad": TrainConfig(data=DataConfig(datasets=("recon", "go_stanford", "cory_hall", "tartan_drive", "sacson"))),
-    # The README's main job: a small model on the bundled simulator data, a few minutes on a laptop CPU.
-    "demo": TrainConfig(model=_small_model(), data=DataConfig(datasets=("minisim",)),
-                        batch_size=32, steps=300, lr=3e-4, warmup_steps=30, log_every=10, eval_every=150,
-                        eval_batches=2, checkpoint_every=100),
+    # The README's main job: the `sim` recipe's model and training on the bundled simulator data, for a few
+    # minutes on a laptop CPU.
+    "demo": TrainConfig(model=_small_model(**_SIM_CPU_MODEL), data=DataConfig(datasets=("minisim",)),
+                        batch_size=32, steps=300, warmup_steps=30, log_every=10, eval_every=150, **_SIM_TRAIN,
+                        eval_batches=4, checkpoint_every=100),
     # The closed-loop recipe (issue 14; docs/results.md): the demo's small model with ConvNet encoders,
     # trained from scratch on a larger generated set (160 simulator episodes), with the distance loss
     # weighted up from the reference's 1e-4, c_t read from the goal token, no transformer layers or
