@@ -63,6 +63,7 @@ BENCHMARKS = {
 
 
 def episode_setup(spec: BenchmarkSpec, k: int):
+    """Episode k of `spec`, fixed by its seed: (world seed, layout, planner, start pose, goal xy m)."""
     ws = TEST_SEEDS[spec.seed_offset + k]
     layout = make_layout(ws, spec.rows, spec.cols)
     planner = Planner(layout)
