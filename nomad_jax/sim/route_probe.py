@@ -1,4 +1,5 @@
 """python -m nomad_jax.sim.route_probe --policy CHECKPOINT --out DIR [--worlds B] [--episodes N]
+                                      [--benchmark navigation|navigation-tiny]
 
 A checkpoint along the navigation benchmark's routes, apart from the closed loop: the expert drives each
 route again, with steering noise and at another speed (so no view repeats a map node's exactly), and at

@@ -93,7 +93,8 @@ def _small_model(**kw) -> ModelConfig:
 
 
 # The closed-loop recipe's deviations from the reference model (docs/deviations.md rows 29-30, 35) and
-# from its training (rows 26, 28, 31), shared by `sim` and `sim_large`. On the CPU budget `sim` also drops
+# from its training (rows 26, 28, 31), shared by `sim` and `sim_large`. On the CPU budget `sim` (and the
+# README's `demo`, which trains the same model and recipe for 300 steps) also drops
 # the transformer layers and the position table, so c_t is the goal-fusion token itself when the goal is
 # shown (docs/results.md, run 8: distance Spearman 0.39 at the end against 0.20 with them), and replaces
 # both EfficientNets with the plain ConvNet backbone (row 34; run 10: 3x the samples per second, Spearman
@@ -118,7 +119,7 @@ PRESETS: dict[str, TrainConfig] = {
     "demo": TrainConfig(model=_small_model(**_SIM_CPU_MODEL), data=DataConfig(datasets=("minisim",)),
                         batch_size=32, steps=300, warmup_steps=30, log_every=10, eval_every=150, **_SIM_TRAIN,
                         eval_batches=4, checkpoint_every=100),
-    # The closed-loop recipe (issue 14; docs/results.md): the demo's small model with ConvNet encoders,
+    # The closed-loop recipe (issue 14; docs/results.md): the small model with flattened ConvNet encoders,
     # trained from scratch on a larger generated set (160 simulator episodes), with the distance loss
     # weighted up from the reference's 1e-4, c_t read from the goal token, no transformer layers or
     # position table, from Flax's initialisation (found with `evaluation.distance_probe` and runs 8-10;
