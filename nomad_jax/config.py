@@ -52,8 +52,9 @@ class ModelConfig:
     efficientnet_dropout: float = 0.2
     drop_connect_rate: float = 0.2
     transformer_dropout: float = 0.1
-    # What c_t is read from the transformer's output tokens: "mean" (the reference) or "goal" (the goal
-    # token's output when the goal is shown; VisionEncoder).
+    # What c_t is read from the transformer's output tokens: "mean" (the reference), "goal" (the goal
+    # token's output when the goal is shown) or "goal_plus_mean" (the observation tokens' mean, plus the
+    # goal token's output when the goal is shown); VisionEncoder.
     readout: str = "mean"
     # Factor on the sinusoidal position table added to the tokens (1: the reference).
     position_scale: float = 1.0
@@ -82,8 +83,8 @@ class ModelConfig:
             raise ValueError(f"model backbone={self.backbone!r}: must be 'efficientnet' or 'convnet'")
         if self.convnet_pool not in ("mean", "flatten"):
             raise ValueError(f"model convnet_pool={self.convnet_pool!r}: must be 'mean' or 'flatten'")
-        if self.readout not in ("mean", "goal"):
-            raise ValueError(f"model readout={self.readout!r}: must be 'mean' or 'goal'")
+        if self.readout not in READOUTS:
+            raise ValueError(f"model readout={self.readout!r}: must be one of {', '.join(READOUTS)}")
         if not (isinstance(self.position_scale, (int, float)) and math.isfinite(self.position_scale)
                 and self.position_scale >= 0):
             raise ValueError(f"model position_scale={self.position_scale!r}: must be a finite number >= 0")
@@ -102,6 +103,8 @@ class ModelConfig:
         d = {k: v for k, v in d.items() if k not in _REMOVED_FIELDS}
         return from_dict(cls, d)
 
+
+READOUTS = ("mean", "goal", "goal_plus_mean")
 
 # How fresh weights are drawn (`models.nomad.init_variables`): PyTorch's layer defaults or Flax's.
 INIT_SCHEMES = ("torch", "flax")

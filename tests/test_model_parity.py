@@ -73,6 +73,28 @@ def test_goal_readout_is_the_goal_token_when_shown_and_the_mean_when_hidden(tiny
         dataclasses.replace(cfg, readout="max")
 
 
+def test_goal_plus_mean_readout_adds_the_goal_token_to_the_context_mean():
+    """`readout="goal_plus_mean"`: goal hidden, c_t is the mean over the observation tokens (the goal
+    readout's); goal shown, that mean plus the goal token, so with no transformer layers it is the goal
+    readout's shown c_t plus its hidden one; a hidden goal is still ignored."""
+    import dataclasses
+
+    cfg = dataclasses.replace(get_model_config("tiny"), num_layers=0, position_scale=0.0)
+    v = init_variables(cfg, 3, "flax")
+    h, w = cfg.image_size
+    rng = np.random.default_rng(3)
+    obs = rng.normal(size=(4, cfg.num_frames, h, w, 3)).astype(np.float32)
+    goal, other = rng.normal(size=(2, 4, h, w, 3)).astype(np.float32)
+    mask = jnp.array([True, False, True, False])
+    enc = jax.jit(lambda r, g, m: NoMaD(dataclasses.replace(cfg, readout=r)).apply(v, obs, g, m, method=NoMaD.encode),
+                  static_argnums=0)
+    c_sum, c_goal, c_ctx = enc("goal_plus_mean", goal, mask), enc("goal", goal, mask), enc("goal", goal, jnp.ones(4, bool))
+    np.testing.assert_allclose(c_sum[mask], c_ctx[mask], rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(c_sum[~mask], c_goal[~mask] + c_ctx[~mask], rtol=1e-5, atol=1e-5)
+    assert (np.abs(c_sum[~mask] - c_goal[~mask]).max(axis=1) > 1e-3).all()
+    np.testing.assert_array_equal(enc("goal_plus_mean", other, mask)[mask], c_sum[mask])
+
+
 def test_convnet_backbone_replaces_both_efficientnets_behind_the_same_interface():
     """`backbone="convnet"` (the CPU sim recipe): both encoders become `models.convnet.ConvNet` (no
     EfficientNet parameters left), the context keeps its shape, a hidden goal is still ignored and a shown

@@ -42,7 +42,9 @@ class VisionEncoder(nn.Module):
     token as a key in every layer and from the readout, so c_t then does not depend on the goal image.
     Readout (`config.readout`): "mean", the reference's masked mean over the output tokens; "goal", the
     goal token's output where the goal is shown and the mean over the observation tokens where it is
-    hidden (the goal is then not one fifth of a mean; docs/deviations.md).
+    hidden (the goal is then not one fifth of a mean; docs/deviations.md); "goal_plus_mean", that mean
+    over the observation tokens plus, where the goal is shown, the goal token's output: the goal-shown
+    c_t then holds the context too, and the goal is an offset on the undirected c_t.
     """
 
     config: ModelConfig
@@ -85,4 +87,7 @@ class VisionEncoder(nn.Module):
         pooled = jnp.sum(tokens * w, axis=1) / jnp.sum(w, axis=1)
         if cfg.readout == "mean":
             return pooled
-        return jnp.where(goal_mask[:, None], pooled, tokens[:, -1])
+        if cfg.readout == "goal":
+            return jnp.where(goal_mask[:, None], pooled, tokens[:, -1])
+        obs_mean = jnp.mean(tokens[:, :t], axis=1)
+        return obs_mean + jnp.where(goal_mask[:, None], 0.0, tokens[:, -1])
