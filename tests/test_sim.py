@@ -154,10 +154,12 @@ def test_collected_dataset_loads_with_correct_labels(tmp_path):
     from nomad_jax.data.labels import compute_labels
     from nomad_jax.data.pipeline import DataConfig, iterate
     from nomad_jax.sim.collect import collect
+    from nomad_jax.sim.world import camera
 
     rep = collect(tmp_path / "sim", episodes=2, test_episodes=1, frames=30, image_size=(48, 64), progress=False)
     meta = json.loads((tmp_path / "sim" / "nomad_conversion.json").read_text())
     assert meta["metric_waypoint_spacing"] == rep["metric_waypoint_spacing"] > 0
+    assert meta["camera"] == camera() == {"height_m": 0.5, "fov_y_deg": 100.0}
     builder = tfds.builder_from_directory(str(tmp_path / "sim"))
     poses = {}
     for ep in tfds.as_numpy(builder.as_dataset(split="train")):
@@ -175,6 +177,29 @@ def test_collected_dataset_loads_with_correct_labels(tmp_path):
                              metric_waypoint_spacing=meta["metric_waypoint_spacing"])
         np.testing.assert_allclose(b["actions"][i], lab["actions"], atol=1e-5)
         assert b["distance"][i] == lab["distance"]
+
+
+def test_a_generated_dataset_from_another_camera_is_refused_by_name(tmp_path, monkeypatch):
+    """A registry simulator dataset rendered by another camera (or before cameras were recorded) stops
+    training with a one-line error naming the dataset and its path, and is neither used nor regenerated
+    over; one from this camera is used as it is."""
+    import nomad_jax.data.registry as registry
+    from nomad_jax.sim.world import camera
+    from nomad_jax.training.batches import ensure_default_data
+    from nomad_jax.training.config import get_train_config
+
+    d = tmp_path / "minisim"
+    d.mkdir()
+    (d / "dataset_info.json").write_text("{}")
+    monkeypatch.setattr(registry, "load_registry", lambda: {"minisim": {"format": "sim", "path": str(d)}})
+    cfg = get_train_config("tiny")
+    for old in (None, {**camera(), "fov_y_deg": 60.0}):
+        (d / "nomad_conversion.json").write_text(json.dumps({} if old is None else {"camera": old}))
+        with pytest.raises(ValueError, match=f"dataset 'minisim' at {d} was rendered with camera {old}"):
+            ensure_default_data(cfg)
+    (d / "nomad_conversion.json").write_text(json.dumps({"camera": camera()}))
+    ensure_default_data(cfg)
+    assert sorted(p.name for p in d.iterdir()) == ["dataset_info.json", "nomad_conversion.json"]
 
 
 def test_sim_action_stats_cover_the_expert_and_spread_its_deltas():

@@ -27,13 +27,14 @@ def collect(out_dir, *, episodes: int, seed: int = 0, test_episodes: int | None 
 
     from nomad_jax.data.rlds import encode_jpeg, make_episode, write_rlds
     from nomad_jax.sim.expert import expert_episode
+    from nomad_jax.sim.world import camera
 
     test_episodes = max(1, episodes // 5) if test_episodes is None else test_episodes
     plan = {"train": [TRAIN_SEEDS[(seed * 7919 + i) % len(TRAIN_SEEDS)] for i in range(episodes)],
             "test": [TEST_SEEDS[TEST_DATA_SEED_OFFSET + (seed * 7919 + i) % 50_000] for i in range(test_episodes)]}
     report = {"dataset_name": DATASET_NAME, "seed": seed, "frames_per_episode": frames, "end_slack": 0,
               "image_size": list(image_size), "world_seeds": plan, "collisions": 0, "num_steps": {},
-              "metric_waypoint_spacing": None, "render_s": 0.0}
+              "metric_waypoint_spacing": None, "render_s": 0.0, "camera": camera()}
     steps = []
     bar = tqdm(total=episodes + test_episodes, desc="collecting minisim", unit="ep", disable=not progress)
     nominal = 0.1  # m per frame at the mean commanded speed (0.4 m/s at 4 Hz); per-episode actual below

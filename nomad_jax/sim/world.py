@@ -1,7 +1,8 @@
 """A MiniWorld world built from a `Layout`, and the differential-drive robot that lives in it.
 
-Robot: radius 0.2 m; forward camera 0.5 m above the floor, 60 deg vertical field of view (about 75 deg
-horizontal at 4:3), 160 x 120 RGB by default; unicycle (v, omega) control held for one control period
+Robot: radius 0.2 m; forward camera 0.5 m above the floor, 100 deg vertical field of view (about 115 deg
+horizontal at 4:3: the wide-angle view of the robots NoMaD's data comes from, so a subgoal a turn away is
+still in view), 160 x 120 RGB by default; unicycle (v, omega) control held for one control period
 (`dt`, 0.25 s = 4 Hz) and integrated in 5 sub-steps; a sub-step that would intersect a wall or an object is
 rejected (the robot stops there) and each new contact counts as one collision. Odometry is exact.
 """
@@ -19,8 +20,14 @@ from nomad_jax.sim.layout import Layout
 
 ROBOT_RADIUS = 0.2
 CAMERA_HEIGHT = 0.5
-CAMERA_FOV_Y = 60.0
+CAMERA_FOV_Y = 100.0
 SUBSTEPS = 5
+
+
+def camera() -> dict:
+    """The robot camera's description, recorded with every generated dataset (`sim.collect`), so data
+    rendered by another camera is recognised (`training.batches.ensure_default_data`)."""
+    return {"height_m": CAMERA_HEIGHT, "fov_y_deg": CAMERA_FOV_Y}
 
 
 def _headless():

@@ -3,6 +3,7 @@ into global arrays over the mesh."""
 
 from __future__ import annotations
 
+import json
 import sys
 from pathlib import Path
 
@@ -62,9 +63,20 @@ def ensure_default_data(cfg: TrainConfig) -> None:
     on first use, so a fresh machine trains with no download."""
     from nomad_jax.data.registry import load_registry
 
+    from nomad_jax.data.registry import CONVERSION_FILE
+    from nomad_jax.sim.world import camera
+
     for name, entry in load_registry().items():
         path = Path(entry.get("path", ""))
-        if entry.get("format") != "sim" or name not in cfg.data.datasets or (path / "dataset_info.json").is_file():
+        if entry.get("format") != "sim" or name not in cfg.data.datasets:
+            continue
+        if (path / "dataset_info.json").is_file():
+            meta = path / CONVERSION_FILE
+            rendered = json.loads(meta.read_text()).get("camera") if meta.is_file() else None
+            if rendered != camera():
+                raise ValueError(f"dataset {name!r} at {path} was rendered with camera {rendered} (None: before "
+                                 f"cameras were recorded), the simulator's is now {camera()}: move it away, "
+                                 "and it is generated again on first use")
             continue
         if jax.process_index() == 0:
             from nomad_jax.sim.collect import collect
