@@ -61,9 +61,7 @@ def synthetic_batch(cfg: TrainConfig, batch_size: int, seed: int = 0) -> dict:
 def ensure_default_data(cfg: TrainConfig) -> None:
     """Simulator datasets of the registry (`"format": "sim"`, with their `collect` settings) are generated
     on first use, so a fresh machine trains with no download."""
-    from nomad_jax.data.registry import load_registry
-
-    from nomad_jax.data.registry import CONVERSION_FILE
+    from nomad_jax.data.registry import CONVERSION_FILE, load_registry
     from nomad_jax.sim.world import camera
 
     for name, entry in load_registry().items():
