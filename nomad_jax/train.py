@@ -91,8 +91,8 @@ def main(argv=None) -> int:
         return 0
     init_distributed(args.coordinator_address, args.num_processes, args.process_id)
     workdir.mkdir(parents=True, exist_ok=True)
-    ensure_default_data(cfg)
     try:
+        ensure_default_data(cfg)
         from nomad_jax.data.pipeline import check_datasets
 
         check_datasets(cfg.data, ("train", "test"))  # the test split is needed at the first evaluation
