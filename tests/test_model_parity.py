@@ -79,7 +79,7 @@ def test_goal_plus_mean_readout_adds_the_goal_token_to_the_context_mean():
     readout's shown c_t plus its hidden one; a hidden goal is still ignored."""
     import dataclasses
 
-    cfg = dataclasses.replace(get_model_config("tiny"), num_layers=0, position_scale=0.0)
+    cfg = get_model_config("tiny", backbone="convnet", convnet_widths=(8, 16), num_layers=0, position_scale=0.0)
     v = init_variables(cfg, 3, "flax")
     h, w = cfg.image_size
     rng = np.random.default_rng(3)
