@@ -60,7 +60,9 @@ def synthetic_batch(cfg: TrainConfig, batch_size: int, seed: int = 0) -> dict:
 
 def ensure_default_data(cfg: TrainConfig) -> None:
     """Simulator datasets of the registry (`"format": "sim"`, with their `collect` settings) are generated
-    on first use, so a fresh machine trains with no download."""
+    on first use, so a fresh machine trains with no download. One already there that another camera
+    rendered (its `nomad_conversion.json` says which) is refused by name rather than trained on or
+    overwritten."""
     from nomad_jax.data.registry import CONVERSION_FILE, load_registry
     from nomad_jax.sim.world import camera
 
