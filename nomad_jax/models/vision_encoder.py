@@ -82,12 +82,10 @@ class VisionEncoder(nn.Module):
         goal_mask = jnp.asarray(goal_mask, bool).reshape(b)
         key_valid = jnp.concatenate([jnp.ones((b, t), bool), ~goal_mask[:, None]], axis=1)
         tokens = self.sa_encoder(tokens, key_valid, train)
-        # Masked mean pool (the reference's 5/4-rescaled mean is exactly this).
-        w = key_valid.astype(tokens.dtype)[..., None]
-        pooled = jnp.sum(tokens * w, axis=1) / jnp.sum(w, axis=1)
-        if cfg.readout == "mean":
-            return pooled
+        if cfg.readout == "mean":  # masked mean pool (the reference's 5/4-rescaled mean is exactly this)
+            w = key_valid.astype(tokens.dtype)[..., None]
+            return jnp.sum(tokens * w, axis=1) / jnp.sum(w, axis=1)
+        obs_mean, goal_out = jnp.mean(tokens[:, :t], axis=1), tokens[:, -1]
         if cfg.readout == "goal":
-            return jnp.where(goal_mask[:, None], pooled, tokens[:, -1])
-        obs_mean = jnp.mean(tokens[:, :t], axis=1)
-        return obs_mean + jnp.where(goal_mask[:, None], 0.0, tokens[:, -1])
+            return jnp.where(goal_mask[:, None], obs_mean, goal_out)
+        return obs_mean + jnp.where(goal_mask[:, None], 0.0, goal_out)
