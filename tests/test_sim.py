@@ -181,8 +181,9 @@ def test_collected_dataset_loads_with_correct_labels(tmp_path):
 
 def test_a_generated_dataset_from_another_camera_is_refused_by_name(tmp_path, monkeypatch):
     """A registry simulator dataset rendered by another camera (or before cameras were recorded) stops
-    training with a one-line error naming the dataset and its path, and is neither used nor regenerated
-    over; one from this camera is used as it is."""
+    training, and any other reader that resolves it by name or by directory (eval, bench data), with a
+    one-line error naming the dataset and its path; it is neither used nor regenerated over. One from this
+    camera is used as it is."""
     import nomad_jax.data.registry as registry
     from nomad_jax.sim.world import camera
     from nomad_jax.training.batches import ensure_default_data
@@ -193,12 +194,16 @@ def test_a_generated_dataset_from_another_camera_is_refused_by_name(tmp_path, mo
     (d / "dataset_info.json").write_text("{}")
     monkeypatch.setattr(registry, "load_registry", lambda: {"minisim": {"format": "sim", "path": str(d)}})
     cfg = get_train_config("tiny")
+    meta = {"dataset_name": "minisim", "metric_waypoint_spacing": 0.1}
     for old in (None, {**camera(), "fov_y_deg": 60.0}):
-        (d / "nomad_conversion.json").write_text(json.dumps({} if old is None else {"camera": old}))
-        with pytest.raises(ValueError, match=f"dataset 'minisim' at {d} was rendered with camera {old}"):
-            ensure_default_data(cfg)
-    (d / "nomad_conversion.json").write_text(json.dumps({"camera": camera()}))
+        (d / "nomad_conversion.json").write_text(json.dumps(meta if old is None else {**meta, "camera": old}))
+        for read in (lambda: ensure_default_data(cfg), lambda: registry.resolve("minisim"),
+                     lambda: registry.resolve(str(d))):
+            with pytest.raises(ValueError, match=f"dataset 'minisim' at {d} was rendered with camera {old}"):
+                read()
+    (d / "nomad_conversion.json").write_text(json.dumps({**meta, "camera": camera()}))
     ensure_default_data(cfg)
+    assert registry.resolve(str(d)).metric_waypoint_spacing == 0.1
     assert sorted(p.name for p in d.iterdir()) == ["dataset_info.json", "nomad_conversion.json"]
 
 

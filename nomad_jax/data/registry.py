@@ -76,12 +76,12 @@ def resolve(name_or_path: str) -> DatasetSpec:
                 f"dataset {name_or_path!r} is registered but not found (looked in {' and '.join(looked) or 'no place: '
                 'set $NOMAD_DATA_DIR or give the entry a path'}); convert it with `python -m nomad_jax.data.convert` "
                 "or pass --data PATH")
-        return _spec(name_or_path, path, _with_conversion_meta(path, entry))
+        return _spec(name_or_path, path, _with_conversion_meta(path, entry, name_or_path))
     if _is_tfds_dir(name_or_path):
         conv = Path(name_or_path) / CONVERSION_FILE
         if conv.is_file():
             name = json.loads(conv.read_text())["dataset_name"]
-            return _spec(name, str(name_or_path), _with_conversion_meta(name_or_path, reg.get(name, {})))
+            return _spec(name, str(name_or_path), _with_conversion_meta(name_or_path, reg.get(name, {}), name))
         info = json.loads((Path(name_or_path) / "dataset_info.json").read_text())
         if info.get("name") in reg:
             return _spec(info["name"], str(name_or_path), reg[info["name"]])
@@ -91,8 +91,26 @@ def resolve(name_or_path: str) -> DatasetSpec:
                      "and not a TFDS dataset directory (no dataset_info.json)")
 
 
-def _with_conversion_meta(path: str, entry: dict) -> dict:
+def check_camera(name: str, path: str | Path) -> None:
+    """Refuse a simulator dataset (`"format": "sim"`) that another camera rendered, or one from before
+    cameras were recorded: its views would not be the ones the simulator's benchmarks show a policy.
+
+    `sim.collect` records `sim.world.camera()` in the dataset's `nomad_conversion.json`.
+    """
+    from nomad_jax.sim.world import camera  # numpy only: the simulator's one definition of its camera
+
+    meta = Path(path) / CONVERSION_FILE
+    rendered = json.loads(meta.read_text()).get("camera") if meta.is_file() else None
+    if rendered != camera():
+        raise ValueError(f"dataset {name!r} at {path} was rendered with camera {rendered} (None: before cameras "
+                         f"were recorded), the simulator's is now {camera()}: move it away, and it is generated "
+                         "again on first use")
+
+
+def _with_conversion_meta(path: str, entry: dict, name: str) -> dict:
     """Our converters measure the spacing and record the end slack: they win over registry defaults."""
+    if entry.get("format") == "sim":
+        check_camera(name, path)
     conv = Path(path) / CONVERSION_FILE
     if path.startswith("gs://") or not conv.is_file():
         return entry

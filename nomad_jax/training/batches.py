@@ -3,7 +3,6 @@ into global arrays over the mesh."""
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 
@@ -63,20 +62,14 @@ def ensure_default_data(cfg: TrainConfig) -> None:
     on first use, so a fresh machine trains with no download. One already there that another camera
     rendered (its `nomad_conversion.json` says which) is refused by name rather than trained on or
     overwritten."""
-    from nomad_jax.data.registry import CONVERSION_FILE, load_registry
-    from nomad_jax.sim.world import camera
+    from nomad_jax.data.registry import check_camera, load_registry
 
     for name, entry in load_registry().items():
         path = Path(entry.get("path", ""))
         if entry.get("format") != "sim" or name not in cfg.data.datasets:
             continue
         if (path / "dataset_info.json").is_file():
-            meta = path / CONVERSION_FILE
-            rendered = json.loads(meta.read_text()).get("camera") if meta.is_file() else None
-            if rendered != camera():
-                raise ValueError(f"dataset {name!r} at {path} was rendered with camera {rendered} (None: before "
-                                 f"cameras were recorded), the simulator's is now {camera()}: move it away, "
-                                 "and it is generated again on first use")
+            check_camera(name, path)
             continue
         if jax.process_index() == 0:
             from nomad_jax.sim.collect import collect
