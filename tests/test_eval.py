@@ -113,7 +113,8 @@ def test_probe_reports_a_collapsed_encoder(tiny_run, capsys):
     assert rep["step"] == 4 and rep["obs_feature_std"] > 1e-3 and np.isfinite(rep["distance_corr"])
     tree, meta = restore_numpy(tiny_run)
     params = jax.tree.map(np.array, tree["ema_params"])
-    norm = params["params"]["vision_encoder"]["obs_encoder"]["_bn1"]
+    obs = params["params"]["vision_encoder"]["obs_encoder"]
+    norm = obs[max(k for k in obs if k.startswith("norm_"))]  # the ConvNet's last
     norm["scale"][:] = 0
     norm["bias"][:] = 0
     cfg = TrainConfig.from_dict(meta["train_config"])

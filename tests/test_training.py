@@ -216,13 +216,14 @@ def _fake_run(tmp_path, cfg, step_fn, evaluators=()):
                SimpleNamespace(reached=lambda step: False, notice=None), tuple(evaluators))
 
 
-def test_init_from_another_models_contract_is_refused_naming_both_values(tiny_model, tmp_path):
+def test_init_from_another_models_contract_is_refused_naming_both_values(tmp_path):
     """Fine-tuning a 32 px model on a 48 px run: refused before anything is built, both values named."""
     from nomad_jax.artifacts import save_model
+    from nomad_jax.models import init_variables
     from nomad_jax.training.state import initial_params
 
-    cfg, variables = tiny_model
-    save_model(tmp_path / "m", cfg, variables)
+    cfg = get_train_config("tiny").model
+    save_model(tmp_path / "m", cfg, init_variables(cfg, 0))
     run = get_train_config("tiny", init_from=str(tmp_path / "m"), **{"model.image_size": (48, 48)})
     with pytest.raises(ValueError, match=r"model.image_size is \(32, 32\) there but \(48, 48\) in this run"):
         initial_params(run)

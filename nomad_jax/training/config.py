@@ -134,8 +134,11 @@ PRESETS: dict[str, TrainConfig] = {
                              data=DataConfig(datasets=("minisim_large",), shuffle_buffer=20000), batch_size=256,
                              steps=20000, warmup_steps=500, log_every=50, eval_every=1000, **_SIM_TRAIN,
                              eval_batches=8, checkpoint_every=1000, sim_eval_every=2000, sim_eval_episodes=8),
-    # Seconds: the tests' configuration.
-    "tiny": TrainConfig(model=get_model_config("tiny"),
+    # Seconds: the tests' configuration. The `tiny` model with the CPU recipes' flattened ConvNet encoders:
+    # training through both tiny EfficientNets took twice the compile time (a 4-step run: 81 s -> 36 s cold);
+    # the EfficientNets' inference, export and gradients are tested on the `tiny` model itself.
+    "tiny": TrainConfig(model=get_model_config("tiny", backbone="convnet", convnet_widths=(8, 16),
+                                               convnet_pool="flatten"),
                         data=DataConfig(datasets=("minisim",), shuffle_buffer=64, negative_buffer=32),
                         batch_size=8, steps=6, lr=1e-3, warmup_steps=2, log_every=1, eval_every=3,
                         eval_batches=1, eval_sampling=False, checkpoint_every=2),
