@@ -64,6 +64,11 @@ class ModelConfig:
     # "shift": depthwise convs as k*k shifted multiply-adds (7x faster on XLA:CPU than a grouped conv);
     # "conv": feature_group_count conv (what accelerators are tuned for); "auto": shift on CPU only.
     depthwise_impl: str = "auto"
+    # Every other convolution (the encoders' 1x1 and 3x3, the U-Net's 1D and transposed 1D): "matmul",
+    # as one matmul over stacked windows (XLA:CPU runs a conv's weight gradient 4-5x slower than the same
+    # matmul), "conv", the native convolution (what accelerators are tuned for), or "auto": matmul on
+    # CPU only. Same parameters and result (`test_conv_implementations_agree`).
+    conv_impl: str = "auto"
     # Frames per chunk when an EfficientNet runs over many frames: the trunk runs as a scan over chunks,
     # rematerialised in the backward pass, so each chunk's activations stay in cache (2x faster training
     # on XLA:CPU). -1: on CPU for large batches (see efficientnet._chunk_size), off elsewhere; 0: off.
@@ -83,6 +88,9 @@ class ModelConfig:
             raise ValueError(f"model backbone={self.backbone!r}: must be 'efficientnet' or 'convnet'")
         if self.convnet_pool not in ("mean", "flatten"):
             raise ValueError(f"model convnet_pool={self.convnet_pool!r}: must be 'mean' or 'flatten'")
+        for name, allowed in (("depthwise_impl", DEPTHWISE_IMPLS), ("conv_impl", CONV_IMPLS)):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"model {name}={getattr(self, name)!r}: must be one of {', '.join(allowed)}")
         if self.readout not in READOUTS:
             raise ValueError(f"model readout={self.readout!r}: must be one of {', '.join(READOUTS)}")
         if not (isinstance(self.position_scale, (int, float)) and math.isfinite(self.position_scale)
@@ -105,6 +113,8 @@ class ModelConfig:
 
 
 READOUTS = ("mean", "goal", "goal_plus_mean")
+DEPTHWISE_IMPLS = ("auto", "shift", "conv")
+CONV_IMPLS = ("auto", "matmul", "conv")
 
 # How fresh weights are drawn (`models.nomad.init_variables`): PyTorch's layer defaults or Flax's.
 INIT_SCHEMES = ("torch", "flax")

@@ -237,6 +237,54 @@ def test_depthwise_implementations_agree():
             np.testing.assert_allclose(a, b, atol=1e-4, rtol=1e-5)
 
 
+def test_conv_implementations_agree():
+    """`conv_impl`: the matmul forms (XLA:CPU) and the native convolutions (accelerators) give the same
+    outputs and gradients, layer by layer (odd sizes: TF-SAME pads one more row below); every conv of the
+    tiny model follows the setting."""
+    import dataclasses
+
+    from nomad_jax.models.layers import MatmulConv1D, MatmulConv2D, MatmulConvTranspose1D
+    from nomad_jax.models.nomad import dummy_inputs
+
+    x2, x1 = jax.random.normal(jax.random.key(0), (2, 9, 11, 6)), jax.random.normal(jax.random.key(1), (3, 8, 6))
+    cases = [(lambda i, k=k, s=s, b=b: MatmulConv2D(5, k, s, b, impl=i), x2) for k, s, b in ((3, 2, True), (3, 1, False),
+                                                                                             (1, 1, True))]
+    cases += [(lambda i: MatmulConv1D(4, 5, 1, (2, 2), impl=i), x1), (lambda i: MatmulConv1D(4, 3, 2, (1, 1), impl=i), x1),
+              (lambda i: MatmulConvTranspose1D(4, 4, 2, 1, impl=i), x1)]
+    for make, x in cases:
+        mm, conv = make("matmul"), make("conv")
+        p = mm.init(jax.random.key(2), x)
+        np.testing.assert_allclose(mm.apply(p, x), conv.apply(p, x), atol=1e-5)
+        w = jax.random.normal(jax.random.key(3), mm.apply(p, x).shape)
+        grads = [jax.grad(lambda p, x, m=m: jnp.sum(m.apply(p, x) * w), argnums=(0, 1))(p, x) for m in (mm, conv)]
+        for a, b in zip(jax.tree.leaves(grads[0]), jax.tree.leaves(grads[1])):
+            np.testing.assert_allclose(a, b, atol=1e-4, rtol=1e-5)
+    with pytest.raises(ValueError, match="conv_impl='cudnn'"):
+        get_model_config("tiny", conv_impl="cudnn")
+    # every conv of the model takes the setting: one native convolution per conv kernel with "conv" (the
+    # depthwise ones excepted: `depthwise_impl`), none with "matmul"
+    cfg = get_model_config("tiny")
+    v, inputs = init_variables(cfg, 0), dummy_inputs(cfg, 2)
+    kernels = [path for path, leaf in jax.tree_util.tree_leaves_with_path(v)
+               if leaf.ndim >= 3 and "_depthwise_conv" not in jax.tree_util.keystr(path)]
+    convs = {i: _count_primitive(jax.make_jaxpr(NoMaD(dataclasses.replace(cfg, conv_impl=i)).apply)(v, *inputs).jaxpr,
+                                 "conv_general_dilated") for i in ("matmul", "conv")}
+    assert convs == {"matmul": 0, "conv": len(kernels)}, (convs, len(kernels))
+
+
+def _count_primitive(jaxpr, name: str) -> int:
+    """Equations of primitive `name` in a jaxpr and the jaxprs nested in its equations (jit, custom_vjp)."""
+    n = 0
+    for eqn in jaxpr.eqns:
+        n += eqn.primitive.name == name
+        for p in eqn.params.values():
+            for sub in p if isinstance(p, (list, tuple)) else (p,):
+                sub = getattr(sub, "jaxpr", sub)
+                if hasattr(sub, "eqns"):
+                    n += _count_primitive(sub, name)
+    return n
+
+
 def test_init_follows_pytorch_defaults():
     cfg = get_model_config("tiny")
     p = init_variables(cfg, 0)["params"]

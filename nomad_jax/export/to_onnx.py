@@ -40,7 +40,7 @@ def _import_jax2onnx():
 
 def write(stage: Path, config, variables, specs, num_inference_steps, inputs, log):
     jax2onnx = _import_jax2onnx()
-    cfg = dataclasses.replace(config, depthwise_impl="conv", encoder_chunk=0)
+    cfg = dataclasses.replace(config, depthwise_impl="conv", conv_impl="matmul", encoder_chunk=0)
     params = jax.tree.map(jnp.asarray, variables)
     enc, samp = encoder_fn(cfg), sampler_fn(cfg, num_inference_steps, unroll=True)
     structs = specs.structs()

@@ -15,7 +15,9 @@ from nomad_jax.runtime.graphs import encoder_fn, sampler_fn
 
 def write(stage: Path, config, variables, specs, num_inference_steps, inputs, log):
     platform = jax.default_backend()
-    cfg = dataclasses.replace(config, depthwise_impl="shift" if platform == "cpu" else "conv", encoder_chunk=0)
+    cpu = platform == "cpu"
+    cfg = dataclasses.replace(config, depthwise_impl="shift" if cpu else "conv", conv_impl="matmul" if cpu else "conv",
+                              encoder_chunk=0)
     params = jax.tree.map(jnp.asarray, variables)
     enc, samp = encoder_fn(cfg), sampler_fn(cfg, num_inference_steps)
     structs = specs.structs()

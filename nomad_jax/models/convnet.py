@@ -20,10 +20,11 @@ class ConvNet(nn.Module):
 
     widths: tuple[int, ...] = (32, 64, 128, 128)
     pool: str = "mean"
+    conv_impl: str = "auto"
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
         for i, f in enumerate(self.widths):
-            x = MatmulConv2D(f, 3, 2, use_bias=True, name=f"conv_{i}")(x)
+            x = MatmulConv2D(f, 3, 2, use_bias=True, impl=self.conv_impl, name=f"conv_{i}")(x)
             x = nn.relu(nn.GroupNorm(num_groups=min(8, f), epsilon=1e-5, name=f"norm_{i}")(x))
         return jnp.mean(x, axis=(1, 2)) if self.pool == "mean" else x.reshape(x.shape[0], -1)

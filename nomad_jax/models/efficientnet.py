@@ -79,27 +79,28 @@ def _gn(channels: int, name: str) -> nn.GroupNorm:
     return nn.GroupNorm(num_groups=group_count(channels), epsilon=1e-5, name=name)
 
 
-def _conv1x1(features: int, name: str, bias: bool = False) -> MatmulConv2D:
-    return MatmulConv2D(features, 1, use_bias=bias, name=name)
+def _conv1x1(features: int, name: str, impl: str, bias: bool = False) -> MatmulConv2D:
+    return MatmulConv2D(features, 1, use_bias=bias, impl=impl, name=name)
 
 
 class MBConvBlock(nn.Module):
     spec: BlockSpec
     depthwise_impl: str = "auto"
+    conv_impl: str = "auto"
 
     @nn.compact
     def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
         """(N, H, W, in) -> (N, H/stride, W/stride, out)."""
         sp, inputs = self.spec, x
         if sp.expand != 1:
-            x = swish(_gn(sp.expanded, "_bn0")(_conv1x1(sp.expanded, "_expand_conv")(x)))
+            x = swish(_gn(sp.expanded, "_bn0")(_conv1x1(sp.expanded, "_expand_conv", self.conv_impl)(x)))
         x = DepthwiseConv2D(sp.kernel, sp.stride, self.depthwise_impl, name="_depthwise_conv")(x)
         x = swish(_gn(sp.expanded, "_bn1")(x))
         s = jnp.mean(x, axis=(1, 2), keepdims=True)
-        s = swish(_conv1x1(sp.squeeze, "_se_reduce", bias=True)(s))
-        s = _conv1x1(sp.expanded, "_se_expand", bias=True)(s)
+        s = swish(_conv1x1(sp.squeeze, "_se_reduce", self.conv_impl, bias=True)(s))
+        s = _conv1x1(sp.expanded, "_se_expand", self.conv_impl, bias=True)(s)
         x = x * jax.nn.sigmoid(s)
-        x = _gn(sp.out_ch, "_bn2")(_conv1x1(sp.out_ch, "_project_conv")(x))
+        x = _gn(sp.out_ch, "_bn2")(_conv1x1(sp.out_ch, "_project_conv", self.conv_impl)(x))
         if sp.skip:
             if train and sp.drop_rate > 0:
                 keep = 1.0 - sp.drop_rate
@@ -134,6 +135,7 @@ class EfficientNet(nn.Module):
     drop_connect_rate: float = 0.2
     dropout_rate: float = 0.2
     depthwise_impl: str = "auto"
+    conv_impl: str = "auto"
     chunk: int = 0
 
     def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
@@ -157,11 +159,11 @@ class EfficientNet(nn.Module):
     def trunk(self, x: jax.Array, train: bool = False) -> jax.Array:
         """(N, H, W, C_in) -> (N, 1280 * width): everything but the final dropout."""
         stem = round_filters(STEM_CHANNELS, self.width)
-        x = MatmulConv2D(stem, 3, strides=2, name="_conv_stem")(x)
+        x = MatmulConv2D(stem, 3, strides=2, impl=self.conv_impl, name="_conv_stem")(x)
         x = swish(_gn(stem, "_bn0")(x))
         for i, spec in enumerate(block_specs(self.width, self.depth, self.drop_connect_rate)):
-            x = MBConvBlock(spec, self.depthwise_impl, name=f"_blocks_{i}")(x, train)
+            x = MBConvBlock(spec, self.depthwise_impl, self.conv_impl, name=f"_blocks_{i}")(x, train)
         head = round_filters(HEAD_CHANNELS, self.width)
-        x = swish(_gn(head, "_bn1")(_conv1x1(head, "_conv_head")(x)))
+        x = swish(_gn(head, "_bn1")(_conv1x1(head, "_conv_head", self.conv_impl)(x)))
         return jnp.mean(x, axis=(1, 2))
 

@@ -8,6 +8,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from nomad_jax.config import CONV_IMPLS
+
 
 def swish(x: jax.Array) -> jax.Array:
     return x * jax.nn.sigmoid(x)
@@ -71,26 +73,39 @@ def _patches(x: jax.Array, k: int, s: int) -> list[jax.Array]:
                           (1, s, s, 1)) for i in range(k) for j in range(k)]
 
 
+def conv_impl(impl: str) -> str:
+    """"matmul" or "conv" for ModelConfig.conv_impl: "auto" is the matmul form on XLA:CPU only, the native
+    convolution on the accelerators (whose convolution kernels are what they are tuned for)."""
+    if impl not in CONV_IMPLS:
+        raise ValueError(f"conv_impl={impl!r}: must be one of {', '.join(CONV_IMPLS)}")
+    return ("matmul" if jax.default_backend() == "cpu" else "conv") if impl == "auto" else impl
+
+
 class MatmulConv2D(nn.Module):
-    """k x k conv, TF-SAME, as one matmul over k*k stacked windows (1x1: a plain matmul).
+    """k x k conv, TF-SAME, as one matmul over k*k stacked windows (1x1: a plain matmul), or (`impl`
+    "conv", the accelerators' "auto") as the native convolution.
 
     Same parameters as flax.linen.Conv (kernel (k, k, C_in, C_out), optional bias) and the same result;
-    on XLA:CPU its backward pass is 4-5x faster than the convolution's (the weight gradient of a conv runs
-    through a slow path there).
+    on XLA:CPU the matmul form's backward pass is 4-5x faster than the convolution's (the weight gradient
+    of a conv runs through a slow path there).
     """
 
     features: int
     kernel_size: int = 1
     strides: int = 1
     use_bias: bool = False
+    impl: str = "auto"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        k, c = self.kernel_size, x.shape[-1]
-        kernel = self.param("kernel", nn.initializers.lecun_normal(), (k, k, c, self.features))
-        cols = x if k == 1 and self.strides == 1 else jnp.concatenate(_patches(x, k, self.strides), axis=-1)
-        y = matmul(cols.reshape(-1, k * k * c), kernel.reshape(k * k * c, self.features).astype(x.dtype))
-        y = y.reshape(cols.shape[:-1] + (self.features,))
+        k, c, s = self.kernel_size, x.shape[-1], self.strides
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (k, k, c, self.features)).astype(x.dtype)
+        if conv_impl(self.impl) == "conv":
+            y = jax.lax.conv_general_dilated(x, kernel, (s, s), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC"))
+        else:
+            cols = x if k == 1 and s == 1 else jnp.concatenate(_patches(x, k, s), axis=-1)
+            y = matmul(cols.reshape(-1, k * k * c), kernel.reshape(k * k * c, self.features))
+            y = y.reshape(cols.shape[:-1] + (self.features,))
         if self.use_bias:
             y = y + self.param("bias", nn.initializers.zeros, (self.features,)).astype(x.dtype)
         return y
@@ -177,7 +192,8 @@ def _taps_1d(xp: jax.Array, k: int, s: int, out_len: int) -> jax.Array:
 
 
 class MatmulConv1D(nn.Module):
-    """torch Conv1d(k, stride, padding) in (B, L, C) as one matmul; kernel (k, C_in, C_out) + bias.
+    """torch Conv1d(k, stride, padding) in (B, L, C) as one matmul, or (`impl` "conv") as the native
+    convolution; kernel (k, C_in, C_out) + bias.
 
     XLA:CPU's convolution costs ~10x a matmul on these tiny (L <= 8) sequences.
     """
@@ -186,12 +202,16 @@ class MatmulConv1D(nn.Module):
     kernel_size: int
     strides: int = 1
     padding: tuple[int, int] = (0, 0)
+    impl: str = "auto"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         k, c = self.kernel_size, x.shape[-1]
         kernel = self.param("kernel", nn.initializers.lecun_normal(), (k, c, self.features))
         bias = self.param("bias", nn.initializers.zeros, (self.features,))
+        if conv_impl(self.impl) == "conv":
+            return jax.lax.conv_general_dilated(x, kernel.astype(x.dtype), (self.strides,), [tuple(self.padding)],
+                                                dimension_numbers=("NWC", "WIO", "NWC")) + bias.astype(x.dtype)
         xp = jnp.pad(x, ((0, 0), self.padding, (0, 0)))
         out_len = (xp.shape[1] - k) // self.strides + 1
         cols = _taps_1d(xp, k, self.strides, out_len)
@@ -202,12 +222,13 @@ class MatmulConv1D(nn.Module):
 class MatmulConvTranspose1D(nn.Module):
     """torch ConvTranspose1d(k, stride, padding) in (B, L, C); kernel (k, C_out, C_in) (torch's weight
     permuted (2, 1, 0), flax's `transpose_kernel=True` layout) + bias. Dilate, pad k-1-p, correlate with
-    the flipped kernel, as one matmul."""
+    the flipped kernel: as one matmul, or (`impl` "conv") as the native input-dilated convolution."""
 
     features: int
     kernel_size: int = 4
     strides: int = 2
     padding: int = 1
+    impl: str = "auto"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -215,10 +236,13 @@ class MatmulConvTranspose1D(nn.Module):
         kernel = self.param("kernel", nn.initializers.lecun_normal(), (k, self.features, c))
         bias = self.param("bias", nn.initializers.zeros, (self.features,))
         b, length = x.shape[:2]
-        xd = jnp.zeros((b, (length - 1) * s + 1, c), x.dtype).at[:, ::s].set(x)
         pad = k - 1 - self.padding
+        w = jnp.transpose(kernel[::-1], (0, 2, 1)).astype(x.dtype)  # (k, C_in, C_out), flipped
+        if conv_impl(self.impl) == "conv":
+            return jax.lax.conv_general_dilated(x, w, (1,), [(pad, pad)], lhs_dilation=(s,),
+                                                dimension_numbers=("NWC", "WIO", "NWC")) + bias.astype(x.dtype)
+        xd = jnp.zeros((b, (length - 1) * s + 1, c), x.dtype).at[:, ::s].set(x)
         xp = jnp.pad(xd, ((0, 0), (pad, pad), (0, 0)))
         out_len = xp.shape[1] - k + 1
-        w = jnp.transpose(kernel[::-1], (0, 2, 1)).reshape(k * c, self.features)
-        y = matmul(_taps_1d(xp, k, 1, out_len).reshape(-1, k * c), w.astype(x.dtype))
+        y = matmul(_taps_1d(xp, k, 1, out_len).reshape(-1, k * c), w.reshape(k * c, self.features))
         return y.reshape(b, out_len, self.features) + bias.astype(x.dtype)

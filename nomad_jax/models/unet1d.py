@@ -15,8 +15,8 @@ from nomad_jax.config import ModelConfig
 from nomad_jax.models.layers import MatmulConv1D, MatmulConvTranspose1D, mish
 
 
-def _conv(features: int, k: int, name: str, strides: int = 1, padding=None) -> MatmulConv1D:
-    return MatmulConv1D(features, k, strides, padding or (k // 2, k // 2), name=name)
+def _conv(features: int, k: int, name: str, impl: str, strides: int = 1, padding=None) -> MatmulConv1D:
+    return MatmulConv1D(features, k, strides, padding or (k // 2, k // 2), impl, name=name)
 
 
 def _dense(features: int, name: str) -> nn.Dense:
@@ -37,10 +37,11 @@ class Conv1dBlock(nn.Module):
     features: int
     kernel_size: int
     groups: int
+    impl: str = "auto"
 
     @nn.compact
     def __call__(self, x):
-        x = _conv(self.features, self.kernel_size, "block_0")(x)
+        x = _conv(self.features, self.kernel_size, "block_0", self.impl)(x)
         return mish(nn.GroupNorm(num_groups=self.groups, epsilon=1e-5, name="block_1")(x))
 
 
@@ -50,14 +51,15 @@ class ConditionalResidualBlock1D(nn.Module):
     features: int
     kernel_size: int
     groups: int
+    impl: str = "auto"
 
     @nn.compact
     def __call__(self, x: jax.Array, cond: jax.Array) -> jax.Array:
         """x (B, T, C_in), cond (B, cond_dim) -> (B, T, features)."""
-        h = Conv1dBlock(self.features, self.kernel_size, self.groups, name="blocks_0")(x)
+        h = Conv1dBlock(self.features, self.kernel_size, self.groups, self.impl, name="blocks_0")(x)
         h = h + _dense(self.features, "cond_encoder_1")(mish(cond))[:, None, :]
-        h = Conv1dBlock(self.features, self.kernel_size, self.groups, name="blocks_1")(h)
-        res = x if x.shape[-1] == self.features else _conv(self.features, 1, "residual_conv")(x)
+        h = Conv1dBlock(self.features, self.kernel_size, self.groups, self.impl, name="blocks_1")(h)
+        res = x if x.shape[-1] == self.features else _conv(self.features, 1, "residual_conv", self.impl)(x)
         return h + res
 
 
@@ -68,7 +70,7 @@ class ConditionalUnet1D(nn.Module):
     def __call__(self, sample: jax.Array, timestep: jax.Array, global_cond: jax.Array) -> jax.Array:
         """sample (B, T, A), timestep (B,) or scalar int, global_cond (B, D) -> predicted noise (B, T, A)."""
         cfg = self.config
-        k, g, dims = cfg.unet_kernel_size, cfg.unet_groups, cfg.down_dims
+        k, g, dims, impl = cfg.unet_kernel_size, cfg.unet_groups, cfg.down_dims, cfg.conv_impl
         if sample.shape[1] % 2 ** (len(dims) - 1):
             raise ValueError(f"horizon {sample.shape[1]} must be divisible by {2 ** (len(dims) - 1)}")
         b = sample.shape[0]
@@ -77,38 +79,40 @@ class ConditionalUnet1D(nn.Module):
         emb = _dense(cfg.diffusion_step_embed_dim * 4, "diffusion_step_encoder_1")(emb)
         emb = _dense(cfg.diffusion_step_embed_dim, "diffusion_step_encoder_3")(mish(emb))
         cond = jnp.concatenate([emb, global_cond.astype(emb.dtype)], axis=-1)
-        res = lambda f, name: ConditionalResidualBlock1D(f, k, g, name=name)  # noqa: E731
+        res = lambda f, name: ConditionalResidualBlock1D(f, k, g, impl, name=name)  # noqa: E731
 
         x, skips = sample, []
         for lvl, d in enumerate(dims):
             x = res(d, f"down_modules_{lvl}_1")(res(d, f"down_modules_{lvl}_0")(x, cond), cond)
             skips.append(x)
             if lvl < len(dims) - 1:
-                x = Downsample1d(d, name=f"down_modules_{lvl}_2")(x)
+                x = Downsample1d(d, impl, name=f"down_modules_{lvl}_2")(x)
         x = res(dims[-1], "mid_modules_1")(res(dims[-1], "mid_modules_0")(x, cond), cond)
         for lvl, d in enumerate(reversed(dims[:-1])):
             x = jnp.concatenate([x, skips.pop()], axis=-1)
             x = res(d, f"up_modules_{lvl}_1")(res(d, f"up_modules_{lvl}_0")(x, cond), cond)
-            x = Upsample1d(d, name=f"up_modules_{lvl}_2")(x)
-        x = Conv1dBlock(dims[0], k, g, name="final_conv_0")(x)
-        return _conv(sample.shape[-1], 1, "final_conv_1")(x)
+            x = Upsample1d(d, impl, name=f"up_modules_{lvl}_2")(x)
+        x = Conv1dBlock(dims[0], k, g, impl, name="final_conv_0")(x)
+        return _conv(sample.shape[-1], 1, "final_conv_1", impl)(x)
 
 
 class Downsample1d(nn.Module):
     """Conv1d(C, C, 3, stride 2, padding 1): explicit (1, 1) padding; 'SAME' would pad (0, 1)."""
 
     features: int
+    impl: str = "auto"
 
     @nn.compact
     def __call__(self, x):
-        return _conv(self.features, 3, "conv", strides=2, padding=(1, 1))(x)
+        return _conv(self.features, 3, "conv", self.impl, strides=2, padding=(1, 1))(x)
 
 
 class Upsample1d(nn.Module):
     """ConvTranspose1d(C, C, 4, stride 2, padding 1): doubles the length."""
 
     features: int
+    impl: str = "auto"
 
     @nn.compact
     def __call__(self, x):
-        return MatmulConvTranspose1D(self.features, 4, 2, 1, name="conv")(x)
+        return MatmulConvTranspose1D(self.features, 4, 2, 1, self.impl, name="conv")(x)

@@ -15,9 +15,10 @@ from nomad_jax.models.transformer import EncoderLayer, sinusoidal_table
 def backbone(cfg: ModelConfig) -> nn.Module:
     """The image backbone `cfg.backbone` names, unbound: (N, H, W, C) -> (N, features)."""
     if cfg.backbone == "convnet":
-        return ConvNet(cfg.convnet_widths, cfg.convnet_pool)
+        return ConvNet(cfg.convnet_widths, cfg.convnet_pool, cfg.conv_impl)
     return EfficientNet(width=cfg.width_coefficient, depth=cfg.depth_coefficient, drop_connect_rate=cfg.drop_connect_rate,
-                        dropout_rate=cfg.efficientnet_dropout, depthwise_impl=cfg.depthwise_impl, chunk=cfg.encoder_chunk)
+                        dropout_rate=cfg.efficientnet_dropout, depthwise_impl=cfg.depthwise_impl, conv_impl=cfg.conv_impl,
+                        chunk=cfg.encoder_chunk)
 
 
 class Layers(nn.Module):

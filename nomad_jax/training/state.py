@@ -77,7 +77,7 @@ def initial_params(cfg: TrainConfig) -> dict:
 def check_same_model(theirs, ours, what: str) -> None:
     """Refuses a model config that differs from the run's, naming every differing field and both values
     (the CPU/accelerator implementation choices excepted)."""
-    impl = {"depthwise_impl", "encoder_chunk"}
+    impl = {"depthwise_impl", "conv_impl", "encoder_chunk"}
     diff = [f"model.{f.name} is {getattr(theirs, f.name)!r} there but {getattr(ours, f.name)!r} in this run"
             for f in dataclasses.fields(ours) if f.name not in impl and getattr(theirs, f.name) != getattr(ours, f.name)]
     if diff:
