@@ -108,6 +108,29 @@ def test_resume_reproduces_uninterrupted_run(tiny_run, tiny_run_config, uninterr
     assert (part / "checkpoints" / "6").is_dir()
 
 
+def test_bfloat16_activations_train_within_a_band_of_float32(tiny_run_config, tmp_path):
+    """compute_dtype="bfloat16" (the accelerators' default): the parameters and the optimizer stay
+    float32, and a short tiny run's losses stay within 1% of the float32 run's at every step (measured:
+    0.3% at most)."""
+    import dataclasses
+
+    import jax
+
+    from nomad_jax.artifacts import restore_numpy
+    from nomad_jax.training.loop import train
+
+    for dt in ("float32", "bfloat16"):
+        train(dataclasses.replace(tiny_run_config, compute_dtype=dt, eval_every=100, checkpoint_every=100),
+              tmp_path / dt, resume=False)
+    a, b = _losses(tmp_path / "float32"), _losses(tmp_path / "bfloat16")
+    assert sorted(a) == sorted(b) == list(range(1, 7))
+    for step in a:
+        assert b[step] == pytest.approx(a[step], rel=0.01), (step, a[step], b[step])
+    assert any(b[s] != a[s] for s in a)  # the bfloat16 run did compute in bfloat16
+    tree, _ = restore_numpy(tmp_path / "bfloat16")
+    assert {str(x.dtype) for x in jax.tree.leaves((tree["params"], tree["opt_state"]))} <= {"float32", "int32"}
+
+
 @pytest.mark.slow
 def test_checkpoint_restores_on_another_device_count(tmp_path):
     """A state saved from one device restores onto 8 simulated devices with FSDP-sharded parameters:

@@ -1,4 +1,4 @@
-"""python -m nomad_jax.bench train [--preset nomad] [--batch-size 32] [--steps 10]
+"""python -m nomad_jax.bench train [--preset nomad] [--batch-size 32] [--steps 10] [--compute-dtype auto]
 
 Training throughput of the compiled train step (samples/s after compilation) on synthetic batches, the
 compile time and the peak host memory. Data loading is benchmarked separately (`bench data`).
@@ -10,6 +10,7 @@ import argparse
 import time
 
 from nomad_jax.bench.common import emit, machine, peak_rss_mb
+from nomad_jax.training.config import COMPUTE_DTYPES
 
 
 def main(argv=None) -> None:
@@ -17,6 +18,8 @@ def main(argv=None) -> None:
     ap.add_argument("--preset", default="nomad", help="model preset")
     ap.add_argument("--batch-size", type=int, default=32)
     ap.add_argument("--steps", type=int, default=10)
+    ap.add_argument("--compute-dtype", default="auto", choices=COMPUTE_DTYPES,
+                    help="activations' dtype (TrainConfig.compute_dtype; auto: bfloat16 on GPU/TPU)")
     args = ap.parse_args(argv)
 
     import jax
@@ -27,9 +30,10 @@ def main(argv=None) -> None:
     from nomad_jax.training.config import get_train_config
     from nomad_jax.training.mesh import batch_sharding, make_mesh
     from nomad_jax.training.state import create_state
-    from nomad_jax.training.step import compile_train_step
+    from nomad_jax.training.step import compile_train_step, compute_dtype
 
-    cfg = get_train_config("nomad", model=get_model_config(args.preset), batch_size=args.batch_size)
+    cfg = get_train_config("nomad", model=get_model_config(args.preset), batch_size=args.batch_size,
+                           compute_dtype=args.compute_dtype)
     mesh = make_mesh()
     state, shardings = create_state(cfg, mesh)
     b, lr = args.batch_size, jnp.float32(cfg.lr)
@@ -45,6 +49,7 @@ def main(argv=None) -> None:
     jax.block_until_ready(m)
     dt = time.perf_counter() - t
     emit({"benchmark": "train", "preset": args.preset, "batch_size": b, "steps": args.steps,
+          "compute_dtype": compute_dtype(cfg),
           "samples_per_s": round(args.steps * b / dt, 2), "step_s": round(dt / args.steps, 4),
           "compile_s": round(compile_s, 1), "peak_rss_mb": round(peak_rss_mb(), 1),
           "devices": jax.device_count(), "backend": jax.default_backend(), **machine()})

@@ -75,7 +75,7 @@ class ConditionalUnet1D(nn.Module):
             raise ValueError(f"horizon {sample.shape[1]} must be divisible by {2 ** (len(dims) - 1)}")
         b = sample.shape[0]
         t = jnp.broadcast_to(jnp.asarray(timestep), (b,))
-        emb = timestep_embedding(t, cfg.diffusion_step_embed_dim)
+        emb = timestep_embedding(t, cfg.diffusion_step_embed_dim).astype(sample.dtype)  # keeps bf16 in bf16
         emb = _dense(cfg.diffusion_step_embed_dim * 4, "diffusion_step_encoder_1")(emb)
         emb = _dense(cfg.diffusion_step_embed_dim, "diffusion_step_encoder_3")(mish(emb))
         cond = jnp.concatenate([emb, global_cond.astype(emb.dtype)], axis=-1)

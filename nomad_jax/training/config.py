@@ -10,6 +10,8 @@ from typing import Any
 from nomad_jax.config import INIT_SCHEMES, ActionStats, ModelConfig, from_dict, get_model_config
 from nomad_jax.data.pipeline import DataConfig
 
+COMPUTE_DTYPES = ("auto", "float32", "bfloat16")
+
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
@@ -36,6 +38,10 @@ class TrainConfig:
     # (LeCun-normal kernels, zero biases), under which the distance head learns from scratch instead of
     # settling on a constant (docs/deviations.md row 31). Ignored with `init_from`.
     init_scheme: str = "torch"
+    # The activations' dtype in the train step and the evaluators' objective: "float32", "bfloat16"
+    # (parameters, gradients and the optimizer stay float32; the losses are reduced in float32), or
+    # "auto": bfloat16 on GPU/TPU, float32 on CPU, where XLA runs bf16 matmuls no faster (docs/performance.md).
+    compute_dtype: str = "auto"
     fsdp: int = 1  # devices per parameter shard (1: replicate parameters)
     seed: int = 0
     log_every: int = 50
@@ -70,6 +76,8 @@ class TrainConfig:
             bad.append(f"distance_reduction={self.distance_reduction!r} (must be 'per_sample' or 'reference')")
         if self.init_scheme not in INIT_SCHEMES:
             bad.append(f"init_scheme={self.init_scheme!r} (must be one of {', '.join(INIT_SCHEMES)})")
+        if self.compute_dtype not in COMPUTE_DTYPES:
+            bad.append(f"compute_dtype={self.compute_dtype!r} (must be one of {', '.join(COMPUTE_DTYPES)})")
         if self.sim_eval_every < 0:
             bad.append(f"sim_eval_every={self.sim_eval_every} (must be >= 0)")
         if not self.data.datasets:

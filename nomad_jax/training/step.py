@@ -43,28 +43,32 @@ class Objective:
     goal_mask_prob: float = 0.5
     alpha: float = 1e-4
     distance_reduction: str = "per_sample"  # or "reference" (its no-op mask; module docstring)
+    compute_dtype: str = "float32"  # the model's activations; parameters are cast to it per call
 
     @classmethod
     def of(cls, cfg: TrainConfig) -> "Objective":
-        return cls(cfg.model, cfg.goal_mask_prob, cfg.alpha, cfg.distance_reduction)
+        return cls(cfg.model, cfg.goal_mask_prob, cfg.alpha, cfg.distance_reduction, compute_dtype(cfg))
 
     def __call__(self, params, batch: dict, rng: jax.Array, train: bool = True, goal_mask: jax.Array | None = None,
                  noise: jax.Array | None = None, timesteps: jax.Array | None = None) -> dict[str, jax.Array]:
         """batch: obs uint8 (B, T, H, W, 3), goal uint8 (B, H, W, 3), normalized_deltas (B, L, 2),
         action_mask bool (B,), distance int (B,). goal_mask (B,), True hides the goal; noise (B, L, 2) and
         timesteps (B,) int of the diffusion loss. Each is drawn from `rng` unless given."""
-        model, ddpm = NoMaD(self.model), DDPM(self.model.num_diffusion_iters)
+        model, ddpm, dt = NoMaD(self.model), DDPM(self.model.num_diffusion_iters), jnp.dtype(self.compute_dtype)
         b = batch["obs"].shape[0]
         k_mask, k_noise, k_t, k_drop = jax.random.split(rng, 4)
         if goal_mask is None:
             goal_mask = jax.random.uniform(k_mask, (b,)) < self.goal_mask_prob
-        obs, goal = to_model_input(batch["obs"]), to_model_input(batch["goal"])
+        if dt != jnp.float32:  # the float32 parameters' gradients flow back through the cast
+            params = jax.tree.map(lambda p: p.astype(dt) if jnp.issubdtype(p.dtype, jnp.floating) else p, params)
+        obs, goal = to_model_input(batch["obs"]).astype(dt), to_model_input(batch["goal"]).astype(dt)
         c = model.apply(params, obs, goal, goal_mask, train, method=NoMaD.encode, rngs={"dropout": k_drop})
-        d_hat = model.apply(params, c, method=NoMaD.predict_distance)
+        d_hat = model.apply(params, c, method=NoMaD.predict_distance).astype(jnp.float32)
         x0 = batch["normalized_deltas"]
         noise = jax.random.normal(k_noise, x0.shape, x0.dtype) if noise is None else noise
         t = jax.random.randint(k_t, (b,), 0, self.model.num_diffusion_iters) if timesteps is None else timesteps
-        eps_hat = model.apply(params, ddpm.add_noise(x0, noise, t), t, c, method=NoMaD.predict_noise)
+        eps_hat = model.apply(params, ddpm.add_noise(x0, noise, t).astype(dt), t, c,
+                              method=NoMaD.predict_noise).astype(jnp.float32)
         per_sample = jnp.mean((eps_hat - noise) ** 2, axis=(1, 2))
         diffusion = masked_mean(per_sample, batch["action_mask"])
         dist_sq = (d_hat - batch["distance"].astype(d_hat.dtype)) ** 2
@@ -75,6 +79,13 @@ class Objective:
             distance = masked_mean(dist_sq, ~goal_mask)
         return {"loss": self.alpha * distance + (1 - self.alpha) * diffusion, "diffusion_loss": diffusion,
                 "dist_loss": distance, "diffusion_mse_unmasked": jnp.mean(per_sample), "dist_sq": dist_sq}
+
+
+def compute_dtype(cfg: TrainConfig) -> str:
+    """The activations' dtype `cfg.compute_dtype` names; "auto" is bfloat16 on the accelerators only."""
+    if cfg.compute_dtype != "auto":
+        return cfg.compute_dtype
+    return "float32" if jax.default_backend() == "cpu" else "bfloat16"
 
 
 def train_step(state: TrainState, batch: dict, lr: jax.Array, objective: Objective, tx, ema_power: float = 0.75,
