@@ -14,6 +14,7 @@ value does not depend on how many devices or processes share it:
 from __future__ import annotations
 
 import dataclasses
+import logging
 
 import jax
 import jax.numpy as jnp
@@ -83,9 +84,14 @@ class Objective:
 
 def compute_dtype(cfg: TrainConfig) -> str:
     """The activations' dtype `cfg.compute_dtype` names; "auto" is bfloat16 on the accelerators only."""
+    cpu = jax.default_backend() == "cpu"
+    if cfg.compute_dtype == "bfloat16" and cpu:
+        logging.getLogger(__name__).warning(
+            "compute_dtype=bfloat16 on CPU: XLA:CPU runs it no faster than float32, and its LLVM backend can "
+            "abort compiling bf16 programs at full optimisation ('LLVM ERROR: Cannot select ... bf16')")
     if cfg.compute_dtype != "auto":
         return cfg.compute_dtype
-    return "float32" if jax.default_backend() == "cpu" else "bfloat16"
+    return "float32" if cpu else "bfloat16"
 
 
 def train_step(state: TrainState, batch: dict, lr: jax.Array, objective: Objective, tx, ema_power: float = 0.75,
