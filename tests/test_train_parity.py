@@ -37,7 +37,8 @@ def test_twenty_steps_reproduce_the_reference_training_loop(reference_model):
     z = np.load(GOLDEN)
     config, variables = reference_model
     model = dataclasses.replace(config, efficientnet_dropout=0.0, drop_connect_rate=0.0, transformer_dropout=0.0)
-    cfg = TrainConfig(model=model, batch_size=8, alpha=1e-4, distance_reduction="reference", weight_decay=0.01)
+    cfg = TrainConfig(model=model, batch_size=8, alpha=1e-4, distance_reduction="reference", weight_decay=0.01,
+                      compute_dtype="float32")  # the reference trains in float32 on any device
     objective, tx = Objective.of(cfg), make_optimizer(cfg)
     batch = {k: jnp.asarray(z[f"input/{k}"]) for k in ("obs", "goal", "normalized_deltas", "distance", "action_mask")}
     params = jax.tree.map(jnp.asarray, variables)
