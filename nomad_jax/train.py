@@ -90,7 +90,6 @@ def main(argv=None) -> int:
               "to train on)", file=sys.stderr)
         return 0
     init_distributed(args.coordinator_address, args.num_processes, args.process_id)
-    workdir.mkdir(parents=True, exist_ok=True)
     try:
         ensure_default_data(cfg)
         from nomad_jax.data.pipeline import check_datasets

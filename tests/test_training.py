@@ -209,8 +209,8 @@ def test_refuses_non_empty_workdir(tmp_path, capsys):
     (["--init-from", "/no/such/model"], "/no/such/model"),
 ])
 def test_a_bad_start_is_one_line_and_leaves_nothing(minisim_tiny, tmp_path, capsys, args, message):
-    """Typos and bad inputs fail in one line naming the flag or key, and a failed start writes nothing
-    (so the retry is not refused as 'not empty')."""
+    """Typos and bad inputs fail in one line naming the flag or key, and a failed start writes nothing,
+    not even the workdir (so the retry is not refused as 'not empty')."""
     from nomad_jax.train import main
 
     wd = tmp_path / "run"
@@ -218,7 +218,7 @@ def test_a_bad_start_is_one_line_and_leaves_nothing(minisim_tiny, tmp_path, caps
     assert main(base + args) == 2
     err = capsys.readouterr().err
     assert message in err and len(err.strip().splitlines()) == 1, err
-    assert not wd.exists() or not any(wd.iterdir()), sorted(wd.iterdir())
+    assert not wd.exists(), sorted(wd.iterdir())
 
 
 def test_workdir_that_is_a_file_is_refused(tmp_path, capsys):
