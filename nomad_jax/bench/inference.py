@@ -1,4 +1,5 @@
 """python -m nomad_jax.bench inference [--preset nomad] [--runs 30] [--checkpoint DIR] [--onnx DIR|auto|none]
+                                      [--scaling]
 
 Latency of one robot tick, batch 1, median over runs after warm-up, for JAX on this CPU and for the
 ONNX export on ONNX Runtime (CPU execution provider), through the same `Policy`:
@@ -7,6 +8,8 @@ ONNX export on ONNX Runtime (CPU execution provider), through the same `Policy`:
   steps for 8 samples toward the chosen subgoal.
 Random weights of the preset unless --checkpoint is given (latency does not depend on the values).
 `--onnx auto` exports the same weights once into runs/bench/ (a few minutes) and reuses that export.
+`--scaling` adds how the JAX ticks grow: navigation against the number of goal candidates, exploration
+against the samples K and the denoising steps (one compile per point).
 """
 
 from __future__ import annotations
@@ -43,6 +46,32 @@ def _ticks(policy, runs: int) -> dict[str, float]:
             "navigate_tick_10_goals_ms": _median_ms(lambda: policy.navigate(frames[:10]), runs)}
 
 
+SCALING_POINTS = (1, 2, 4, 8, 16, 32)
+STEP_POINTS = (1, 2, 5, 10)  # of the 10 noise levels NoMaD trains on
+
+
+def _scaling(model_dir: Path, runs: int) -> dict[str, dict[int, float]]:
+    """Median tick ms by goal candidates (navigation, defaults otherwise), by samples and by denoising
+    steps (exploration)."""
+    from nomad_jax.runtime.policy import Policy
+
+    rng = np.random.default_rng(0)
+    frames = [rng.integers(0, 255, (120, 160, 3), np.uint8) for _ in range(max(SCALING_POINTS))]
+
+    def ready(policy):
+        for f in frames[:6]:
+            policy.observe(f)
+        return policy
+
+    base = ready(Policy.from_checkpoint(model_dir))
+    return {"navigate_tick_ms_by_goals": {m: _median_ms(lambda m=m: base.navigate(frames[:m]), runs)
+                                          for m in SCALING_POINTS},
+            "explore_tick_ms_by_samples": {k: _median_ms(ready(Policy.from_checkpoint(model_dir, num_samples=k)).explore,
+                                                         runs) for k in SCALING_POINTS},
+            "explore_tick_ms_by_steps": {n: _median_ms(ready(Policy.from_checkpoint(
+                model_dir, num_inference_steps=n)).explore, runs) for n in STEP_POINTS}}
+
+
 def _model_dir(args) -> Path:
     if args.checkpoint:
         return Path(args.checkpoint)
@@ -60,6 +89,7 @@ def main(argv=None) -> None:
     ap.add_argument("--checkpoint")
     ap.add_argument("--onnx", default="auto", help="an export directory, 'auto' (export once) or 'none'")
     ap.add_argument("--runs", type=int, default=30)
+    ap.add_argument("--scaling", action="store_true", help="also tick time against goals, samples and steps")
     args = ap.parse_args(argv)
 
     import jax
@@ -71,6 +101,8 @@ def main(argv=None) -> None:
     result = {"benchmark": "inference", "preset": args.preset, "samples": policy.k,
               "denoising_steps": policy.n_steps, "runs": args.runs,
               f"jax_{jax.default_backend()}": _ticks(policy, args.runs)}
+    if args.scaling:
+        result[f"jax_{jax.default_backend()}_scaling"] = _scaling(model_dir, args.runs)
     onnx_dir = None if args.onnx == "none" else Path(args.onnx)
     if args.onnx == "auto":
         onnx_dir = Path("runs/bench") / f"onnx-{Path(args.checkpoint).name if args.checkpoint else args.preset}"

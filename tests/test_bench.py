@@ -1,0 +1,33 @@
+"""The benchmarks' contract: standard output is exactly one JSON object, holding what was measured."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+
+def _bench(*args) -> dict:
+    r = subprocess.run([sys.executable, "-m", "nomad_jax.bench", *args], capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr[-2000:]
+    return json.loads(r.stdout)  # the whole of stdout: one object, nothing before or after it
+
+
+@pytest.mark.slow
+def test_bench_train_reports_growth_with_batch_size():
+    out = _bench("train", "--preset", "tiny", "--batch-size", "4", "8", "--steps", "2")
+    assert [r["batch_size"] for r in out["by_batch_size"]] == [4, 8] and out["compute_dtype"] == "float32"
+    for r in out["by_batch_size"]:
+        assert r["samples_per_s"] > 0 and r["xla_gflop_per_step"] > 0 and r["xla_temp_mb"] > 0
+    assert out["by_batch_size"][1]["xla_gflop_per_step"] > out["by_batch_size"][0]["xla_gflop_per_step"]
+    assert not any("reference" in k for k in out)  # only what it measured
+
+
+@pytest.mark.slow
+def test_bench_inference_reports_how_the_ticks_grow():
+    out = _bench("inference", "--preset", "tiny", "--onnx", "none", "--runs", "2", "--scaling")
+    grow = out["jax_cpu_scaling"]
+    assert list(grow["navigate_tick_ms_by_goals"]) == ["1", "2", "4", "8", "16", "32"]
+    assert list(grow["explore_tick_ms_by_samples"]) == ["1", "2", "4", "8", "16", "32"]
+    assert list(grow["explore_tick_ms_by_steps"]) == ["1", "2", "5", "10"]
+    assert all(v > 0 for table in grow.values() for v in table.values())
