@@ -227,14 +227,19 @@ def test_depthwise_implementations_agree():
 
     x = jax.random.normal(jax.random.key(0), (2, 12, 12, 8))
     for k, s in ((3, 1), (3, 2), (5, 2), (5, 1)):
-        shift, conv = DepthwiseConv2D(k, s, "shift"), DepthwiseConv2D(k, s, "conv")
-        p = shift.init(jax.random.key(1), x)
-        np.testing.assert_allclose(shift.apply(p, x), conv.apply(p, x), atol=1e-5)
         # the shifted form's hand-written backward: the same gradients as autodiff of the grouped conv
-        w = jax.random.normal(jax.random.key(2), conv.apply(p, x).shape)
-        grads = [jax.grad(lambda p, x, m=m: jnp.sum(m.apply(p, x) * w), argnums=(0, 1))(p, x) for m in (shift, conv)]
-        for a, b in zip(jax.tree.leaves(grads[0]), jax.tree.leaves(grads[1])):
-            np.testing.assert_allclose(a, b, atol=1e-4, rtol=1e-5)
+        _assert_same_function(DepthwiseConv2D(k, s, "shift"), DepthwiseConv2D(k, s, "conv"), x)
+
+
+def _assert_same_function(a, b, x):
+    """Modules `a` and `b` (the same parameters) agree on `x` in outputs and in the gradients of a random
+    projection of them, with respect to the parameters and to `x`."""
+    p = a.init(jax.random.key(1), x)
+    np.testing.assert_allclose(a.apply(p, x), b.apply(p, x), atol=1e-5)
+    w = jax.random.normal(jax.random.key(2), a.apply(p, x).shape)
+    grads = [jax.grad(lambda p, x, m=m: jnp.sum(m.apply(p, x) * w), argnums=(0, 1))(p, x) for m in (a, b)]
+    for ga, gb in zip(jax.tree.leaves(grads[0]), jax.tree.leaves(grads[1])):
+        np.testing.assert_allclose(ga, gb, atol=1e-4, rtol=1e-5)
 
 
 def test_conv_implementations_agree():
@@ -252,13 +257,7 @@ def test_conv_implementations_agree():
     cases += [(lambda i: MatmulConv1D(4, 5, 1, (2, 2), impl=i), x1), (lambda i: MatmulConv1D(4, 3, 2, (1, 1), impl=i), x1),
               (lambda i: MatmulConvTranspose1D(4, 4, 2, 1, impl=i), x1)]
     for make, x in cases:
-        mm, conv = make("matmul"), make("conv")
-        p = mm.init(jax.random.key(2), x)
-        np.testing.assert_allclose(mm.apply(p, x), conv.apply(p, x), atol=1e-5)
-        w = jax.random.normal(jax.random.key(3), mm.apply(p, x).shape)
-        grads = [jax.grad(lambda p, x, m=m: jnp.sum(m.apply(p, x) * w), argnums=(0, 1))(p, x) for m in (mm, conv)]
-        for a, b in zip(jax.tree.leaves(grads[0]), jax.tree.leaves(grads[1])):
-            np.testing.assert_allclose(a, b, atol=1e-4, rtol=1e-5)
+        _assert_same_function(make("matmul"), make("conv"), x)
     with pytest.raises(ValueError, match="conv_impl='cudnn'"):
         get_model_config("tiny", conv_impl="cudnn")
     # every conv of the model takes the setting: one native convolution per conv kernel with "conv" (the
