@@ -50,9 +50,9 @@ SCALING_POINTS = (1, 2, 4, 8, 16, 32)
 STEP_POINTS = (1, 2, 5, 10)  # of the 10 noise levels NoMaD trains on
 
 
-def _scaling(model_dir: Path, runs: int) -> dict[str, dict[int, float]]:
-    """Median tick ms by goal candidates (navigation, defaults otherwise), by samples and by denoising
-    steps (exploration)."""
+def _scaling(policy, model_dir: Path, runs: int) -> dict[str, dict[int, float]]:
+    """Median tick ms by goal candidates (navigation with `policy`, whose context `_ticks` filled), by
+    samples and by denoising steps (exploration, a policy of `model_dir` per point)."""
     from nomad_jax.runtime.policy import Policy
 
     rng = np.random.default_rng(0)
@@ -63,8 +63,7 @@ def _scaling(model_dir: Path, runs: int) -> dict[str, dict[int, float]]:
             policy.observe(f)
         return policy
 
-    base = ready(Policy.from_checkpoint(model_dir))
-    return {"navigate_tick_ms_by_goals": {m: _median_ms(lambda m=m: base.navigate(frames[:m]), runs)
+    return {"navigate_tick_ms_by_goals": {m: _median_ms(lambda m=m: policy.navigate(frames[:m]), runs)
                                           for m in SCALING_POINTS},
             "explore_tick_ms_by_samples": {k: _median_ms(ready(Policy.from_checkpoint(model_dir, num_samples=k)).explore,
                                                          runs) for k in SCALING_POINTS},
@@ -102,7 +101,7 @@ def main(argv=None) -> None:
               "denoising_steps": policy.n_steps, "runs": args.runs,
               f"jax_{jax.default_backend()}": _ticks(policy, args.runs)}
     if args.scaling:
-        result[f"jax_{jax.default_backend()}_scaling"] = _scaling(model_dir, args.runs)
+        result[f"jax_{jax.default_backend()}_scaling"] = _scaling(policy, model_dir, args.runs)
     onnx_dir = None if args.onnx == "none" else Path(args.onnx)
     if args.onnx == "auto":
         onnx_dir = Path("runs/bench") / f"onnx-{Path(args.checkpoint).name if args.checkpoint else args.preset}"

@@ -46,9 +46,7 @@ class DepthwiseConv2D(nn.Module):
     def __call__(self, x: jax.Array) -> jax.Array:
         k, s, c = self.kernel_size, self.strides, x.shape[-1]
         kernel = self.param("kernel", nn.initializers.lecun_normal(), (k, k, 1, c))
-        impl = self.impl
-        if impl == "auto":
-            impl = "shift" if jax.default_backend() == "cpu" else "conv"
+        impl = backend_form(self.impl, cpu="shift", accelerator="conv")
         if impl == "conv":
             return jax.lax.conv_general_dilated(
                 x, kernel.astype(x.dtype), (s, s), "SAME",
@@ -73,12 +71,17 @@ def _patches(x: jax.Array, k: int, s: int) -> list[jax.Array]:
                           (1, s, s, 1)) for i in range(k) for j in range(k)]
 
 
+def backend_form(impl: str, cpu: str, accelerator: str) -> str:
+    """`impl` as given, or for "auto" the `cpu` form on XLA:CPU and the `accelerator` form elsewhere."""
+    return (cpu if jax.default_backend() == "cpu" else accelerator) if impl == "auto" else impl
+
+
 def conv_impl(impl: str) -> str:
     """"matmul" or "conv" for ModelConfig.conv_impl: "auto" is the matmul form on XLA:CPU only, the native
     convolution on the accelerators (whose convolution kernels are what they are tuned for)."""
     if impl not in CONV_IMPLS:
         raise ValueError(f"conv_impl={impl!r}: must be one of {', '.join(CONV_IMPLS)}")
-    return ("matmul" if jax.default_backend() == "cpu" else "conv") if impl == "auto" else impl
+    return backend_form(impl, cpu="matmul", accelerator="conv")
 
 
 class MatmulConv2D(nn.Module):

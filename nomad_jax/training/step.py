@@ -14,7 +14,7 @@ value does not depend on how many devices or processes share it:
 from __future__ import annotations
 
 import dataclasses
-import logging
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -86,9 +86,9 @@ def compute_dtype(cfg: TrainConfig) -> str:
     """The activations' dtype `cfg.compute_dtype` names; "auto" is bfloat16 on the accelerators only."""
     cpu = jax.default_backend() == "cpu"
     if cfg.compute_dtype == "bfloat16" and cpu:
-        logging.getLogger(__name__).warning(
+        warnings.warn(  # shown once per calling line, however many objectives a run builds
             "compute_dtype=bfloat16 on CPU: XLA:CPU runs it no faster than float32, and its LLVM backend can "
-            "abort compiling bf16 programs at full optimisation ('LLVM ERROR: Cannot select ... bf16')")
+            "abort compiling bf16 programs at full optimisation ('LLVM ERROR: Cannot select ... bf16')", stacklevel=2)
     if cfg.compute_dtype != "auto":
         return cfg.compute_dtype
     return "float32" if cpu else "bfloat16"
