@@ -13,6 +13,10 @@ import pytest
 from nomad_jax.training.config import get_train_config
 from nomad_jax.training.state import ema_decay, lr_schedule
 
+# The tiny preset's leaves are at most 32768 elements, under the default FSDP threshold; the sharding
+# tests lower it so a dozen leaves are sharded.
+TINY_SHARDED = 4096
+
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -155,7 +159,7 @@ def test_checkpoint_restores_on_another_device_count(tmp_path):
         from nomad_jax.training.config import get_train_config
         from nomad_jax.training.mesh import make_mesh
         from nomad_jax.training.state import abstract_state, create_state
-        cfg = get_train_config("tiny", fsdp=2)
+        cfg = get_train_config("tiny", fsdp=2, fsdp_min_size={TINY_SHARDED})
         fresh, shardings = create_state(cfg, make_mesh(cfg.fsdp))
         ckpt = Checkpointer("{tmp_path}")
         _, got, _ = ckpt.restore(abstract_state(fresh, shardings))
@@ -337,7 +341,7 @@ def test_fsdp_mesh_agrees_with_one_device(one_process, tmp_path):
     """Parameters and optimizer state sharded over an fsdp axis (a 4 x 2 mesh of simulated CPU devices,
     the batch split over all 8) train like replicated parameters on one device; the largest leaves
     really are sharded."""
-    fsdp = _distributed_check(tmp_path / "fsdp.json", "--cpu-devices", "8", "--fsdp", "2")
+    fsdp = _distributed_check(tmp_path / "fsdp.json", "--cpu-devices", "8", "--fsdp", "2", f"fsdp_min_size={TINY_SHARDED}")
     assert (fsdp["devices"], fsdp["fsdp"], one_process["sharded_param_leaves"]) == (8, 2, 0)
     assert fsdp["sharded_param_leaves"] >= 4
     np.testing.assert_allclose(one_process["loss"], fsdp["loss"], rtol=1e-5)

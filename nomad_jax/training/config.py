@@ -43,6 +43,8 @@ class TrainConfig:
     # "auto": bfloat16 on GPU/TPU, float32 on CPU, where XLA runs bf16 matmuls no faster (docs/performance.md).
     compute_dtype: str = "auto"
     fsdp: int = 1  # devices per parameter shard (1: replicate parameters)
+    # With fsdp > 1, leaves of fewer elements stay replicated: all-gathering them costs more than storing them.
+    fsdp_min_size: int = 2**16
     seed: int = 0
     log_every: int = 50
     eval_every: int = 1000
@@ -61,7 +63,7 @@ class TrainConfig:
 
     def __post_init__(self):
         positive = ("batch_size", "steps", "log_every", "eval_every", "eval_batches", "checkpoint_every",
-                    "keep_checkpoints", "fsdp", "sim_eval_episodes")
+                    "keep_checkpoints", "fsdp", "fsdp_min_size", "sim_eval_episodes")
         bad = [f"{k}={getattr(self, k)!r} (must be an integer >= 1)" for k in positive
                if not (isinstance(getattr(self, k), int) and getattr(self, k) >= 1)]
         if not (isinstance(self.lr, (int, float)) and math.isfinite(self.lr) and self.lr > 0):

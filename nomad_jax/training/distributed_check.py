@@ -1,5 +1,5 @@
 """python -m nomad_jax.training.distributed_check [--coordinator-address H:P --num-processes N --process-id I]
-       [--preset tiny] [--steps 2] [--fsdp F] [--cpu-devices D] [--out FILE]
+       [--preset tiny] [--steps 2] [--fsdp F] [--cpu-devices D] [--out FILE] [KEY=VALUE ...]
 
 A cluster smoke test: every process contributes its rows of one fixed synthetic global batch, and the
 job runs real train steps on the global mesh. The losses must equal a single-process run's, which is
@@ -27,6 +27,7 @@ def parse_args(argv=None):
     ap.add_argument("--out")
     ap.add_argument("--watchdog", type=float, default=0,
                     help="seconds after which every thread's stack is dumped to stderr and the process exits (status 1)")
+    ap.add_argument("overrides", nargs="*", help="dotted key=value on the preset, e.g. fsdp_min_size=4096")
     return ap.parse_args(argv)
 
 
@@ -67,11 +68,13 @@ def main(argv=None) -> int:
         faulthandler.dump_traceback_later(args.watchdog, exit=True)
     if args.cpu_devices:
         jax.config.update("jax_num_cpu_devices", args.cpu_devices)
-    from nomad_jax.training.config import get_train_config
+    from nomad_jax.cli import parse_overrides
+    from nomad_jax.training.config import apply_overrides, get_train_config
     from nomad_jax.training.processes import init_distributed
 
     init_distributed(args.coordinator_address, args.num_processes, args.process_id)
-    cfg = get_train_config(args.preset, **({} if args.fsdp is None else {"fsdp": args.fsdp}))
+    over = parse_overrides(args.overrides) | ({} if args.fsdp is None else {"fsdp": args.fsdp})
+    cfg = apply_overrides(get_train_config(args.preset), over)
     out = run_check(cfg, args.steps)
     if jax.process_index() == 0:
         text = json.dumps(out)

@@ -30,8 +30,9 @@ def replicated(mesh) -> NamedSharding:
     return NamedSharding(mesh, P())
 
 
-def param_sharding(mesh, shapes, min_size: int = 2**16):
-    """FSDP: shard each large leaf along its largest dimension divisible by the fsdp axis; else replicate."""
+def param_sharding(mesh, shapes, min_size: int):
+    """FSDP: shard each leaf of at least `min_size` elements along its largest dimension divisible by the
+    fsdp axis; replicate the rest."""
     n = mesh.shape[FSDP]
 
     def spec(x):

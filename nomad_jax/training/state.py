@@ -89,20 +89,20 @@ def create_state(cfg: TrainConfig, mesh) -> tuple[TrainState, TrainState]:
     `make_optimizer(cfg)` state) created sharded by jit(init) from its `eval_shape`."""
     tx = make_optimizer(cfg)
     host = initial_params(cfg)
-    p_shard = param_sharding(mesh, host)
+    p_shard = param_sharding(mesh, host, cfg.fsdp_min_size)
     params = jax.tree.map(lambda x, s: jax.make_array_from_callback(x.shape, s, lambda i: x[i]), host, p_shard)
     key = jax.random.key_data(jax.random.key(cfg.seed))
 
     def init(p):
         return TrainState(jnp.zeros((), jnp.int32), p, jax.tree.map(jnp.copy, p), tx.init(p), key)
 
-    shardings = state_shardings(jax.eval_shape(init, params), mesh)
+    shardings = state_shardings(jax.eval_shape(init, params), mesh, cfg.fsdp_min_size)
     return jax.jit(init, out_shardings=shardings)(params), shardings
 
 
-def state_shardings(abstract: TrainState, mesh) -> TrainState:
-    p = param_sharding(mesh, abstract.params)
-    opt = jax.tree.map(lambda x: param_sharding(mesh, x) if x.ndim else replicated(mesh), abstract.opt_state)
+def state_shardings(abstract: TrainState, mesh, min_size: int) -> TrainState:
+    p = param_sharding(mesh, abstract.params, min_size)
+    opt = jax.tree.map(lambda x: param_sharding(mesh, x, min_size) if x.ndim else replicated(mesh), abstract.opt_state)
     return TrainState(replicated(mesh), p, p, opt, replicated(mesh))
 
 
