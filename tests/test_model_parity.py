@@ -50,6 +50,33 @@ def test_goal_hidden_context_ignores_goal(reference_model, model_cases):
     assert (np.abs(encode(v, obs, goal, shown) - encode(v, obs, other, shown)).max(axis=1) > 1e-3).all()  # used
 
 
+@pytest.mark.parametrize("readout", ["mean", "goal_plus_mean"])
+def test_undirected_encoding_skips_the_goal_encoder_and_equals_a_hidden_goal(tiny_model, readout):
+    """`encode_undirected` (the exploration tick) gives the goal-hidden c_t of `encode` for any goal image,
+    through the transformer layers, and never reads the goal encoder's parameters."""
+    import dataclasses
+
+    cfg, v = tiny_model
+    cfg = dataclasses.replace(cfg, readout=readout)
+    assert cfg.num_layers > 0
+    h, w = cfg.image_size
+    rng = np.random.default_rng(4)
+    obs = rng.normal(size=(2, cfg.num_frames, h, w, 3)).astype(np.float32)
+    goal = rng.normal(size=(2, h, w, 3)).astype(np.float32) * 3
+    model = NoMaD(cfg)
+    params = v["params"]
+    without_goal_encoder = {**params, "vision_encoder": {k: p for k, p in params["vision_encoder"].items()
+                                                         if k not in ("goal_encoder", "compress_goal_enc")}}
+
+    @jax.jit
+    def both(o, g):
+        hidden = model.apply(v, o, g, jnp.ones(2, bool), method=NoMaD.encode)
+        return hidden, model.apply({"params": without_goal_encoder}, o, method=NoMaD.encode_undirected)
+
+    hidden, undirected = both(obs, goal)
+    np.testing.assert_allclose(undirected, hidden, rtol=1e-6, atol=1e-6)
+
+
 def test_goal_readout_is_the_goal_token_when_shown_and_the_mean_when_hidden(tiny_model):
     """`readout="goal"` (the sim recipe): same parameters as the reference's mean readout; goal hidden,
     the two readouts agree (the mean over the observation tokens), goal shown they differ, and the

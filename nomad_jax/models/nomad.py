@@ -62,6 +62,12 @@ class NoMaD(nn.Module):
         current = jnp.broadcast_to(obs[:, -1], (m,) + obs.shape[2:])
         return enc.fuse(tok, current, goals, jnp.zeros((m,), bool) if goal_mask is None else goal_mask)
 
+    def encode_undirected(self, obs: jax.Array) -> jax.Array:
+        """obs (B, T, H, W, 3) -> c_t (B, D) with the goal hidden, without running the goal encoder;
+        equals `encode` with goal_mask=True for any goal image."""
+        b = obs.shape[0]
+        return self.vision_encoder.fuse(self.vision_encoder.obs_tokens(obs), obs[:, -1], None, jnp.ones((b,), bool))
+
     def predict_noise(self, noisy_actions: jax.Array, timesteps: jax.Array, context: jax.Array) -> jax.Array:
         """noisy_actions (B, T, 2) normalised deltas, timesteps (B,) or scalar int, context (B, D) -> eps (B, T, 2)."""
         return self.noise_pred_net(noisy_actions, timesteps, context)

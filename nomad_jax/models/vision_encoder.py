@@ -71,13 +71,20 @@ class VisionEncoder(nn.Module):
         tok = self.compress_obs_enc(self.obs_encoder(obs.reshape((b * t,) + obs.shape[2:]), train))
         return tok.reshape(b, t, -1)
 
-    def fuse(self, obs_tok: jax.Array, current: jax.Array, goal: jax.Array, goal_mask: jax.Array,
+    def fuse(self, obs_tok: jax.Array, current: jax.Array, goal: jax.Array | None, goal_mask: jax.Array,
              train: bool = False) -> jax.Array:
-        """Observation tokens (B, T, D) + current frame and goal (B, H, W, 3) -> c_t (B, D)."""
+        """Observation tokens (B, T, D) + current frame and goal (B, H, W, 3) -> c_t (B, D).
+
+        `goal=None` (with every goal hidden) skips the goal encoder: a hidden goal token is masked as a
+        key and left out of the readout, so its value never reaches c_t, and zeros stand in for it.
+        """
         cfg = self.config
         b, t = obs_tok.shape[:2]
-        # Goal-fusion token: current frame and goal stacked on channels (current first).
-        goal_tok = self.compress_goal_enc(self.goal_encoder(jnp.concatenate([current, goal], axis=-1), train))[:, None]
+        if goal is None:
+            goal_tok = jnp.zeros((b, 1, obs_tok.shape[-1]), obs_tok.dtype)
+        else:  # goal-fusion token: current frame and goal stacked on channels (current first)
+            goal_tok = self.compress_goal_enc(self.goal_encoder(jnp.concatenate([current, goal], axis=-1), train))
+            goal_tok = goal_tok[:, None]
         tokens = jnp.concatenate([obs_tok, goal_tok], axis=1)
         tokens = tokens + cfg.position_scale * sinusoidal_table(t + 1, cfg.encoding_size)[None].astype(tokens.dtype)
         goal_mask = jnp.asarray(goal_mask, bool).reshape(b)

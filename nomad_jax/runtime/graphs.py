@@ -35,6 +35,12 @@ def encoder_fn(config: ModelConfig) -> Callable:
     return encode
 
 
+def undirected_fn(config: ModelConfig) -> Callable:
+    """(params, obs) -> context (1, D) with the goal hidden; the goal encoder is not run (exploration)."""
+    model = NoMaD(config)
+    return lambda params, obs: model.apply(params, to_model_input(obs), method=NoMaD.encode_undirected)
+
+
 def sampler_fn(config: ModelConfig, num_inference_steps: int | None = None, unroll: bool = False) -> Callable:
     """(params, context (1, D), init_noise, step_noise) -> x_0: the reverse chain for K samples of one context."""
     model, ddpm = NoMaD(config), DDPM(config.num_diffusion_iters)
@@ -51,12 +57,16 @@ def num_steps(config: ModelConfig, num_inference_steps: int | None = None) -> in
     return len(DDPM(config.num_diffusion_iters).timesteps(num_inference_steps))
 
 
-def jit_graphs(enc: Callable, samp: Callable) -> tuple[Callable, Callable, Callable]:
-    """`jax.jit` of the encoder, the sampler and `explore` (encode with the goal hidden, then sample)."""
+def jit_graphs(enc: Callable, samp: Callable, undirected: Callable | None = None) -> tuple[Callable, Callable, Callable]:
+    """`jax.jit` of the encoder, the sampler and `explore(params, obs, init, z)`: the goal-hidden context
+    (`undirected(params, obs)`, by default the encoder on a blank goal), then the samples."""
 
-    def explore(params, obs, goal, init, z):
-        c, _ = enc(params, obs, goal, jnp.ones((1,), bool))
-        return samp(params, c, init, z)
+    def blank_goal(params, obs):
+        goal = jnp.zeros((1,) + obs.shape[2:], obs.dtype)
+        return enc(params, obs, goal, jnp.ones((1,), bool))[0]
+
+    def explore(params, obs, init, z):
+        return samp(params, (undirected or blank_goal)(params, obs), init, z)
 
     return jax.jit(enc), jax.jit(samp), jax.jit(explore)
 
@@ -66,7 +76,7 @@ def model_graphs(config: ModelConfig, num_inference_steps: int | None = None) ->
     """The jitted graphs of one model, shared by every `JaxGraphs` of it in the process: the weights are an
     argument, so a second policy of the same model (periodic closed-loop evaluation, a benchmark's
     episodes, tests) reuses the programs compiled for the first instead of tracing and compiling again."""
-    return jit_graphs(encoder_fn(config), sampler_fn(config, num_inference_steps))
+    return jit_graphs(encoder_fn(config), sampler_fn(config, num_inference_steps), undirected_fn(config))
 
 
 class JaxGraphs:
@@ -94,8 +104,7 @@ class JaxGraphs:
 
     def explore(self, obs: np.ndarray, init: np.ndarray, z: np.ndarray) -> np.ndarray:
         """Encode (goal hidden) and sample in one compiled call."""
-        h, w = self.config.image_size
-        return np.asarray(self._explore(self.params, obs, np.zeros((1, h, w, 3), np.uint8), init, z))
+        return np.asarray(self._explore(self.params, obs, init, z))
 
 
 class StableHLOGraphs(JaxGraphs):
