@@ -80,7 +80,7 @@ class DDPM:
 
     def sample(self, eps_fn: EpsFn, init_noise: jax.Array, step_noise: jax.Array | None = None, *,
                num_inference_steps: int | None = None, method: str = "ddpm", eta: float = 0.0,
-               unroll: bool = False) -> jax.Array:
+               unroll: bool = False, step_inputs=None) -> jax.Array:
         """Runs the reverse chain from x_K = init_noise (B, T, A) and returns x_0 (normalised deltas).
 
         step_noise: (n, B, T, A), z for each reverse step in order (ignored where sigma = 0; may be None
@@ -88,6 +88,8 @@ class DDPM:
         than training steps (`num_inference_steps < num_train_steps`); DDPM with fewer steps uses the
         strided posterior of diffusers' DDPMScheduler. `unroll=True` traces the steps as straight-line code
         instead of one `lax.scan` (for exporters and runtimes without a loop op, e.g. ONNX -> TensorRT).
+        `step_inputs`: a pytree of arrays with one row per reverse step, computed before the loop; the
+        step's row is passed as `eps_fn(x, t, row)`.
         """
         if method not in ("ddpm", "ddim"):
             raise ValueError(f"unknown sampling method {method!r}")
@@ -102,9 +104,9 @@ class DDPM:
             raise ValueError(f"step_noise has shape {step_noise.shape}, expected {(len(ts),) + init_noise.shape}")
 
         def body(x, inp):
-            t, c, z = inp
+            t, c, z, s = inp
             sa, s1a, c0, ct, sigma = c[0], c[1], c[2], c[3], c[4]
-            eps = eps_fn(x, t)
+            eps = eps_fn(x, t) if s is None else eps_fn(x, t, s)
             x0 = (x - s1a * eps) / sa
             if self.clip_sample:
                 x0 = jnp.clip(x0, -self.clip_range, self.clip_range)
@@ -118,7 +120,7 @@ class DDPM:
         if unroll:
             x = init_noise
             for i, t in enumerate(ts):
-                x, _ = body(x, (jnp.int32(t), coefs[i], step_noise[i]))
+                x, _ = body(x, (jnp.int32(t), coefs[i], step_noise[i], jax.tree.map(lambda a: a[i], step_inputs)))
             return x
-        x, _ = jax.lax.scan(body, init_noise, (jnp.asarray(ts), coefs, step_noise))
+        x, _ = jax.lax.scan(body, init_noise, (jnp.asarray(ts), coefs, step_noise, step_inputs))
         return x

@@ -23,6 +23,20 @@ def test_matches_reference(ours, model_cases, name, tol):
     assert err < tol, f"{name}: max abs error {err:.3g} >= {tol}"
 
 
+def test_robot_sampler_equals_the_step_by_step_chain(reference_model, model_cases):
+    """The runtime's sampler (the condition's biases computed for every step before the loop, one context
+    for K samples; scanned and unrolled) gives the chain of `predict_noise` calls to 1e-5."""
+    from nomad_jax.runtime.graphs import sampler_fn
+
+    cfg, v = reference_model
+    c = jnp.asarray(model_cases["encoder_out"][:1])
+    init, z = model_cases["sampling_init_noise"], model_cases["sampling_step_noise"]
+    want = programs(cfg)["sample"](v, jnp.broadcast_to(c, (init.shape[0], c.shape[1])), init, z)
+    for unroll in (False, True):
+        got = jax.jit(sampler_fn(cfg, unroll=unroll))(v, c, init, z)
+        np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-5)
+
+
 def test_fixture_covers_both_mask_values(model_cases):
     assert set(model_cases["goal_hidden"].tolist()) == {True, False}
 

@@ -72,6 +72,15 @@ class NoMaD(nn.Module):
         """noisy_actions (B, T, 2) normalised deltas, timesteps (B,) or scalar int, context (B, D) -> eps (B, T, 2)."""
         return self.noise_pred_net(noisy_actions, timesteps, context)
 
+    def noise_film(self, timesteps: jax.Array, context: jax.Array) -> tuple[jax.Array, ...]:
+        """timesteps (B,), context (B, D) -> the noise network's per-block biases (each (B, C)): the part of
+        `predict_noise` that does not depend on the noisy actions."""
+        return self.noise_pred_net.film(timesteps, context)
+
+    def predict_noise_with_film(self, noisy_actions: jax.Array, biases: tuple[jax.Array, ...]) -> jax.Array:
+        """noisy_actions (B, T, 2) + `noise_film`'s biases (each (B or 1, C)) -> eps (B, T, 2)."""
+        return self.noise_pred_net.denoise(noisy_actions, biases)
+
     def predict_distance(self, context: jax.Array) -> jax.Array:
         """context (B, D) -> predicted temporal distance (B,), in frames of the training data."""
         return self.dist_pred_net(context)

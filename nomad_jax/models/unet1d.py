@@ -46,54 +46,96 @@ class Conv1dBlock(nn.Module):
 
 
 class ConditionalResidualBlock1D(nn.Module):
-    """FiLM with bias only (cond_predict_scale=False): Mish -> Linear on the condition, added per channel."""
+    """FiLM with bias only (cond_predict_scale=False): Mish -> Linear on the condition, added per channel.
 
+    `film(cond)` is the condition's per-channel bias and `__call__(x, bias)` the block given it, so a
+    sampler computes every step's biases at once, before its denoising loop (they depend on the timestep
+    and the context only)."""
+
+    in_features: int
     features: int
     kernel_size: int
     groups: int
     impl: str = "auto"
 
-    @nn.compact
-    def __call__(self, x: jax.Array, cond: jax.Array) -> jax.Array:
-        """x (B, T, C_in), cond (B, cond_dim) -> (B, T, features)."""
-        h = Conv1dBlock(self.features, self.kernel_size, self.groups, self.impl, name="blocks_0")(x)
-        h = h + _dense(self.features, "cond_encoder_1")(mish(cond))[:, None, :]
-        h = Conv1dBlock(self.features, self.kernel_size, self.groups, self.impl, name="blocks_1")(h)
-        res = x if x.shape[-1] == self.features else _conv(self.features, 1, "residual_conv", self.impl)(x)
-        return h + res
+    def setup(self):
+        self.blocks_0 = Conv1dBlock(self.features, self.kernel_size, self.groups, self.impl)
+        self.cond_encoder_1 = _dense(self.features, None)
+        self.blocks_1 = Conv1dBlock(self.features, self.kernel_size, self.groups, self.impl)
+        if self.in_features != self.features:
+            self.residual_conv = _conv(self.features, 1, None, self.impl)
+
+    def film(self, cond: jax.Array) -> jax.Array:
+        """cond (..., cond_dim) -> bias (..., features)."""
+        return self.cond_encoder_1(mish(cond))
+
+    def __call__(self, x: jax.Array, bias: jax.Array) -> jax.Array:
+        """x (B, T, C_in), bias (B or 1, features) -> (B, T, features)."""
+        h = self.blocks_1(self.blocks_0(x) + bias[:, None, :])
+        return h + (x if self.in_features == self.features else self.residual_conv(x))
 
 
 class ConditionalUnet1D(nn.Module):
+    """sample (B, T, A), timestep, global_cond (B, D) -> predicted noise (B, T, A); as two halves,
+    `film(timestep, global_cond)` (every residual block's bias: what depends on the condition only) and
+    `denoise(sample, biases)`."""
+
     config: ModelConfig
 
-    @nn.compact
-    def __call__(self, sample: jax.Array, timestep: jax.Array, global_cond: jax.Array) -> jax.Array:
-        """sample (B, T, A), timestep (B,) or scalar int, global_cond (B, D) -> predicted noise (B, T, A)."""
+    def setup(self):
         cfg = self.config
         k, g, dims, impl = cfg.unet_kernel_size, cfg.unet_groups, cfg.down_dims, cfg.conv_impl
-        if sample.shape[1] % 2 ** (len(dims) - 1):
-            raise ValueError(f"horizon {sample.shape[1]} must be divisible by {2 ** (len(dims) - 1)}")
-        b = sample.shape[0]
-        t = jnp.broadcast_to(jnp.asarray(timestep), (b,))
-        emb = timestep_embedding(t, cfg.diffusion_step_embed_dim).astype(sample.dtype)  # keeps bf16 in bf16
-        emb = _dense(cfg.diffusion_step_embed_dim * 4, "diffusion_step_encoder_1")(emb)
-        emb = _dense(cfg.diffusion_step_embed_dim, "diffusion_step_encoder_3")(mish(emb))
-        cond = jnp.concatenate([emb, global_cond.astype(emb.dtype)], axis=-1)
-        res = lambda f, name: ConditionalResidualBlock1D(f, k, g, impl, name=name)  # noqa: E731
+        self.diffusion_step_encoder_1 = _dense(cfg.diffusion_step_embed_dim * 4, None)
+        self.diffusion_step_encoder_3 = _dense(cfg.diffusion_step_embed_dim, None)
+        blocks, c = [], cfg.action_dim  # (name, module) in the order the forward pass uses them
 
-        x, skips = sample, []
+        def res(name, c_in, f):
+            blocks.append((name, ConditionalResidualBlock1D(c_in, f, k, g, impl, name=name)))
+
         for lvl, d in enumerate(dims):
-            x = res(d, f"down_modules_{lvl}_1")(res(d, f"down_modules_{lvl}_0")(x, cond), cond)
-            skips.append(x)
-            if lvl < len(dims) - 1:
-                x = Downsample1d(d, impl, name=f"down_modules_{lvl}_2")(x)
-        x = res(dims[-1], "mid_modules_1")(res(dims[-1], "mid_modules_0")(x, cond), cond)
+            res(f"down_modules_{lvl}_0", c, d), res(f"down_modules_{lvl}_1", d, d)
+            c = d
+        res("mid_modules_0", c, c), res("mid_modules_1", c, c)
         for lvl, d in enumerate(reversed(dims[:-1])):
-            x = jnp.concatenate([x, skips.pop()], axis=-1)
-            x = res(d, f"up_modules_{lvl}_1")(res(d, f"up_modules_{lvl}_0")(x, cond), cond)
-            x = Upsample1d(d, impl, name=f"up_modules_{lvl}_2")(x)
-        x = Conv1dBlock(dims[0], k, g, impl, name="final_conv_0")(x)
-        return _conv(sample.shape[-1], 1, "final_conv_1", impl)(x)
+            res(f"up_modules_{lvl}_0", 2 * c, d), res(f"up_modules_{lvl}_1", d, d)
+            c = d
+        self.res_blocks = [m for _, m in blocks]
+        self.downsample = [Downsample1d(d, impl, name=f"down_modules_{lvl}_2") for lvl, d in enumerate(dims[:-1])]
+        self.upsample = [Upsample1d(d, impl, name=f"up_modules_{lvl}_2")
+                         for lvl, d in enumerate(reversed(dims[:-1]))]
+        self.final_conv_0 = Conv1dBlock(dims[0], k, g, impl)
+        self.final_conv_1 = _conv(cfg.action_dim, 1, None, impl)
+
+    def film(self, timestep: jax.Array, global_cond: jax.Array) -> tuple[jax.Array, ...]:
+        """timestep (B,) or scalar int, global_cond (B, D) -> one bias (B, C) per residual block."""
+        cfg = self.config
+        t = jnp.broadcast_to(jnp.asarray(timestep), global_cond.shape[:1])
+        emb = timestep_embedding(t, cfg.diffusion_step_embed_dim).astype(global_cond.dtype)  # keeps bf16 in bf16
+        emb = self.diffusion_step_encoder_3(mish(self.diffusion_step_encoder_1(emb)))
+        cond = jnp.concatenate([emb, global_cond], axis=-1)
+        return tuple(b.film(cond) for b in self.res_blocks)
+
+    def denoise(self, sample: jax.Array, biases: tuple[jax.Array, ...]) -> jax.Array:
+        """sample (B, T, A) + `film`'s biases (each (B or 1, C)) -> predicted noise (B, T, A)."""
+        levels = len(self.config.down_dims)
+        if sample.shape[1] % 2 ** (levels - 1):
+            raise ValueError(f"horizon {sample.shape[1]} must be divisible by {2 ** (levels - 1)}")
+        blocks = iter(zip(self.res_blocks, biases))
+        res = lambda x: (lambda b, bias: b(x, bias))(*next(blocks))  # noqa: E731
+        x, skips = sample, []
+        for lvl in range(levels):
+            x = res(res(x))
+            skips.append(x)
+            if lvl < levels - 1:
+                x = self.downsample[lvl](x)
+        x = res(res(x))
+        for lvl in range(levels - 1):
+            x = res(res(jnp.concatenate([x, skips.pop()], axis=-1)))
+            x = self.upsample[lvl](x)
+        return self.final_conv_1(self.final_conv_0(x))
+
+    def __call__(self, sample: jax.Array, timestep: jax.Array, global_cond: jax.Array) -> jax.Array:
+        return self.denoise(sample, self.film(timestep, global_cond.astype(sample.dtype)))
 
 
 class Downsample1d(nn.Module):

@@ -45,10 +45,16 @@ def sampler_fn(config: ModelConfig, num_inference_steps: int | None = None, unro
     """(params, context (1, D), init_noise, step_noise) -> x_0: the reverse chain for K samples of one context."""
     model, ddpm = NoMaD(config), DDPM(config.num_diffusion_iters)
 
+    ts = ddpm.timesteps(num_inference_steps)
+
     def sample(params, context, init_noise, step_noise):
-        c = jnp.broadcast_to(context, (init_noise.shape[0], context.shape[-1]))
-        eps = lambda x, t: model.apply(params, x, t, c, method=NoMaD.predict_noise)  # noqa: E731
-        return ddpm.sample(eps, init_noise, step_noise, num_inference_steps=num_inference_steps, unroll=unroll)
+        # The condition's biases for every step at once (one row per step): they do not depend on x_t.
+        films = model.apply(params, jnp.asarray(ts), jnp.broadcast_to(context, (len(ts), context.shape[-1])),
+                            method=NoMaD.noise_film)
+        eps = lambda x, t, f: model.apply(params, x, tuple(b[None] for b in f),  # noqa: E731
+                                          method=NoMaD.predict_noise_with_film)
+        return ddpm.sample(eps, init_noise, step_noise, num_inference_steps=num_inference_steps, unroll=unroll,
+                           step_inputs=films)
 
     return sample
 
