@@ -63,18 +63,34 @@ def num_steps(config: ModelConfig, num_inference_steps: int | None = None) -> in
     return len(DDPM(config.num_diffusion_iters).timesteps(num_inference_steps))
 
 
+# XLA:CPU's YNNPACK fusions speed up the encoders' convolutions but slow down the sampler's small
+# matmuls (K x L = 64 rows): 46 -> 34 ms for the `nomad` sampler (docs/performance.md).
+_CPU_SAMPLER_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
+
+
+@functools.lru_cache(maxsize=1)
+def sampler_compiler_options() -> dict | None:
+    """XLA options the sampler is compiled with: YNNPACK off on CPU where this XLA has the option."""
+    if jax.default_backend() != "cpu":
+        return None
+    try:
+        jax.jit(lambda x: x + 1, compiler_options=_CPU_SAMPLER_OPTIONS).lower(1.0).compile()
+    except (ValueError, RuntimeError):  # an XLA without the option
+        return None
+    return _CPU_SAMPLER_OPTIONS
+
+
 def jit_graphs(enc: Callable, samp: Callable, undirected: Callable | None = None) -> tuple[Callable, Callable, Callable]:
-    """`jax.jit` of the encoder, the sampler and `explore(params, obs, init, z)`: the goal-hidden context
-    (`undirected(params, obs)`, by default the encoder on a blank goal), then the samples."""
+    """`jax.jit` of the encoder and the sampler, and `explore(params, obs, init, z)`: the goal-hidden
+    context (`undirected(params, obs)`, by default the encoder on a blank goal), then the samples; two
+    compiled calls, since the sampler is compiled with its own options."""
 
     def blank_goal(params, obs):
         goal = jnp.zeros((1,) + obs.shape[2:], obs.dtype)
         return enc(params, obs, goal, jnp.ones((1,), bool))[0]
 
-    def explore(params, obs, init, z):
-        return samp(params, (undirected or blank_goal)(params, obs), init, z)
-
-    return jax.jit(enc), jax.jit(samp), jax.jit(explore)
+    context, sample = jax.jit(undirected or blank_goal), jax.jit(samp, compiler_options=sampler_compiler_options())
+    return jax.jit(enc), sample, lambda params, obs, init, z: sample(params, context(params, obs), init, z)
 
 
 @functools.lru_cache(maxsize=16)
