@@ -125,7 +125,7 @@ class JaxGraphs:
         return np.asarray(self._sample(self.params, context, init, z))
 
     def explore(self, obs: np.ndarray, init: np.ndarray, z: np.ndarray) -> np.ndarray:
-        """Encode (goal hidden) and sample in one compiled call."""
+        """The goal-hidden context (the goal encoder skipped), then K samples from it."""
         return np.asarray(self._explore(self.params, obs, init, z))
 
 
