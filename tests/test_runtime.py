@@ -153,6 +153,37 @@ def test_explore_and_navigate_outputs(tiny_policy):
     np.testing.assert_allclose(d_pad, d, rtol=1e-5, atol=1e-6)
 
 
+def test_each_camera_frame_is_encoded_once_and_ticks_match_the_whole_encoder(tiny_model):
+    """Tick by tick with a new frame each (a robot's steady state), a policy that keeps each frame's
+    observation token encodes only the new frame, and its explore and navigate outputs equal those of a
+    policy encoding every context frame each tick; new weights drop the kept tokens."""
+    import jax
+
+    from nomad_jax.runtime.graphs import JaxGraphs
+
+    cfg, v = tiny_model
+    cached, whole = (Policy(JaxGraphs(cfg, v), num_samples=4, seed=3) for _ in range(2))
+    whole.graphs.caches_frames = False
+    encoded = []
+    frame_tokens = cached.graphs.frame_tokens
+    cached.graphs.frame_tokens = lambda f: (encoded.append(len(f)), frame_tokens(f))[1]
+    rng = np.random.default_rng(5)
+    goals = [rng.integers(0, 255, (120, 160, 3), np.uint8) for _ in range(3)]
+    for tick in range(7):
+        frame = rng.integers(0, 255, (120, 160, 3), np.uint8)
+        before = len(encoded)
+        outs = [(p.explore(frame), p.navigate(goals)) for p in (cached, whole)]
+        assert len(encoded) - before == 1  # the new frame only, also at the start (the repeated slots)
+        (e1, n1), (e2, n2) = outs
+        np.testing.assert_allclose(e1.trajectories, e2.trajectories, rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(n1.distances, n2.distances, rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(n1.trajectories, n2.trajectories, rtol=1e-5, atol=1e-5)
+    changed = jax.tree.map(lambda x: x * 1.5, v)
+    for p in (cached, whole):
+        p.graphs.update(changed)
+    np.testing.assert_allclose(cached.explore().trajectories, whole.explore().trajectories, rtol=1e-5, atol=1e-5)
+
+
 def test_medoid_choice_ignores_an_outlier():
     t = np.zeros((6, 8, 2))
     t[:, :, 0] = np.linspace(0.1, 0.8, 8)

@@ -2,11 +2,13 @@
                                       [--scaling]
 
 Latency of one robot tick, batch 1, median over runs after warm-up, for JAX on this CPU and for the
-ONNX export on ONNX Runtime (CPU execution provider), through the same `Policy`:
+ONNX export on ONNX Runtime (CPU execution provider), through the same `Policy`. A tick is what a robot
+runs at its control rate: one new camera frame (crop and resize included), then
 - exploration: encode the context (goal hidden) + 10 denoising steps for 8 samples;
 - navigation: encode against 10 candidate goal images (frames encoded once) + distances + 10 denoising
   steps for 8 samples toward the chosen subgoal.
-Random weights of the preset unless --checkpoint is given (latency does not depend on the values).
+On JAX the policy keeps each frame's observation token, so a tick encodes its new frame only (ONNX
+Runtime encodes the whole context every tick). Random weights of the preset unless --checkpoint is given (latency does not depend on the values).
 `--onnx auto` exports the same weights once into runs/bench/ (a few minutes) and reuses that export.
 `--scaling` adds how the JAX ticks grow: navigation against the number of goal candidates, exploration
 against the samples K and the denoising steps (one compile per point).
@@ -35,15 +37,24 @@ def _median_ms(fn, runs: int, warmup: int = 3) -> float:
     return round(float(np.median(times)) * 1e3, 2)
 
 
+def _camera(seed: int = 0):
+    """A new (120, 160, 3) camera frame per call, from a few random ones in turn."""
+    rng = np.random.default_rng(seed)
+    frames = [rng.integers(0, 255, (120, 160, 3), np.uint8) for _ in range(7)]
+    n = iter(range(10**9))
+    return lambda: frames[next(n) % len(frames)]
+
+
 def _ticks(policy, runs: int) -> dict[str, float]:
     rng = np.random.default_rng(0)
-    frames = [rng.integers(0, 255, (120, 160, 3), np.uint8) for _ in range(12)]
+    goals = [rng.integers(0, 255, (120, 160, 3), np.uint8) for _ in range(10)]
+    camera = _camera()
     policy.reset()
-    for f in frames[:6]:
-        policy.observe(f)
+    for _ in range(6):
+        policy.observe(camera())
     # PolicyOutput holds NumPy arrays: each tick is complete when it returns.
-    return {"explore_tick_ms": _median_ms(policy.explore, runs),
-            "navigate_tick_10_goals_ms": _median_ms(lambda: policy.navigate(frames[:10]), runs)}
+    return {"explore_tick_ms": _median_ms(lambda: policy.explore(camera()), runs),
+            "navigate_tick_10_goals_ms": _median_ms(lambda: policy.navigate(goals, camera()), runs)}
 
 
 SCALING_POINTS = (1, 2, 4, 8, 16, 32)
@@ -56,19 +67,20 @@ def _scaling(policy, model_dir: Path, runs: int) -> dict[str, dict[int, float]]:
     from nomad_jax.runtime.policy import Policy
 
     rng = np.random.default_rng(0)
-    frames = [rng.integers(0, 255, (120, 160, 3), np.uint8) for _ in range(max(SCALING_POINTS))]
+    goals = [rng.integers(0, 255, (120, 160, 3), np.uint8) for _ in range(max(SCALING_POINTS))]
+    camera = _camera()
 
-    def ready(policy):
-        for f in frames[:6]:
-            policy.observe(f)
-        return policy
+    def explore_ms(policy):
+        for _ in range(6):
+            policy.observe(camera())
+        return _median_ms(lambda: policy.explore(camera()), runs)
 
-    return {"navigate_tick_ms_by_goals": {m: _median_ms(lambda m=m: policy.navigate(frames[:m]), runs)
+    return {"navigate_tick_ms_by_goals": {m: _median_ms(lambda m=m: policy.navigate(goals[:m], camera()), runs)
                                           for m in SCALING_POINTS},
-            "explore_tick_ms_by_samples": {k: _median_ms(ready(Policy.from_checkpoint(model_dir, num_samples=k)).explore,
-                                                         runs) for k in SCALING_POINTS},
-            "explore_tick_ms_by_steps": {n: _median_ms(ready(Policy.from_checkpoint(
-                model_dir, num_inference_steps=n)).explore, runs) for n in STEP_POINTS}}
+            "explore_tick_ms_by_samples": {k: explore_ms(Policy.from_checkpoint(model_dir, num_samples=k))
+                                           for k in SCALING_POINTS},
+            "explore_tick_ms_by_steps": {n: explore_ms(Policy.from_checkpoint(model_dir, num_inference_steps=n))
+                                         for n in STEP_POINTS}}
 
 
 def _model_dir(args) -> Path:

@@ -55,18 +55,30 @@ class NoMaD(nn.Module):
         obs (1, T, H, W, 3), goals (M, H, W, 3), goal_mask (M,) (default: all shown) -> c (M, D); equals
         `encode` on obs tiled M times.
         """
+        return self.goals_from_tokens(self.vision_encoder.obs_tokens(obs), obs[:, -1], goals, goal_mask)
+
+    def frame_tokens(self, frames: jax.Array) -> jax.Array:
+        """frames (N, H, W, 3) -> observation tokens (N, D): each frame's own, whatever context it sits in
+        (the encoder works frame by frame), so a robot encodes each camera frame once."""
+        return self.vision_encoder.obs_tokens(frames[:, None])[:, 0]
+
+    def goals_from_tokens(self, tokens: jax.Array, current: jax.Array, goals: jax.Array,
+                          goal_mask: jax.Array | None = None) -> jax.Array:
+        """`encode_goals` from the context's tokens (1, T, D) and its newest frame current (1, H, W, 3)."""
         m = goals.shape[0]
-        enc = self.vision_encoder
-        tok = enc.obs_tokens(obs)
-        tok = jnp.broadcast_to(tok, (m,) + tok.shape[1:])
-        current = jnp.broadcast_to(obs[:, -1], (m,) + obs.shape[2:])
-        return enc.fuse(tok, current, goals, jnp.zeros((m,), bool) if goal_mask is None else goal_mask)
+        tok = jnp.broadcast_to(tokens, (m,) + tokens.shape[1:])
+        current = jnp.broadcast_to(current, (m,) + current.shape[1:])
+        mask = jnp.zeros((m,), bool) if goal_mask is None else goal_mask
+        return self.vision_encoder.fuse(tok, current, goals, mask)
 
     def encode_undirected(self, obs: jax.Array) -> jax.Array:
         """obs (B, T, H, W, 3) -> c_t (B, D) with the goal hidden, without running the goal encoder;
         equals `encode` with goal_mask=True for any goal image."""
-        b = obs.shape[0]
-        return self.vision_encoder.fuse(self.vision_encoder.obs_tokens(obs), obs[:, -1], None, jnp.ones((b,), bool))
+        return self.undirected_from_tokens(self.vision_encoder.obs_tokens(obs))
+
+    def undirected_from_tokens(self, tokens: jax.Array) -> jax.Array:
+        """`encode_undirected` from the context's tokens (B, T, D)."""
+        return self.vision_encoder.fuse(tokens, None, None, jnp.ones(tokens.shape[:1], bool))
 
     def predict_noise(self, noisy_actions: jax.Array, timesteps: jax.Array, context: jax.Array) -> jax.Array:
         """noisy_actions (B, T, 2) normalised deltas, timesteps (B,) or scalar int, context (B, D) -> eps (B, T, 2)."""

@@ -41,6 +41,23 @@ def undirected_fn(config: ModelConfig) -> Callable:
     return lambda params, obs: model.apply(params, to_model_input(obs), method=NoMaD.encode_undirected)
 
 
+def token_fns(config: ModelConfig) -> tuple[Callable, Callable, Callable]:
+    """The encoder split at the observation tokens, so a robot encodes each camera frame once:
+    tokens(params, frames uint8 (N, H, W, 3)) -> (N, D), one per frame;
+    goals(params, tokens (1, T, D), current uint8 (1, H, W, 3), goals (M, H, W, 3), goal_mask (M,))
+        -> (context (M, D), distance (M,)), as `encoder_fn` on the frames the tokens came from;
+    undirected(params, tokens (1, T, D)) -> context (1, D), as `undirected_fn`."""
+    model = NoMaD(config)
+
+    def goals(params, tokens, current, goal_frames, goal_mask):
+        c = model.apply(params, tokens, to_model_input(current), to_model_input(goal_frames), goal_mask,
+                        method=NoMaD.goals_from_tokens)
+        return c, model.apply(params, c, method=NoMaD.predict_distance)
+
+    return (lambda params, frames: model.apply(params, to_model_input(frames), method=NoMaD.frame_tokens), goals,
+            lambda params, tokens: model.apply(params, tokens, method=NoMaD.undirected_from_tokens))
+
+
 def sampler_fn(config: ModelConfig, num_inference_steps: int | None = None, unroll: bool = False) -> Callable:
     """(params, context (1, D), init_noise, step_noise) -> x_0: the reverse chain for K samples of one context."""
     model, ddpm = NoMaD(config), DDPM(config.num_diffusion_iters)
@@ -101,20 +118,48 @@ def model_graphs(config: ModelConfig, num_inference_steps: int | None = None) ->
     return jit_graphs(encoder_fn(config), sampler_fn(config, num_inference_steps), undirected_fn(config))
 
 
+@functools.lru_cache(maxsize=16)
+def model_token_graphs(config: ModelConfig) -> tuple[Callable, Callable, Callable]:
+    """`jax.jit` of `token_fns`, shared like `model_graphs`."""
+    return tuple(jax.jit(f) for f in token_fns(config))
+
+
 class JaxGraphs:
-    """The graphs compiled with `jax.jit` (once per input shape) over device-resident parameters."""
+    """The graphs compiled with `jax.jit` (once per input shape) over device-resident parameters.
+
+    `caches_frames`: the policy may keep each camera frame's observation token (`frame_tokens`) and run
+    the tick from tokens (`encode_tokens`, `explore_tokens`); `weights_version` changes with the weights,
+    which makes kept tokens stale."""
+
+    caches_frames = True
 
     def __init__(self, config: ModelConfig, variables: dict, num_inference_steps: int | None = None):
         self._setup(config, num_steps(config, num_inference_steps), jax.device_put(variables),
                     model_graphs(config, num_inference_steps))
+        self._tokens, self._goals_from_tokens, self._undirected_from_tokens = model_token_graphs(config)
 
     def _setup(self, config: ModelConfig, n_steps: int, params, graphs: tuple[Callable, Callable, Callable]) -> None:
         self.config, self.num_steps, self.params = config, n_steps, params
         self._encode, self._sample, self._explore = graphs
+        self.weights_version = 0
 
     def update(self, variables: dict) -> None:
         """New weights of the same model, keeping the compiled programs (e.g. evaluation during training)."""
         self.params = jax.device_put(variables)
+        self.weights_version += 1
+
+    def frame_tokens(self, frames: np.ndarray) -> np.ndarray:
+        """uint8 (N, H, W, 3) -> observation tokens (N, D)."""
+        return np.asarray(self._tokens(self.params, frames))
+
+    def encode_tokens(self, tokens: np.ndarray, current: np.ndarray, goals: np.ndarray, goal_mask: np.ndarray):
+        """`encode` from the context's tokens (1, T, D) and its newest frame (1, H, W, 3)."""
+        c, d = self._goals_from_tokens(self.params, tokens, current, goals, goal_mask)
+        return c, np.asarray(d)
+
+    def explore_tokens(self, tokens: np.ndarray, init: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """`explore` from the context's tokens (1, T, D)."""
+        return np.asarray(self._sample(self.params, self._undirected_from_tokens(self.params, tokens), init, z))
 
     def encode(self, obs: np.ndarray, goals: np.ndarray, goal_mask: np.ndarray):
         """Contexts stay on the device (they feed `sample`); distances come back as NumPy."""
@@ -131,6 +176,8 @@ class JaxGraphs:
 
 class StableHLOGraphs(JaxGraphs):
     """The graphs of a `--format stablehlo` export (`jax.export` modules, weights inside), on JAX."""
+
+    caches_frames = False  # the export holds the whole encoder only
 
     def __init__(self, directory, meta: dict):
         from pathlib import Path

@@ -54,6 +54,10 @@ class ContextQueue:
         """Whether the oldest context frame is covered (else `frames` repeats the oldest frame held)."""
         return bool(self.buf) and self.buf[0][0] <= self.buf[-1][0] - (self.num_frames - 1) * self.spacing + 1e-6
 
+    def entries(self) -> list[tuple[float, np.ndarray]]:
+        """(capture time s, uint8 (H, W, 3)) of each context slot, oldest first."""
+        return [self.buf[i] for i in self._picks()]
+
     def _picks(self) -> list[int]:
         """Buffer index of the frame nearest to each slot t - (T-1) s, ..., t."""
         if not self.buf:
@@ -64,11 +68,11 @@ class ContextQueue:
 
     def frames(self) -> np.ndarray:
         """uint8 (T, H, W, 3), oldest first."""
-        return np.stack([self.buf[i][1] for i in self._picks()])
+        return np.stack([f for _, f in self.entries()])
 
     def times(self) -> np.ndarray:
         """Capture times (s) of the frames `frames` returns."""
-        return np.array([self.buf[i][0] for i in self._picks()])
+        return np.array([t for t, _ in self.entries()])
 
 
 def choose_sample(trajectories: np.ndarray) -> int:
@@ -114,6 +118,10 @@ class Policy:
         self.queue = ContextQueue(self.config.num_frames, spacing, self.config.image_size)
         self.n_steps = graphs.num_steps
         self.rng, self._t = np.random.default_rng(seed), 0.0
+        # Observation tokens of the context's frames by capture time, when the graphs can run from them:
+        # each camera frame is encoded once, not once per tick it stays in the context.
+        self._tokens: dict[float, np.ndarray] = {}
+        self._tokens_version = None
 
     @classmethod
     def from_variables(cls, config: ModelConfig, variables: dict, normalization: Normalization = Normalization(),
@@ -153,6 +161,7 @@ class Policy:
     def reset(self) -> None:
         self.queue.reset()
         self._t = 0.0
+        self._tokens.clear()
 
     def observe(self, frame: np.ndarray, t: float | None = None) -> None:
         """Adds a camera frame taken at time t (s); without t, frames are taken to come one context
@@ -165,6 +174,20 @@ class Policy:
 
     def _obs(self) -> np.ndarray:
         return self.queue.frames()[None]
+
+    def _context_tokens(self) -> np.ndarray | None:
+        """(1, T, D) tokens of the context frames, encoding only the frames not seen before; None where
+        the graphs run from frames only (ONNX, StableHLO)."""
+        if not getattr(self.graphs, "caches_frames", False):
+            return None
+        if self._tokens_version != self.graphs.weights_version:
+            self._tokens, self._tokens_version = {}, self.graphs.weights_version
+        entries = self.queue.entries()
+        for t, frame in entries:
+            if t not in self._tokens:  # one frame per call: one compiled shape, the steady-state tick's
+                self._tokens[t] = self.graphs.frame_tokens(frame[None])[0]
+        self._tokens = {t: self._tokens[t] for t, _ in entries}
+        return np.stack([self._tokens[t] for t, _ in entries])[None]
 
     def _noise(self):
         shape = (self.k, self.config.len_traj_pred, self.config.action_dim)
@@ -182,7 +205,10 @@ class Policy:
         """Undirected mode (goal hidden): K sampled trajectories and the chosen waypoint, in metres."""
         if frame is not None:
             self.observe(frame, t)
-        return self._output(self.graphs.explore(self._obs(), *self._noise()))
+        tokens = self._context_tokens()
+        if tokens is None:
+            return self._output(self.graphs.explore(self._obs(), *self._noise()))
+        return self._output(self.graphs.explore_tokens(tokens, *self._noise()))
 
     def distances(self, goal_frames, pad_to: int | None = None) -> tuple[object, np.ndarray]:
         """Contexts (M, D) and predicted temporal distances (M,) from the current context to each goal.
@@ -197,7 +223,12 @@ class Policy:
             raise ValueError("navigate needs at least one goal image")
         m = len(goals)
         goals += [goals[-1]] * max(0, (pad_to or 0) - m)
-        c, d = self.graphs.encode(self._obs(), np.stack(goals), np.zeros((len(goals),), bool))
+        shown = np.zeros((len(goals),), bool)
+        tokens = self._context_tokens()
+        if tokens is None:
+            c, d = self.graphs.encode(self._obs(), np.stack(goals), shown)
+        else:
+            c, d = self.graphs.encode_tokens(tokens, self.queue.entries()[-1][1][None], np.stack(goals), shown)
         return c, d[:m]
 
     def navigate(self, goal_frames, frame: np.ndarray | None = None, t: float | None = None,
