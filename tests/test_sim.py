@@ -76,7 +76,32 @@ def test_benchmark_tells_expert_from_random(name, tmp_path):
     bad = run_benchmark(name, builtin_policy("random"), tmp_path / "r", progress=False)["summary"]
     assert good["success_rate"] == 1.0 and good["collisions_per_episode"] == 0
     assert bad["success_rate"] <= 0.5
+    episodes = json.loads((tmp_path / "e" / "report.json").read_text())["episodes"]
+    away = [e["start_heading_off_deg"] > 90 for e in episodes]
+    assert all(0 <= e["start_heading_off_deg"] <= 180 for e in episodes)
+    assert good["facing_away_episodes"] == sum(away)
+    assert good["success_rate_facing_route"] == (1.0 if not all(away) else None)
     assert (tmp_path / "e" / "report.json").is_file() and (tmp_path / "e" / "episode_000.png").is_file()
+
+
+def test_start_heading_off_says_whether_a_start_faces_its_route():
+    from nomad_jax.sim.benchmark import start_heading_off_deg
+    from nomad_jax.sim.layout import make_layout
+    from nomad_jax.sim.planner import Planner
+    from nomad_jax.sim.world import Pose
+
+    layout = make_layout(TEST_SEEDS[3], 1, 2)
+    planner = Planner(layout)
+    rng = np.random.default_rng(1)
+    start, goal = planner.random_free_point(rng), planner.random_free_point(rng)
+    while planner.path_length(start, goal) < 2.0:
+        goal = planner.random_free_point(rng)
+    path = planner.plan(start, goal)
+    p = path[int(np.argmax(np.linalg.norm(path - start, axis=1) > 0.5))]
+    along = math.atan2(p[1] - start[1], p[0] - start[0])
+    offs = [start_heading_off_deg(planner, Pose(float(start[0]), float(start[1]), along + a), goal)
+            for a in (0.0, math.pi / 2, -math.pi / 2, math.pi)]
+    np.testing.assert_allclose(offs, [0.0, 90.0, 90.0, 180.0], atol=0.2)
 
 
 def test_oracle_waypoints_reach_the_goal_through_the_runtime_controller():

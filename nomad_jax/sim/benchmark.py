@@ -77,6 +77,16 @@ def episode_setup(spec: BenchmarkSpec, k: int):
     return ws, layout, planner, Pose(float(start[0]), float(start[1]), float(rng.uniform(-math.pi, math.pi))), goal
 
 
+def start_heading_off_deg(planner: Planner, start: Pose, goal) -> float:
+    """Degrees (0 ... 180) between the start heading and the way the shortest route leaves the start (its
+    first point 0.5 m away): over 90, the robot starts facing away from its route and must turn round."""
+    path = planner.plan(start.xy, goal)
+    far = np.linalg.norm(path - start.xy, axis=1) > 0.5
+    d = path[int(np.argmax(far))] - start.xy if far.any() else np.asarray(goal) - start.xy
+    off = (math.atan2(d[1], d[0]) - start.yaw + math.pi) % (2 * math.pi) - math.pi
+    return round(abs(math.degrees(off)), 1)
+
+
 def prior_traversal(world: World, planner: Planner, start: Pose, goal, spec: BenchmarkSpec):
     """Expert drive start -> goal; map nodes every `node_every` ticks plus the goal view."""
     world.set_pose(start)
@@ -131,6 +141,7 @@ def run_episode(spec: BenchmarkSpec, k: int, policy, out_dir: Path | None = None
                   "ticks": tick + (0 if success else 1), "time_s": round((tick + (0 if success else 1)) * world.dt, 2),
                   "path_length_m": round(driven, 3), "shortest_m": round(shortest, 3),
                   "spl": round(float(success) * shortest / max(shortest, driven, 1e-9), 4),
+                  "start_heading_off_deg": start_heading_off_deg(planner, start, goal),
                   "wall_s": round(time.perf_counter() - t0, 2)}
         if out_dir is not None:
             td = TopDown(layout)
@@ -146,7 +157,13 @@ def run_episode(spec: BenchmarkSpec, k: int, policy, out_dir: Path | None = None
 
 def summarize(results: list[dict]) -> dict:
     n = len(results)
+    away = [r["success"] for r in results if r["start_heading_off_deg"] > 90]
+    along = [r["success"] for r in results if r["start_heading_off_deg"] <= 90]
+    rate = lambda s: sum(s) / len(s) if s else None  # noqa: E731
     return {"episodes": n, "success_rate": sum(r["success"] for r in results) / n,
+            # the starts facing away from the route (> 90 degrees off) apart: they need a turn on the spot
+            "facing_away_episodes": len(away), "success_rate_facing_away": rate(away),
+            "success_rate_facing_route": rate(along),
             "spl": float(np.mean([r["spl"] for r in results])),
             "collisions_per_episode": float(np.mean([r["collisions"] for r in results])),
             "mean_time_s": float(np.mean([r["time_s"] for r in results])),
