@@ -1,14 +1,20 @@
 """The benchmarks' contract: standard output is exactly one JSON object, holding what was measured."""
 
 import json
+import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
+REPO = Path(__file__).resolve().parents[1]
 
-def _bench(*args) -> dict:
-    r = subprocess.run([sys.executable, "-m", "nomad_jax.bench", *args], capture_output=True, text=True, timeout=900)
+
+def _bench(*args, cwd=None) -> dict:
+    env = {**os.environ, "PYTHONPATH": str(REPO)} if cwd else None
+    r = subprocess.run([sys.executable, "-m", "nomad_jax.bench", *args], capture_output=True, text=True, timeout=900,
+                       cwd=cwd, env=env)
     assert r.returncode == 0, r.stderr[-2000:]
     return json.loads(r.stdout)  # the whole of stdout: one object, nothing before or after it
 
@@ -31,3 +37,15 @@ def test_bench_inference_reports_how_the_ticks_grow():
     assert list(grow["explore_tick_ms_by_samples"]) == ["1", "2", "4", "8", "16", "32"]
     assert list(grow["explore_tick_ms_by_steps"]) == ["1", "2", "5", "10"]
     assert all(v > 0 for table in grow.values() for v in table.values())
+
+
+@pytest.mark.slow
+def test_bench_inference_exports_once_with_its_progress_off_stdout(tmp_path):
+    """`--onnx auto` exports the model into ./runs/bench/ on first use; the exporter's progress lines go
+    to stderr, so stdout stays one JSON object, and the second run reuses the export."""
+    first = _bench("inference", "--preset", "tiny", "--onnx", "auto", "--runs", "2", cwd=tmp_path)
+    export = tmp_path / "runs" / "bench" / "onnx-tiny" / "export.json"
+    assert export.is_file() and any(k.startswith("onnxruntime_") for k in first)
+    written = export.stat().st_mtime_ns
+    _bench("inference", "--preset", "tiny", "--onnx", "auto", "--runs", "2", cwd=tmp_path)
+    assert export.stat().st_mtime_ns == written

@@ -17,6 +17,7 @@ against the samples K and the denoising steps (one compile per point).
 from __future__ import annotations
 
 import argparse
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -120,7 +121,8 @@ def main(argv=None) -> None:
         if not (onnx_dir / "export.json").is_file():
             from nomad_jax.export import export_model
 
-            export_model(model_dir, onnx_dir, "onnx", overwrite=True)
+            # progress on stderr: stdout is the benchmark's one JSON object
+            export_model(model_dir, onnx_dir, "onnx", overwrite=True, log=lambda m: print(m, file=sys.stderr))
     if onnx_dir is not None:
         import onnxruntime
 
