@@ -303,6 +303,10 @@ class _ShapeRecorder:
         self.shapes.append(np.shape(goals))
         return self.inner.encode(obs, goals, goal_mask)
 
+    def encode_tokens(self, tokens, current, goals, goal_mask):
+        self.shapes.append(np.shape(goals))
+        return self.inner.encode_tokens(tokens, current, goals, goal_mask)
+
 
 def test_a_whole_route_runs_through_one_encoder_shape(tiny_model, tmp_path):
     """Navigation ticks (the simulator adapter; the ROS 2 node runs the same `Policy.navigate_map`) pad
