@@ -134,6 +134,10 @@ def test_goal_plus_mean_readout_adds_the_goal_token_to_the_context_mean():
     np.testing.assert_allclose(c_sum[~mask], c_goal[~mask] + c_ctx[~mask], rtol=1e-5, atol=1e-5)
     assert (np.abs(c_sum[~mask] - c_goal[~mask]).max(axis=1) > 1e-3).all()
     np.testing.assert_array_equal(enc("goal_plus_mean", other, mask)[mask], c_sum[mask])
+    from nomad_jax.training.config import get_train_config  # deviation 29: the CPU closed-loop recipe
+
+    assert [get_train_config(n).model.readout for n in ("sim", "sim_large", "demo", "nomad")] == \
+        ["goal_plus_mean", "goal", "goal", "mean"]
 
 
 def test_convnet_backbone_replaces_both_efficientnets_behind_the_same_interface():

@@ -120,6 +120,13 @@ _SIM_MODEL = dict(readout="goal", position_scale=0.1, action_stats=SIM_ACTION_ST
 _SIM_CPU_MODEL = {**_SIM_MODEL, "position_scale": 0.0, "num_layers": 0, "backbone": "convnet",
                   "convnet_pool": "flatten"}
 _SIM_TRAIN = dict(lr=3e-4, alpha=0.1, distance_bias_init=True, init_scheme="flax")
+# Where runs 15-17 took the recipe (docs/results.md, sessions 13-14): 1000 generated episodes, the context
+# mean in the goal-shown c_t (`goal_plus_mean`, run 16: the goal-conditioned action loss below the
+# undirected one) and the distance loss weighted down to 0.01 (run 17: with 0.1 its gradient was ~95 % of
+# what reached the encoders; the goal-shown diffusion loss fell below the goal-hidden one, and the closed
+# loop moved). The `demo`, 300 steps on 40 episodes, keeps 0.1 and the goal readout.
+_SIM_LARGE_DATA = DataConfig(datasets=("minisim_large",), shuffle_buffer=20000)
+_SIM_ALPHA = 0.01
 
 PRESETS: dict[str, TrainConfig] = {
     # The reference recipe at batch 256 (per-step warmup + cosine; see docs/training.md).
@@ -130,19 +137,20 @@ PRESETS: dict[str, TrainConfig] = {
                         batch_size=32, steps=300, warmup_steps=30, log_every=10, eval_every=150, **_SIM_TRAIN,
                         eval_batches=4, checkpoint_every=100),
     # The closed-loop recipe (issue 14; docs/results.md): the small model with flattened ConvNet encoders,
-    # trained from scratch on a larger generated set (160 simulator episodes), with the distance loss
-    # weighted up from the reference's 1e-4, c_t read from the goal token, no transformer layers or
-    # position table, from Flax's initialisation (found with `evaluation.distance_probe` and runs 8-10;
+    # trained from scratch on 1000 generated simulator episodes (made on first use, ~11 min here), with
+    # the distance loss weighted up from the reference's 1e-4 to 0.01, c_t the context mean plus the goal
+    # token, no transformer layers or position table, from Flax's initialisation (runs 8-17;
     # docs/deviations.md), offline evaluation on 512 test samples every 500 steps and a short navigation /
-    # exploration benchmark every 1000 steps on held-out worlds. About an hour on 2 CPU cores.
-    "sim": TrainConfig(model=_small_model(**_SIM_CPU_MODEL), data=DataConfig(datasets=("minisim_nav",)), batch_size=32,
-                       steps=5000, warmup_steps=100, log_every=25, eval_every=500, eval_batches=16, **_SIM_TRAIN,
-                       checkpoint_every=500, sim_eval_every=1000, sim_eval_episodes=4),
+    # exploration benchmark every 1000 steps on held-out worlds. About 50 minutes on 2 CPU cores.
+    "sim": TrainConfig(model=_small_model(**{**_SIM_CPU_MODEL, "readout": "goal_plus_mean"}), data=_SIM_LARGE_DATA,
+                       batch_size=32, steps=5000, warmup_steps=100, log_every=25, eval_every=500, eval_batches=16,
+                       **{**_SIM_TRAIN, "alpha": _SIM_ALPHA}, checkpoint_every=500, sim_eval_every=1000,
+                       sim_eval_episodes=4),
     # The same recipe at accelerator scale (launch/sim_gpu.sh): the reference-size model at 96 px on 1000
     # generated episodes, batch 256.
-    "sim_large": TrainConfig(model=get_model_config("nomad", **_SIM_MODEL),
-                             data=DataConfig(datasets=("minisim_large",), shuffle_buffer=20000), batch_size=256,
-                             steps=20000, warmup_steps=500, log_every=50, eval_every=1000, **_SIM_TRAIN,
+    "sim_large": TrainConfig(model=get_model_config("nomad", **_SIM_MODEL), data=_SIM_LARGE_DATA, batch_size=256,
+                             steps=20000, warmup_steps=500, log_every=50, eval_every=1000,
+                             **{**_SIM_TRAIN, "alpha": _SIM_ALPHA},
                              eval_batches=8, checkpoint_every=1000, sim_eval_every=2000, sim_eval_episodes=8),
     # Seconds: the tests' configuration. The `tiny` model with the CPU recipes' flattened ConvNet encoders:
     # training through both tiny EfficientNets took twice the compile time (a 4-step run: 81 s -> 36 s cold);
