@@ -57,10 +57,10 @@ def test_distance_bias_init_starts_the_head_at_the_mean_label():
 
 
 def test_distance_loss_weight_of_each_recipe():
-    """Deviation 26: the reference's α = 1e-4 in `nomad`; 0.1 in the 300-step `demo`; 0.01 in `sim` and
-    `sim_large`, where 0.1 let the distance term's gradient crowd out the goal-conditioned actions (runs 16-17)."""
+    """Deviation 26: the reference's α = 1e-4 in `nomad`; 0.1 in the 300-step `demo`; 1e-3 in `sim` and
+    `sim_large`, where 0.1 let the distance term's gradient crowd out the goal-conditioned actions (runs 16-18)."""
     assert {n: get_train_config(n).alpha for n in ("nomad", "demo", "sim", "sim_large")} == \
-        {"nomad": 1e-4, "demo": 0.1, "sim": 0.01, "sim_large": 0.01}
+        {"nomad": 1e-4, "demo": 0.1, "sim": 1e-3, "sim_large": 1e-3}
 
 
 def test_init_scheme_draws_flax_defaults_for_the_sim_recipes():

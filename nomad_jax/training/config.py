@@ -122,11 +122,11 @@ _SIM_CPU_MODEL = {**_SIM_MODEL, "position_scale": 0.0, "num_layers": 0, "backbon
 _SIM_TRAIN = dict(lr=3e-4, alpha=0.1, distance_bias_init=True, init_scheme="flax")
 # Where runs 15-17 took the recipe (docs/results.md, sessions 13-14): 1000 generated episodes, the context
 # mean in the goal-shown c_t (`goal_plus_mean`, run 16: the goal-conditioned action loss below the
-# undirected one) and the distance loss weighted down to 0.01 (run 17: with 0.1 its gradient was ~95 % of
-# what reached the encoders; the goal-shown diffusion loss fell below the goal-hidden one, and the closed
-# loop moved). The `demo`, 300 steps on 40 episodes, keeps 0.1 and the goal readout.
+# undirected one) and the distance loss weighted down to 1e-3 (with 0.1 its gradient was ~95 % of what
+# reached the encoders; 0.01 in run 17 and 1e-3 in run 18 each put the goal-conditioned path further
+# ahead and moved the closed loop). The `demo`, 300 steps on 40 episodes, keeps 0.1 and the goal readout.
 _SIM_LARGE_DATA = DataConfig(datasets=("minisim_large",), shuffle_buffer=20000)
-_SIM_ALPHA = 0.01
+_SIM_ALPHA = 1e-3
 
 PRESETS: dict[str, TrainConfig] = {
     # The reference recipe at batch 256 (per-step warmup + cosine; see docs/training.md).
@@ -138,8 +138,8 @@ PRESETS: dict[str, TrainConfig] = {
                         eval_batches=4, checkpoint_every=100),
     # The closed-loop recipe (issue 14; docs/results.md): the small model with flattened ConvNet encoders,
     # trained from scratch on 1000 generated simulator episodes (made on first use, ~11 min here), with
-    # the distance loss weighted up from the reference's 1e-4 to 0.01, c_t the context mean plus the goal
-    # token, no transformer layers or position table, from Flax's initialisation (runs 8-17;
+    # the distance loss weighted up from the reference's 1e-4 to 1e-3, c_t the context mean plus the goal
+    # token, no transformer layers or position table, from Flax's initialisation (runs 8-18;
     # docs/deviations.md), offline evaluation on 512 test samples every 500 steps and a short navigation /
     # exploration benchmark every 1000 steps on held-out worlds. About 50 minutes on 2 CPU cores.
     "sim": TrainConfig(model=_small_model(**{**_SIM_CPU_MODEL, "readout": "goal_plus_mean"}), data=_SIM_LARGE_DATA,
