@@ -87,10 +87,10 @@ class ConditionalUnet1D(nn.Module):
         k, g, dims, impl = cfg.unet_kernel_size, cfg.unet_groups, cfg.down_dims, cfg.conv_impl
         self.diffusion_step_encoder_1 = _dense(cfg.diffusion_step_embed_dim * 4, None)
         self.diffusion_step_encoder_3 = _dense(cfg.diffusion_step_embed_dim, None)
-        blocks, c = [], cfg.action_dim  # (name, module) in the order the forward pass uses them
+        blocks, c = [], cfg.action_dim  # in the order the forward pass uses them
 
         def res(name, c_in, f):
-            blocks.append((name, ConditionalResidualBlock1D(c_in, f, k, g, impl, name=name)))
+            blocks.append(ConditionalResidualBlock1D(c_in, f, k, g, impl, name=name))
 
         for lvl, d in enumerate(dims):
             res(f"down_modules_{lvl}_0", c, d), res(f"down_modules_{lvl}_1", d, d)
@@ -99,7 +99,7 @@ class ConditionalUnet1D(nn.Module):
         for lvl, d in enumerate(reversed(dims[:-1])):
             res(f"up_modules_{lvl}_0", 2 * c, d), res(f"up_modules_{lvl}_1", d, d)
             c = d
-        self.res_blocks = [m for _, m in blocks]
+        self.res_blocks = blocks
         self.downsample = [Downsample1d(d, impl, name=f"down_modules_{lvl}_2") for lvl, d in enumerate(dims[:-1])]
         self.upsample = [Upsample1d(d, impl, name=f"up_modules_{lvl}_2")
                          for lvl, d in enumerate(reversed(dims[:-1]))]
@@ -121,7 +121,11 @@ class ConditionalUnet1D(nn.Module):
         if sample.shape[1] % 2 ** (levels - 1):
             raise ValueError(f"horizon {sample.shape[1]} must be divisible by {2 ** (levels - 1)}")
         blocks = iter(zip(self.res_blocks, biases))
-        res = lambda x: (lambda b, bias: b(x, bias))(*next(blocks))  # noqa: E731
+
+        def res(x):
+            block, bias = next(blocks)
+            return block(x, bias)
+
         x, skips = sample, []
         for lvl in range(levels):
             x = res(res(x))
