@@ -112,6 +112,33 @@ def test_same_seed_same_batches_other_seed_differs(gnm_tiny_rlds):
     assert any(not np.array_equal(x["time"], y["time"]) for x, y in zip(a, c))
 
 
+def test_decoding_each_episode_once_gives_the_same_batches_with_fewer_decodes(gnm_tiny_rlds, monkeypatch):
+    """decode="episode" (each frame once per episode visit, before the shuffle) against "sample" (each
+    sample's 5 frames after it): the same batches, negatives' goals included, train and eval; a pass
+    over the test split costs about one JPEG decode per sample instead of five."""
+    import nomad_jax.data.pipeline as pipeline
+
+    calls = []
+    monkeypatch.setattr(pipeline, "decode_jpeg", lambda b: calls.append(1) or decode_jpeg(b))
+    got, decodes = {}, {}
+    for mode in ("episode", "sample"):
+        cfg = DataConfig(datasets=(str(gnm_tiny_rlds),), decode=mode, **SMALL)
+        with iterate(cfg, MODEL, "train", 8, seed=0) as it:
+            train = [next(it) for _ in range(6)]
+        calls.clear()
+        test = list(iterate(cfg, MODEL, "test", 8, train=False, drop_remainder=False))
+        got[mode], decodes[mode] = train + test, len(calls)
+    n = sum(len(b["time"]) for b in test)
+    assert len(got["episode"]) == len(got["sample"]) and sum(b["goal_is_negative"].sum() for b in got["sample"]) > 0
+    for a, b in zip(got["episode"], got["sample"]):
+        assert a.keys() == b.keys()
+        for k in a:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    assert decodes["sample"] >= 5 * n and decodes["episode"] < 2 * n, (decodes, n)
+    with pytest.raises(ValueError, match="data.decode='frame'"):
+        DataConfig(decode="frame")
+
+
 def test_processes_get_disjoint_shards(gnm_tiny_rlds):
     cfg = DataConfig(datasets=(str(gnm_tiny_rlds),), **SMALL)
     seen = []

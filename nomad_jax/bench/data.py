@@ -1,4 +1,5 @@
 """python -m nomad_jax.bench data [--data NAME|PATH] [--batch-size 32] [--batches 50] [--threads N]
+                                [--decode episode|sample]
 
 Samples per second of the training input pipeline at the model's image size, after a warm-up, with the
 peak host memory and the number of threads the pipeline used.
@@ -21,12 +22,15 @@ def main(argv=None) -> None:
     ap.add_argument("--warmup", type=int, default=5)
     ap.add_argument("--image-size", type=int, nargs=2, default=(96, 96), metavar=("H", "W"))
     ap.add_argument("--threads", type=int, default=-1, help="decode threads (-1: tf.data AUTOTUNE)")
+    ap.add_argument("--decode", default=None, choices=("episode", "sample"),
+                    help="where frames are decoded (DataConfig.decode; default: its default)")
     args = ap.parse_args(argv)
 
     from nomad_jax.config import get_model_config
     from nomad_jax.data.pipeline import DataConfig, iterate
 
-    cfg = DataConfig(datasets=(args.data,), num_parallel_calls=args.threads)
+    cfg = DataConfig(datasets=(args.data,), num_parallel_calls=args.threads,
+                     **({"decode": args.decode} if args.decode else {}))
     it = iterate(cfg, get_model_config("nomad", image_size=tuple(args.image_size)), "train", args.batch_size, seed=0)
     for _ in range(args.warmup):
         next(it)
@@ -35,7 +39,7 @@ def main(argv=None) -> None:
         next(it)
     dt = time.perf_counter() - t0
     emit({"benchmark": "data", "data": args.data, "image_size": list(args.image_size),
-          "batch_size": args.batch_size, "batches": args.batches,
+          "batch_size": args.batch_size, "batches": args.batches, "decode": cfg.decode,
           "samples_per_s": round(args.batches * args.batch_size / dt, 1),
           "peak_rss_mb": round(peak_rss_mb(), 1),
           "decode_threads": args.threads if args.threads > 0 else f"autotune (<= {os.cpu_count()} cores)",

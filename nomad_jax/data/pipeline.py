@@ -6,8 +6,10 @@ Named stages, as in Octo's data layer:
      (`label_episode` -> `LABEL_FIELDS`), shuffled while small and encoded, negatives (goal offset 0)
      paired with frames from a shuffled stream of the split's frames (any trajectory, as the reference's
      goals_index);
-  3. `frame_transform`: decode only the 5 frames a sample needs, 4:3 centre crop and resize
-     (`crop_and_resize`, the same function the robot uses);
+  3. `frame_transform`: the frames of a sample decoded, 4:3 centre cropped and resized (`crop_and_resize`,
+     the same function the robot uses): with `decode="episode"` (the default) each episode's frames once
+     per visit, in parallel, before the shuffle, so the ~5 samples that share a frame decode it once;
+     with `decode="sample"` the 5 frames of each sample after the shuffle (JPEGs in the buffer);
   4. `make_dataset`: mix datasets, decode in parallel, batch, prefetch.
 What the model sees (image size, context, horizon, action statistics) comes from its `ModelConfig`.
 
@@ -16,8 +18,9 @@ Determinism: for a given seed and process count every process sees the same batc
 (seed, dataset, episode visit)). Processes read disjoint episode shards (`tfds.even_splits`); a split
 with fewer episodes than processes is read whole by each and its samples are dealt out instead.
 
-Memory knobs (DataConfig): `shuffle_buffer` encoded samples (~5 JPEGs each), `negative_buffer` frames,
-`prefetch` decoded batches, `num_parallel_calls` decode threads, `ram_budget_gb` for tf.data autotuning.
+Memory knobs (DataConfig): `shuffle_buffer` samples (with `decode="episode"` decoded, T + 1 frames of
+H x W x 3 bytes each; with "sample" ~5 JPEGs each), `negative_buffer` frames (JPEGs), `prefetch` decoded
+batches, `num_parallel_calls` decode threads, `ram_budget_gb` for tf.data autotuning.
 
 Batch layout (B = host-local batch size, T = context_size + 1, (H, W) = image_size):
   obs uint8 (B, T, H, W, 3) oldest first; goal uint8 (B, H, W, 3)   -- `to_model_input` on device
@@ -43,6 +46,9 @@ from nomad_jax.data.registry import DatasetSpec, resolve
 from nomad_jax.data.tf_setup import import_tf
 
 
+DECODE_MODES = ("episode", "sample")
+
+
 @dataclasses.dataclass(frozen=True)
 class DataConfig:
     """How samples are drawn. What the model sees (frames, context, horizon, action normalisation) is
@@ -55,9 +61,16 @@ class DataConfig:
     action_distance_range: tuple[int, int] = (3, 20)
     shuffle_buffer: int = 5000
     negative_buffer: int = 1000
+    # "episode": decode each frame once per episode visit, before the shuffle (fast; the buffer holds
+    # decoded samples); "sample": each sample's frames after it (the buffer holds JPEGs, ~5x smaller).
+    decode: str = "episode"
     num_parallel_calls: int = -1  # -1: tf.data.AUTOTUNE
     prefetch: int = 2
     ram_budget_gb: float = 4.0
+
+    def __post_init__(self):
+        if self.decode not in DECODE_MODES:
+            raise ValueError(f"data.decode={self.decode!r} (must be one of {', '.join(DECODE_MODES)})")
 
 
 class Episodes(NamedTuple):
@@ -91,6 +104,13 @@ def _nested(key: str, leaf):
     for k in reversed(key.split("/")):
         out = {k: out}
     return out
+
+
+def _decoder(model: ModelConfig):
+    """NumPy: JPEG bytes (N,) -> uint8 (N, H, W, 3) cropped and resized frames."""
+    size = tuple(model.image_size)
+    return lambda jpegs: np.stack([crop_and_resize(decode_jpeg(b), size) for b in jpegs]).reshape(
+        (len(jpegs),) + size + (3,))
 
 
 def label_episode(cfg: DataConfig, model: ModelConfig, spec: DatasetSpec, seed: int, dataset_index: int):
@@ -185,15 +205,21 @@ def samples(cfg: DataConfig, model: ModelConfig, spec: DatasetSpec, dataset_inde
         arrays = dict(zip(names, tf.numpy_function(_ACTIVITY.track(label_fn), [tr["position"], tr["yaw"], visit],
                                                    out_types)))
         s = tf.shape(arrays["time"])[0]
+        frames, suffix = (tr["frames"], "") if "frames" in tr else (tr["images"], "_jpeg")
         return tf.data.Dataset.from_tensor_slices({
             **{k: v for k, v in arrays.items() if k != "ctx"},
-            "obs_jpeg": tf.gather(tr["images"], arrays["ctx"]),
-            "goal_jpeg": tf.gather(tr["images"], arrays["goal_time"]),
+            "obs" + suffix: tf.gather(frames, arrays["ctx"]), "goal" + suffix: tf.gather(frames, arrays["goal_time"]),
             "episode_id": tf.fill([s], tr["episode_id"]), "goal_episode_id": tf.fill([s], tr["episode_id"]),
             "dataset_index": tf.fill([s], dataset_index)})
 
     trajs = eps.dataset
-    out = (trajs.repeat() if train else trajs).enumerate().flat_map(expand)
+    visits = (trajs.repeat() if train else trajs).enumerate()
+    if cfg.decode == "episode":
+        decode, shape = _ACTIVITY.track(_decoder(model)), (None,) + tuple(model.image_size) + (3,)
+        visits = visits.map(lambda v, tr: (v, {**tr, "frames": tf.ensure_shape(
+            tf.numpy_function(decode, [tr["images"]], tf.uint8), shape)}),
+            num_parallel_calls=_parallel_calls(cfg), deterministic=True)
+    out = visits.flat_map(expand)
     frames = trajs.repeat().flat_map(lambda tr: tf.data.Dataset.from_tensor_slices({
         "jpeg": tr["images"], "time": tf.range(tf.shape(tr["images"])[0], dtype=tf.int32),
         "episode_id": tf.fill(tf.shape(tr["images"]), tr["episode_id"])}))
@@ -203,8 +229,10 @@ def samples(cfg: DataConfig, model: ModelConfig, spec: DatasetSpec, dataset_inde
 
     def resolve_negative(s, f):
         neg = s["goal_is_negative"]
-        return {**s, "goal_jpeg": tf.where(neg, f["jpeg"], s["goal_jpeg"]),
-                "goal_time": tf.where(neg, f["time"], s["goal_time"]),
+        # A decoded sample keeps the negative's JPEG aside; frame_transform decodes it for negatives only.
+        goal = {"goal_jpeg": tf.where(neg, f["jpeg"], s["goal_jpeg"])} if "goal_jpeg" in s else \
+            {"negative_goal_jpeg": f["jpeg"]}
+        return {**s, **goal, "goal_time": tf.where(neg, f["time"], s["goal_time"]),
                 "goal_episode_id": tf.where(neg, f["episode_id"], s["goal_episode_id"])}
 
     out = tf.data.Dataset.zip(out, frames).map(resolve_negative)
@@ -212,16 +240,23 @@ def samples(cfg: DataConfig, model: ModelConfig, spec: DatasetSpec, dataset_inde
 
 
 def frame_transform(model: ModelConfig):
-    """Stage 3: an encoded sample -> decoded, cropped and resized frames (the robot's `crop_and_resize`)."""
+    """Stage 3: a sample -> its decoded, cropped and resized frames (the robot's `crop_and_resize`): the
+    5 JPEGs of a `decode="sample"` sample, or only a negative's goal of a `decode="episode"` one."""
     tf, _ = import_tf()
     size, T = tuple(model.image_size), model.num_frames
+    decode = _decoder(model)
 
-    def decode(obs_jpegs, goal_jpeg):
-        obs = np.stack([crop_and_resize(decode_jpeg(b), size) for b in obs_jpegs])
-        return obs, crop_and_resize(decode_jpeg(goal_jpeg), size)
+    def decode_sample(obs_jpegs, goal_jpeg):
+        return decode(obs_jpegs), decode([goal_jpeg])[0]
 
     def fn(s):
-        obs, goal = tf.numpy_function(_ACTIVITY.track(decode), [s["obs_jpeg"], s["goal_jpeg"]], (tf.uint8, tf.uint8))
+        if "obs_jpeg" in s:
+            obs, goal = tf.numpy_function(_ACTIVITY.track(decode_sample), [s["obs_jpeg"], s["goal_jpeg"]],
+                                          (tf.uint8, tf.uint8))
+        else:
+            obs, goal = s["obs"], tf.cond(s["goal_is_negative"], lambda: tf.ensure_shape(tf.numpy_function(
+                _ACTIVITY.track(decode), [s["negative_goal_jpeg"][None]], tf.uint8)[0], size + (3,)),
+                lambda: s["goal"])
         out = {k: v for k, v in s.items() if not k.endswith("_jpeg")}
         out["obs"] = tf.ensure_shape(obs, (T,) + size + (3,))
         out["goal"] = tf.ensure_shape(goal, size + (3,))
@@ -233,14 +268,19 @@ def frame_transform(model: ModelConfig):
     return fn
 
 
+def _parallel_calls(cfg: DataConfig) -> int:
+    tf, _ = import_tf()
+    return tf.data.AUTOTUNE if cfg.num_parallel_calls < 0 else cfg.num_parallel_calls
+
+
 def make_dataset(cfg: DataConfig, model: ModelConfig, split: str, batch_size: int, *, seed: int = 0,
                  train: bool = True, process_index: int = 0, process_count: int = 1, drop_remainder: bool = True,
                  skip_batches: int = 0):
     """Stage 4: a tf.data.Dataset of host-local batches (layout in the module docstring).
 
     train=True: infinite, shuffled, fresh goals on every pass. train=False: one deterministic pass.
-    skip_batches: resume point; skipped before decoding, so the stream continues exactly where a run
-    with the same seed stopped, at the cost of reading (not decoding) the skipped samples.
+    skip_batches: resume point, so the stream continues exactly where a run with the same seed stopped, at
+    the cost of reading the skipped samples (and, with `decode="episode"`, decoding their episodes).
     """
     tf, _ = import_tf()
     if batch_size < 1:
@@ -256,10 +296,9 @@ def make_dataset(cfg: DataConfig, model: ModelConfig, split: str, batch_size: in
             raise ValueError(f"{len(weights)} weights for {len(streams)} datasets")
         ds = tf.data.Dataset.sample_from_datasets(list(streams), weights=weights, seed=seed,
                                                   stop_on_empty_dataset=not train)
-    par = tf.data.AUTOTUNE if cfg.num_parallel_calls < 0 else cfg.num_parallel_calls
     if skip_batches:
         ds = ds.skip(skip_batches * batch_size)
-    ds = ds.map(frame_transform(model), num_parallel_calls=par, deterministic=True)
+    ds = ds.map(frame_transform(model), num_parallel_calls=_parallel_calls(cfg), deterministic=True)
     ds = ds.batch(batch_size, drop_remainder=drop_remainder).prefetch(cfg.prefetch)
     opts = tf.data.Options()
     opts.deterministic = True
