@@ -45,7 +45,6 @@ from nomad_jax.data.preprocess import crop_and_resize, decode_jpeg
 from nomad_jax.data.registry import DatasetSpec, resolve
 from nomad_jax.data.tf_setup import import_tf
 
-
 DECODE_MODES = ("episode", "sample")
 
 
