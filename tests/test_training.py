@@ -99,6 +99,28 @@ def uninterrupted_run(tiny_run_config, tmp_path_factory) -> Path:
     return wd
 
 
+def test_batches_go_to_the_devices_two_ahead_in_order():
+    """The loop's batches: each host batch placed once, in order, two on the devices while a step runs
+    (its own and the next)."""
+    import jax
+
+    from nomad_jax.training.batches import MODEL_KEYS, on_device
+
+    pulled = []
+
+    def local():
+        for i in range(5):
+            pulled.append(i)
+            yield {k: np.full((2, 3), i) for k in MODEL_KEYS}
+
+    sharding = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    got = []
+    for b in on_device(local(), sharding):
+        got.append(int(b["obs"][0, 0]))
+        assert isinstance(b["obs"], jax.Array) and len(pulled) == min(5, len(got) + 1)  # this one, the next
+    assert got == list(range(5))
+
+
 def test_resume_reproduces_uninterrupted_run(tiny_run, tiny_run_config, uninterrupted_run, tmp_path):
     """`tiny_run` ("killed" right after saving step 4) resumed to the end has the uninterrupted run's losses
     at every step, and the signal handlers training installed are given back."""
@@ -464,15 +486,16 @@ def test_a_failure_with_the_pipeline_running_ends_the_process(minisim_tiny, tmp_
     the process with the error and a non-zero status, instead of hanging in the tf.data iterator's
     teardown (its in-flight `numpy_function` calls need the GIL the teardown holds)."""
     code = textwrap.dedent(f"""
+        import nomad_jax.training.batches as B
         import nomad_jax.training.loop as L
         from nomad_jax.training.config import get_train_config
-        place, calls = L.to_global, []
+        place, calls = B.to_global, []
         def fail(batch, sharding):
             calls.append(1)
             if len(calls) == 3:
                 raise RuntimeError("batch failed on purpose")
             return place(batch, sharding)
-        L.to_global = fail
+        B.to_global = fail
         # A stand-in for the compiled step: the failure is about the pipeline, not the model.
         zero = dict.fromkeys(("loss", "diffusion_loss", "dist_loss"), 0.0)
         L.compile_train_step = lambda *a, **k: lambda state, batch, lr: (state, zero)

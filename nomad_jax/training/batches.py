@@ -3,8 +3,11 @@ into global arrays over the mesh."""
 
 from __future__ import annotations
 
+import collections
+import itertools
 import sys
 from pathlib import Path
+from typing import Iterable, Iterator
 
 import jax
 import numpy as np
@@ -33,6 +36,17 @@ def make_batches(cfg: TrainConfig, split: str, train: bool, skip: int = 0):
 def to_global(batch: dict, sharding) -> dict:
     """The model's inputs of a host-local batch as global arrays (every process passes its own rows)."""
     return {k: jax.make_array_from_process_local_data(sharding, batch[k]) for k in MODEL_KEYS}
+
+
+def on_device(local: Iterable[dict], sharding, ahead: int = 2) -> Iterator[dict]:
+    """`to_global` of each host-local batch, with `ahead` placed at a time (the running step's and, for
+    ahead=2, the next): the copies to the devices are asynchronous in JAX, so the next batch's copy and
+    the host pipeline's work for the one after overlap the running step."""
+    placed = (to_global(b, sharding) for b in local)
+    queue = collections.deque(itertools.islice(placed, ahead))
+    while queue:
+        yield queue.popleft()
+        queue.extend(itertools.islice(placed, 1))
 
 
 def batch_spec(cfg: TrainConfig, sharding) -> dict:

@@ -10,6 +10,7 @@ pipeline behind the step.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import logging
 import sys
@@ -22,7 +23,7 @@ import jax.numpy as jnp
 
 from nomad_jax.artifacts import RUN_CONFIG, RUN_FORMAT, RUN_METRICS, restore_numpy, saved_steps
 from nomad_jax.config import ModelConfig, Normalization
-from nomad_jax.training.batches import batch_spec, make_batches, to_global
+from nomad_jax.training.batches import batch_spec, make_batches, on_device, to_global
 from nomad_jax.training.checkpoints import Checkpointer
 from nomad_jax.training.config import TrainConfig
 from nomad_jax.training.mesh import batch_sharding, make_mesh
@@ -223,11 +224,6 @@ def train(cfg: TrainConfig, workdir: str | Path, resume: bool, use_wandb: bool =
             workdir.mkdir(parents=True, exist_ok=True)
             (workdir / RUN_CONFIG).write_text(json.dumps(cfg.to_dict(), indent=2, default=list))
 
-        def batches():
-            yield to_global(first, sharding)
-            for b in local:
-                yield to_global(b, sharding)
-
         stop = Preemption()
         logger = Logger(workdir, cfg, use_wandb)
         bar = tqdm(total=cfg.steps, initial=start, desc="train", unit="step", disable=jax.process_index() != 0)
@@ -235,7 +231,8 @@ def train(cfg: TrainConfig, workdir: str | Path, resume: bool, use_wandb: bool =
         evaluators = [(cfg.eval_every, lambda s: evaluate(cfg, s.ema_params, sharding))]
         if cfg.sim_eval_every:
             evaluators.append((cfg.sim_eval_every, closed_loop_evaluator(cfg, meta, workdir)))
-        run = Run(cfg, compiled, batches(), ckpt, meta, logger, stop, tuple(evaluators), bar)
+        batches = on_device(itertools.chain([first], local), sharding)  # two batches in flight
+        run = Run(cfg, compiled, batches, ckpt, meta, logger, stop, tuple(evaluators), bar)
         return loop(run, state, start, min(stop_at or cfg.steps, cfg.steps))
     finally:  # every exit path, error or not: the input pipeline is shut down before anything else
         local.close()
