@@ -50,6 +50,25 @@ def test_same_seed_same_frames_and_poses():
     assert not np.array_equal(a["frames"][0], c["frames"][0])
 
 
+def test_the_expert_arcs_round_instead_of_turning_in_place_with_a_turn_speed():
+    """`turn_speed` (collect --turn-speed, the `minisim_arcs` dataset): the expert keeps moving forward in
+    sharp turns, so no tick of its tour stands still; without it some ticks turn in place. A speed the
+    expert never cruises at is refused by the flag's name."""
+    from nomad_jax.sim.collect import collect
+    from nomad_jax.sim.expert import expert_episode
+
+    def steps(turn_speed):
+        ep = expert_episode(TRAIN_SEEDS[0], 4, 60, (24, 32), turn_speed=turn_speed)
+        return np.linalg.norm(np.diff(ep["position"], axis=0), axis=1), ep["collisions"]
+
+    still, _ = steps(0.0)
+    moving, collisions = steps(0.1)
+    assert np.sum(still < 0.005) >= 3, np.sort(still)[:5]  # a turn in place: under 2 cm/s
+    assert collisions == 0 and moving.min() >= 0.1 * 0.25 * 0.95, np.sort(moving)[:5]  # 0.1 m/s at 4 Hz
+    with pytest.raises(ValueError, match="--turn-speed 0.5"):
+        collect("unused", episodes=1, turn_speed=0.5)
+
+
 def test_unicycle_odometry_and_collisions():
     from nomad_jax.sim.layout import make_layout
     from nomad_jax.sim.world import Pose, World

@@ -1,4 +1,5 @@
 """python -m nomad_jax.sim.collect OUT_DIR --episodes N --seed S [--test-episodes M] [--frames F]
+                                 [--turn-speed V]
 
 Records expert episodes in simulated floors as an RLDS dataset in the schema the data pipeline reads
 (the project's bundled default dataset, `minisim`). Train episodes use worlds from the training seed
@@ -18,22 +19,26 @@ from nomad_jax.cli import non_negative_int, positive_int
 from nomad_jax.sim import TEST_SEEDS, TRAIN_SEEDS
 
 DATASET_NAME = "minisim"
+MAX_TURN_SPEED = 0.3  # m/s; the expert cruises at 0.3 ... 0.5 (sim.expert)
 TEST_DATA_SEED_OFFSET = 50_000  # dataset test worlds: TEST_SEEDS[50_000:], benchmarks use TEST_SEEDS[:50_000]
 
 
 def collect(out_dir, *, episodes: int, seed: int = 0, test_episodes: int | None = None, frames: int = 100,
-            image_size=(120, 160), overwrite: bool = False, progress: bool = True) -> dict:
+            image_size=(120, 160), turn_speed: float = 0.0, overwrite: bool = False, progress: bool = True) -> dict:
     from tqdm import tqdm
 
     from nomad_jax.data.rlds import encode_jpeg, make_episode, write_rlds
     from nomad_jax.sim.expert import expert_episode
     from nomad_jax.sim.world import camera
 
+    if not 0.0 <= turn_speed <= MAX_TURN_SPEED:
+        raise ValueError(f"--turn-speed {turn_speed} m/s: must be within 0 ... {MAX_TURN_SPEED} (the expert's "
+                         "slowest cruising speed)")
     test_episodes = max(1, episodes // 5) if test_episodes is None else test_episodes
     plan = {"train": [TRAIN_SEEDS[(seed * 7919 + i) % len(TRAIN_SEEDS)] for i in range(episodes)],
             "test": [TEST_SEEDS[TEST_DATA_SEED_OFFSET + (seed * 7919 + i) % 50_000] for i in range(test_episodes)]}
     report = {"dataset_name": DATASET_NAME, "seed": seed, "frames_per_episode": frames, "end_slack": 0,
-              "image_size": list(image_size), "world_seeds": plan, "collisions": 0, "num_steps": {},
+              "image_size": list(image_size), "expert_turn_speed": turn_speed, "world_seeds": plan, "collisions": 0, "num_steps": {},
               "metric_waypoint_spacing": None, "render_s": 0.0, "camera": camera()}
     steps = []
     bar = tqdm(total=episodes + test_episodes, desc="collecting minisim", unit="ep", disable=not progress)
@@ -43,7 +48,8 @@ def collect(out_dir, *, episodes: int, seed: int = 0, test_episodes: int | None 
         report["num_steps"][split] = 0
         for k, ws in enumerate(plan[split]):
             t = time.perf_counter()
-            ep = expert_episode(ws, seed * 100_003 + k + (0 if split == "train" else 10**6), frames, image_size)
+            ep = expert_episode(ws, seed * 100_003 + k + (0 if split == "train" else 10**6), frames, image_size,
+                                turn_speed=turn_speed)
             report["render_s"] += time.perf_counter() - t
             d = np.linalg.norm(np.diff(ep["position"], axis=0), axis=1)
             steps.extend(d.tolist())
@@ -78,11 +84,14 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=non_negative_int, default=0)
     ap.add_argument("--frames", type=positive_int, default=100, help="frames per episode (4 Hz)")
     ap.add_argument("--image-size", type=positive_int, nargs=2, default=(120, 160), metavar=("H", "W"))
+    ap.add_argument("--turn-speed", type=float, default=0.0, metavar="M_PER_S",
+                    help="the expert's forward speed in sharp turns (0: it turns in place)")
     ap.add_argument("--overwrite", action="store_true")
     args = ap.parse_args(argv)
     try:
         rep = collect(args.out_dir, episodes=args.episodes, seed=args.seed, test_episodes=args.test_episodes,
-                      frames=args.frames, image_size=tuple(args.image_size), overwrite=args.overwrite)
+                      frames=args.frames, image_size=tuple(args.image_size), turn_speed=args.turn_speed,
+                      overwrite=args.overwrite)
     except (FileExistsError, ValueError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -13,8 +13,9 @@ from nomad_jax.sim.world import Pose, World
 
 
 def expert_episode(world_seed: int, episode_seed: int, num_frames: int, image_size=(120, 160),
-                   rows: int = 2, cols: int = 3) -> dict:
-    """Drives `num_frames` control ticks (4 Hz) through a tour of random goals in world `world_seed`.
+                   rows: int = 2, cols: int = 3, turn_speed: float = 0.0) -> dict:
+    """Drives `num_frames` control ticks (4 Hz) through a tour of random goals in world `world_seed`;
+    `turn_speed` (m/s) is the forward speed kept in sharp turns (`PathFollower.min_v`; 0: in place).
 
     Returns {frames: [uint8 (H, W, 3)], position (N, 2), yaw (N,), collisions, world_seed}. One frame and
     one exact pose per tick, before the tick's command is applied.
@@ -30,7 +31,7 @@ def expert_episode(world_seed: int, episode_seed: int, num_frames: int, image_si
         while len(frames) < num_frames:
             if follower is None or follower.done(world.pose):
                 path = planner.plan(world.pose.xy, planner.random_free_point(rng))
-                follower = PathFollower(path, max_v=speed, noise=noise, rng=rng) if path is not None else None
+                follower = PathFollower(path, max_v=speed, noise=noise, rng=rng, min_v=turn_speed) if path is not None else None
                 if follower is None:
                     continue
             p = world.pose

@@ -80,11 +80,17 @@ class Planner:
 
 @dataclasses.dataclass
 class PathFollower:
-    """Pure pursuit: steer toward the path point `lookahead` ahead; slow down for sharp turns."""
+    """Pure pursuit: steer toward the path point `lookahead` ahead; slow down for sharp turns.
+
+    min_v (m/s): the forward speed kept however sharp the turn. 0 turns in place when the path is behind;
+    above 0 the follower arcs round, so that the positions alone (NoMaD's actions carry no heading) show
+    which way it turns.
+    """
 
     path: np.ndarray
     max_v: float = 0.4
     max_omega: float = 1.2
+    min_v: float = 0.0
     lookahead: float = 0.3
     noise: float = 0.0
     rng: np.random.Generator | None = None
@@ -103,7 +109,7 @@ class PathFollower:
         err = math.atan2(target[1] - pose.y, target[0] - pose.x) - pose.yaw
         err = (err + math.pi) % (2 * math.pi) - math.pi
         omega = 2.5 * err + (self.rng.normal(0, self.noise) if self.rng is not None and self.noise else 0.0)
-        v = self.max_v * max(0.0, math.cos(err)) ** 2
+        v = max(self.min_v, self.max_v * max(0.0, math.cos(err)) ** 2)
         if j == len(self.path) - 1:
             v = min(v, 1.5 * float(np.linalg.norm(target - pose.xy)) + 0.05)
         return float(v), float(np.clip(omega, -self.max_omega, self.max_omega))
