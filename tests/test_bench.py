@@ -42,10 +42,12 @@ def test_bench_inference_reports_how_the_ticks_grow():
 @pytest.mark.slow
 def test_bench_inference_exports_once_with_its_progress_off_stdout(tmp_path):
     """`--onnx auto` exports the model into ./runs/bench/ on first use; the exporter's progress lines go
-    to stderr, so stdout stays one JSON object, and the second run reuses the export."""
-    first = _bench("inference", "--preset", "tiny", "--onnx", "auto", "--runs", "2", cwd=tmp_path)
-    export = tmp_path / "runs" / "bench" / "onnx-tiny" / "export.json"
-    assert export.is_file() and any(k.startswith("onnxruntime_") for k in first)
+    to stderr, so stdout stays one JSON object, and the second run reuses the export. One denoising step
+    (`--steps 1`, its own export directory): the export's unrolled sampler grows with the steps."""
+    args = ("inference", "--preset", "tiny", "--onnx", "auto", "--runs", "2", "--steps", "1")
+    first = _bench(*args, cwd=tmp_path)
+    export = tmp_path / "runs" / "bench" / "onnx-tiny-1steps" / "export.json"
+    assert export.is_file() and any(k.startswith("onnxruntime_") for k in first) and first["denoising_steps"] == 1
     written = export.stat().st_mtime_ns
-    _bench("inference", "--preset", "tiny", "--onnx", "auto", "--runs", "2", cwd=tmp_path)
+    _bench(*args, cwd=tmp_path)
     assert export.stat().st_mtime_ns == written

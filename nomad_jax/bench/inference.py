@@ -1,4 +1,5 @@
 """python -m nomad_jax.bench inference [--preset nomad] [--runs 30] [--checkpoint DIR] [--onnx DIR|auto|none]
+                                      [--steps N]
                                       [--scaling]
 
 Latency of one robot tick, batch 1, median over runs after warm-up, for JAX on this CPU and for the
@@ -10,6 +11,8 @@ runs at its control rate: one new camera frame (crop and resize included), then
 On JAX the policy keeps each frame's observation token, so a tick encodes its new frame only (ONNX
 Runtime encodes the whole context every tick). Random weights of the preset unless --checkpoint is given (latency does not depend on the values).
 `--onnx auto` exports the same weights once into runs/bench/ (a few minutes) and reuses that export.
+`--steps N`: N denoising steps instead of the model's 10 (an auto export of its own: the exported sampler
+is unrolled, so its size and export time grow with the steps).
 `--scaling` adds how the JAX ticks grow: navigation against the number of goal candidates, exploration
 against the samples K and the denoising steps (one compile per point).
 """
@@ -25,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from nomad_jax.bench.common import emit, machine, peak_rss_mb
+from nomad_jax.cli import positive_int
 
 
 def _median_ms(fn, runs: int, warmup: int = 3) -> float:
@@ -101,6 +105,8 @@ def main(argv=None) -> None:
     ap.add_argument("--checkpoint")
     ap.add_argument("--onnx", default="auto", help="an export directory, 'auto' (export once) or 'none'")
     ap.add_argument("--runs", type=int, default=30)
+    ap.add_argument("--steps", type=positive_int, default=None,
+                    help="denoising steps of the ticks and of the auto export (default: the model's)")
     ap.add_argument("--scaling", action="store_true", help="also tick time against goals, samples and steps")
     args = ap.parse_args(argv)
 
@@ -109,7 +115,7 @@ def main(argv=None) -> None:
     from nomad_jax.runtime.policy import Policy
 
     model_dir = _model_dir(args)
-    policy = Policy.from_checkpoint(model_dir)
+    policy = Policy.from_checkpoint(model_dir, num_inference_steps=args.steps)
     result = {"benchmark": "inference", "preset": args.preset, "samples": policy.k,
               "denoising_steps": policy.n_steps, "runs": args.runs,
               f"jax_{jax.default_backend()}": _ticks(policy, args.runs)}
@@ -117,12 +123,14 @@ def main(argv=None) -> None:
         result[f"jax_{jax.default_backend()}_scaling"] = _scaling(policy, model_dir, args.runs)
     onnx_dir = None if args.onnx == "none" else Path(args.onnx)
     if args.onnx == "auto":
-        onnx_dir = Path("runs/bench") / f"onnx-{Path(args.checkpoint).name if args.checkpoint else args.preset}"
+        name = Path(args.checkpoint).name if args.checkpoint else args.preset
+        onnx_dir = Path("runs/bench") / (f"onnx-{name}" + (f"-{args.steps}steps" if args.steps else ""))
         if not (onnx_dir / "export.json").is_file():
             from nomad_jax.export import export_model
 
             # progress on stderr: stdout is the benchmark's one JSON object
-            export_model(model_dir, onnx_dir, "onnx", overwrite=True, log=lambda m: print(m, file=sys.stderr))
+            export_model(model_dir, onnx_dir, "onnx", num_inference_steps=args.steps, overwrite=True,
+                         log=lambda m: print(m, file=sys.stderr))
     if onnx_dir is not None:
         import onnxruntime
 
