@@ -15,6 +15,9 @@ from nomad_jax.bench.common import emit, machine, peak_rss_mb
 
 
 def main(argv=None) -> None:
+    from nomad_jax.config import get_model_config
+    from nomad_jax.data.pipeline import DECODE_MODES, DataConfig, iterate
+
     ap = argparse.ArgumentParser(prog="python -m nomad_jax.bench data", description=__doc__)
     ap.add_argument("--data", default="minisim", help="registry name or TFDS directory")
     ap.add_argument("--batch-size", type=int, default=32)
@@ -22,15 +25,11 @@ def main(argv=None) -> None:
     ap.add_argument("--warmup", type=int, default=5)
     ap.add_argument("--image-size", type=int, nargs=2, default=(96, 96), metavar=("H", "W"))
     ap.add_argument("--threads", type=int, default=-1, help="decode threads (-1: tf.data AUTOTUNE)")
-    ap.add_argument("--decode", default=None, choices=("episode", "sample"),
-                    help="where frames are decoded (DataConfig.decode; default: its default)")
+    ap.add_argument("--decode", default=DataConfig.decode, choices=DECODE_MODES,
+                    help="where frames are decoded (DataConfig.decode)")
     args = ap.parse_args(argv)
 
-    from nomad_jax.config import get_model_config
-    from nomad_jax.data.pipeline import DataConfig, iterate
-
-    cfg = DataConfig(datasets=(args.data,), num_parallel_calls=args.threads,
-                     **({"decode": args.decode} if args.decode else {}))
+    cfg = DataConfig(datasets=(args.data,), num_parallel_calls=args.threads, decode=args.decode)
     it = iterate(cfg, get_model_config("nomad", image_size=tuple(args.image_size)), "train", args.batch_size, seed=0)
     for _ in range(args.warmup):
         next(it)

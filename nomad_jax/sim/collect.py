@@ -19,7 +19,6 @@ from nomad_jax.cli import non_negative_int, positive_int
 from nomad_jax.sim import TEST_SEEDS, TRAIN_SEEDS
 
 DATASET_NAME = "minisim"
-MAX_TURN_SPEED = 0.3  # m/s; the expert cruises at 0.3 ... 0.5 (sim.expert)
 TEST_DATA_SEED_OFFSET = 50_000  # dataset test worlds: TEST_SEEDS[50_000:], benchmarks use TEST_SEEDS[:50_000]
 
 
@@ -28,17 +27,18 @@ def collect(out_dir, *, episodes: int, seed: int = 0, test_episodes: int | None 
     from tqdm import tqdm
 
     from nomad_jax.data.rlds import encode_jpeg, make_episode, write_rlds
-    from nomad_jax.sim.expert import expert_episode
+    from nomad_jax.sim.expert import CRUISE_SPEED, expert_episode
     from nomad_jax.sim.world import camera
 
-    if not 0.0 <= turn_speed <= MAX_TURN_SPEED:
-        raise ValueError(f"--turn-speed {turn_speed} m/s: must be within 0 ... {MAX_TURN_SPEED} (the expert's "
+    if not 0.0 <= turn_speed <= CRUISE_SPEED[0]:
+        raise ValueError(f"--turn-speed {turn_speed} m/s: must be within 0 ... {CRUISE_SPEED[0]} (the expert's "
                          "slowest cruising speed)")
     test_episodes = max(1, episodes // 5) if test_episodes is None else test_episodes
     plan = {"train": [TRAIN_SEEDS[(seed * 7919 + i) % len(TRAIN_SEEDS)] for i in range(episodes)],
             "test": [TEST_SEEDS[TEST_DATA_SEED_OFFSET + (seed * 7919 + i) % 50_000] for i in range(test_episodes)]}
     report = {"dataset_name": DATASET_NAME, "seed": seed, "frames_per_episode": frames, "end_slack": 0,
-              "image_size": list(image_size), "expert_turn_speed": turn_speed, "world_seeds": plan, "collisions": 0, "num_steps": {},
+              "image_size": list(image_size), "expert_turn_speed": turn_speed, "world_seeds": plan,
+              "collisions": 0, "num_steps": {},
               "metric_waypoint_spacing": None, "render_s": 0.0, "camera": camera()}
     steps = []
     bar = tqdm(total=episodes + test_episodes, desc="collecting minisim", unit="ep", disable=not progress)

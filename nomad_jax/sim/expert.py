@@ -11,6 +11,8 @@ from nomad_jax.sim.layout import make_layout
 from nomad_jax.sim.planner import PathFollower, Planner
 from nomad_jax.sim.world import Pose, World
 
+CRUISE_SPEED = (0.3, 0.5)  # m/s: each episode's speed is drawn uniformly from this range
+
 
 def expert_episode(world_seed: int, episode_seed: int, num_frames: int, image_size=(120, 160),
                    rows: int = 2, cols: int = 3, turn_speed: float = 0.0) -> dict:
@@ -26,12 +28,13 @@ def expert_episode(world_seed: int, episode_seed: int, num_frames: int, image_si
     try:
         start = planner.random_free_point(rng)
         world.set_pose(Pose(float(start[0]), float(start[1]), float(rng.uniform(-math.pi, math.pi))))
-        speed, noise = float(rng.uniform(0.3, 0.5)), float(rng.uniform(0.05, 0.3))
+        speed, noise = float(rng.uniform(*CRUISE_SPEED)), float(rng.uniform(0.05, 0.3))
         frames, pos, yaw, follower = [], [], [], None
         while len(frames) < num_frames:
             if follower is None or follower.done(world.pose):
                 path = planner.plan(world.pose.xy, planner.random_free_point(rng))
-                follower = PathFollower(path, max_v=speed, noise=noise, rng=rng, min_v=turn_speed) if path is not None else None
+                follower = None if path is None else PathFollower(path, max_v=speed, noise=noise, rng=rng,
+                                                                  min_v=turn_speed)
                 if follower is None:
                     continue
             p = world.pose
