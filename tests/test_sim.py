@@ -223,6 +223,74 @@ def test_collected_dataset_loads_with_correct_labels(tmp_path):
         assert b["distance"][i] == lab["distance"]
 
 
+class _RecordingWalk:
+    """The random walk, recording the poses it is given (its own drive)."""
+
+    def __init__(self, seed):
+        from nomad_jax.sim.policies import RandomWalkPolicy
+
+        self.walk, self.poses = RandomWalkPolicy(seed), []
+
+    def reset(self, task):
+        self.walk.reset(task)
+        self.poses = []
+
+    def act(self, frame, pose):
+        self.poses.append(pose.xy)
+        return self.walk.act(frame, pose)
+
+
+def _drive(fork_every, fork_ticks=20):
+    from nomad_jax.sim.benchmark import BENCHMARKS
+    from nomad_jax.sim.dagger import drive_and_fork
+
+    policy, branches = _RecordingWalk(3), []
+    gen = drive_and_fork(BENCHMARKS["navigation-tiny"], 17, np.random.default_rng(0), policy, fork_every=fork_every,
+                         fork_ticks=fork_ticks, context_frames=3, turn_speed=0.0, image_size=(48, 64), max_ticks=24)
+    while True:
+        try:
+            branches.append(next(gen))
+        except StopIteration as done:
+            return np.array(policy.poses), branches, done.value
+
+
+def test_expert_branches_start_from_the_policys_own_states_and_leave_its_drive_alone():
+    """`sim.dagger`: a branch opens with the policy's last 3 frames and poses, then the expert drives
+    toward the task's goal; the policy's drive is the one it makes with no branches at all."""
+    from nomad_jax.sim.benchmark import BENCHMARKS, setup_in_world
+
+    poses, branches, summary = _drive(fork_every=4)
+    alone, no_branches, _ = _drive(fork_every=1000)
+    assert no_branches == [] and len(branches) == summary["branches"] == 5  # ticks 4, 8, ..., 20
+    np.testing.assert_allclose(poses, alone)  # each branch's world was put back
+    _, planner, _, goal = setup_in_world(BENCHMARKS["navigation-tiny"], 17, np.random.default_rng(0))
+    for b in branches:
+        t = b["fork_tick"]
+        assert len(b["frames"]) == len(b["position"]) == 3 + 1 + 20
+        np.testing.assert_allclose(b["position"][:4], poses[t - 3:t + 1])
+        left = [planner.path_length(p, goal) for p in b["position"][3:]]
+        assert min(left) < max(0.3, left[0] - 0.3), (t, left[0], min(left))  # the expert heads for the goal
+
+
+def test_correction_dataset_labels_are_the_experts_in_the_policys_units(tmp_path):
+    """The written branches load through the pipeline; every sample starts at or after the branch point
+    (so its action labels are the expert's), in the label unit given (the policy's data's spacing)."""
+    from nomad_jax.config import get_model_config
+    from nomad_jax.data.pipeline import DataConfig, iterate
+    from nomad_jax.sim.dagger import collect_corrections
+
+    out = tmp_path / "dagger"
+    rep = collect_corrections(out, _RecordingWalk(0), tasks=1, test_tasks=1, kinds=("navigation-tiny",),
+                              fork_ticks=16, max_ticks=12, metric_waypoint_spacing=0.09, image_size=(48, 64),
+                              progress=False)
+    meta = json.loads((out / "nomad_conversion.json").read_text())
+    assert meta["metric_waypoint_spacing"] == 0.09 and 0 < meta["measured_step_m"] and meta["policy_frames_per_episode"] == 3
+    assert rep["num_steps"]["train"] == 2 * (3 + 1 + 16)  # branches at ticks 4 and 8
+    cfg = DataConfig(datasets=(str(out),), shuffle_buffer=16, negative_buffer=8)
+    b = next(iterate(cfg, get_model_config("tiny"), "train", 8, seed=0))
+    assert b["obs"].shape[1] == 4 and (b["time"] >= 3).all()
+
+
 def test_a_generated_dataset_from_another_camera_is_refused_by_name(tmp_path, monkeypatch):
     """A registry simulator dataset rendered by another camera (or before cameras were recorded) stops
     training, and any other reader that resolves it by name or by directory (eval, bench data), with a

@@ -65,16 +65,20 @@ BENCHMARKS = {
 def episode_setup(spec: BenchmarkSpec, k: int):
     """Episode k of `spec`, fixed by its seed: (world seed, layout, planner, start pose, goal xy m)."""
     ws = TEST_SEEDS[spec.seed_offset + k]
+    return (ws,) + setup_in_world(spec, ws, np.random.default_rng([ws, k]))
+
+
+def setup_in_world(spec: BenchmarkSpec, ws: int, rng: np.random.Generator):
+    """A start and goal of `spec`'s kind in world `ws`: (layout, planner, start pose, goal xy m)."""
     layout = make_layout(ws, spec.rows, spec.cols)
     planner = Planner(layout)
-    rng = np.random.default_rng([ws, k])
     while True:
         start, goal = planner.random_free_point(rng), planner.random_free_point(rng)
         if spec.kind == "exploration" and layout.room_at(start) == layout.room_at(goal):
             continue
         if planner.path_length(start, goal) >= spec.min_path_m:
             break
-    return ws, layout, planner, Pose(float(start[0]), float(start[1]), float(rng.uniform(-math.pi, math.pi))), goal
+    return layout, planner, Pose(float(start[0]), float(start[1]), float(rng.uniform(-math.pi, math.pi))), goal
 
 
 def start_heading_off_deg(planner: Planner, start: Pose, goal) -> float:
@@ -103,20 +107,28 @@ def prior_traversal(world: World, planner: Planner, start: Pose, goal, spec: Ben
     return images, poses, ticks
 
 
+def make_task(spec: BenchmarkSpec, world: World, planner: Planner, start: Pose, goal, ws: int):
+    """The task a policy is given, from `setup_in_world`'s start and goal: (Task, map node poses, budget
+    ticks). Navigation drives the expert there first to record the map; the world's pose is left anywhere."""
+    if spec.kind == "navigation":
+        map_images, map_poses, expert_ticks = prior_traversal(world, planner, start, goal, spec)
+        budget = int(spec.budget_factor * expert_ticks) + 20
+        goal_image = map_images[-1]
+    else:
+        yaw = float(np.random.default_rng(ws).uniform(-math.pi, math.pi))
+        map_images, map_poses, budget = [], [], spec.budget_ticks
+        goal_image = world.render_at(Pose(float(goal[0]), float(goal[1]), yaw))
+    task = Task(spec.kind, goal_image, map_images, world.dt, world.layout, np.asarray(goal),
+                np.array([p.xy for p in map_poses]) if map_poses else None)
+    return task, map_poses, budget
+
+
 def run_episode(spec: BenchmarkSpec, k: int, policy, out_dir: Path | None = None) -> dict:
     ws, layout, planner, start, goal = episode_setup(spec, k)
     world = World(layout, spec.image_size)
     try:
-        if spec.kind == "navigation":
-            map_images, map_poses, expert_ticks = prior_traversal(world, planner, start, goal, spec)
-            budget = int(spec.budget_factor * expert_ticks) + 20
-            goal_image = map_images[-1]
-        else:
-            yaw = float(np.random.default_rng(ws).uniform(-math.pi, math.pi))
-            map_images, map_poses, budget = [], [], spec.budget_ticks
-            goal_image = world.render_at(Pose(float(goal[0]), float(goal[1]), yaw))
-        policy.reset(Task(spec.kind, goal_image, map_images, world.dt, layout, np.asarray(goal),
-                          np.array([p.xy for p in map_poses]) if map_poses else None))
+        task, map_poses, budget = make_task(spec, world, planner, start, goal, ws)
+        policy.reset(task)
         world.set_pose(start)
         world.reset_counters()
         trail, success, t0 = [start.xy], False, time.perf_counter()

@@ -176,6 +176,16 @@ class World:
         self.env.agent.dir = float(pose.yaw)
         self._in_contact = False
 
+    def snapshot(self) -> tuple:
+        """Pose and counters, for `restore`: a side trip (an expert branching off a policy's drive)
+        leaves no trace in the main drive's pose, collisions or path length."""
+        return self.pose, self.collisions, self._in_contact, self.path_length
+
+    def restore(self, snapshot: tuple) -> None:
+        pose, self.collisions, in_contact, self.path_length = snapshot
+        self.set_pose(pose)
+        self._in_contact = in_contact
+
     def reset_counters(self) -> None:
         self.collisions, self._in_contact, self.path_length = 0, False, 0.0
 

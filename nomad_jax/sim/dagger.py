@@ -1,0 +1,220 @@
+"""python -m nomad_jax.sim.dagger OUT_DIR --policy CHECKPOINT --tasks N [--seed S] [--test-tasks M]
+                                [--fork-every K] [--fork-ticks E] [--turn-speed V] [--context-frames C]
+
+Expert corrections from the states a policy reaches itself (DAgger, Ross et al. 2011). The policy drives
+benchmark-style tasks (navigation along a recorded map, exploration toward a goal image) in training
+worlds; every `fork_every` ticks the expert branches off from the policy's pose, plans to the task's
+goal (then tours on, as `collect` does) and drives `fork_ticks` ticks; the world is then put back and
+the policy drives on. Each branch is one episode of the RLDS schema `collect` writes: the policy's last
+`context_frames` frames, then the branch point and the expert's frames. The data pipeline's first sample
+time is `context_size * waypoint_spacing` (`data.labels.sample_times`), so with `context_frames` equal
+to it every sample's action and distance labels are the expert's, while the first samples' contexts are
+the policy's own frames: the states expert data never shows (circling a junction, facing a wall).
+Fine-tune on it mixed with the expert data (docs/results.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+
+import numpy as np
+
+from nomad_jax.cli import non_negative_int, positive_int
+from nomad_jax.sim import TEST_SEEDS, TRAIN_SEEDS
+from nomad_jax.sim.collect import DATASET_NAME, TEST_DATA_SEED_OFFSET
+
+KINDS = ("navigation", "exploration")
+
+
+def expert_branch(world, planner, goal, rng, ticks: int, turn_speed: float) -> tuple[list, list] | None:
+    """The expert from the world's pose to `goal`, then on to random points: `ticks` (frame, pose) pairs
+    after each command, at a speed and steering noise drawn as `collect` draws them; None if unplannable."""
+    from nomad_jax.sim.expert import CRUISE_SPEED
+    from nomad_jax.sim.planner import PathFollower
+
+    speed, noise = float(rng.uniform(*CRUISE_SPEED)), float(rng.uniform(0.05, 0.3))
+    frames, poses, target = [], [], np.asarray(goal)
+    follower = None
+    while len(frames) < ticks:
+        if follower is None or follower.done(world.pose):
+            path = planner.plan(world.pose.xy, target)
+            if path is None:
+                return None
+            follower = PathFollower(path, max_v=speed, noise=noise, rng=rng, min_v=turn_speed)
+            target = planner.random_free_point(rng)
+        world.step(*follower.command(world.pose))
+        frames.append(world.render())
+        poses.append(world.pose)
+    return frames, poses
+
+
+def drive_and_fork(spec, ws: int, rng, policy, *, fork_every: int, fork_ticks: int, context_frames: int,
+                   turn_speed: float, image_size, max_ticks: int | None = None):
+    """One task of `spec`'s kind in world `ws`, driven by `policy`, with expert branches. Yields one
+    dict per branch {frames, position (N, 2), yaw (N,), fork_tick}; returns the drive's summary."""
+    from nomad_jax.sim.benchmark import make_task, setup_in_world
+    from nomad_jax.sim.world import World
+
+    layout, planner, start, goal = setup_in_world(spec, ws, rng)
+    world = World(layout, image_size)
+    try:
+        task, _, budget = make_task(spec, world, planner, start, goal, ws)
+        policy.reset(task)
+        world.set_pose(start)
+        world.reset_counters()
+        history, success, branches, tick = [], False, 0, 0
+        for tick in range(budget if max_ticks is None else min(budget, max_ticks)):
+            pose = world.pose
+            if np.linalg.norm(pose.xy - goal) < spec.success_radius:
+                success = True
+                break
+            frame = world.render()
+            history = (history + [(frame, pose)])[-(context_frames + 1):]
+            if len(history) == context_frames + 1 and tick % fork_every == 0:
+                saved = world.snapshot()
+                branch = expert_branch(world, planner, goal, rng, fork_ticks, turn_speed)
+                world.restore(saved)
+                if branch is not None:
+                    branches += 1
+                    frames = [f for f, _ in history] + branch[0]
+                    poses = [p for _, p in history] + branch[1]
+                    yield {"frames": frames, "position": np.array([p.xy for p in poses]),
+                           "yaw": np.array([p.yaw for p in poses]), "fork_tick": tick}
+            v, w = policy.act(frame, pose)
+            world.step(float(v), float(w))
+        return {"world_seed": ws, "kind": spec.kind, "success": success, "ticks": tick + 1,
+                "collisions": world.collisions, "branches": branches}
+    finally:
+        world.close()
+
+
+def collect_corrections(out_dir, policy, *, tasks: int, seed: int = 0, test_tasks: int | None = None,
+                        kinds: tuple[str, ...] = KINDS, fork_every: int = 4, fork_ticks: int = 24,
+                        context_frames: int = 3, turn_speed: float = 0.0, max_ticks: int | None = 160,
+                        metric_waypoint_spacing: float | None = None, image_size=(120, 160),
+                        overwrite: bool = False, inputs: tuple = (), progress: bool = True) -> dict:
+    """Writes the branches of `tasks` training-world tasks (and `test_tasks` in the dataset's unseen test
+    worlds, disjoint from the benchmarks') as an RLDS dataset at `out_dir`; returns its report.
+
+    `metric_waypoint_spacing` (m): the unit of the labels. Mixed with the data the policy was trained on,
+    it must be that data's (`policy_spacing`); the branches' own mean step is shorter (they start in the
+    policy's awkward states, turning) and is reported as `measured_step_m`. None: the measured mean.
+    """
+    from tqdm import tqdm
+
+    from nomad_jax.data.rlds import encode_jpeg, make_episode, write_rlds
+    from nomad_jax.sim.benchmark import BENCHMARKS
+    from nomad_jax.sim.expert import CRUISE_SPEED
+    from nomad_jax.sim.world import camera
+
+    bad = [k for k in kinds if k not in BENCHMARKS]
+    if bad or not kinds:
+        raise ValueError(f"--kinds {bad or list(kinds)}: choose from {sorted(BENCHMARKS)}")
+    if not 0.0 <= turn_speed <= CRUISE_SPEED[0]:
+        raise ValueError(f"--turn-speed {turn_speed} m/s: must be within 0 ... {CRUISE_SPEED[0]}")
+    test_tasks = max(1, tasks // 10) if test_tasks is None else test_tasks
+    image_size = tuple(image_size)
+    specs = [BENCHMARKS[k] for k in kinds]
+    report = {"dataset_name": DATASET_NAME, "seed": seed, "image_size": list(image_size), "camera": camera(),
+              "policy_frames_per_episode": context_frames, "fork_every": fork_every, "fork_ticks": fork_ticks,
+              "expert_turn_speed": turn_speed, "end_slack": 0, "drives": {"train": [], "test": []},
+              "num_steps": {}, "metric_waypoint_spacing": None, "measured_step_m": None}
+    steps = []
+    bar = tqdm(total=tasks + test_tasks, desc="policy drives", unit="task", disable=not progress)
+
+    def gen(split):
+        n, rng = (tasks, 0) if split == "train" else (test_tasks, 1)
+        rng = np.random.default_rng([seed, rng])
+        report["num_steps"][split], k = 0, 0
+        for i in range(n):
+            ws = (TRAIN_SEEDS[int(rng.integers(len(TRAIN_SEEDS)))] if split == "train"
+                  else TEST_SEEDS[TEST_DATA_SEED_OFFSET + int(rng.integers(50_000))])
+            drive = drive_and_fork(specs[i % len(specs)], ws, rng, policy, fork_every=fork_every,
+                                   fork_ticks=fork_ticks, context_frames=context_frames, turn_speed=turn_speed,
+                                   image_size=image_size, max_ticks=max_ticks)
+            while True:
+                try:
+                    b = next(drive)
+                except StopIteration as done:
+                    report["drives"][split].append(done.value)
+                    break
+                d = np.linalg.norm(np.diff(b["position"][context_frames:], axis=0), axis=1)
+                steps.extend(d.tolist())
+                report["num_steps"][split] += len(b["frames"])
+                eid = k + (0 if split == "train" else 10**6)
+                yield make_episode([encode_jpeg(f) for f in b["frames"]], b["position"], b["yaw"],
+                                   trajectory=f"{split}_{i:05d}_world{ws}_fork{b['fork_tick']:03d}",
+                                   dataset_name=DATASET_NAME,
+                                   metric_waypoint_spacing=metric_waypoint_spacing or float(d.mean()),
+                                   episode_id=eid)
+                k += 1
+            bar.update(1)
+
+    def finish():
+        report["measured_step_m"] = float(np.mean(steps)) if steps else None
+        report["metric_waypoint_spacing"] = metric_waypoint_spacing or report["measured_step_m"]
+        for split, drives in report["drives"].items():
+            report[f"policy_success_{split}"] = (sum(d["success"] for d in drives) / len(drives)) if drives else None
+        return report
+
+    t0 = time.perf_counter()
+    try:
+        write_rlds(out_dir, DATASET_NAME, {s: gen(s) for s in ("train", "test")}, overwrite=overwrite,
+                   inputs=inputs, conversion_meta=finish,
+                   description="Expert branches from a policy's own states in procedural MiniWorld floors "
+                               "(nomad_jax.sim.dagger)")
+    finally:
+        bar.close()
+    report["total_s"] = round(time.perf_counter() - t0, 2)
+    return report
+
+
+def policy_spacing(policy) -> float | None:
+    """The label unit (m) of a checkpoint's policy: its training data's `metric_waypoint_spacing`."""
+    inner = getattr(policy, "policy", None)
+    return None if inner is None else float(inner.norm.metric_waypoint_spacing)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m nomad_jax.sim.dagger", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("out_dir")
+    ap.add_argument("--policy", required=True, help="CHECKPOINT_DIR (or a built-in: random, expert, oracle)")
+    ap.add_argument("--tasks", type=positive_int, default=60, help="policy drives in training worlds")
+    ap.add_argument("--test-tasks", type=positive_int, help="drives in the dataset's test worlds (default tasks / 10)")
+    ap.add_argument("--seed", type=non_negative_int, default=0)
+    ap.add_argument("--kinds", nargs="+", default=list(KINDS), help="benchmark kinds the drives take in turn")
+    ap.add_argument("--fork-every", type=positive_int, default=4, help="policy ticks between expert branches")
+    ap.add_argument("--fork-ticks", type=positive_int, default=24, help="expert ticks per branch")
+    ap.add_argument("--context-frames", type=non_negative_int, default=3,
+                    help="policy frames before each branch point: the training's context_size * waypoint_spacing")
+    ap.add_argument("--max-ticks", type=positive_int, default=160, help="policy ticks per drive at most")
+    ap.add_argument("--turn-speed", type=float, default=0.0, metavar="M_PER_S",
+                    help="the expert's forward speed in sharp turns (as collect's)")
+    ap.add_argument("--overwrite", action="store_true")
+    args = ap.parse_args(argv)
+    from pathlib import Path
+
+    from nomad_jax.sim.benchmark import load_policy
+
+    try:
+        policy = load_policy(args.policy)
+        rep = collect_corrections(args.out_dir, policy, tasks=args.tasks, seed=args.seed, test_tasks=args.test_tasks,
+                                  kinds=tuple(args.kinds), fork_every=args.fork_every, fork_ticks=args.fork_ticks,
+                                  context_frames=args.context_frames, turn_speed=args.turn_speed,
+                                  max_ticks=args.max_ticks, metric_waypoint_spacing=policy_spacing(policy),
+                                  overwrite=args.overwrite,
+                                  inputs=(args.policy,) if Path(args.policy).exists() else ())
+    except (FileExistsError, FileNotFoundError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(json.dumps({k: rep[k] for k in ("num_steps", "metric_waypoint_spacing", "measured_step_m", "policy_success_train",
+                                          "policy_success_test", "total_s")} | {"output": args.out_dir}, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
