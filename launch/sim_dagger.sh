@@ -6,6 +6,8 @@
 #   launch/sim_dagger.sh BASE_RUN [ROUNDS] [TASKS] [STEPS]
 # BASE_RUN: a training workdir (e.g. runs/sim). Round r writes ${BASE_RUN}_dagger$r/{data,run,bench0,bench1}.
 # Rerunning skips what is already there (each step's output is written only when complete).
+# Ends with ${BASE_RUN}_dagger_rounds.png / .json: the base run (where its benchmarks are in
+# ${BASE_RUN}_bench0/1 or ${BASE_RUN}/bench0/1) and every round side by side (`python -m nomad_jax.sim.compare`).
 # On 2 CPU cores one round (66 drives, 2000 steps, both blocks) takes about 50 minutes.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -37,3 +39,7 @@ for R in $(seq 1 "$ROUNDS"); do
   for P in "${PIDS[@]}"; do wait "$P"; done
   PREV=$OUT/run
 done
+LABELS=("base=$BASE"); [ -d "${BASE}_bench0" ] && LABELS=("base=${BASE}_bench{block}")
+for R in $(seq 1 "$ROUNDS"); do LABELS+=("round $R=${BASE}_dagger$R"); done
+[ -d "${BASE}_bench0" ] || [ -d "$BASE/bench0" ] || LABELS=("${LABELS[@]:1}")
+python3 -m nomad_jax.sim.compare "${BASE}_dagger_rounds.png" "${LABELS[@]}" > "${BASE}_dagger_rounds.json"

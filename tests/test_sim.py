@@ -341,3 +341,26 @@ def test_sim_action_stats_cover_the_expert_and_spread_its_deltas():
     ours, reference = np.array(ours), np.array(reference)
     assert np.mean(np.abs(ours) <= 1.0) >= 0.99 and np.abs(ours[..., 1]).max() <= 1.0
     assert np.all(ours.std(axis=(0, 1)) >= 3 * reference.std(axis=(0, 1))), (ours.std((0, 1)), reference.std((0, 1)))
+
+
+def _fake_report(path, successes, episodes=4):
+    path.mkdir(parents=True)
+    eps = [{"success": i < successes, "collisions": 1} for i in range(episodes)]
+    path.joinpath("report.json").write_text(json.dumps(
+        {"episodes": eps, "summary": {"spl": 0.5 * successes / episodes, "collisions_per_episode": 1.0}}))
+
+
+def test_compare_counts_each_policys_successes_per_benchmark_and_block(tmp_path, capsys):
+    from nomad_jax.sim.compare import main
+
+    _fake_report(tmp_path / "a" / "bench0" / "navigation", 1)
+    _fake_report(tmp_path / "a" / "bench1" / "exploration", 3)
+    _fake_report(tmp_path / "b_bench0" / "navigation", 2)
+    out = tmp_path / "c.png"
+    assert main([str(out), f"a={tmp_path / 'a'}", f"b={tmp_path / 'b_bench{block}'}"]) == 0
+    rows = json.loads(capsys.readouterr().out)
+    assert rows["a"]["navigation, block 0"]["successes"] == 1 and rows["a"]["exploration, block 1"]["successes"] == 3
+    assert set(rows["b"]) == {"navigation, block 0"} and rows["b"]["navigation, block 0"]["spl"] == 0.25
+    assert out.stat().st_size > 10_000
+    assert main([str(tmp_path / "d.png"), f"none={tmp_path / 'missing'}"]) == 2
+    assert "no benchmark report" in capsys.readouterr().err and not (tmp_path / "d.png").exists()
