@@ -289,6 +289,9 @@ def test_correction_dataset_labels_are_the_experts_in_the_policys_units(tmp_path
     cfg = DataConfig(datasets=(str(out),), shuffle_buffer=16, negative_buffer=8)
     b = next(iterate(cfg, get_model_config("tiny"), "train", 8, seed=0))
     assert b["obs"].shape[1] == 4 and (b["time"] >= 3).all()
+    with pytest.raises(ValueError, match="--fork-ticks 8: a branch must be longer"):
+        collect_corrections(tmp_path / "short", _RecordingWalk(0), tasks=1, fork_ticks=8, progress=False)
+    assert not (tmp_path / "short").exists()
 
 
 def test_a_generated_dataset_from_another_camera_is_refused_by_name(tmp_path, monkeypatch):

@@ -105,6 +105,7 @@ def collect_corrections(out_dir, policy, *, tasks: int, seed: int = 0, test_task
     """
     from tqdm import tqdm
 
+    from nomad_jax.config import ModelConfig
     from nomad_jax.data.rlds import encode_jpeg, make_episode, write_rlds
     from nomad_jax.sim.benchmark import BENCHMARKS
     from nomad_jax.sim.expert import CRUISE_SPEED
@@ -115,6 +116,9 @@ def collect_corrections(out_dir, policy, *, tasks: int, seed: int = 0, test_task
         raise ValueError(f"--kinds {bad or list(kinds)}: choose from {sorted(BENCHMARKS)}")
     if not 0.0 <= turn_speed <= CRUISE_SPEED[0]:
         raise ValueError(f"--turn-speed {turn_speed} m/s: must be within 0 ... {CRUISE_SPEED[0]}")
+    if fork_ticks <= ModelConfig.len_traj_pred:  # a sample needs its 8 future positions inside the branch
+        raise ValueError(f"--fork-ticks {fork_ticks}: a branch must be longer than the {ModelConfig.len_traj_pred} "
+                         "predicted waypoints, or it holds no training sample")
     test_tasks = max(1, tasks // 10) if test_tasks is None else test_tasks
     image_size = tuple(image_size)
     specs = [BENCHMARKS[k] for k in kinds]
