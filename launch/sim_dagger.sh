@@ -22,7 +22,7 @@ for R in $(seq 1 "$ROUNDS"); do
   OUT=${BASE}_dagger$R
   mkdir -p "$OUT"
   [ -f "$OUT/data/nomad_conversion.json" ] || python3 -m nomad_jax.sim.dagger "$OUT/data" --policy "$PREV" \
-      --tasks "$TASKS" --test-tasks $((TASKS / 10 > 0 ? TASKS / 10 : 1)) --seed "$R" --turn-speed "$TURN"
+      --tasks "$TASKS" --seed "$R" --turn-speed "$TURN"
   SETS+=("$OUT/data")
   DATA="('$EXPERT',$(printf "'%s'," "${SETS[@]}"))"
   W=$(python3 -c "import sys; n = int(sys.argv[1]); print('(0.5,' + ','.join([str(0.5 / n)] * n) + ')')" ${#SETS[@]})

@@ -7,7 +7,8 @@ from pathlib import Path
 import numpy as np
 
 
-def _plt():
+def pyplot():
+    """matplotlib.pyplot on the file-only Agg backend (no display needed)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -20,7 +21,7 @@ def action_distribution(path: Path, obs: np.ndarray, goal: np.ndarray, uc: np.nd
                         truth: np.ndarray, goal_pos: np.ndarray, label_distance: int, gc_dist: np.ndarray) -> None:
     """uc / gc: (K, L, 2) sampled trajectories, truth (L, 2), robot frame (x forward drawn up, y left
     drawn left), dataset units; obs / goal uint8 images."""
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(1, 3, figsize=(12, 4))
     plot = lambda t, **kw: ax[0].plot(-np.concatenate([[0], t[:, 1]]), np.concatenate([[0], t[:, 0]]), **kw)  # noqa: E731
     for t in uc:
@@ -48,7 +49,7 @@ def action_distribution(path: Path, obs: np.ndarray, goal: np.ndarray, uc: np.nd
 
 
 def distance_histogram(path: Path, pred: np.ndarray, true: np.ndarray) -> None:
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(1, 2, figsize=(10, 4))
     ax[0].scatter(true, pred, s=8, alpha=0.5)
     lim = [0, max(float(np.max(true)), float(np.max(pred)), 1.0) + 1]
@@ -73,7 +74,7 @@ def learning_curve(path: Path, records: list[dict], batch_size: int) -> bool:
                    if k.startswith("sim ") and k.endswith(" success_rate")})
     if not evals and not sims:
         return False
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(1, 3, figsize=(15, 4))
 
     def curve(a, key, rows, **kw):
@@ -106,7 +107,7 @@ def learning_curve(path: Path, records: list[dict], batch_size: int) -> bool:
 def distance_matrix(path: Path, distances: np.ndarray, true: np.ndarray, chosen: np.ndarray, title: str = "") -> None:
     """Predicted temporal distance (T ticks, N map nodes) as an image, with the true node and the
     localised one per tick drawn over it: a good head shows a dark valley along the true line."""
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(7, 4.5))
     im = ax.imshow(distances.T, aspect="auto", origin="lower", cmap="viridis", interpolation="nearest")
     ax.plot(true, "w-", lw=1.5, label="true node")

@@ -27,12 +27,10 @@ def collect(out_dir, *, episodes: int, seed: int = 0, test_episodes: int | None 
     from tqdm import tqdm
 
     from nomad_jax.data.rlds import encode_jpeg, make_episode, write_rlds
-    from nomad_jax.sim.expert import CRUISE_SPEED, expert_episode
+    from nomad_jax.sim.expert import check_turn_speed, expert_episode
     from nomad_jax.sim.world import camera
 
-    if not 0.0 <= turn_speed <= CRUISE_SPEED[0]:
-        raise ValueError(f"--turn-speed {turn_speed} m/s: must be within 0 ... {CRUISE_SPEED[0]} (the expert's "
-                         "slowest cruising speed)")
+    check_turn_speed(turn_speed)
     test_episodes = max(1, episodes // 5) if test_episodes is None else test_episodes
     plan = {"train": [TRAIN_SEEDS[(seed * 7919 + i) % len(TRAIN_SEEDS)] for i in range(episodes)],
             "test": [TEST_SEEDS[TEST_DATA_SEED_OFFSET + (seed * 7919 + i) % 50_000] for i in range(test_episodes)]}

@@ -41,11 +41,9 @@ def table(runs: dict[str, dict[str, dict]]) -> dict:
 
 
 def draw(path: str | Path, rows: dict) -> None:
-    import matplotlib
+    from nomad_jax.evaluation.pictures import pyplot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     cols = [f"{k}, block {b}" for k in KINDS for b in BLOCKS]
     fig, ax = plt.subplots(figsize=(2 + 1.7 * len(rows), 4))
     w = 0.8 / len(cols)

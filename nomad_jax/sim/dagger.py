@@ -32,10 +32,10 @@ KINDS = ("navigation", "exploration")
 def expert_branch(world, planner, goal, rng, ticks: int, turn_speed: float) -> tuple[list, list] | None:
     """The expert from the world's pose to `goal`, then on to random points: `ticks` (frame, pose) pairs
     after each command, at a speed and steering noise drawn as `collect` draws them; None if unplannable."""
-    from nomad_jax.sim.expert import CRUISE_SPEED
+    from nomad_jax.sim.expert import drive_style
     from nomad_jax.sim.planner import PathFollower
 
-    speed, noise = float(rng.uniform(*CRUISE_SPEED)), float(rng.uniform(0.05, 0.3))
+    speed, noise = drive_style(rng)
     frames, poses, target = [], [], np.asarray(goal)
     follower = None
     while len(frames) < ticks:
@@ -108,14 +108,13 @@ def collect_corrections(out_dir, policy, *, tasks: int, seed: int = 0, test_task
     from nomad_jax.config import ModelConfig
     from nomad_jax.data.rlds import encode_jpeg, make_episode, write_rlds
     from nomad_jax.sim.benchmark import BENCHMARKS
-    from nomad_jax.sim.expert import CRUISE_SPEED
+    from nomad_jax.sim.expert import check_turn_speed
     from nomad_jax.sim.world import camera
 
     bad = [k for k in kinds if k not in BENCHMARKS]
     if bad or not kinds:
         raise ValueError(f"--kinds {bad or list(kinds)}: choose from {sorted(BENCHMARKS)}")
-    if not 0.0 <= turn_speed <= CRUISE_SPEED[0]:
-        raise ValueError(f"--turn-speed {turn_speed} m/s: must be within 0 ... {CRUISE_SPEED[0]}")
+    check_turn_speed(turn_speed)
     if fork_ticks <= ModelConfig.len_traj_pred:  # a sample needs its 8 future positions inside the branch
         raise ValueError(f"--fork-ticks {fork_ticks}: a branch must be longer than the {ModelConfig.len_traj_pred} "
                          "predicted waypoints, or it holds no training sample")
@@ -130,8 +129,8 @@ def collect_corrections(out_dir, policy, *, tasks: int, seed: int = 0, test_task
     bar = tqdm(total=tasks + test_tasks, desc="policy drives", unit="task", disable=not progress)
 
     def gen(split):
-        n, rng = (tasks, 0) if split == "train" else (test_tasks, 1)
-        rng = np.random.default_rng([seed, rng])
+        n, stream = (tasks, 0) if split == "train" else (test_tasks, 1)
+        rng = np.random.default_rng([seed, stream])
         report["num_steps"][split], k = 0, 0
         for i in range(n):
             ws = (TRAIN_SEEDS[int(rng.integers(len(TRAIN_SEEDS)))] if split == "train"

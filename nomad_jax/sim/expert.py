@@ -12,6 +12,19 @@ from nomad_jax.sim.planner import PathFollower, Planner
 from nomad_jax.sim.world import Pose, World
 
 CRUISE_SPEED = (0.3, 0.5)  # m/s: each episode's speed is drawn uniformly from this range
+STEERING_NOISE = (0.05, 0.3)  # rad/s: each episode's steering noise std, drawn uniformly from this range
+
+
+def drive_style(rng: np.random.Generator) -> tuple[float, float]:
+    """(cruising speed m/s, steering noise rad/s) of one recorded drive, drawn from `rng` in that order."""
+    return float(rng.uniform(*CRUISE_SPEED)), float(rng.uniform(*STEERING_NOISE))
+
+
+def check_turn_speed(turn_speed: float) -> None:
+    """`--turn-speed` (m/s, `PathFollower.min_v`) must stay within 0 ... the slowest cruising speed."""
+    if not 0.0 <= turn_speed <= CRUISE_SPEED[0]:
+        raise ValueError(f"--turn-speed {turn_speed} m/s: must be within 0 ... {CRUISE_SPEED[0]} (the expert's "
+                         "slowest cruising speed)")
 
 
 def expert_episode(world_seed: int, episode_seed: int, num_frames: int, image_size=(120, 160),
@@ -28,7 +41,7 @@ def expert_episode(world_seed: int, episode_seed: int, num_frames: int, image_si
     try:
         start = planner.random_free_point(rng)
         world.set_pose(Pose(float(start[0]), float(start[1]), float(rng.uniform(-math.pi, math.pi))))
-        speed, noise = float(rng.uniform(*CRUISE_SPEED)), float(rng.uniform(0.05, 0.3))
+        speed, noise = drive_style(rng)
         frames, pos, yaw, follower = [], [], [], None
         while len(frames) < num_frames:
             if follower is None or follower.done(world.pose):
