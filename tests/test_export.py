@@ -50,6 +50,13 @@ def test_onnx_graphs_match_jax_on_fresh_inputs(tiny_model, tiny_onnx):
     c = np.asarray(jx.encode(obs, goals[:1], mask[:1])[0])
     np.testing.assert_allclose(onnx.sample(c, init, z), jx.sample(c, init, z), atol=TOL)
     np.testing.assert_allclose(onnx.explore(obs, init, z), jx.explore(obs, init, z), atol=TOL)
+    # The token graphs: each frame's token, then the encoder and the undirected context from tokens.
+    assert onnx.caches_frames and set(meta["graphs"]["onnx"]) == {"encoder", "sampler", "tokens", "goals", "undirected"}
+    tokens = onnx.frame_tokens(obs[0])
+    np.testing.assert_allclose(tokens, jx.frame_tokens(obs[0]), atol=TOL)
+    for a, b in zip(onnx.encode_tokens(tokens[None], obs[:, -1], goals, mask), jx.encode(obs, goals, mask)):
+        np.testing.assert_allclose(a, np.asarray(b), atol=TOL)
+    np.testing.assert_allclose(onnx.explore_tokens(tokens[None], init, z), jx.explore(obs, init, z), atol=TOL)
 
 
 def test_policy_runs_an_onnx_export_like_the_checkpoint(tiny_dir, tiny_onnx):
@@ -70,6 +77,27 @@ def test_policy_runs_an_onnx_export_like_the_checkpoint(tiny_dir, tiny_onnx):
         Policy.from_checkpoint(tiny_onnx, num_inference_steps=5)
 
 
+def test_an_export_without_token_graphs_runs_the_whole_encoder_each_tick(tiny_onnx, tmp_path):
+    """Exports written before the token graphs still load; their ticks equal the token path's."""
+    import shutil
+
+    old = tmp_path / "old"
+    shutil.copytree(tiny_onnx, old)
+    meta = json.loads((old / "export.json").read_text())
+    meta["graphs"]["onnx"] = {k: meta["graphs"]["onnx"][k] for k in ("encoder", "sampler")}
+    (old / "export.json").write_text(json.dumps(meta))
+    frames = [np.random.default_rng(i).integers(0, 256, (40, 50, 3), np.uint8) for i in range(6)]
+    outs = []
+    for path in (tiny_onnx, old):
+        p = Policy.from_checkpoint(path, num_samples=3, seed=2)
+        outs.append((p.graphs.caches_frames, [(p.explore(f).trajectories, p.navigate(frames[:2], f).distances)
+                                              for f in frames]))
+    assert outs[0][0] and not outs[1][0]
+    for (e1, d1), (e2, d2) in zip(outs[0][1], outs[1][1]):
+        np.testing.assert_allclose(e1, e2, atol=1e-4)
+        np.testing.assert_allclose(d1, d2, atol=1e-4)
+
+
 def test_onnx_policy_runs_without_jax(tiny_onnx):
     """The Jetson path: loading and running an ONNX export imports neither JAX nor TensorFlow nor torch."""
     code = ("import sys, numpy as np; from nomad_jax.runtime import Policy; "
@@ -87,7 +115,8 @@ def test_converted_reference_checkpoint_exports(reference_model, tmp_path):
     src = save_model(tmp_path / "nomad", cfg, v, source="nomad_random.pth")
     meta = export_model(src, tmp_path / "onnx", "onnx", num_inference_steps=1, log=lambda m: None)
     errs = meta["check"]["max_abs_error"]
-    assert set(errs) == {"encoder.context", "encoder.distance", "sampler.actions"}
+    assert set(errs) == {"encoder.context", "encoder.distance", "sampler.actions", "tokens.tokens",
+                         "goals.context", "goals.distance", "undirected.context"}
     assert max(errs.values()) <= TOL, errs
 
 

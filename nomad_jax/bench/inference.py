@@ -8,9 +8,11 @@ runs at its control rate: one new camera frame (crop and resize included), then
 - exploration: encode the context (goal hidden) + 10 denoising steps for 8 samples;
 - navigation: encode against 10 candidate goal images (frames encoded once) + distances + 10 denoising
   steps for 8 samples toward the chosen subgoal.
-On JAX the policy keeps each frame's observation token, so a tick encodes its new frame only (ONNX
-Runtime encodes the whole context every tick). Random weights of the preset unless --checkpoint is given (latency does not depend on the values).
-`--onnx auto` exports the same weights once into runs/bench/ (a few minutes) and reuses that export.
+The policy keeps each frame's observation token, so a tick encodes its new frame only (on ONNX Runtime
+through the export's token graphs; an export made before them encodes the whole context every tick).
+Random weights of the preset unless --checkpoint is given (latency does not depend on the values).
+`--onnx auto` exports the same weights once into runs/bench/ (a few minutes) and reuses that export
+(exporting again when it lacks graphs the exporter now writes).
 `--steps N`: N denoising steps instead of the model's 10 (an auto export of its own: the exported sampler
 is unrolled, so its size and export time grow with the steps).
 `--scaling` adds how the JAX ticks grow: navigation against the number of goal candidates, exploration
@@ -99,6 +101,16 @@ def _model_dir(args) -> Path:
     return save_model(Path(tempfile.mkdtemp()) / args.preset, cfg, init_variables(cfg, 0))
 
 
+def _current_export(directory: Path) -> bool:
+    """An ONNX export with every graph the exporter writes today (the token graphs came later)."""
+    import json
+
+    from nomad_jax.runtime.onnx_graphs import GRAPH_IO
+
+    meta = directory / "export.json"
+    return meta.is_file() and set(json.loads(meta.read_text())["graphs"].get("onnx", {})) == set(GRAPH_IO)
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(prog="python -m nomad_jax.bench inference", description=__doc__)
     ap.add_argument("--preset", default="nomad")
@@ -125,7 +137,7 @@ def main(argv=None) -> None:
     if args.onnx == "auto":
         name = Path(args.checkpoint).name if args.checkpoint else args.preset
         onnx_dir = Path("runs/bench") / (f"onnx-{name}" + (f"-{args.steps}steps" if args.steps else ""))
-        if not (onnx_dir / "export.json").is_file():
+        if not _current_export(onnx_dir):
             from nomad_jax.export import export_model
 
             # progress on stderr: stdout is the benchmark's one JSON object

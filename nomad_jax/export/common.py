@@ -16,14 +16,14 @@ from nomad_jax import __version__
 from nomad_jax.artifacts import EXPORT_FORMAT, check_output, load_model, write_export_json
 from nomad_jax.config import ModelConfig
 from nomad_jax.runtime.graphs import JaxGraphs, num_steps
-from nomad_jax.runtime.onnx_graphs import ENCODER_IO, SAMPLER_IO
+from nomad_jax.runtime.onnx_graphs import GRAPH_IO
 
 TOLERANCE = 1e-4
 
 
 @dataclasses.dataclass(frozen=True)
 class Specs:
-    """Shapes of the two graphs: M goal candidates and K samples are dynamic where the format allows."""
+    """Shapes of the graphs: M goal candidates, K samples and N frames are dynamic where the format allows."""
 
     config: ModelConfig
     num_samples: int
@@ -34,14 +34,18 @@ class Specs:
         import jax.numpy as jnp
 
         c, (h, w) = self.config, self.config.image_size
-        m_dim, k_dim = jax.export.symbolic_shape("M, K")
+        m_dim, k_dim, n_dim = jax.export.symbolic_shape("M, K, N")
         act = (k_dim, c.len_traj_pred, c.action_dim)
-        return {"encoder": [jax.ShapeDtypeStruct((1, c.num_frames, h, w, 3), jnp.uint8),
-                            jax.ShapeDtypeStruct((m_dim, h, w, 3), jnp.uint8),
-                            jax.ShapeDtypeStruct((m_dim,), jnp.bool_)],
+        frame, goals = jax.ShapeDtypeStruct((1, h, w, 3), jnp.uint8), jax.ShapeDtypeStruct((m_dim, h, w, 3), jnp.uint8)
+        tokens = jax.ShapeDtypeStruct((1, c.num_frames, c.encoding_size), jnp.float32)
+        mask = jax.ShapeDtypeStruct((m_dim,), jnp.bool_)
+        return {"encoder": [jax.ShapeDtypeStruct((1, c.num_frames, h, w, 3), jnp.uint8), goals, mask],
                 "sampler": [jax.ShapeDtypeStruct((1, c.encoding_size), jnp.float32),
                             jax.ShapeDtypeStruct(act, jnp.float32),
-                            jax.ShapeDtypeStruct((self.num_steps,) + act, jnp.float32)]}
+                            jax.ShapeDtypeStruct((self.num_steps,) + act, jnp.float32)],
+                "tokens": [jax.ShapeDtypeStruct((n_dim, h, w, 3), jnp.uint8)],
+                "goals": [tokens, frame, goals, mask],
+                "undirected": [tokens]}
 
     def check_inputs(self, num_goals: int = 3, seed: int = 0) -> dict[str, tuple[np.ndarray, ...]]:
         c, rng = self.config, np.random.default_rng(seed)
@@ -49,11 +53,14 @@ class Specs:
         act = (self.num_samples, c.len_traj_pred, c.action_dim)
         mask = np.zeros(num_goals, bool)
         mask[-1] = True  # one hidden goal: both branches of the goal mask are checked
-        return {"encoder": (rng.integers(0, 256, (1, c.num_frames, h, w, 3), np.uint8),
-                            rng.integers(0, 256, (num_goals, h, w, 3), np.uint8), mask),
+        obs = rng.integers(0, 256, (1, c.num_frames, h, w, 3), np.uint8)
+        goals = rng.integers(0, 256, (num_goals, h, w, 3), np.uint8)
+        tokens = rng.standard_normal((1, c.num_frames, c.encoding_size)).astype(np.float32)
+        return {"encoder": (obs, goals, mask),
                 "sampler": (rng.standard_normal((1, c.encoding_size)).astype(np.float32),
                             rng.standard_normal(act).astype(np.float32),
-                            rng.standard_normal((self.num_steps,) + act).astype(np.float32))}
+                            rng.standard_normal((self.num_steps,) + act).astype(np.float32)),
+                "tokens": (obs[0],), "goals": (tokens, obs[:, -1], goals, mask), "undirected": (tokens,)}
 
 
 def reference_outputs(config: ModelConfig, variables: dict, num_inference_steps: int | None,
@@ -61,12 +68,16 @@ def reference_outputs(config: ModelConfig, variables: dict, num_inference_steps:
     """What the JAX policy computes on the check inputs."""
     g = JaxGraphs(config, variables, num_inference_steps)
     c, d = g.encode(*inputs["encoder"])
-    return {"encoder": (np.asarray(c), d), "sampler": (g.sample(*inputs["sampler"]),)}
+    gc, gd = g.encode_tokens(*inputs["goals"])
+    return {"encoder": (np.asarray(c), d), "sampler": (g.sample(*inputs["sampler"]),),
+            "tokens": (g.frame_tokens(*inputs["tokens"]),), "goals": (np.asarray(gc), gd),
+            "undirected": (np.asarray(g.undirected_context(*inputs["undirected"])),)}
 
 
-def max_errors(got: dict, want: dict, names: dict[str, tuple[str, ...]]) -> dict[str, float]:
+def max_errors(got: dict, want: dict) -> dict[str, float]:
+    """Max abs error of every output of the graphs a format wrote (`got`) against JAX (`want`)."""
     return {f"{graph}.{n}": float(np.max(np.abs(np.asarray(a, np.float64) - np.asarray(b, np.float64))))
-            for graph in want for n, a, b in zip(names[graph], got[graph], want[graph])}
+            for graph in got for n, a, b in zip(GRAPH_IO[graph][1], got[graph], want[graph])}
 
 
 def export_model(checkpoint: str | Path, out: str | Path, fmt: str = "onnx", *, num_samples: int = 8,
@@ -90,7 +101,7 @@ def export_model(checkpoint: str | Path, out: str | Path, fmt: str = "onnx", *, 
     else:
         raise ValueError(f"unknown export format {fmt!r}; choose onnx or stablehlo")
     files, got, extra = writer.write(stage, config, variables, specs, num_inference_steps, inputs, log)
-    errors = max_errors(got, want, {"encoder": ENCODER_IO[1], "sampler": SAMPLER_IO[1]})
+    errors = max_errors(got, want)
     meta = {"format": EXPORT_FORMAT, "model": config.to_dict(), "normalization": norm.to_dict(),
             "num_steps": specs.num_steps, "num_inference_steps": num_inference_steps,
             "num_samples": num_samples, "graphs": {fmt: files}, "source": str(Path(checkpoint).absolute()),

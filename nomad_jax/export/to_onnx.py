@@ -20,8 +20,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from nomad_jax.artifacts import EXPORT_FORMAT
-from nomad_jax.runtime.graphs import encoder_fn, sampler_fn
-from nomad_jax.runtime.onnx_graphs import ENCODER_IO, SAMPLER_IO, OnnxGraphs
+from nomad_jax.runtime.graphs import encoder_fn, sampler_fn, token_fns
+from nomad_jax.runtime.onnx_graphs import GRAPH_IO, OnnxGraphs
 
 OPSET = 18  # Mish and GroupNorm lower cleanly from 18 on
 
@@ -43,9 +43,14 @@ def write(stage: Path, config, variables, specs, num_inference_steps, inputs, lo
     cfg = dataclasses.replace(config, depthwise_impl="conv", conv_impl="matmul", encoder_chunk=0)
     params = jax.tree.map(jnp.asarray, variables)
     enc, samp = encoder_fn(cfg), sampler_fn(cfg, num_inference_steps, unroll=True)
+    tokens, goals, undirected = token_fns(cfg)
+    fns = {"encoder": lambda obs, goal_frames, mask: enc(params, obs, goal_frames, mask),
+           "sampler": lambda ctx, init, z: samp(params, ctx, init, z),
+           "tokens": lambda frames: tokens(params, frames),
+           "goals": lambda tk, current, goal_frames, mask: goals(params, tk, current, goal_frames, mask),
+           "undirected": lambda tk: undirected(params, tk)}
     structs = specs.structs()
-    graphs = {"encoder": (lambda obs, goals, mask: enc(params, obs, goals, mask), ENCODER_IO, structs["encoder"]),
-              "sampler": (lambda ctx, init, z: samp(params, ctx, init, z), SAMPLER_IO, structs["sampler"])}
+    graphs = {name: (fn, GRAPH_IO[name], structs[name]) for name, fn in fns.items()}
     files = {}
     for name, (fn, (ins, outs), shapes) in graphs.items():
         log(f"converting the {name} graph to ONNX (opset {OPSET}) ...")
@@ -55,7 +60,9 @@ def write(stage: Path, config, variables, specs, num_inference_steps, inputs, lo
     # The check runs the files just written, through the runtime's own loader.
     g = OnnxGraphs(stage, meta={"format": EXPORT_FORMAT, "model": config.to_dict(), "num_steps": specs.num_steps,
                                 "graphs": {"onnx": files}})
-    got = {"encoder": g.encode(*inputs["encoder"]), "sampler": (g.sample(*inputs["sampler"]),)}
+    got = {"encoder": g.encode(*inputs["encoder"]), "sampler": (g.sample(*inputs["sampler"]),),
+           "tokens": (g.frame_tokens(*inputs["tokens"]),), "goals": g.encode_tokens(*inputs["goals"]),
+           "undirected": (g.undirected_context(*inputs["undirected"]),)}
     from importlib.metadata import version
 
     return files, got, {

@@ -157,9 +157,13 @@ class JaxGraphs:
         c, d = self._goals_from_tokens(self.params, tokens, current, goals, goal_mask)
         return c, np.asarray(d)
 
+    def undirected_context(self, tokens: np.ndarray):
+        """The goal-hidden context (1, D) from the context's tokens (1, T, D); stays on the device."""
+        return self._undirected_from_tokens(self.params, tokens)
+
     def explore_tokens(self, tokens: np.ndarray, init: np.ndarray, z: np.ndarray) -> np.ndarray:
         """`explore` from the context's tokens (1, T, D)."""
-        return np.asarray(self._sample(self.params, self._undirected_from_tokens(self.params, tokens), init, z))
+        return np.asarray(self._sample(self.params, self.undirected_context(tokens), init, z))
 
     def encode(self, obs: np.ndarray, goals: np.ndarray, goal_mask: np.ndarray):
         """Contexts stay on the device (they feed `sample`); distances come back as NumPy."""

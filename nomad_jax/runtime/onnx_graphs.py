@@ -5,8 +5,13 @@ Reads what `python -m nomad_jax.export --format onnx` writes (export.json: `noma
     DIR/encoder.onnx   obs uint8 (1, T, H, W, 3), goals uint8 (M, H, W, 3), goal_mask bool (M,)
                        -> context (M, D), distance (M,)
     DIR/sampler.onnx   context (1, D), init_noise (K, L, 2), step_noise (n, K, L, 2) -> actions (K, L, 2)
+    DIR/tokens.onnx    frames uint8 (N, H, W, 3) -> tokens (N, D), one observation token per frame
+    DIR/goals.onnx     tokens (1, T, D), current uint8 (1, H, W, 3), goals (M, H, W, 3), goal_mask (M,)
+                       -> context (M, D), distance (M,)   [the encoder from the context's tokens]
+    DIR/undirected.onnx tokens (1, T, D) -> context (1, D)  [goal hidden, goal encoder skipped]
 
-Imports numpy and onnxruntime only.
+With the three token graphs (exports since session 18) the policy encodes each camera frame once, as on
+JAX; an older export without them runs the whole encoder every tick. Imports numpy and onnxruntime only.
 """
 
 from __future__ import annotations
@@ -20,10 +25,17 @@ from nomad_jax.config import ModelConfig
 
 ENCODER_IO = (("obs", "goals", "goal_mask"), ("context", "distance"))
 SAMPLER_IO = (("context", "init_noise", "step_noise"), ("actions",))
+TOKEN_IO = {"tokens": (("frames",), ("tokens",)),
+            "goals": (("tokens", "current", "goals", "goal_mask"), ("context", "distance")),
+            "undirected": (("tokens",), ("context",))}
+GRAPH_IO = {"encoder": ENCODER_IO, "sampler": SAMPLER_IO, **TOKEN_IO}
 
 
 class OnnxGraphs:
-    """Same interface as `runtime.graphs.JaxGraphs`, over two ONNX Runtime sessions."""
+    """Same interface as `runtime.graphs.JaxGraphs`, over ONNX Runtime sessions (the encoder and the
+    sampler, and the token graphs where the export has them: then `caches_frames`)."""
+
+    weights_version = 0  # an export's weights never change
 
     def __init__(self, directory: str | Path, providers: list[str] | None = None, meta: dict | None = None):
         try:
@@ -48,8 +60,12 @@ class OnnxGraphs:
             raise ValueError(f"ONNX Runtime providers {missing} are not available in this onnxruntime build "
                              f"(available: {', '.join(ort.get_available_providers())})")
         self._sessions = {}
-        for name, (ins, outs) in (("encoder", ENCODER_IO), ("sampler", SAMPLER_IO)):
-            path = directory / meta["graphs"]["onnx"][name]
+        files = meta["graphs"]["onnx"]
+        self.caches_frames = all(name in files for name in TOKEN_IO)
+        for name, (ins, outs) in GRAPH_IO.items():
+            if name not in files and name in TOKEN_IO:
+                continue
+            path = directory / files[name]
             if not path.is_file():
                 raise FileNotFoundError(f"{path} is missing from the export")
             sess = ort.InferenceSession(str(path), opts, providers=providers)
@@ -57,6 +73,26 @@ class OnnxGraphs:
             if got != (ins, outs):
                 raise ValueError(f"{path}: graph inputs/outputs {got}, expected {(ins, outs)}")
             self._sessions[name] = sess
+
+    def frame_tokens(self, frames: np.ndarray) -> np.ndarray:
+        """uint8 (N, H, W, 3) -> observation tokens (N, D)."""
+        return self._sessions["tokens"].run(None, {"frames": np.asarray(frames, np.uint8)})[0]
+
+    def encode_tokens(self, tokens: np.ndarray, current: np.ndarray, goals: np.ndarray, goal_mask: np.ndarray):
+        """`encode` from the context's tokens (1, T, D) and its newest frame (1, H, W, 3)."""
+        c, d = self._sessions["goals"].run(None, {"tokens": np.asarray(tokens, np.float32),
+                                                   "current": np.asarray(current, np.uint8),
+                                                   "goals": np.asarray(goals, np.uint8),
+                                                   "goal_mask": np.asarray(goal_mask, bool)})
+        return c, d
+
+    def undirected_context(self, tokens: np.ndarray) -> np.ndarray:
+        """The goal-hidden context (1, D) from the context's tokens (1, T, D)."""
+        return self._sessions["undirected"].run(None, {"tokens": np.asarray(tokens, np.float32)})[0]
+
+    def explore_tokens(self, tokens: np.ndarray, init: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """`explore` from the context's tokens (1, T, D)."""
+        return self.sample(self.undirected_context(tokens), init, z)
 
     def encode(self, obs: np.ndarray, goals: np.ndarray, goal_mask: np.ndarray):
         c, d = self._sessions["encoder"].run(None, {"obs": np.asarray(obs, np.uint8),
