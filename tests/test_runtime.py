@@ -20,6 +20,9 @@ def test_window_and_localisation_offset():
     assert subgoal(d, 6, threshold=3.0) == 10  # within 3 steps of node 9: head for node 10
     assert subgoal(d, 6, threshold=0.5) == 9
     assert subgoal(np.array([5.0, 2.0]), 3, threshold=3.0) == 4  # never past the window's last node
+    assert subgoal(d, 6, threshold=3.0, ahead=2) == 11 and subgoal(d, 6, threshold=3.0, ahead=5) == 11
+    with pytest.raises(ValueError, match=r"subgoal ahead must be in 1 ... radius \+ 1 = 3"):
+        TopoNavigator(12, radius=2, ahead=4)  # past the window's last node
 
 
 def test_navigator_advances_along_a_constructed_traversal():
@@ -260,6 +263,14 @@ def test_oracle_localisation_follows_the_true_position_and_heads_for_the_next_no
         sim.reset(Task("navigation", images[-1], images, 0.25))
     with pytest.raises(ValueError, match="--localize oracle"):
         load_policy("expert", localize="oracle")
+    with pytest.raises(ValueError, match="--subgoal-ahead: for a checkpoint"):
+        load_policy("expert", subgoal_ahead=2)
+    # Two nodes ahead: the same localisation, the subgoal one node further (the goal at most).
+    sim = NoMaDSimPolicy(policy, radius=2, localize="oracle", subgoal_ahead=2)
+    sim.reset(Task("navigation", images[-1], images, 0.25, map_xy=map_xy))
+    for x, node in [(0.0, 0), (0.5, 1), (1.3, 3), (2.5, 6)]:
+        sim.act(frame, Pose(x, 0.05, 0.0))
+        assert sim.localised_node == node and sim.nav.nodes().start + heads[-1][0] == min(node + 2, 7)
 
 
 def test_route_probe_replays_localisation_rules_and_scores_steering(tiny_model, tmp_path):

@@ -189,6 +189,9 @@ def test_benchmark_on_a_second_block_of_worlds(tmp_path):
     rep = json.loads((tmp_path / "report.json").read_text())
     assert rep["worlds"] == 1 and rep["summary"]["success_rate"] == 1.0
     assert rep["episodes"][0]["world_seed"] != 1_000_000  # block 0's first world
+    assert rep["deployment"] == {}  # the navigator's settings a checkpoint ran with; none for the expert
+    assert main(["navigation-tiny", "--policy", "expert", "--subgoal-ahead", "2", "--out", str(tmp_path / "x")]) == 2
+    assert not (tmp_path / "x").exists()
 
 
 def test_collected_dataset_loads_with_correct_labels(tmp_path):

@@ -9,7 +9,7 @@ closed-loop benchmarks exercise exactly the code a robot runs.
 
 `localize="oracle"` is a diagnostic that splits a navigation failure in two: the robot localises to the
 window's map node nearest to its true position (the simulator's privileged node positions) and heads for
-the node after it, so only the action head is the model's.
+the node `subgoal_ahead` after it, so only the action head is the model's.
 """
 
 from __future__ import annotations
@@ -26,11 +26,13 @@ LOCALIZERS = ("model", "oracle")
 
 class NoMaDSimPolicy:
     def __init__(self, policy: Policy, profile: RobotProfile = PROFILES["sim"], radius: int = 4,
-                 close_threshold: float = 3.0, detect_threshold: float = 4.0, localize: str = "model"):
+                 close_threshold: float = 3.0, detect_threshold: float = 4.0, localize: str = "model",
+                 subgoal_ahead: int = 1):
         if localize not in LOCALIZERS:
             raise ValueError(f"localize must be one of {LOCALIZERS}, got {localize!r}")
         self.policy, self.profile, self.localize = policy, profile, localize
-        self.radius, self.close, self.detect = radius, close_threshold, detect_threshold
+        self.radius, self.close, self.detect, self.ahead = radius, close_threshold, detect_threshold, subgoal_ahead
+        TopoNavigator(1, radius, close_threshold, ahead=subgoal_ahead)  # refuses a bad setting before any episode
 
     @classmethod
     def from_checkpoint(cls, path, **kw) -> "NoMaDSimPolicy":
@@ -41,7 +43,8 @@ class NoMaDSimPolicy:
             raise ValueError("localize='oracle' needs the task's map node positions (Task.map_xy)")
         self.task, self.tick, self.localised_node = task, 0, None
         self.policy.reset()
-        self.nav = TopoNavigator(len(task.map_images), self.radius, self.close) if task.map_images else None
+        self.nav = (TopoNavigator(len(task.map_images), self.radius, self.close, ahead=self.ahead)
+                    if task.map_images else None)
         self.explorer = None if task.map_images else Explorer(self.policy, ExplorationGraph(),
                                                                self.detect, close_threshold=self.close)
 
@@ -64,4 +67,4 @@ class NoMaDSimPolicy:
         near = np.linalg.norm(self.task.map_xy[nodes.start:nodes.stop] - np.asarray(pose.xy), axis=1)
         self.nav.closest = nodes.start + int(np.argmin(near))
         c, _, d = window_distances(self.policy, self.nav, self.task.map_images)
-        return self.policy.toward(c, d, min(self.nav.closest + 1, self.nav.goal) - self.nav.nodes().start)
+        return self.policy.toward(c, d, min(self.nav.closest + self.ahead, self.nav.goal) - self.nav.nodes().start)

@@ -4,8 +4,9 @@ Pure functions over predicted temporal distances, so they are tested on construc
   window(closest, radius, goal)     -> nodes [start, end] (inclusive) to compare against
   localize(dists, start)            -> closest node index in the *map* (start + argmin: the window offset
                                        is the classic off-by-one to get right)
-  subgoal(dists, start, threshold)  -> the node to head for: the closest, or the next one once within
-                                       `threshold` predicted steps of it
+  subgoal(dists, start, threshold, ahead)
+                                    -> the node to head for: the closest, or the one `ahead` nodes after it
+                                       once within `threshold` predicted steps of it (the reference: 1)
 """
 
 from __future__ import annotations
@@ -40,11 +41,12 @@ def localize(dists: np.ndarray, start: int) -> int:
     return start + int(np.argmin(dists))
 
 
-def subgoal(dists: np.ndarray, start: int, threshold: float) -> int:
-    """Map index of the subgoal: the closest node, or the one after it when it is within `threshold`."""
+def subgoal(dists: np.ndarray, start: int, threshold: float, ahead: int = 1) -> int:
+    """Map index of the subgoal: the closest node, or the one `ahead` nodes after it (at most the last
+    candidate) when the closest is within `threshold`."""
     i = int(np.argmin(dists))
     if dists[i] < threshold:
-        i = min(i + 1, len(dists) - 1)
+        i = min(i + ahead, len(dists) - 1)
     return start + i
 
 
@@ -70,10 +72,14 @@ class TopoNavigator:
     close_threshold: float = 3.0
     goal: int | None = None
     closest: int = 0
+    ahead: int = 1  # nodes past the closest to head for once it is reached (the reference's 1)
 
     def __post_init__(self):
         if self.num_nodes < 1:
             raise ValueError("a topological map needs at least one node")
+        if not 1 <= self.ahead <= self.radius + 1:
+            raise ValueError(f"subgoal ahead must be in 1 ... radius + 1 = {self.radius + 1} (the window's "
+                             f"last node), got {self.ahead}")
         self.goal = self.num_nodes - 1 if self.goal is None or self.goal < 0 else self.goal
 
     @property
@@ -92,5 +98,5 @@ class TopoNavigator:
         if len(dists) != len(nodes):
             raise ValueError(f"expected {len(nodes)} distances (nodes {nodes.start}..{nodes.stop - 1}), got {len(dists)}")
         self.closest = localize(dists, nodes.start)
-        sg = subgoal(dists, nodes.start, self.close_threshold)
+        sg = subgoal(dists, nodes.start, self.close_threshold, self.ahead)
         return self.closest, sg, self.closest == self.goal

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from nomad_jax.cli import positive_int
+from nomad_jax.cli import positive_float, positive_int
 from nomad_jax.runtime.sim_policy import LOCALIZERS, NoMaDSimPolicy  # the robot runtime's policy
 from nomad_jax.sim import TEST_SEEDS
 from nomad_jax.sim.layout import make_layout
@@ -193,7 +193,8 @@ def benchmark_spec(name: str, worlds: int = 0) -> BenchmarkSpec:
 
 
 def run_benchmark(name: str, policy, out_dir: str | Path | None = None, episodes: int | None = None,
-                  progress: bool = True, worlds: int = 0) -> dict:
+                  progress: bool = True, worlds: int = 0, deployment: dict | None = None) -> dict:
+    """Runs the benchmark's episodes; `deployment` (settings the policy was made with) goes into the report."""
     from tqdm import tqdm
 
     spec = benchmark_spec(name, worlds)
@@ -205,25 +206,28 @@ def run_benchmark(name: str, policy, out_dir: str | Path | None = None, episodes
         out.mkdir(parents=True, exist_ok=True)
     results = [run_episode(spec, k, policy, out) for k in tqdm(range(episodes),
                                                                 desc=name, unit="ep", disable=not progress)]
-    report = {"benchmark": name, "worlds": worlds, "spec": dataclasses.asdict(spec), "summary": summarize(results),
-              "episodes": results}
+    report = {"benchmark": name, "worlds": worlds, "spec": dataclasses.asdict(spec), "deployment": deployment or {},
+              "summary": summarize(results), "episodes": results}
     if out is not None:
         (out / "report.json").write_text(json.dumps(report, indent=2))
     return report
 
 
-def load_policy(name: str, seed: int = 0, localize: str = "model"):
+def load_policy(name: str, seed: int = 0, localize: str = "model", **deployment):
+    """A built-in policy, or a checkpoint's through the robot runtime; `deployment`: `NoMaDSimPolicy`'s
+    navigation settings (radius, close_threshold, subgoal_ahead), for a checkpoint only."""
     try:
         policy = builtin_policy(name, seed)
     except KeyError:
         pass
     else:
-        if localize != "model":
-            raise ValueError(f"--localize {localize} is for a checkpoint's policy, not the built-in {name!r}")
+        flags = [f"--localize {localize}"] * (localize != "model") + ["--" + k.replace("_", "-") for k in deployment]
+        if flags:
+            raise ValueError(f"{', '.join(flags)}: for a checkpoint's policy, not the built-in {name!r}")
         return policy
     if not Path(name).exists():
         raise FileNotFoundError(f"--policy {name!r} is neither 'expert', 'oracle', 'random' nor a checkpoint directory")
-    return NoMaDSimPolicy.from_checkpoint(name, localize=localize)
+    return NoMaDSimPolicy.from_checkpoint(name, localize=localize, **deployment)
 
 
 def main(argv=None) -> int:
@@ -238,9 +242,17 @@ def main(argv=None) -> int:
     ap.add_argument("--localize", choices=LOCALIZERS, default="model",
                     help="a checkpoint's navigation: 'oracle' localises from the true position (a diagnostic: "
                          "only the action head is the model's)")
+    nav = ap.add_argument_group("a checkpoint's navigator (defaults: the reference's deployment)")
+    nav.add_argument("--radius", type=positive_int, help="localisation window: nodes either side of the last (4)")
+    nav.add_argument("--close-threshold", type=positive_float,
+                     help="predicted steps within which the closest node counts as reached (3)")
+    nav.add_argument("--subgoal-ahead", type=positive_int,
+                     help="nodes past the reached one to head for (1, the next node)")
     args = ap.parse_args(argv)
+    deployment = {k: v for k, v in (("radius", args.radius), ("close_threshold", args.close_threshold),
+                                    ("subgoal_ahead", args.subgoal_ahead)) if v is not None}
     try:
-        policy = load_policy(args.policy, localize=args.localize)
+        policy = load_policy(args.policy, localize=args.localize, **deployment)
         if Path(args.policy).exists():
             from nomad_jax.artifacts import check_output
 
@@ -249,7 +261,7 @@ def main(argv=None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     try:
-        rep = run_benchmark(args.name, policy, args.out, args.episodes, worlds=args.worlds)
+        rep = run_benchmark(args.name, policy, args.out, args.episodes, worlds=args.worlds, deployment=deployment)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
