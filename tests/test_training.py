@@ -99,6 +99,34 @@ def uninterrupted_run(tiny_run_config, tmp_path_factory) -> Path:
     return wd
 
 
+def test_freed_heap_goes_back_to_the_os_after_a_compile():
+    """What `compile_train_step` does after compiling: 200 MB of small heap blocks freed under a block still
+    held stay resident in glibc's arenas until `release_freed_memory` hands them back."""
+    import ctypes
+    import ctypes.util
+
+    from nomad_jax.hostmem import release_freed_memory
+
+    libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+    if not hasattr(libc, "malloc_trim"):
+        pytest.skip("not glibc: no malloc_trim")
+    libc.malloc.restype, libc.free.argtypes = ctypes.c_void_p, [ctypes.c_void_p]
+
+    def rss_mb():
+        return next(int(line.split()[1]) for line in open("/proc/self/status") if line.startswith("VmRSS")) / 1024
+
+    blocks = [libc.malloc(4000) for _ in range(50_000)]
+    for b in blocks:
+        ctypes.memset(b, 1, 4000)  # touched: resident
+    keep = libc.malloc(4000)  # above them, so the heap's top cannot shrink on its own
+    for b in blocks:
+        libc.free(b)
+    before = rss_mb()
+    assert release_freed_memory()
+    assert before - rss_mb() > 100
+    libc.free(keep)
+
+
 def test_batches_go_to_the_devices_two_ahead_in_order():
     """The loop's batches: each host batch placed once, in order, two on the devices while a step runs
     (its own and the next)."""

@@ -23,6 +23,7 @@ import optax
 from nomad_jax.config import ModelConfig
 from nomad_jax.data.preprocess import to_model_input
 from nomad_jax.diffusion import DDPM
+from nomad_jax.hostmem import release_freed_memory
 from nomad_jax.models.nomad import NoMaD
 from nomad_jax.training.config import TrainConfig
 from nomad_jax.training.mesh import batch_sharding, replicated
@@ -141,4 +142,5 @@ def compile_train_step(cfg: TrainConfig, mesh, shardings: TrainState, state: Tra
            tuple(leaves))
     if key not in _COMPILED:
         _COMPILED[key] = make_train_step(cfg, mesh, shardings).lower(state, batch, jnp.float32(0)).compile()
+        release_freed_memory()  # the compiler's freed heap, else resident under the step's buffers
     return _COMPILED[key]
