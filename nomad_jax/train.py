@@ -3,8 +3,9 @@
 
 The same code on a laptop CPU, a GPU box, SLURM and TPU pods: one mesh over all devices, a jit-compiled
 step with explicit shardings and donated state, host-local batches assembled into global arrays, orbax
-checkpoints with exact resume (`nomad_jax.training.loop`). This module only parses, checks the workdir
-and calls it.
+checkpoints with exact resume (`nomad_jax.training.loop`). A preset with DAgger rounds (`sim`;
+`dagger.rounds=N`) trains them as stages after its schedule (`nomad_jax.training.recipe`: WORKDIR/base,
+WORKDIR/dagger<r>/, the finished policy in WORKDIR). This module only parses, checks the workdir and calls it.
 """
 
 from __future__ import annotations
@@ -19,8 +20,8 @@ import jax
 from nomad_jax.cli import parse_overrides
 from nomad_jax.training.batches import ensure_default_data
 from nomad_jax.training.config import PRESETS, TrainConfig, apply_overrides, get_train_config
-from nomad_jax.training.loop import train
 from nomad_jax.training.processes import init_distributed
+from nomad_jax.training.recipe import final_steps, run_recipe
 
 
 def parse_args(argv=None):
@@ -67,10 +68,12 @@ def saved_step(workdir: Path) -> int | None:
 
 
 def check_resume(cfg: TrainConfig, workdir: Path) -> None:
-    """A resumed run must not be asked for fewer steps than it has already made."""
-    step = saved_step(workdir)
-    if step is not None and step > cfg.steps:
-        raise ValueError(f"--resume: {workdir} is already at step {step}, past --steps {cfg.steps}; pass --steps "
+    """A resumed run must not be asked for fewer steps than it has already made (with DAgger rounds, the
+    last round's fine-tune is what trains in WORKDIR itself)."""
+    step, steps = saved_step(workdir), final_steps(cfg)
+    flag = "dagger.steps=" if cfg.dagger.rounds else "--steps "
+    if step is not None and step > steps:
+        raise ValueError(f"--resume: {workdir} is already at step {step}, past {flag}{steps}; pass {flag}N with N "
                          f"above {step} to train on")
 
 
@@ -85,9 +88,9 @@ def main(argv=None) -> int:
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    if args.resume and saved_step(workdir) == cfg.steps:
-        print(f"{workdir} is already at step {cfg.steps} of {cfg.steps}: nothing to train (pass --steps above it "
-              "to train on)", file=sys.stderr)
+    if args.resume and saved_step(workdir) == final_steps(cfg):
+        print(f"{workdir} is already at step {final_steps(cfg)} of {final_steps(cfg)}: nothing to train (pass "
+              "--steps above it to train on)", file=sys.stderr)
         return 0
     init_distributed(args.coordinator_address, args.num_processes, args.process_id)
     try:
@@ -95,7 +98,7 @@ def main(argv=None) -> int:
         from nomad_jax.data.pipeline import check_datasets
 
         check_datasets(cfg.data, ("train", "test"))  # the test split is needed at the first evaluation
-        last = train(cfg, workdir, args.resume, args.wandb)
+        last = run_recipe(cfg, workdir, args.resume, args.wandb)
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

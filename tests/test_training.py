@@ -604,3 +604,30 @@ def test_periodic_closed_loop_evaluation_is_logged(uninterrupted_run):
     assert sorted(sim) == [4, 6] and all(0 <= v <= 1 for v in sim.values())
     assert "sim navigation-tiny spl" in records[4] and "diffusion_eval_loss (no masking) (test)" in records[6]
     assert (uninterrupted_run / "sim_eval" / "4" / "navigation-tiny" / "episode_000.png").is_file()
+
+
+def test_dagger_rounds_run_as_resumable_stages_of_one_command(minisim_tiny, tmp_path):
+    """`dagger.rounds=1`: the schedule in WORKDIR/base, branches from its policy in WORKDIR/dagger1/data,
+    the fine-tune on both (half and half, from the base's weights) in WORKDIR itself. Stopped inside the
+    fine-tune and resumed, it neither retrains the base nor collects again."""
+    from nomad_jax.artifacts import read_run_config, saved_steps
+    from nomad_jax.training.config import get_train_config
+    from nomad_jax.training.recipe import run_recipe
+
+    cfg = get_train_config("tiny", **{"data.datasets": (str(minisim_tiny),), "steps": 2, "dagger.rounds": 1,
+                                      "dagger.tasks": 1, "dagger.test_tasks": 1, "dagger.kinds": ("navigation-tiny",),
+                                      "dagger.max_ticks": 12, "dagger.fork_ticks": 16, "dagger.steps": 3})
+    wd = tmp_path / "run"
+    run_recipe(cfg, wd, resume=False, stop_at=1)
+    data = wd / "dagger1" / "data" / "nomad_conversion.json"
+    meta = json.loads(data.read_text())
+    assert saved_steps(wd / "base")[-1] == 2 and saved_steps(wd)[-1] == 1
+    assert meta["image_size"] == [48, 64] and meta["num_steps"]["train"] > 0  # the base data's camera
+    written = {p: p.stat().st_mtime_ns for p in [data, *(wd / "base").rglob("*")] if p.is_file()}
+    run_recipe(cfg, wd, resume=True)
+    assert saved_steps(wd)[-1] == 3
+    assert all(p.stat().st_mtime_ns == t for p, t in written.items())  # neither retrained nor collected again
+    final = read_run_config(wd)
+    assert final["init_from"] == str((wd / "base").absolute()) and final["lr"] == cfg.dagger.lr
+    assert final["data"]["datasets"] == [str(minisim_tiny), str((wd / "dagger1" / "data").absolute())]
+    assert final["data"]["weights"] == [0.5, 0.5] and final["dagger"]["rounds"] == 0

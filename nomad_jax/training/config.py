@@ -14,6 +14,38 @@ COMPUTE_DTYPES = ("auto", "float32", "bfloat16")
 
 
 @dataclasses.dataclass(frozen=True)
+class DaggerConfig:
+    """Rounds of corrections after the schedule (`training.recipe`; docs/results.md, "Corrections from
+    the policy's own states"). Each round lets the latest policy drive `tasks` tasks of `kinds` in
+    training worlds with expert branches (`sim.dagger`), then fine-tunes it from its EMA weights for
+    `steps` steps at `lr` on the run's own data (weight `expert_weight`, split evenly) and every round's
+    branches so far (the rest, split evenly). 0 rounds: the schedule alone."""
+
+    rounds: int = 0
+    tasks: int = 60
+    test_tasks: int | None = None  # drives in the dataset's test worlds; None: tasks // 10
+    kinds: tuple[str, ...] = ("navigation", "exploration")
+    max_ticks: int = 160
+    fork_ticks: int = 24
+    steps: int = 2000
+    lr: float = 1e-4
+    warmup_steps: int = 50
+    expert_weight: float = 0.5
+
+    def __post_init__(self):
+        bad = [f"dagger.{k}={getattr(self, k)!r} (must be an integer >= 1)" for k in ("tasks", "max_ticks", "steps")
+               if not (isinstance(getattr(self, k), int) and getattr(self, k) >= 1)]
+        if not (isinstance(self.rounds, int) and self.rounds >= 0):
+            bad.append(f"dagger.rounds={self.rounds!r} (must be an integer >= 0)")
+        if not 0 < self.expert_weight < 1:
+            bad.append(f"dagger.expert_weight={self.expert_weight!r} (must be in (0, 1))")
+        if not (math.isfinite(self.lr) and self.lr > 0):
+            bad.append(f"dagger.lr={self.lr!r} (must be a finite number > 0)")
+        if bad:
+            raise ValueError("invalid training config: " + "; ".join(bad))
+
+
+@dataclasses.dataclass(frozen=True)
 class TrainConfig:
     model: ModelConfig = get_model_config("nomad")
     data: DataConfig = DataConfig()
@@ -60,6 +92,7 @@ class TrainConfig:
     checkpoint_every: int = 1000
     keep_checkpoints: int = 3
     init_from: str | None = None  # a model directory (e.g. converted from nomad.pth): fine-tune from it
+    dagger: DaggerConfig = DaggerConfig()  # rounds of corrections after the schedule (0: none)
 
     def __post_init__(self):
         positive = ("batch_size", "steps", "log_every", "eval_every", "eval_batches", "checkpoint_every",
@@ -127,6 +160,10 @@ _SIM_TRAIN = dict(lr=3e-4, alpha=0.1, distance_bias_init=True, init_scheme="flax
 # ahead and moved the closed loop). The `demo`, 300 steps on 40 episodes, keeps 0.1 and the goal readout.
 _SIM_LARGE_DATA = DataConfig(datasets=("minisim_large",), shuffle_buffer=20000)
 _SIM_ALPHA = 1e-3
+# Where sessions 16-17 took it: the same 1000 episodes driven by an expert that arcs round instead of
+# turning in place (`minisim_arcs`, run 20), then one DAgger round (run 21: 27 of the 80 closed-loop
+# episodes of both benchmarks on both held-out blocks, against 8 without it; deviation 38).
+_SIM_ARCS_DATA = DataConfig(datasets=("minisim_arcs",), shuffle_buffer=20000)
 
 PRESETS: dict[str, TrainConfig] = {
     # The reference recipe at batch 256 (per-step warmup + cosine; see docs/training.md).
@@ -137,15 +174,16 @@ PRESETS: dict[str, TrainConfig] = {
                         batch_size=32, steps=300, warmup_steps=30, log_every=10, eval_every=150, **_SIM_TRAIN,
                         eval_batches=4, checkpoint_every=100),
     # The closed-loop recipe (issue 14; docs/results.md): the small model with flattened ConvNet encoders,
-    # trained from scratch on 1000 generated simulator episodes (made on first use, ~11 min here), with
-    # the distance loss weighted up from the reference's 1e-4 to 1e-3, c_t the context mean plus the goal
-    # token, no transformer layers or position table, from Flax's initialisation (runs 8-18;
-    # docs/deviations.md), offline evaluation on 512 test samples every 500 steps and a short navigation /
-    # exploration benchmark every 1000 steps on held-out worlds. About 50 minutes on 2 CPU cores.
-    "sim": TrainConfig(model=_small_model(**{**_SIM_CPU_MODEL, "readout": "goal_plus_mean"}), data=_SIM_LARGE_DATA,
+    # trained from scratch on 1000 generated simulator episodes with an arcing expert (made on first use,
+    # ~17 min here), with the distance loss weighted up from the reference's 1e-4 to 1e-3, c_t the context
+    # mean plus the goal token, no transformer layers or position table, from Flax's initialisation (runs
+    # 8-20; docs/deviations.md), offline evaluation on 512 test samples every 500 steps; then one DAgger
+    # round (`training.recipe`). About 32 + 14 + 13 minutes on 2 CPU cores; `sim_eval_every=1000` adds a
+    # short closed-loop benchmark on held-out worlds every 1000 steps (~2 min each).
+    "sim": TrainConfig(model=_small_model(**{**_SIM_CPU_MODEL, "readout": "goal_plus_mean"}), data=_SIM_ARCS_DATA,
                        batch_size=32, steps=5000, warmup_steps=100, log_every=25, eval_every=500, eval_batches=16,
-                       **{**_SIM_TRAIN, "alpha": _SIM_ALPHA}, checkpoint_every=500, sim_eval_every=1000,
-                       sim_eval_episodes=4),
+                       **{**_SIM_TRAIN, "alpha": _SIM_ALPHA}, checkpoint_every=500, sim_eval_every=0,
+                       sim_eval_episodes=4, dagger=DaggerConfig(rounds=1)),
     # The same recipe at accelerator scale (launch/sim_gpu.sh): the reference-size model at 96 px on 1000
     # generated episodes, batch 256.
     "sim_large": TrainConfig(model=get_model_config("nomad", **_SIM_MODEL), data=_SIM_LARGE_DATA, batch_size=256,
@@ -184,7 +222,7 @@ def _coerce(key: str, current: Any, value: Any) -> Any:
         value = float(value) if ok else value
     elif isinstance(current, tuple):
         ok = isinstance(value, (tuple, list)) and (not current or len(value) == len(current) or key.endswith(
-            ("datasets", "weights", "down_dims")))
+            ("datasets", "weights", "down_dims", "kinds", "benchmarks")))
         value = tuple(value) if ok else value
     else:
         ok = isinstance(value, type(current))
