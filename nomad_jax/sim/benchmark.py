@@ -215,7 +215,8 @@ def run_benchmark(name: str, policy, out_dir: str | Path | None = None, episodes
 
 def load_policy(name: str, seed: int = 0, localize: str = "model", **deployment):
     """A built-in policy, or a checkpoint's through the robot runtime; `deployment`: `NoMaDSimPolicy`'s
-    navigation settings (radius, close_threshold, subgoal_ahead), for a checkpoint only."""
+    navigation and exploration settings (radius, close_threshold, subgoal_ahead, detect_threshold), for a
+    checkpoint only."""
     try:
         policy = builtin_policy(name, seed)
     except KeyError:
@@ -242,15 +243,18 @@ def main(argv=None) -> int:
     ap.add_argument("--localize", choices=LOCALIZERS, default="model",
                     help="a checkpoint's navigation: 'oracle' localises from the true position (a diagnostic: "
                          "only the action head is the model's)")
-    nav = ap.add_argument_group("a checkpoint's navigator (defaults: the reference's deployment)")
+    nav = ap.add_argument_group("a checkpoint's navigator and goal detector (defaults: the runtime's; the reference's where it has one)")
     nav.add_argument("--radius", type=positive_int, help="localisation window: nodes either side of the last (4)")
     nav.add_argument("--close-threshold", type=positive_float,
                      help="predicted steps within which the closest node counts as reached (3)")
     nav.add_argument("--subgoal-ahead", type=positive_int,
                      help="nodes past the reached one to head for (1, the next node)")
+    nav.add_argument("--detect-threshold", type=positive_float,
+                     help="exploration: predicted steps to the goal image under which the robot heads for it (4)")
     args = ap.parse_args(argv)
     deployment = {k: v for k, v in (("radius", args.radius), ("close_threshold", args.close_threshold),
-                                    ("subgoal_ahead", args.subgoal_ahead)) if v is not None}
+                                    ("subgoal_ahead", args.subgoal_ahead), ("detect_threshold", args.detect_threshold))
+                  if v is not None}
     try:
         policy = load_policy(args.policy, localize=args.localize, **deployment)
         if Path(args.policy).exists():
