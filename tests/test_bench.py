@@ -51,9 +51,12 @@ def test_bench_inference_exports_once_with_its_progress_off_stdout(tmp_path):
     written = export.stat().st_mtime_ns
     _bench(*args, cwd=tmp_path)
     assert export.stat().st_mtime_ns == written
-    # An export from before the token graphs is made again, not reused: its ticks would encode more.
+    # An export from before the token graphs counts as outdated (`--onnx auto` exports again): its ticks
+    # would encode the whole context.
+    from nomad_jax.bench.inference import current_export
+
+    assert current_export(export.parent)
     meta = json.loads(export.read_text())
     meta["graphs"]["onnx"] = {k: meta["graphs"]["onnx"][k] for k in ("encoder", "sampler")}
     export.write_text(json.dumps(meta))
-    _bench(*args, cwd=tmp_path)
-    assert "tokens" in json.loads(export.read_text())["graphs"]["onnx"]
+    assert not current_export(export.parent)

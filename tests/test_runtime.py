@@ -248,7 +248,7 @@ def test_oracle_localisation_follows_the_true_position_and_heads_for_the_next_no
     heads = []
     toward = policy.toward
     policy.toward = lambda c, d, sg: heads.append((sg, len(d))) or toward(c, d, sg)
-    sim = NoMaDSimPolicy(policy, radius=2, localize="oracle")
+    sim = NoMaDSimPolicy(policy, radius=2, localize="oracle", subgoal_ahead=1)  # the reference's next node
     images = [np.full((24, 32, 3), 10 * i, np.uint8) for i in range(8)]
     map_xy = np.stack([np.arange(8) * 0.4, np.zeros(8)], axis=1)  # a straight route, a node every 0.4 m
     sim.reset(Task("navigation", images[-1], images, 0.25, map_xy=map_xy))
@@ -329,7 +329,10 @@ def test_a_whole_route_runs_through_one_encoder_shape(tiny_model, tmp_path):
     policy = Policy.from_variables(cfg, v, num_samples=2)
     policy.graphs = rec = _ShapeRecorder(policy.graphs)
     sim = NoMaDSimPolicy(policy, radius=1)
-    ep = run_benchmark("navigation-tiny", sim, tmp_path, episodes=1, progress=False)["episodes"][0]
+    rep = run_benchmark("navigation-tiny", sim, tmp_path, episodes=1, progress=False)
+    ep = rep["episodes"][0]
+    assert rep["deployment"] == {"radius": 1, "close_threshold": 3.0, "subgoal_ahead": 2, "detect_threshold": 4.0,
+                                 "localize": "model"}  # what the report's numbers were driven with
     h, w = cfg.image_size
     assert ep["ticks"] > 3 and len(rec.shapes) == ep["ticks"]
     assert set(rec.shapes) == {(sim.nav.max_nodes, h, w, 3)}

@@ -101,7 +101,7 @@ def _model_dir(args) -> Path:
     return save_model(Path(tempfile.mkdtemp()) / args.preset, cfg, init_variables(cfg, 0))
 
 
-def _current_export(directory: Path) -> bool:
+def current_export(directory: Path) -> bool:
     """An ONNX export with every graph the exporter writes today (the token graphs came later)."""
     import json
 
@@ -137,7 +137,7 @@ def main(argv=None) -> None:
     if args.onnx == "auto":
         name = Path(args.checkpoint).name if args.checkpoint else args.preset
         onnx_dir = Path("runs/bench") / (f"onnx-{name}" + (f"-{args.steps}steps" if args.steps else ""))
-        if not _current_export(onnx_dir):
+        if not current_export(onnx_dir):
             from nomad_jax.export import export_model
 
             # progress on stderr: stdout is the benchmark's one JSON object

@@ -22,17 +22,27 @@ from nomad_jax.runtime.policy import Policy
 from nomad_jax.runtime.topomap import TopoNavigator, window_distances
 
 LOCALIZERS = ("model", "oracle")
+# Navigation heads for the node two past the reached one (the reference's navigate.py: the next one). With
+# a node every second, the next node's view is nearly the robot's own; two ahead the goal-conditioned
+# samples see which way the route goes: 10, 8 and 10 of 20 benchmark goals on blocks 0, 1 and 2 against
+# 7, 6 and 6 for the same checkpoint (docs/results.md, session 18; docs/deviations.md row 39).
+SIM_SUBGOAL_AHEAD = 2
 
 
 class NoMaDSimPolicy:
     def __init__(self, policy: Policy, profile: RobotProfile = PROFILES["sim"], radius: int = 4,
                  close_threshold: float = 3.0, detect_threshold: float = 4.0, localize: str = "model",
-                 subgoal_ahead: int = 1):
+                 subgoal_ahead: int = SIM_SUBGOAL_AHEAD):
         if localize not in LOCALIZERS:
             raise ValueError(f"localize must be one of {LOCALIZERS}, got {localize!r}")
         self.policy, self.profile, self.localize = policy, profile, localize
         self.radius, self.close, self.detect, self.ahead = radius, close_threshold, detect_threshold, subgoal_ahead
         TopoNavigator(1, radius, close_threshold, ahead=subgoal_ahead)  # refuses a bad setting before any episode
+
+    def settings(self) -> dict:
+        """The deployment settings this policy runs with (recorded in benchmark reports)."""
+        return {"radius": self.radius, "close_threshold": self.close, "subgoal_ahead": self.ahead,
+                "detect_threshold": self.detect, "localize": self.localize}
 
     @classmethod
     def from_checkpoint(cls, path, **kw) -> "NoMaDSimPolicy":

@@ -193,8 +193,9 @@ def benchmark_spec(name: str, worlds: int = 0) -> BenchmarkSpec:
 
 
 def run_benchmark(name: str, policy, out_dir: str | Path | None = None, episodes: int | None = None,
-                  progress: bool = True, worlds: int = 0, deployment: dict | None = None) -> dict:
-    """Runs the benchmark's episodes; `deployment` (settings the policy was made with) goes into the report."""
+                  progress: bool = True, worlds: int = 0) -> dict:
+    """Runs the benchmark's episodes; the report records the policy's deployment settings, where it has
+    them (a checkpoint's `NoMaDSimPolicy.settings`)."""
     from tqdm import tqdm
 
     spec = benchmark_spec(name, worlds)
@@ -206,7 +207,7 @@ def run_benchmark(name: str, policy, out_dir: str | Path | None = None, episodes
         out.mkdir(parents=True, exist_ok=True)
     results = [run_episode(spec, k, policy, out) for k in tqdm(range(episodes),
                                                                 desc=name, unit="ep", disable=not progress)]
-    report = {"benchmark": name, "worlds": worlds, "spec": dataclasses.asdict(spec), "deployment": deployment or {},
+    report = {"benchmark": name, "worlds": worlds, "spec": dataclasses.asdict(spec), "deployment": getattr(policy, "settings", dict)(),
               "summary": summarize(results), "episodes": results}
     if out is not None:
         (out / "report.json").write_text(json.dumps(report, indent=2))
@@ -243,12 +244,12 @@ def main(argv=None) -> int:
     ap.add_argument("--localize", choices=LOCALIZERS, default="model",
                     help="a checkpoint's navigation: 'oracle' localises from the true position (a diagnostic: "
                          "only the action head is the model's)")
-    nav = ap.add_argument_group("a checkpoint's navigator and goal detector (defaults: the runtime's; the reference's where it has one)")
+    nav = ap.add_argument_group("a checkpoint's navigator and goal detector (defaults: the simulator runtime's)")
     nav.add_argument("--radius", type=positive_int, help="localisation window: nodes either side of the last (4)")
     nav.add_argument("--close-threshold", type=positive_float,
                      help="predicted steps within which the closest node counts as reached (3)")
     nav.add_argument("--subgoal-ahead", type=positive_int,
-                     help="nodes past the reached one to head for (1, the next node)")
+                     help="nodes past the reached one to head for (2; the reference: 1, the next node)")
     nav.add_argument("--detect-threshold", type=positive_float,
                      help="exploration: predicted steps to the goal image under which the robot heads for it (4)")
     args = ap.parse_args(argv)
@@ -265,7 +266,7 @@ def main(argv=None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     try:
-        rep = run_benchmark(args.name, policy, args.out, args.episodes, worlds=args.worlds, deployment=deployment)
+        rep = run_benchmark(args.name, policy, args.out, args.episodes, worlds=args.worlds)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -48,7 +48,8 @@ def draw(path: str | Path, rows: dict) -> None:
     fig, ax = plt.subplots(figsize=(2 + 1.7 * len(rows), 4))
     w = 0.8 / len(cols)
     for j, col in enumerate(cols):
-        rates = [rows[r][col]["successes"] / rows[r][col]["episodes"] if col in rows[r] else 0.0 for r in rows]
+        # A benchmark a policy was not run on gets no bar (NaN), not a zero that reads as a result.
+        rates = [rows[r][col]["successes"] / rows[r][col]["episodes"] if col in rows[r] else float("nan") for r in rows]
         ax.bar([i + (j - (len(cols) - 1) / 2) * w for i in range(len(rows))], rates, w, label=col)
     for kind, goal in GOALS.items():
         ax.axhline(goal, ls=":", c="gray")
