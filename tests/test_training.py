@@ -631,3 +631,19 @@ def test_dagger_rounds_run_as_resumable_stages_of_one_command(minisim_tiny, tmp_
     assert final["init_from"] == str((wd / "base").absolute()) and final["lr"] == cfg.dagger.lr
     assert final["data"]["datasets"] == [str(minisim_tiny), str((wd / "dagger1" / "data").absolute())]
     assert final["data"]["weights"] == [0.5, 0.5] and final["dagger"]["rounds"] == 0
+
+
+def test_a_stage_stopped_early_ends_the_recipe_there(minisim_tiny, tmp_path, monkeypatch):
+    """A base stage that stops before its last step (preempted) is not followed by a round collected
+    from its unfinished policy."""
+    from nomad_jax.training import loop, recipe
+    from nomad_jax.training.config import get_train_config
+
+    cfg = get_train_config("tiny", **{"data.datasets": (str(minisim_tiny),), "dagger.rounds": 2})
+    calls = []
+    monkeypatch.setattr(loop, "train", lambda c, wd, *a, **k: calls.append(wd) or {})  # saves nothing
+    monkeypatch.setattr(recipe, "collect", lambda *a: calls.append("collect"))
+    recipe.run_recipe(cfg, tmp_path / "run", resume=False)
+    assert calls == [(tmp_path / "run" / "base").absolute()]
+    assert [s.name for s in recipe.stages(cfg, tmp_path / "run")] == ["base", "dagger1", "dagger2"]
+    assert recipe.stages(cfg, tmp_path / "run")[2].cfg.data.weights == (0.5, 0.25, 0.25)

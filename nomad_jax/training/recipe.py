@@ -108,4 +108,6 @@ def run_recipe(cfg: TrainConfig, workdir: str | Path, resume: bool, use_wandb: b
             collect(stage, r, setting)
         last = train(stage.cfg, stage.workdir, resume or stage.workdir != workdir, use_wandb,
                      stop_at=stop_at if stage.workdir == workdir else None)
+        if (saved_steps(stage.workdir) or [0])[-1] < stage.cfg.steps:
+            break  # stopped inside the stage (preempted): `--resume` continues it, the later stages wait
     return last
