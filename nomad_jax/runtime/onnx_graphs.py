@@ -10,8 +10,8 @@ Reads what `python -m nomad_jax.export --format onnx` writes (export.json: `noma
                        -> context (M, D), distance (M,)   [the encoder from the context's tokens]
     DIR/undirected.onnx tokens (1, T, D) -> context (1, D)  [goal hidden, goal encoder skipped]
 
-With the three token graphs (exports since session 18) the policy encodes each camera frame once, as on
-JAX; an older export without them runs the whole encoder every tick. Imports numpy and onnxruntime only.
+With the three token graphs the policy encodes each camera frame once, as on JAX; an export written
+before they existed runs the whole encoder every tick. Imports numpy and onnxruntime only.
 """
 
 from __future__ import annotations
