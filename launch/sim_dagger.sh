@@ -16,8 +16,8 @@ BASE=${1:?usage: launch/sim_dagger.sh BASE_RUN [ROUNDS] [TASKS] [STEPS]}
 ROUNDS=${2:-2}; TASKS=${3:-60}; STEPS=${4:-2000}
 # The base run's first dataset is the expert data; any others are earlier rounds' branches (a `train
 # --config sim` workdir already holds its round 1), which stay in the aggregate.
-EXPERT=$(python3 -c "import json, sys; print(json.load(open(sys.argv[1]))['data']['datasets'][0])" "$BASE/config.json")
-read -r -a PRIOR <<< "$(python3 -c "import json, sys; print(' '.join(json.load(open(sys.argv[1]))['data']['datasets'][1:]))" "$BASE/config.json")"
+read -r -a DATASETS <<< "$(python3 -c "import json, sys; print(' '.join(json.load(open(sys.argv[1]))['data']['datasets']))" "$BASE/config.json")"
+EXPERT=${DATASETS[0]}; PRIOR=("${DATASETS[@]:1}")
 TURN=$(python3 -c "import json, sys; from nomad_jax.data.registry import resolve; \
 from pathlib import Path; p = Path(resolve(sys.argv[1]).path) / 'nomad_conversion.json'; \
 print(json.loads(p.read_text()).get('expert_turn_speed', 0.0) if p.is_file() else 0.0)" "$EXPERT")

@@ -88,9 +88,10 @@ def main(argv=None) -> int:
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    if args.resume and saved_step(workdir) == final_steps(cfg):
-        print(f"{workdir} is already at step {final_steps(cfg)} of {final_steps(cfg)}: nothing to train (pass "
-              "--steps above it to train on)", file=sys.stderr)
+    steps = final_steps(cfg)
+    if args.resume and saved_step(workdir) == steps:
+        print(f"{workdir} is already at step {steps} of {steps}: nothing to train (pass --steps above it to "
+              "train on)", file=sys.stderr)
         return 0
     init_distributed(args.coordinator_address, args.num_processes, args.process_id)
     try:

@@ -63,15 +63,22 @@ class Specs:
                 "tokens": (obs[0],), "goals": (tokens, obs[:, -1], goals, mask), "undirected": (tokens,)}
 
 
+def run_graphs(g, inputs: dict, names=tuple(GRAPH_IO)) -> dict[str, tuple[np.ndarray, ...]]:
+    """Every graph in `names` of `g` (`JaxGraphs`, `OnnxGraphs`: the same interface) on its check inputs,
+    as NumPy outputs in `GRAPH_IO` order."""
+    calls = {"encoder": g.encode, "sampler": g.sample, "tokens": g.frame_tokens, "goals": g.encode_tokens,
+             "undirected": g.undirected_context}
+    out = {}
+    for name in names:
+        result = calls[name](*inputs[name])
+        out[name] = tuple(np.asarray(r) for r in (result if isinstance(result, tuple) else (result,)))
+    return out
+
+
 def reference_outputs(config: ModelConfig, variables: dict, num_inference_steps: int | None,
                       inputs: dict) -> dict[str, tuple[np.ndarray, ...]]:
     """What the JAX policy computes on the check inputs."""
-    g = JaxGraphs(config, variables, num_inference_steps)
-    c, d = g.encode(*inputs["encoder"])
-    gc, gd = g.encode_tokens(*inputs["goals"])
-    return {"encoder": (np.asarray(c), d), "sampler": (g.sample(*inputs["sampler"]),),
-            "tokens": (g.frame_tokens(*inputs["tokens"]),), "goals": (np.asarray(gc), gd),
-            "undirected": (np.asarray(g.undirected_context(*inputs["undirected"])),)}
+    return run_graphs(JaxGraphs(config, variables, num_inference_steps), inputs)
 
 
 def max_errors(got: dict, want: dict) -> dict[str, float]:

@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from nomad_jax.artifacts import EXPORT_FORMAT
+from nomad_jax.export.common import run_graphs
 from nomad_jax.runtime.graphs import encoder_fn, sampler_fn, token_fns
 from nomad_jax.runtime.onnx_graphs import GRAPH_IO, OnnxGraphs
 
@@ -60,12 +61,9 @@ def write(stage: Path, config, variables, specs, num_inference_steps, inputs, lo
     # The check runs the files just written, through the runtime's own loader.
     g = OnnxGraphs(stage, meta={"format": EXPORT_FORMAT, "model": config.to_dict(), "num_steps": specs.num_steps,
                                 "graphs": {"onnx": files}})
-    got = {"encoder": g.encode(*inputs["encoder"]), "sampler": (g.sample(*inputs["sampler"]),),
-           "tokens": (g.frame_tokens(*inputs["tokens"]),), "goals": g.encode_tokens(*inputs["goals"]),
-           "undirected": (g.undirected_context(*inputs["undirected"]),)}
     from importlib.metadata import version
 
-    return files, got, {
+    return files, run_graphs(g, inputs), {
         "opset": OPSET, "jax2onnx": version("jax2onnx"), "onnxruntime": version("onnxruntime"),
         "inputs": _describe(graphs)}
 

@@ -100,14 +100,16 @@ def run_recipe(cfg: TrainConfig, workdir: str | Path, resume: bool, use_wandb: b
                          "rounds single-process (or set dagger.rounds=0)")
     setting = simulator_setting(cfg) if len(plan) > 1 else None
     last = {}
+    def finished(stage: Stage) -> bool:
+        return (saved_steps(stage.workdir) or [0])[-1] >= stage.cfg.steps
+
     for r, stage in enumerate(plan):
-        steps = saved_steps(stage.workdir)
-        if stage.workdir != workdir and steps and steps[-1] >= stage.cfg.steps:
+        final = stage.workdir == workdir
+        if not final and finished(stage):
             continue  # an earlier stage already finished
         if stage.data is not None:
             collect(stage, r, setting)
-        last = train(stage.cfg, stage.workdir, resume or stage.workdir != workdir, use_wandb,
-                     stop_at=stop_at if stage.workdir == workdir else None)
-        if (saved_steps(stage.workdir) or [0])[-1] < stage.cfg.steps:
+        last = train(stage.cfg, stage.workdir, resume or not final, use_wandb, stop_at=stop_at if final else None)
+        if not finished(stage):
             break  # stopped inside the stage (preempted): `--resume` continues it, the later stages wait
     return last
