@@ -83,6 +83,9 @@ def test_unicycle_odometry_and_collisions():
     for _ in range(40):  # drive north into the wall: one contact, counted once
         w.step(0.4, 0.0)
     assert w.collisions == 1 and w.pose.y < layout.rooms[0].y1
+    pressed = w.pose
+    w.step(0.4, 1.2)  # pressed against the wall and turning: the move is refused, the whole turn is not
+    assert np.allclose(w.pose.xy, pressed.xy, atol=0.02) and np.isclose(w.pose.yaw - pressed.yaw, 1.2 * w.dt)
     w.close()
 
 

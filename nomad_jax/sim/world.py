@@ -200,10 +200,11 @@ class World:
         for _ in range(SUBSTEPS):
             nxt = advance(pose, v, omega, h)
             if v != 0 and not self.is_free(nxt.xy):
+                # a disc turns freely in contact (MiniWorld never blocks a turn): only the move is refused
                 hit = True
-                pose = Pose(pose.x, pose.y, nxt.yaw)
-                break
-            self.path_length += abs(v) * h
+                nxt = Pose(pose.x, pose.y, nxt.yaw)
+            else:
+                self.path_length += abs(v) * h
             pose = nxt
         if hit and not self._in_contact:
             self.collisions += 1
