@@ -91,12 +91,15 @@ def test_unicycle_odometry_and_collisions():
 
 @pytest.mark.parametrize("name", ["navigation-tiny", "exploration-tiny"])
 def test_benchmark_tells_expert_from_random(name, tmp_path):
-    from nomad_jax.sim.benchmark import run_benchmark
+    from nomad_jax.sim.benchmark import BENCHMARKS, run_benchmark
     from nomad_jax.sim.policies import builtin_policy
 
-    good = run_benchmark(name, builtin_policy("expert"), tmp_path / "e", progress=False)["summary"]
+    good_rep = run_benchmark(name, builtin_policy("expert"), tmp_path / "e", progress=False)
+    good = good_rep["summary"]
     bad = run_benchmark(name, builtin_policy("random"), tmp_path / "r", progress=False)["summary"]
     assert good["success_rate"] == 1.0 and good["collisions_per_episode"] == 0
+    radius = BENCHMARKS[name].success_radius  # how near each drive came: within it for every success
+    assert all(e["nearest_to_goal_m"] < radius for e in good_rep["episodes"])
     assert bad["success_rate"] <= 0.5
     episodes = json.loads((tmp_path / "e" / "report.json").read_text())["episodes"]
     away = [e["start_heading_off_deg"] > 90 for e in episodes]

@@ -153,6 +153,7 @@ def run_episode(spec: BenchmarkSpec, k: int, policy, out_dir: Path | None = None
                   "ticks": tick + (0 if success else 1), "time_s": round((tick + (0 if success else 1)) * world.dt, 2),
                   "path_length_m": round(driven, 3), "shortest_m": round(shortest, 3),
                   "spl": round(float(success) * shortest / max(shortest, driven, 1e-9), 4),
+                  "nearest_to_goal_m": round(float(np.linalg.norm(np.array(trail) - goal, axis=1).min()), 3),
                   "start_heading_off_deg": start_heading_off_deg(planner, start, goal),
                   "wall_s": round(time.perf_counter() - t0, 2)}
         if out_dir is not None:
