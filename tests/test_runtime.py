@@ -43,19 +43,6 @@ def test_navigator_advances_along_a_constructed_traversal():
         nav.update(np.zeros(2))
 
 
-def test_a_goal_threshold_takes_the_goal_from_anywhere_on_the_route():
-    """Off the route and back near the goal another way: the window (around node 2) sees nothing near, the
-    reference's navigator stays there; with a goal threshold the goal node's own distance decides."""
-    far = 9.0 + np.abs(np.arange(8) - 2.0)  # nodes 0 ... 7, none near; the least far still node 2
-    ref, det = TopoNavigator(20, radius=4, closest=2), TopoNavigator(20, radius=4, closest=2, goal_threshold=3.0)
-    assert ref.update(far) == (2, 2, False) and det.update(far, goal_distance=5.0) == (2, 2, False)
-    assert det.update(far, goal_distance=2.5) == (19, 19, True) and det.nodes() == range(15, 20)
-    with pytest.raises(ValueError, match="needs the goal's distance"):
-        det.update(np.full(5, 9.0))
-    with pytest.raises(ValueError, match="goal threshold must be"):
-        TopoNavigator(20, goal_threshold=float("nan"))
-
-
 def test_controller_reference_rule_and_limits():
     prof = RobotProfile(max_v=0.2, max_w=0.4, rate=4.0)
     assert waypoint_to_command(0.15, 0.0, prof) == (0.2, 0.0)  # 0.6 m/s clipped
@@ -341,17 +328,14 @@ def test_a_whole_route_runs_through_one_encoder_shape(tiny_model, tmp_path):
     cfg, v = tiny_model
     policy = Policy.from_variables(cfg, v, num_samples=2)
     policy.graphs = rec = _ShapeRecorder(policy.graphs)
+    sim = NoMaDSimPolicy(policy, radius=1)
+    rep = run_benchmark("navigation-tiny", sim, tmp_path, episodes=1, progress=False)
+    ep = rep["episodes"][0]
+    assert rep["deployment"] == {"radius": 1, "close_threshold": 3.0, "subgoal_ahead": 2, "detect_threshold": 4.0,
+                                 "localize": "model"}  # what the report's numbers were driven with
     h, w = cfg.image_size
-    for goal_threshold, extra in ((None, 0), (3.0, 1)):  # a navigator that compares the goal every tick: one more
-        rec.shapes.clear()
-        sim = NoMaDSimPolicy(policy, radius=1, goal_threshold=goal_threshold)
-        rep = run_benchmark("navigation-tiny", sim, tmp_path, episodes=1, progress=False)
-        ep = rep["episodes"][0]
-        assert rep["deployment"] == {"radius": 1, "close_threshold": 3.0, "subgoal_ahead": 2,
-                                     "goal_threshold": goal_threshold, "detect_threshold": 4.0,
-                                     "localize": "model"}  # what the report's numbers were driven with
-        assert ep["ticks"] > 3 and len(rec.shapes) == ep["ticks"]
-        assert set(rec.shapes) == {(sim.nav.max_nodes + extra, h, w, 3)}
+    assert ep["ticks"] > 3 and len(rec.shapes) == ep["ticks"]
+    assert set(rec.shapes) == {(sim.nav.max_nodes, h, w, 3)}
 
 
 def test_ros2_node_needs_rclpy_only_where_it_runs():

@@ -244,16 +244,13 @@ class Policy:
 
     def navigate_map(self, navigator, images) -> tuple[PolicyOutput, bool]:
         """One tick along a topological map (simulator, ROS node and exploration routes alike): localise
-        in the window (and compare the goal node too where the navigator has a `goal_threshold`), pick the
-        subgoal, sample toward it. Returns (output, reached the goal node)."""
+        in the window, pick the subgoal, sample toward it. Returns (output, reached the goal node)."""
         from nomad_jax.runtime.topomap import window_distances
 
         start = navigator.nodes().start
-        goal = [images[navigator.goal]] if navigator.goal_threshold is not None else []
-        c, e, d = window_distances(self, navigator, images, goal)  # c's rows: the goal (if compared), the window
-        _, sg, reached = navigator.update(d, e[0] if goal else None)
-        row = 0 if goal and sg == navigator.goal else len(goal) + sg - start
-        return self.toward(c, np.concatenate([e, d]), row), reached
+        c, _, d = window_distances(self, navigator, images)
+        _, sg, reached = navigator.update(d)
+        return self.toward(c, d, sg - start), reached
 
     def toward(self, contexts, distances: np.ndarray, subgoal: int) -> PolicyOutput:
         """Trajectories toward candidate `subgoal`, from contexts already computed by `distances`

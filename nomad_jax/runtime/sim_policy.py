@@ -32,21 +32,17 @@ SIM_SUBGOAL_AHEAD = 2
 class NoMaDSimPolicy:
     def __init__(self, policy: Policy, profile: RobotProfile = PROFILES["sim"], radius: int = 4,
                  close_threshold: float = 3.0, detect_threshold: float = 4.0, localize: str = "model",
-                 subgoal_ahead: int = SIM_SUBGOAL_AHEAD, goal_threshold: float | None = None):
+                 subgoal_ahead: int = SIM_SUBGOAL_AHEAD):
         if localize not in LOCALIZERS:
             raise ValueError(f"localize must be one of {LOCALIZERS}, got {localize!r}")
         self.policy, self.profile, self.localize = policy, profile, localize
         self.radius, self.close, self.detect, self.ahead = radius, close_threshold, detect_threshold, subgoal_ahead
-        self.goal_threshold = goal_threshold
-        self._navigator(1)  # refuses a bad setting before any episode
+        TopoNavigator(1, radius, close_threshold, ahead=subgoal_ahead)  # refuses a bad setting before any episode
 
     def settings(self) -> dict:
         """The deployment settings this policy runs with (recorded in benchmark reports)."""
         return {"radius": self.radius, "close_threshold": self.close, "subgoal_ahead": self.ahead,
-                "goal_threshold": self.goal_threshold, "detect_threshold": self.detect, "localize": self.localize}
-
-    def _navigator(self, num_nodes: int) -> TopoNavigator:
-        return TopoNavigator(num_nodes, self.radius, self.close, ahead=self.ahead, goal_threshold=self.goal_threshold)
+                "detect_threshold": self.detect, "localize": self.localize}
 
     @classmethod
     def from_checkpoint(cls, path, **kw) -> "NoMaDSimPolicy":
@@ -57,7 +53,8 @@ class NoMaDSimPolicy:
             raise ValueError("localize='oracle' needs the task's map node positions (Task.map_xy)")
         self.task, self.tick, self.localised_node = task, 0, None
         self.policy.reset()
-        self.nav = self._navigator(len(task.map_images)) if task.map_images else None
+        self.nav = (TopoNavigator(len(task.map_images), self.radius, self.close, ahead=self.ahead)
+                    if task.map_images else None)
         self.explorer = None if task.map_images else Explorer(self.policy, ExplorationGraph(),
                                                                self.detect, close_threshold=self.close)
 

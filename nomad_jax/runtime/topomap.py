@@ -73,10 +73,6 @@ class TopoNavigator:
     goal: int | None = None
     closest: int = 0
     ahead: int = 1  # nodes past the closest to head for once it is reached (the reference's 1)
-    # Predicted steps under which the goal node, compared every tick wherever the window is, is taken as
-    # reached and headed for; None: the reference's window only (a robot that left the route and comes
-    # back near the goal another way stays localised where it left and drives back there).
-    goal_threshold: float | None = None
 
     def __post_init__(self):
         if self.num_nodes < 1:
@@ -85,9 +81,6 @@ class TopoNavigator:
             raise ValueError(f"subgoal ahead must be in 1 ... radius + 1 = {self.radius + 1} (the window's "
                              f"last node), got {self.ahead}")
         self.goal = self.num_nodes - 1 if self.goal is None or self.goal < 0 else self.goal
-        t = self.goal_threshold
-        if t is not None and not (isinstance(t, (int, float)) and np.isfinite(t) and t > 0):
-            raise ValueError(f"goal threshold must be a finite number of predicted steps > 0 or None, got {t!r}")
 
     @property
     def max_nodes(self) -> int:
@@ -98,19 +91,12 @@ class TopoNavigator:
         start, end = window(self.closest, self.radius, self.goal)
         return range(start, end + 1)
 
-    def update(self, dists: np.ndarray, goal_distance: float | None = None) -> tuple[int, int, bool]:
-        """dists: predicted distances to `self.nodes()`, in order; `goal_distance`: to the goal node (needed
-        with `goal_threshold`). Returns (closest, subgoal, reached)."""
+    def update(self, dists: np.ndarray) -> tuple[int, int, bool]:
+        """dists: predicted distances to `self.nodes()`, in order. Returns (closest, subgoal, reached)."""
         nodes = self.nodes()
         dists = np.asarray(dists, np.float64).reshape(-1)
         if len(dists) != len(nodes):
             raise ValueError(f"expected {len(nodes)} distances (nodes {nodes.start}..{nodes.stop - 1}), got {len(dists)}")
-        if self.goal_threshold is not None:
-            if goal_distance is None:
-                raise ValueError("a navigator with a goal threshold needs the goal's distance every tick")
-            if goal_distance < self.goal_threshold:
-                self.closest = self.goal
-                return self.goal, self.goal, True
         self.closest = localize(dists, nodes.start)
         sg = subgoal(dists, nodes.start, self.close_threshold, self.ahead)
         return self.closest, sg, self.closest == self.goal

@@ -217,8 +217,8 @@ def run_benchmark(name: str, policy, out_dir: str | Path | None = None, episodes
 
 def load_policy(name: str, seed: int = 0, localize: str = "model", **deployment):
     """A built-in policy, or a checkpoint's through the robot runtime; `deployment`: `NoMaDSimPolicy`'s
-    navigation and exploration settings (radius, close_threshold, subgoal_ahead, goal_threshold,
-    detect_threshold), for a checkpoint only."""
+    navigation and exploration settings (radius, close_threshold, subgoal_ahead, detect_threshold), for a
+    checkpoint only."""
     try:
         policy = builtin_policy(name, seed)
     except KeyError:
@@ -251,15 +251,11 @@ def main(argv=None) -> int:
                      help="predicted steps within which the closest node counts as reached (3)")
     nav.add_argument("--subgoal-ahead", type=positive_int,
                      help="nodes past the reached one to head for (2; the reference: 1, the next node)")
-    nav.add_argument("--goal-threshold", type=positive_float,
-                     help="navigation: also compare the goal node every tick and head for it once predicted under "
-                          "this many steps (default: off, the reference's window only)")
     nav.add_argument("--detect-threshold", type=positive_float,
                      help="exploration: predicted steps to the goal image under which the robot heads for it (4)")
     args = ap.parse_args(argv)
     deployment = {k: v for k, v in (("radius", args.radius), ("close_threshold", args.close_threshold),
-                                    ("subgoal_ahead", args.subgoal_ahead), ("goal_threshold", args.goal_threshold),
-                                    ("detect_threshold", args.detect_threshold))
+                                    ("subgoal_ahead", args.subgoal_ahead), ("detect_threshold", args.detect_threshold))
                   if v is not None}
     try:
         policy = load_policy(args.policy, localize=args.localize, **deployment)
