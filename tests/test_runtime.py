@@ -156,6 +156,28 @@ def test_explore_and_navigate_outputs(tiny_policy):
     np.testing.assert_allclose(d_pad, d, rtol=1e-5, atol=1e-6)
 
 
+def test_noise_held_for_an_episode_gives_the_same_samples_for_the_same_view(tiny_policy):
+    """`resample_noise=False`: one noise draw per episode, so the same view gives the same samples tick after
+    tick (fresh noise every tick, the reference, gives others); `reset` draws anew for the next episode."""
+    p, frame = tiny_policy, np.random.default_rng(1).integers(0, 255, (120, 160, 3), np.uint8)
+
+    def two_ticks():
+        p.reset()
+        p.observe(frame)
+        return p.explore().trajectories, p.explore().trajectories
+
+    a, b = two_ticks()
+    assert not np.allclose(a, b)
+    try:
+        p.resample_noise = False
+        c, d = two_ticks()
+        np.testing.assert_array_equal(c, d)
+        e, _ = two_ticks()
+        assert not np.allclose(c, e)
+    finally:
+        p.resample_noise = True
+
+
 def test_each_camera_frame_is_encoded_once_and_ticks_match_the_whole_encoder(tiny_model):
     """Tick by tick with a new frame each (a robot's steady state), a policy that keeps each frame's
     observation token encodes only the new frame, and its explore and navigate outputs equal those of a
@@ -332,7 +354,7 @@ def test_a_whole_route_runs_through_one_encoder_shape(tiny_model, tmp_path):
     rep = run_benchmark("navigation-tiny", sim, tmp_path, episodes=1, progress=False)
     ep = rep["episodes"][0]
     assert rep["deployment"] == {"radius": 1, "close_threshold": 3.0, "subgoal_ahead": 2, "detect_threshold": 4.0,
-                                 "localize": "model"}  # what the report's numbers were driven with
+                                 "localize": "model", "resample_noise": True}  # what the numbers were driven with
     h, w = cfg.image_size
     assert ep["ticks"] > 3 and len(rec.shapes) == ep["ticks"]
     assert set(rec.shapes) == {(sim.nav.max_nodes, h, w, 3)}

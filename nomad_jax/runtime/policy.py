@@ -102,7 +102,7 @@ class Policy:
 
     def __init__(self, graphs, normalization: Normalization = Normalization(), *, num_samples: int = 8,
                  waypoint_index: int = WAYPOINT_INDEX, min_waypoint_m: float = MIN_WAYPOINT_M,
-                 context_spacing_s: float | None = None, seed: int = 0):
+                 context_spacing_s: float | None = None, seed: int = 0, resample_noise: bool = True):
         self.graphs, self.config, self.norm = graphs, graphs.config, normalization
         if not (isinstance(num_samples, int) and num_samples >= 1):
             raise ValueError(f"num_samples must be an integer >= 1, got {num_samples!r}")
@@ -118,6 +118,10 @@ class Policy:
         self.queue = ContextQueue(self.config.num_frames, spacing, self.config.image_size)
         self.n_steps = graphs.num_steps
         self.rng, self._t = np.random.default_rng(seed), 0.0
+        # True: fresh diffusion noise every tick (the reference). False: one draw per episode (`reset`), so
+        # from tick to tick the samples change only with what the robot sees and the chosen one does not
+        # jump between modes (turn left / turn right) on the draw alone.
+        self.resample_noise, self._held_noise = bool(resample_noise), None
         # Observation tokens of the context's frames by capture time, when the graphs can run from them:
         # each camera frame is encoded once, not once per tick it stays in the context.
         self._tokens: dict[float, np.ndarray] = {}
@@ -161,6 +165,7 @@ class Policy:
     def reset(self) -> None:
         self.queue.reset()
         self._t = 0.0
+        self._held_noise = None
         self._tokens.clear()
 
     def observe(self, frame: np.ndarray, t: float | None = None) -> None:
@@ -190,9 +195,13 @@ class Policy:
         return np.stack([self._tokens[t] for t, _ in entries])[None]
 
     def _noise(self):
+        if not self.resample_noise and self._held_noise is not None:
+            return self._held_noise
         shape = (self.k, self.config.len_traj_pred, self.config.action_dim)
-        return (self.rng.standard_normal(shape).astype(np.float32),
-                self.rng.standard_normal((self.n_steps,) + shape).astype(np.float32))
+        noise = (self.rng.standard_normal(shape).astype(np.float32),
+                 self.rng.standard_normal((self.n_steps,) + shape).astype(np.float32))
+        self._held_noise = None if self.resample_noise else noise
+        return noise
 
     def _output(self, normalized, **extra) -> PolicyOutput:
         pos = normalized_to_positions(np.asarray(normalized, np.float64), self.config.action_stats)

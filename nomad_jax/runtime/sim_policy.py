@@ -32,17 +32,19 @@ SIM_SUBGOAL_AHEAD = 2
 class NoMaDSimPolicy:
     def __init__(self, policy: Policy, profile: RobotProfile = PROFILES["sim"], radius: int = 4,
                  close_threshold: float = 3.0, detect_threshold: float = 4.0, localize: str = "model",
-                 subgoal_ahead: int = SIM_SUBGOAL_AHEAD):
+                 subgoal_ahead: int = SIM_SUBGOAL_AHEAD, resample_noise: bool = True):
         if localize not in LOCALIZERS:
             raise ValueError(f"localize must be one of {LOCALIZERS}, got {localize!r}")
         self.policy, self.profile, self.localize = policy, profile, localize
         self.radius, self.close, self.detect, self.ahead = radius, close_threshold, detect_threshold, subgoal_ahead
+        policy.resample_noise = bool(resample_noise)  # `Policy.resample_noise`: per tick, or once per episode
         TopoNavigator(1, radius, close_threshold, ahead=subgoal_ahead)  # refuses a bad setting before any episode
 
     def settings(self) -> dict:
         """The deployment settings this policy runs with (recorded in benchmark reports)."""
         return {"radius": self.radius, "close_threshold": self.close, "subgoal_ahead": self.ahead,
-                "detect_threshold": self.detect, "localize": self.localize}
+                "detect_threshold": self.detect, "localize": self.localize,
+                "resample_noise": self.policy.resample_noise}
 
     @classmethod
     def from_checkpoint(cls, path, **kw) -> "NoMaDSimPolicy":

@@ -217,14 +217,15 @@ def run_benchmark(name: str, policy, out_dir: str | Path | None = None, episodes
 
 def load_policy(name: str, seed: int = 0, localize: str = "model", **deployment):
     """A built-in policy, or a checkpoint's through the robot runtime; `deployment`: `NoMaDSimPolicy`'s
-    navigation and exploration settings (radius, close_threshold, subgoal_ahead, detect_threshold), for a
-    checkpoint only."""
+    navigation and exploration settings (radius, close_threshold, subgoal_ahead, detect_threshold,
+    resample_noise), for a checkpoint only."""
     try:
         policy = builtin_policy(name, seed)
     except KeyError:
         pass
     else:
-        flags = [f"--localize {localize}"] * (localize != "model") + ["--" + k.replace("_", "-") for k in deployment]
+        flags = [f"--localize {localize}"] * (localize != "model") + [
+            "--episode-noise" if k == "resample_noise" else "--" + k.replace("_", "-") for k in deployment]
         if flags:
             raise ValueError(f"{', '.join(flags)}: for a checkpoint's policy, not the built-in {name!r}")
         return policy
@@ -253,9 +254,12 @@ def main(argv=None) -> int:
                      help="nodes past the reached one to head for (2; the reference: 1, the next node)")
     nav.add_argument("--detect-threshold", type=positive_float,
                      help="exploration: predicted steps to the goal image under which the robot heads for it (4)")
+    nav.add_argument("--episode-noise", action="store_true",
+                     help="draw the diffusion noise once per episode, not every tick (Policy.resample_noise)")
     args = ap.parse_args(argv)
     deployment = {k: v for k, v in (("radius", args.radius), ("close_threshold", args.close_threshold),
-                                    ("subgoal_ahead", args.subgoal_ahead), ("detect_threshold", args.detect_threshold))
+                                    ("subgoal_ahead", args.subgoal_ahead), ("detect_threshold", args.detect_threshold),
+                                    ("resample_noise", False if args.episode_noise else None))
                   if v is not None}
     try:
         policy = load_policy(args.policy, localize=args.localize, **deployment)
