@@ -21,6 +21,8 @@ def test_window_and_localisation_offset():
     assert subgoal(d, 6, threshold=0.5) == 9
     assert subgoal(np.array([5.0, 2.0]), 3, threshold=3.0) == 4  # never past the window's last node
     assert subgoal(d, 6, threshold=3.0, ahead=2) == 11 and subgoal(d, 6, threshold=3.0, ahead=5) == 11
+    assert subgoal(d + 5.0, 6, threshold=3.0, ahead=2) == 9  # nowhere near a node: back to the closest ...
+    assert subgoal(d + 5.0, 6, threshold=None, ahead=2) == 11  # ... or on past it regardless (the simulator's)
     with pytest.raises(ValueError, match=r"subgoal ahead must be in 1 ... radius \+ 1 = 3"):
         TopoNavigator(12, radius=2, ahead=4)  # past the window's last node
 
@@ -353,7 +355,7 @@ def test_a_whole_route_runs_through_one_encoder_shape(tiny_model, tmp_path):
     sim = NoMaDSimPolicy(policy, radius=1)
     rep = run_benchmark("navigation-tiny", sim, tmp_path, episodes=1, progress=False)
     ep = rep["episodes"][0]
-    assert rep["deployment"] == {"radius": 1, "close_threshold": 3.0, "subgoal_ahead": 2, "detect_threshold": 4.0,
+    assert rep["deployment"] == {"radius": 1, "close_threshold": None, "subgoal_ahead": 2, "detect_threshold": 4.0,
                                  "localize": "model", "resample_noise": True}  # what the numbers were driven with
     h, w = cfg.image_size
     assert ep["ticks"] > 3 and len(rec.shapes) == ep["ticks"]

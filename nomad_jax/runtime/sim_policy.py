@@ -27,11 +27,17 @@ LOCALIZERS = ("model", "oracle")
 # samples see which way the route goes: 10, 8 and 10 of 20 benchmark goals on blocks 0, 1 and 2 against
 # 7, 6 and 6 for the same checkpoint (docs/results.md, session 18; docs/deviations.md row 39).
 SIM_SUBGOAL_AHEAD = 2
+# ... and does so every tick. The reference heads for the closest node itself until within
+# `close_threshold` (3) predicted steps of it; a robot beside the route (views off by a metre) rarely is,
+# so it drove back to a node it had passed. Heading ahead always: 11 and 14 of 20 navigation goals on
+# blocks 0 and 1 against 7 and 9 (docs/results.md, session 19; docs/deviations.md row 40).
+SIM_CLOSE_THRESHOLD = None
 
 
 class NoMaDSimPolicy:
     def __init__(self, policy: Policy, profile: RobotProfile = PROFILES["sim"], radius: int = 4,
-                 close_threshold: float = 3.0, detect_threshold: float = 4.0, localize: str = "model",
+                 close_threshold: float | None = SIM_CLOSE_THRESHOLD, detect_threshold: float = 4.0,
+                 localize: str = "model",
                  subgoal_ahead: int = SIM_SUBGOAL_AHEAD, resample_noise: bool = True):
         if localize not in LOCALIZERS:
             raise ValueError(f"localize must be one of {LOCALIZERS}, got {localize!r}")

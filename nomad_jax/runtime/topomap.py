@@ -6,7 +6,8 @@ Pure functions over predicted temporal distances, so they are tested on construc
                                        is the classic off-by-one to get right)
   subgoal(dists, start, threshold, ahead)
                                     -> the node to head for: the closest, or the one `ahead` nodes after it
-                                       once within `threshold` predicted steps of it (the reference: 1)
+                                       once within `threshold` predicted steps of it (the reference: 1;
+                                       threshold None: always)
 """
 
 from __future__ import annotations
@@ -41,11 +42,11 @@ def localize(dists: np.ndarray, start: int) -> int:
     return start + int(np.argmin(dists))
 
 
-def subgoal(dists: np.ndarray, start: int, threshold: float, ahead: int = 1) -> int:
+def subgoal(dists: np.ndarray, start: int, threshold: float | None, ahead: int = 1) -> int:
     """Map index of the subgoal: the closest node, or the one `ahead` nodes after it (at most the last
-    candidate) when the closest is within `threshold`."""
+    candidate) when the closest is within `threshold` (None: always the one after it)."""
     i = int(np.argmin(dists))
-    if dists[i] < threshold:
+    if threshold is None or dists[i] < threshold:
         i = min(i + ahead, len(dists) - 1)
     return start + i
 
@@ -69,7 +70,7 @@ class TopoNavigator:
 
     num_nodes: int
     radius: int = 4
-    close_threshold: float = 3.0
+    close_threshold: float | None = 3.0  # None: always head `ahead` nodes past the closest
     goal: int | None = None
     closest: int = 0
     ahead: int = 1  # nodes past the closest to head for once it is reached (the reference's 1)

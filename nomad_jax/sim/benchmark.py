@@ -234,6 +234,10 @@ def load_policy(name: str, seed: int = 0, localize: str = "model", **deployment)
     return NoMaDSimPolicy.from_checkpoint(name, localize=localize, **deployment)
 
 
+def threshold_or_off(text: str) -> float | None:
+    return None if text == "off" else positive_float(text)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m nomad_jax.sim.benchmark", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -248,8 +252,9 @@ def main(argv=None) -> int:
                          "only the action head is the model's)")
     nav = ap.add_argument_group("a checkpoint's navigator and goal detector (defaults: the simulator runtime's)")
     nav.add_argument("--radius", type=positive_int, help="localisation window: nodes either side of the last (4)")
-    nav.add_argument("--close-threshold", type=positive_float,
-                     help="predicted steps within which the closest node counts as reached (3)")
+    nav.add_argument("--close-threshold", type=threshold_or_off,
+                     help="predicted steps within which the closest node counts as reached and the robot heads "
+                          "past it ('off', the default: always past it; the reference: 3)")
     nav.add_argument("--subgoal-ahead", type=positive_int,
                      help="nodes past the reached one to head for (2; the reference: 1, the next node)")
     nav.add_argument("--detect-threshold", type=positive_float,
@@ -257,6 +262,7 @@ def main(argv=None) -> int:
     nav.add_argument("--episode-noise", action="store_true",
                      help="draw the diffusion noise once per episode, not every tick (Policy.resample_noise)")
     args = ap.parse_args(argv)
+    # unset flags keep NoMaDSimPolicy's defaults ('off' is the close threshold's)
     deployment = {k: v for k, v in (("radius", args.radius), ("close_threshold", args.close_threshold),
                                     ("subgoal_ahead", args.subgoal_ahead), ("detect_threshold", args.detect_threshold),
                                     ("resample_noise", False if args.episode_noise else None))
