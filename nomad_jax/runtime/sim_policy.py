@@ -29,16 +29,15 @@ LOCALIZERS = ("model", "oracle")
 SIM_SUBGOAL_AHEAD = 2
 # ... and does so every tick. The reference heads for the closest node itself until within
 # `close_threshold` (3) predicted steps of it; a robot beside the route (views off by a metre) rarely is,
-# so it drove back to a node it had passed. Heading ahead always: 11 and 14 of 20 navigation goals on
-# blocks 0 and 1 against 7 and 9 (docs/results.md, session 19; docs/deviations.md row 40).
+# so it drove back to a node it had passed. Heading ahead always: 43 of 80 navigation goals on blocks 0-3
+# against 35 for the same checkpoint (docs/results.md, session 19; docs/deviations.md row 40).
 SIM_CLOSE_THRESHOLD = None
 
 
 class NoMaDSimPolicy:
     def __init__(self, policy: Policy, profile: RobotProfile = PROFILES["sim"], radius: int = 4,
                  close_threshold: float | None = SIM_CLOSE_THRESHOLD, detect_threshold: float = 4.0,
-                 localize: str = "model",
-                 subgoal_ahead: int = SIM_SUBGOAL_AHEAD, resample_noise: bool = True):
+                 localize: str = "model", subgoal_ahead: int = SIM_SUBGOAL_AHEAD, resample_noise: bool = True):
         if localize not in LOCALIZERS:
             raise ValueError(f"localize must be one of {LOCALIZERS}, got {localize!r}")
         self.policy, self.profile, self.localize = policy, profile, localize

@@ -44,7 +44,7 @@ def localize(dists: np.ndarray, start: int) -> int:
 
 def subgoal(dists: np.ndarray, start: int, threshold: float | None, ahead: int = 1) -> int:
     """Map index of the subgoal: the closest node, or the one `ahead` nodes after it (at most the last
-    candidate) when the closest is within `threshold` (None: always the one after it)."""
+    candidate) when the closest is within `threshold` (None: always that one)."""
     i = int(np.argmin(dists))
     if threshold is None or dists[i] < threshold:
         i = min(i + ahead, len(dists) - 1)
