@@ -37,13 +37,12 @@ SIM_CLOSE_THRESHOLD = None
 class NoMaDSimPolicy:
     def __init__(self, policy: Policy, profile: RobotProfile = PROFILES["sim"], radius: int = 4,
                  close_threshold: float | None = SIM_CLOSE_THRESHOLD, detect_threshold: float = 4.0,
-                 localize: str = "model", subgoal_ahead: int = SIM_SUBGOAL_AHEAD, resample_noise: bool = True):
+                 localize: str = "model", subgoal_ahead: int = SIM_SUBGOAL_AHEAD):
         if localize not in LOCALIZERS:
             raise ValueError(f"localize must be one of {LOCALIZERS}, got {localize!r}")
         self.policy, self.profile, self.localize = policy, profile, localize
         self.radius, self.close, self.detect, self.ahead = radius, close_threshold, detect_threshold, subgoal_ahead
-        policy.resample_noise = bool(resample_noise)  # `Policy.resample_noise`: per tick, or once per episode
-        TopoNavigator(1, radius, close_threshold, ahead=subgoal_ahead)  # refuses a bad setting before any episode
+        self._navigator(1)  # refuses a bad setting before any episode
 
     def settings(self) -> dict:
         """The deployment settings this policy runs with (recorded in benchmark reports)."""
@@ -51,17 +50,20 @@ class NoMaDSimPolicy:
                 "detect_threshold": self.detect, "localize": self.localize,
                 "resample_noise": self.policy.resample_noise}
 
+    def _navigator(self, num_nodes: int) -> TopoNavigator:
+        return TopoNavigator(num_nodes, self.radius, self.close, ahead=self.ahead)
+
     @classmethod
-    def from_checkpoint(cls, path, **kw) -> "NoMaDSimPolicy":
-        return cls(Policy.from_checkpoint(path), **kw)
+    def from_checkpoint(cls, path, resample_noise: bool = True, **kw) -> "NoMaDSimPolicy":
+        """`resample_noise` is the policy's own (`Policy.resample_noise`); `kw` the deployment's settings."""
+        return cls(Policy.from_checkpoint(path, resample_noise=resample_noise), **kw)
 
     def reset(self, task) -> None:
         if self.localize == "oracle" and task.map_images and task.map_xy is None:
             raise ValueError("localize='oracle' needs the task's map node positions (Task.map_xy)")
         self.task, self.tick, self.localised_node = task, 0, None
         self.policy.reset()
-        self.nav = (TopoNavigator(len(task.map_images), self.radius, self.close, ahead=self.ahead)
-                    if task.map_images else None)
+        self.nav = self._navigator(len(task.map_images)) if task.map_images else None
         self.explorer = None if task.map_images else Explorer(self.policy, ExplorationGraph(),
                                                                self.detect, close_threshold=self.close)
 
