@@ -356,7 +356,8 @@ def test_a_whole_route_runs_through_one_encoder_shape(tiny_model, tmp_path):
     rep = run_benchmark("navigation-tiny", sim, tmp_path, episodes=1, progress=False)
     ep = rep["episodes"][0]
     assert rep["deployment"] == {"radius": 1, "close_threshold": None, "subgoal_ahead": 2, "detect_threshold": 4.0,
-                                 "localize": "model", "resample_noise": True}  # what the numbers were driven with
+                                 "localize": "model", "resample_noise": True,
+                                 "recovery": False}  # what the numbers were driven with
     h, w = cfg.image_size
     assert ep["ticks"] > 3 and len(rec.shapes) == ep["ticks"]
     assert set(rec.shapes) == {(sim.nav.max_nodes, h, w, 3)}

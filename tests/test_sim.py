@@ -376,3 +376,56 @@ def test_compare_counts_each_policys_successes_per_benchmark_and_block(tmp_path,
     assert out.stat().st_size > 10_000
     assert main([str(tmp_path / "d.png"), f"none={tmp_path / 'missing'}"]) == 2
     assert "no benchmark report" in capsys.readouterr().err and not (tmp_path / "d.png").exists()
+
+
+def test_a_robot_driving_into_a_wall_turns_out_of_it_with_the_stuck_recovery():
+    from nomad_jax.runtime.controller import PROFILES
+    from nomad_jax.runtime.recovery import StuckRecovery
+    from nomad_jax.sim.layout import make_layout
+    from nomad_jax.sim.world import Pose, World
+
+    profile, layout = PROFILES["sim"], make_layout(3, 1, 2)
+    room = layout.rooms[0]
+    w = World(layout, (16, 16))
+
+    def drive(recovery, ticks=80):
+        """A policy that asks for full speed straight ahead every tick, from the room's centre facing north."""
+        w.set_pose(Pose(room.center[0], room.center[1], np.pi / 2))
+        w.reset_counters()
+        sent = []
+        for _ in range(ticks):
+            v, om = profile.max_v, 0.0
+            if recovery is not None:
+                v, om = recovery.command(w.pose.xy, v, om, profile)
+            sent.append((v, om))
+            w.step(v, om)
+        return w.pose, sent
+
+    pressed, _ = drive(None)
+    assert pressed.y < room.y1 and np.isclose(pressed.yaw, np.pi / 2)  # against the north wall, for good
+    rec = StuckRecovery()
+    freed, sent = drive(rec)
+    assert rec.recoveries >= 1 and not rec.active
+    assert np.linalg.norm(freed.xy - pressed.xy) > 0.5  # it drove off along or away from the wall
+    turns = [i for i, (v, om) in enumerate(sent) if v == 0.0]
+    assert len(turns) == rec.recoveries * rec.turn_ticks  # each event: turn_ticks ticks of turning in place
+    assert all(sent[i][1] == profile.max_w for i in turns)  # no lean in the policy's turns: to the left
+    w.close()
+
+
+def test_the_stuck_recovery_leaves_driving_and_turning_in_place_alone_and_follows_the_policys_lean():
+    from nomad_jax.runtime.controller import PROFILES
+    from nomad_jax.runtime.recovery import StuckRecovery
+
+    profile, rec = PROFILES["sim"], StuckRecovery(window=4, turn_ticks=2)
+    for t in range(20):  # driving: 0.1 m a tick
+        assert rec.command((0.1 * t, 0.0), 0.4, 0.1, profile) == (0.4, 0.1)
+    for _ in range(20):  # turning in place where it stands: asked for, not stuck
+        assert rec.command((0.0, 0.0), 0.05, 1.2, profile) == (0.05, 1.2)
+    out = [rec.command((5.0, 5.0), 0.4, -0.1, profile) for _ in range(7)]  # pressed, leaning right
+    assert out[:4] == [(0.4, -0.1)] * 4 and out[4:6] == [(0.0, -1.2)] * 2 and out[6] == (0.4, -0.1)
+    assert rec.recoveries == 1
+    out = [rec.command((5.0, 5.0), 0.4, 0.1, profile) for _ in range(5)]  # still there: on the same way
+    assert out[4] == (0.0, -1.2) and rec.recoveries == 2
+    with pytest.raises(ValueError, match="window"):
+        StuckRecovery(window=0)

@@ -19,6 +19,7 @@ import numpy as np
 from nomad_jax.runtime.controller import PROFILES, RobotProfile, waypoint_to_command
 from nomad_jax.runtime.exploration import ExplorationGraph, Explorer
 from nomad_jax.runtime.policy import Policy
+from nomad_jax.runtime.recovery import StuckRecovery
 from nomad_jax.runtime.topomap import TopoNavigator, window_distances
 
 LOCALIZERS = ("model", "oracle")
@@ -32,15 +33,18 @@ SIM_SUBGOAL_AHEAD = 2
 # so it drove back to a node it had passed. Heading ahead always: 43 of 80 navigation goals on blocks 0-3
 # against 35 for the same checkpoint (docs/results.md, session 19; docs/deviations.md row 40).
 SIM_CLOSE_THRESHOLD = None
+SIM_RECOVERY = False
 
 
 class NoMaDSimPolicy:
     def __init__(self, policy: Policy, profile: RobotProfile = PROFILES["sim"], radius: int = 4,
                  close_threshold: float | None = SIM_CLOSE_THRESHOLD, detect_threshold: float = 4.0,
-                 localize: str = "model", subgoal_ahead: int = SIM_SUBGOAL_AHEAD):
+                 localize: str = "model", subgoal_ahead: int = SIM_SUBGOAL_AHEAD, recovery: bool = SIM_RECOVERY):
         if localize not in LOCALIZERS:
             raise ValueError(f"localize must be one of {LOCALIZERS}, got {localize!r}")
         self.policy, self.profile, self.localize = policy, profile, localize
+        # the pose's displacement stands in for the base's odometry (runtime.recovery)
+        self.recovery = StuckRecovery() if recovery else None
         self.radius, self.close, self.detect, self.ahead = radius, close_threshold, detect_threshold, subgoal_ahead
         self._navigator(1)  # refuses a bad setting before any episode
 
@@ -48,7 +52,7 @@ class NoMaDSimPolicy:
         """The deployment settings this policy runs with (recorded in benchmark reports)."""
         return {"radius": self.radius, "close_threshold": self.close, "subgoal_ahead": self.ahead,
                 "detect_threshold": self.detect, "localize": self.localize,
-                "resample_noise": self.policy.resample_noise}
+                "resample_noise": self.policy.resample_noise, "recovery": self.recovery is not None}
 
     def _navigator(self, num_nodes: int) -> TopoNavigator:
         return TopoNavigator(num_nodes, self.radius, self.close, ahead=self.ahead)
@@ -63,6 +67,8 @@ class NoMaDSimPolicy:
             raise ValueError("localize='oracle' needs the task's map node positions (Task.map_xy)")
         self.task, self.tick, self.localised_node = task, 0, None
         self.policy.reset()
+        if self.recovery is not None:
+            self.recovery.reset()
         self.nav = self._navigator(len(task.map_images)) if task.map_images else None
         self.explorer = None if task.map_images else Explorer(self.policy, ExplorationGraph(),
                                                                self.detect, close_threshold=self.close)
@@ -70,6 +76,8 @@ class NoMaDSimPolicy:
     def act(self, frame: np.ndarray, pose) -> tuple[float, float]:
         self.tick += 1
         self.policy.observe(frame, self.tick * self.task.dt)
+        if self.recovery is not None and self.recovery.active:
+            return self.recovery.command(pose.xy, 0.0, 0.0, self.profile)
         if self.nav is not None and self.localize == "oracle":
             out = self._toward_true_next_node(pose)
         elif self.nav is not None:
@@ -78,7 +86,8 @@ class NoMaDSimPolicy:
             out, _ = self.explorer.tick(frame, self.task.goal_image)
         if self.nav is not None:
             self.localised_node = self.nav.closest  # drawn in the benchmark's episode pictures
-        return waypoint_to_command(float(out.waypoint[0]), float(out.waypoint[1]), self.profile)
+        v, w = waypoint_to_command(float(out.waypoint[0]), float(out.waypoint[1]), self.profile)
+        return (v, w) if self.recovery is None else self.recovery.command(pose.xy, v, w, self.profile)
 
     def _toward_true_next_node(self, pose):
         """The window's node nearest to the true position becomes the localisation; sample toward the next."""

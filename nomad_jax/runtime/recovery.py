@@ -1,0 +1,73 @@
+"""Getting out of contact: a turn in place when the robot asks to drive on but does not move.
+
+A policy whose samples run past the edge of a doorframe or a pillar keeps commanding full speed into it:
+the base does not move, the camera sees nearly the same view and the next samples ask for the same
+thing (the simulator's exploration and navigation failures of session 20: 300 ticks pressed against a
+doorframe at v = max_v, the heading jittering within 0.1 rad). The view alone does not tell this apart
+from slow driving (small turns change a small image as much as driving does), so the check reads the
+base's odometry, which every mobile base publishes: `window` ticks of commanded forward speed (at least
+`drive_fraction` of the profile's `max_v`) with less than `min_motion_m` of displacement. The recovery
+then turns in place at the profile's `max_w` for `turn_ticks` ticks (6 at 4 Hz and 1.2 rad/s: ~100 deg,
+so a robot pressed head-on against a wall ends facing slightly away from it), toward the side the
+policy's turns leaned to in the window (left on no lean); if the previous recovery left the robot where
+it was, it turns on the same way (two turns face it away from what it pressed against). The reference deployment has no recovery
+(docs/deviations.md).
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import math
+
+import numpy as np
+
+from nomad_jax.runtime.controller import RobotProfile
+
+
+@dataclasses.dataclass
+class StuckRecovery:
+    window: int = 8  # ticks (2 s at 4 Hz)
+    min_motion_m: float = 0.02
+    drive_fraction: float = 0.5
+    turn_ticks: int = 6
+
+    def __post_init__(self):
+        for name in ("window", "turn_ticks"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and v >= 1):
+                raise ValueError(f"StuckRecovery.{name} must be an integer >= 1, got {v!r}")
+        for name in ("min_motion_m", "drive_fraction"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"StuckRecovery.{name} must be a finite number > 0, got {v!r}")
+        self.reset()
+
+    def reset(self) -> None:
+        self._history: collections.deque = collections.deque(maxlen=self.window + 1)
+        self._turning, self._sign, self._last_xy = 0, 1.0, None
+        self.recoveries = 0  # events this episode (benchmark reports)
+
+    @property
+    def active(self) -> bool:
+        """True while a recovery turn is under way: the caller sends `command`'s turn, not its policy's."""
+        return self._turning > 0
+
+    def command(self, xy, v: float, w: float, profile: RobotProfile) -> tuple[float, float]:
+        """The (v m/s, omega rad/s) to send, given the policy's command (v, w) and the odometry position
+        `xy` (m, any fixed frame) at this tick."""
+        xy = np.asarray(xy, np.float64)
+        if self._turning:
+            self._turning -= 1
+            return 0.0, self._sign * profile.max_w
+        self._history.append((xy, float(v), float(w)))
+        h = self._history
+        if (len(h) < h.maxlen or any(c < self.drive_fraction * profile.max_v for _, c, _ in h)
+                or np.linalg.norm(h[-1][0] - h[0][0]) >= self.min_motion_m):
+            return v, w
+        if self._last_xy is None or np.linalg.norm(xy - self._last_xy) >= 5 * self.min_motion_m:
+            self._sign = -1.0 if sum(t for *_, t in h) < 0 else 1.0  # else the same way on
+        self._last_xy, self.recoveries = xy, self.recoveries + 1
+        self._history.clear()
+        self._turning = self.turn_ticks - 1
+        return 0.0, self._sign * profile.max_w
