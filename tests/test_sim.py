@@ -368,9 +368,13 @@ def test_compare_counts_each_policys_successes_per_benchmark_and_block(tmp_path,
     _fake_report(tmp_path / "a" / "bench0" / "navigation", 1)
     _fake_report(tmp_path / "a" / "bench1" / "exploration", 3)
     _fake_report(tmp_path / "b_bench0" / "navigation", 2)
+    _fake_report(tmp_path / "e1" / "sim" / "exploration" / "checkpoint", 4)  # `eval --sim --worlds 1 --out e1`
+    _fake_report(tmp_path / "e1" / "sim" / "exploration" / "expert", 1)
     out = tmp_path / "c.png"
-    assert main([str(out), f"a={tmp_path / 'a'}", f"b={tmp_path / 'b_bench{block}'}"]) == 0
+    assert main([str(out), f"a={tmp_path / 'a'}", f"b={tmp_path / 'b_bench{block}'}", f"e={tmp_path / 'e{block}'}"]) == 0
     rows = json.loads(capsys.readouterr().out)
+    assert rows["e"] == {"exploration, block 1": rows["e"]["exploration, block 1"]}
+    assert rows["e"]["exploration, block 1"]["successes"] == 4  # the checkpoint's, not the expert's
     assert rows["a"]["navigation, block 0"]["successes"] == 1 and rows["a"]["exploration, block 1"]["successes"] == 3
     assert set(rows["b"]) == {"navigation, block 0"} and rows["b"]["navigation, block 0"]["spl"] == 0.25
     assert out.stat().st_size > 10_000

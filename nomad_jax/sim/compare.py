@@ -2,7 +2,9 @@
 
 Closed-loop results of several policies side by side: for each LABEL=DIR, the benchmark reports
 DIR/bench{block}/{navigation,exploration}/report.json (the layout `launch/sim_dagger.sh` writes), or,
-where DIR contains `{block}`, DIR with the block filled in (e.g. `runs/sim20_bench{block}`). Prints one
+where DIR contains `{block}`, DIR with the block filled in (e.g. `runs/sim20_bench{block}`), holding
+either a benchmark's `{navigation,exploration}/report.json` or an `eval --sim` output (its checkpoint's
+`sim/{navigation,exploration}/checkpoint/report.json`). Prints one
 JSON object (successes, SPL and collisions per policy, benchmark and block) and draws OUT.png: successes
 of each benchmark and block per policy, with the issue's goals drawn in.
 """
@@ -26,9 +28,11 @@ def read_reports(template: str) -> dict[str, dict]:
     out = {}
     for kind in KINDS:
         for b in BLOCKS:
-            p = Path(template.format(block=b)) / kind / "report.json"
-            if p.is_file():
-                out[f"{kind}, block {b}"] = json.loads(p.read_text())
+            d = Path(template.format(block=b))
+            for p in (d / kind / "report.json", d / "sim" / kind / "checkpoint" / "report.json"):
+                if p.is_file():
+                    out[f"{kind}, block {b}"] = json.loads(p.read_text())
+                    break
     return out
 
 
