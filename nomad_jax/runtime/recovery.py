@@ -1,17 +1,15 @@
 """Getting out of contact: a turn in place when the robot asks to drive on but does not move.
 
-A policy whose samples run past the edge of a doorframe or a pillar keeps commanding full speed into it:
-the base does not move, the camera sees nearly the same view and the next samples ask for the same
-thing (the simulator's exploration and navigation failures of session 20: 300 ticks pressed against a
-doorframe at v = max_v, the heading jittering within 0.1 rad). The view alone does not tell this apart
-from slow driving (small turns change a small image as much as driving does), so the check reads the
-base's odometry, which every mobile base publishes: `window` ticks of commanded forward speed (at least
-`drive_fraction` of the profile's `max_v`) with less than `min_motion_m` of displacement. The recovery
+A policy whose samples run past the edge of a doorframe or a pillar can command full speed into it tick
+after tick: the base does not move, the view hardly changes and the next samples ask the same (in the
+simulator, 300 ticks at v = max_v with the heading jittering within 0.1 rad; docs/results.md, session
+20). The view alone does not tell this from slow driving (small turns change a small image as much as
+driving does), so the check reads the base's odometry: `window` ticks of commanded forward speed (at
+least `drive_fraction` of the profile's `max_v`) with under `min_motion_m` of displacement. The robot
 then turns in place at the profile's `max_w` for `turn_ticks` ticks (6 at 4 Hz and 1.2 rad/s: ~100 deg,
-so a robot pressed head-on against a wall ends facing slightly away from it), toward the side the
-policy's turns leaned to in the window (left on no lean); if the previous recovery left the robot where
-it was, it turns on the same way (two turns face it away from what it pressed against). The reference deployment has no recovery
-(docs/deviations.md).
+so one pressed head-on against a wall ends facing slightly away from it), toward the side the policy's
+turns leaned to in the window (left on no lean), and on the same way if the previous turn left it where
+it was. The reference deployment has none; the simulator runs it only when asked (`--recovery on`).
 """
 
 from __future__ import annotations

@@ -33,6 +33,8 @@ SIM_SUBGOAL_AHEAD = 2
 # so it drove back to a node it had passed. Heading ahead always: 43 of 80 navigation goals on blocks 0-3
 # against 35 for the same checkpoint (docs/results.md, session 19; docs/deviations.md row 40).
 SIM_CLOSE_THRESHOLD = None
+# The stuck recovery frees robots pressed against a doorframe, but moved the totals within the episode
+# noise (48 against 48 and 43 against 39 of 80 for two checkpoints; docs/results.md, session 20): optional.
 SIM_RECOVERY = False
 
 
