@@ -17,6 +17,19 @@ import typing
 from typing import Any
 
 
+def check_positive(obj: Any, prefix: str, numbers: tuple[str, ...] = (), integers: tuple[str, ...] = ()) -> None:
+    """A settings dataclass's one-line error: the first of `numbers` that is not a finite number > 0, then
+    the first of `integers` that is not an integer >= 1, named `prefix + field`."""
+    for name in numbers:
+        v = getattr(obj, name)
+        if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+            raise ValueError(f"{prefix}{name} must be a finite number > 0, got {v!r}")
+    for name in integers:
+        v = getattr(obj, name)
+        if not (isinstance(v, int) and v >= 1):
+            raise ValueError(f"{prefix}{name} must be an integer >= 1, got {v!r}")
+
+
 @dataclasses.dataclass(frozen=True)
 class ActionStats:
     """Min-max statistics of the per-step action deltas, in dataset units (metres / waypoint spacing)."""
@@ -137,12 +150,8 @@ class Normalization:
     context_spacing_s: float = 0.25
 
     def __post_init__(self):
-        for name in ("metric_waypoint_spacing", "context_spacing_s"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ValueError(f"normalization {name} must be a finite number > 0, got {v!r}")
-        if not (isinstance(self.waypoint_spacing, int) and self.waypoint_spacing >= 1):
-            raise ValueError(f"normalization waypoint_spacing must be an integer >= 1, got {self.waypoint_spacing!r}")
+        check_positive(self, "normalization ", numbers=("metric_waypoint_spacing", "context_spacing_s"),
+                       integers=("waypoint_spacing",))
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -9,6 +9,8 @@ import math
 
 import numpy as np
 
+from nomad_jax.config import check_positive
+
 log = logging.getLogger(__name__)
 
 WAYPOINT_INDEX = 2  # the reference deployment's `--waypoint`: the third predicted waypoint
@@ -24,10 +26,7 @@ class RobotProfile:
     rate: float = 4.0  # policy ticks per second (the reference's DT = 1 / rate)
 
     def __post_init__(self):
-        for name in ("max_v", "max_w", "rate"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ValueError(f"RobotProfile.{name} must be a finite number > 0, got {v!r}")
+        check_positive(self, "RobotProfile.", numbers=("max_v", "max_w", "rate"))
 
 
 PROFILES = {"locobot": RobotProfile(), "sim": RobotProfile(max_v=0.4, max_w=1.2, rate=4.0)}

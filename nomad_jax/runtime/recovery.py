@@ -16,10 +16,10 @@ from __future__ import annotations
 
 import collections
 import dataclasses
-import math
 
 import numpy as np
 
+from nomad_jax.config import check_positive
 from nomad_jax.runtime.controller import RobotProfile
 
 
@@ -31,14 +31,8 @@ class StuckRecovery:
     turn_ticks: int = 6
 
     def __post_init__(self):
-        for name in ("window", "turn_ticks"):
-            v = getattr(self, name)
-            if not (isinstance(v, int) and v >= 1):
-                raise ValueError(f"StuckRecovery.{name} must be an integer >= 1, got {v!r}")
-        for name in ("min_motion_m", "drive_fraction"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ValueError(f"StuckRecovery.{name} must be a finite number > 0, got {v!r}")
+        check_positive(self, "StuckRecovery.", integers=("window", "turn_ticks"))
+        check_positive(self, "StuckRecovery.", numbers=("min_motion_m", "drive_fraction"))
         self.reset()
 
     def reset(self) -> None:
