@@ -257,6 +257,9 @@ def test_runtime_drives_the_simulator_benchmark(tiny_model, tmp_path):
         rep = run_benchmark(name, policy, tmp_path / name, episodes=1, progress=False)
         ep = rep["episodes"][0]
         assert ep["ticks"] > 0 and ep["collisions"] >= 0 and (tmp_path / name / "episode_000.png").is_file()
+    # exploration's episodes say what the explorer did: a mode for every tick, the graph it grew
+    assert sum(ep["modes"].values()) == ep["ticks"] and set(ep["modes"]) <= {"explore", "frontier", "goal"}
+    assert 1 <= ep["graph_nodes"] <= ep["ticks"] and ep["graph_loops"] >= 0 and "recoveries" not in ep
 
 
 def test_oracle_localisation_follows_the_true_position_and_heads_for_the_next_node(tiny_model):
@@ -356,7 +359,7 @@ def test_a_whole_route_runs_through_one_encoder_shape(tiny_model, tmp_path):
     rep = run_benchmark("navigation-tiny", sim, tmp_path, episodes=1, progress=False)
     ep = rep["episodes"][0]
     assert rep["deployment"] == {"radius": 1, "close_threshold": None, "subgoal_ahead": 2, "detect_threshold": 4.0,
-                                 "localize": "model", "resample_noise": True,
+                                 "goal_hold": 0, "revisit": 0, "localize": "model", "resample_noise": True,
                                  "recovery": False}  # what the numbers were driven with
     h, w = cfg.image_size
     assert ep["ticks"] > 3 and len(rec.shapes) == ep["ticks"]
@@ -403,6 +406,28 @@ def test_exploration_graph_links_a_loop_closure():
     _walk(g, [0, 7, 14, 21])
     _walk(g, [1])  # node 0 is 3 hops away but still a candidate: the loop closes with an edge 3-0
     assert g.current == 0 and 3 in g.edges[0]
+
+
+def test_exploration_graph_compares_older_nodes_in_turn_so_a_far_loop_closes():
+    from nomad_jax.runtime.exploration import ExplorationGraph
+
+    graphs = {r: ExplorationGraph(max_candidates=4, revisit=r) for r in (0, 2)}
+    for g in graphs.values():
+        _walk(g, range(0, 71))  # nodes at 0, 7, ..., 70; node 0 is 10 hops from the end
+        _walk(g, [1] * 8)  # back at the start along another way
+    plain, revisit = graphs[0], graphs[2]
+    assert len(plain) == len(revisit) == 12  # both first take the place for a new node (its neighbours are far)
+    assert 0 not in plain.edges[plain.current]  # the neighbourhood alone never sees node 0 again
+    assert 0 in revisit.edges[11] and revisit.visits[0] == 2  # the older nodes' turn came: the loop closed
+    seen = set()
+    for _ in range(6):
+        cand = revisit.candidates()
+        assert len(cand) == 4 and len(set(cand)) == 4
+        seen |= set(cand)
+        revisit.update(np.array(1.0), [abs(1.0 - float(revisit.frames[n])) for n in cand])
+    assert seen == set(range(12))  # every node is compared within a few ticks
+    with pytest.raises(ValueError, match="revisit must be in 0 ... max_candidates - 1"):
+        ExplorationGraph(max_candidates=4, revisit=4)
 
 
 class _LinePolicy:
@@ -453,3 +478,18 @@ def test_explorer_returns_to_the_frontier_then_takes_the_goal():
     assert mode == "explore" and ex.route is None and ex.graph.current == 0
     out, mode = step(-3, np.array(-5.0))  # the goal image is predicted 2 steps away
     assert mode == "goal" and out == ("toward", 0)
+
+
+def test_explorer_keeps_heading_for_the_goal_for_goal_hold_ticks_after_a_detection():
+    from nomad_jax.runtime.exploration import ExplorationGraph, Explorer
+
+    goal = np.array(10.0)
+    for hold, expected in ((0, ["explore", "goal"] + ["explore"] * 4), (3, ["explore", "goal"] + ["goal"] * 3 + ["explore"])):
+        ex = Explorer(_LinePolicy(), ExplorationGraph(), detect_threshold=3.0, goal_hold=hold)
+        modes = []
+        for x in (0, 8, 4, 4, 4, 4):  # one view 2 steps from the goal, then the robot turns away (6 steps)
+            ex.policy.observe(np.array(float(x)), None)
+            modes.append(ex.tick(np.array(float(x)), goal)[1])
+        assert modes == expected, hold
+    with pytest.raises(ValueError, match="goal_hold must be >= 0"):
+        Explorer(_LinePolicy(), goal_hold=-1)

@@ -196,7 +196,8 @@ def test_benchmark_on_a_second_block_of_worlds(tmp_path):
     assert rep["worlds"] == 1 and rep["summary"]["success_rate"] == 1.0
     assert rep["episodes"][0]["world_seed"] != 1_000_000  # block 0's first world
     assert rep["deployment"] == {}  # the navigator's settings a checkpoint ran with; none for the expert
-    assert main(["navigation-tiny", "--policy", "expert", "--subgoal-ahead", "2", "--out", str(tmp_path / "x")]) == 2
+    for flag in (["--subgoal-ahead", "2"], ["--revisit", "2"], ["--goal-hold", "4"]):  # a checkpoint's settings
+        assert main(["navigation-tiny", "--policy", "expert", *flag, "--out", str(tmp_path / "x")]) == 2
     assert not (tmp_path / "x").exists()
 
 

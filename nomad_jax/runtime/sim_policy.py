@@ -14,6 +14,8 @@ the node `subgoal_ahead` after it, so only the action head is the model's.
 
 from __future__ import annotations
 
+import collections
+
 import numpy as np
 
 from nomad_jax.runtime.controller import PROFILES, RobotProfile, waypoint_to_command
@@ -41,23 +43,30 @@ SIM_RECOVERY = False
 class NoMaDSimPolicy:
     def __init__(self, policy: Policy, profile: RobotProfile = PROFILES["sim"], radius: int = 4,
                  close_threshold: float | None = SIM_CLOSE_THRESHOLD, detect_threshold: float = 4.0,
-                 localize: str = "model", subgoal_ahead: int = SIM_SUBGOAL_AHEAD, recovery: bool = SIM_RECOVERY):
+                 localize: str = "model", subgoal_ahead: int = SIM_SUBGOAL_AHEAD, recovery: bool = SIM_RECOVERY,
+                 goal_hold: int = 0, revisit: int = 0):
         if localize not in LOCALIZERS:
             raise ValueError(f"localize must be one of {LOCALIZERS}, got {localize!r}")
         self.policy, self.profile, self.localize = policy, profile, localize
         # the pose's displacement stands in for the base's odometry (runtime.recovery)
         self.recovery = StuckRecovery() if recovery else None
         self.radius, self.close, self.detect, self.ahead = radius, close_threshold, detect_threshold, subgoal_ahead
-        self._navigator(1)  # refuses a bad setting before any episode
+        self.goal_hold, self.revisit = goal_hold, revisit
+        self._navigator(1), self._explorer()  # refuse a bad setting before any episode
 
     def settings(self) -> dict:
         """The deployment settings this policy runs with (recorded in benchmark reports)."""
         return {"radius": self.radius, "close_threshold": self.close, "subgoal_ahead": self.ahead,
-                "detect_threshold": self.detect, "localize": self.localize,
+                "detect_threshold": self.detect, "goal_hold": self.goal_hold, "revisit": self.revisit,
+                "localize": self.localize,
                 "resample_noise": self.policy.resample_noise, "recovery": self.recovery is not None}
 
     def _navigator(self, num_nodes: int) -> TopoNavigator:
         return TopoNavigator(num_nodes, self.radius, self.close, ahead=self.ahead)
+
+    def _explorer(self) -> Explorer:
+        return Explorer(self.policy, ExplorationGraph(revisit=self.revisit), self.detect,
+                        close_threshold=self.close, goal_hold=self.goal_hold)
 
     @classmethod
     def from_checkpoint(cls, path, resample_noise: bool = True, **kw) -> "NoMaDSimPolicy":
@@ -72,8 +81,18 @@ class NoMaDSimPolicy:
         if self.recovery is not None:
             self.recovery.reset()
         self.nav = self._navigator(len(task.map_images)) if task.map_images else None
-        self.explorer = None if task.map_images else Explorer(self.policy, ExplorationGraph(),
-                                                               self.detect, close_threshold=self.close)
+        self.explorer = None if task.map_images else self._explorer()
+        self.modes = collections.Counter()
+
+    def episode_stats(self) -> dict:
+        """What the runtime did this episode (benchmark reports): stuck recoveries; exploration's ticks per
+        mode, its graph's nodes and the loops it closed (edges beyond a tree's)."""
+        out = {} if self.recovery is None else {"recoveries": self.recovery.recoveries}
+        if self.explorer is not None:
+            g = self.explorer.graph
+            edges = sum(len(e) for e in g.edges.values()) // 2
+            out.update(modes=dict(sorted(self.modes.items())), graph_nodes=len(g), graph_loops=max(edges - len(g) + 1, 0))
+        return out
 
     def act(self, frame: np.ndarray, pose) -> tuple[float, float]:
         self.tick += 1
@@ -85,7 +104,8 @@ class NoMaDSimPolicy:
         elif self.nav is not None:
             out, _ = self.policy.navigate_map(self.nav, self.task.map_images)
         else:
-            out, _ = self.explorer.tick(frame, self.task.goal_image)
+            out, mode = self.explorer.tick(frame, self.task.goal_image)
+            self.modes[mode] += 1
         if self.nav is not None:
             self.localised_node = self.nav.closest  # drawn in the benchmark's episode pictures
         v, w = waypoint_to_command(float(out.waypoint[0]), float(out.waypoint[1]), self.profile)

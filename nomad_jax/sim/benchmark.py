@@ -155,7 +155,7 @@ def run_episode(spec: BenchmarkSpec, k: int, policy, out_dir: Path | None = None
                   "spl": round(float(success) * shortest / max(shortest, driven, 1e-9), 4),
                   "nearest_to_goal_m": round(float(np.linalg.norm(np.array(trail) - goal, axis=1).min()), 3),
                   "start_heading_off_deg": start_heading_off_deg(planner, start, goal),
-                  **({"recoveries": rec.recoveries} if (rec := getattr(policy, "recovery", None)) else {}),
+                  **getattr(policy, "episode_stats", dict)(),  # what the runtime did (NoMaDSimPolicy)
                   "wall_s": round(time.perf_counter() - t0, 2)}
         if out_dir is not None:
             td = TopDown(layout)
@@ -219,7 +219,7 @@ def run_benchmark(name: str, policy, out_dir: str | Path | None = None, episodes
 def load_policy(name: str, seed: int = 0, localize: str = "model", **deployment):
     """A built-in policy, or a checkpoint's through the robot runtime; `deployment`: `NoMaDSimPolicy`'s
     navigation and exploration settings (radius, close_threshold, subgoal_ahead, detect_threshold,
-    resample_noise, recovery), for a checkpoint only."""
+    goal_hold, revisit, resample_noise, recovery), for a checkpoint only."""
     try:
         policy = builtin_policy(name, seed)
     except KeyError:
@@ -260,6 +260,11 @@ def main(argv=None) -> int:
                      help="nodes past the reached one to head for (2; the reference: 1, the next node)")
     nav.add_argument("--detect-threshold", type=positive_float,
                      help="exploration: predicted steps to the goal image under which the robot heads for it (4)")
+    nav.add_argument("--goal-hold", type=int, metavar="TICKS",
+                     help="exploration: ticks the robot keeps heading for the goal after a detection (0)")
+    nav.add_argument("--revisit", type=int, metavar="NODES",
+                     help="exploration: older graph nodes outside the neighbourhood compared each tick, in "
+                          "turn, so loops close (0)")
     nav.add_argument("--recovery", choices=("on", "off"),
                      help="turn in place when driving on does not move the robot (runtime.recovery; off)")
     nav.add_argument("--episode-noise", action="store_true",
@@ -268,6 +273,7 @@ def main(argv=None) -> int:
     # unset flags keep NoMaDSimPolicy's defaults ('off' is the close threshold's)
     deployment = {k: v for k, v in (("radius", args.radius), ("close_threshold", args.close_threshold),
                                     ("subgoal_ahead", args.subgoal_ahead), ("detect_threshold", args.detect_threshold),
+                                    ("goal_hold", args.goal_hold), ("revisit", args.revisit),
                                     ("resample_noise", False if args.episode_noise else None),
                                     ("recovery", None if args.recovery is None else args.recovery == "on"))
                   if v is not None}
