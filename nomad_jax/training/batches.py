@@ -86,10 +86,13 @@ def ensure_default_data(cfg: TrainConfig) -> None:
             check_camera(name, path)
             continue
         if jax.process_index() == 0:
-            from nomad_jax.sim.collect import collect
+            from nomad_jax.sim.collect import collect, default_test_episodes
 
             settings = {"episodes": 40, "seed": 0, **entry.get("collect", {})}
-            print(f"generating the simulator dataset {name!r} at {path} ({settings['episodes']} episodes, about "
-                  f"{max(1, round(settings['episodes'] * 0.8 / 60))} min)...", file=sys.stderr, flush=True)
+            test = settings.get("test_episodes")
+            n = settings["episodes"] + (default_test_episodes(settings["episodes"]) if test is None else test)
+            # ~0.85 s an episode on a quiet 2-core machine (1 200 in 17 min), ~1.05 s with the other core busy
+            print(f"generating the simulator dataset {name!r} at {path} ({n} episodes with the test split, about "
+                  f"{max(1, round(n * 0.85 / 60))} min)...", file=sys.stderr, flush=True)
             collect(path, **settings)
     process_barrier("default_data_ready")  # the others read what process 0 wrote (a shared filesystem)
