@@ -109,6 +109,21 @@ def test_benchmark_tells_expert_from_random(name, tmp_path):
     assert (tmp_path / "e" / "report.json").is_file() and (tmp_path / "e" / "episode_000.png").is_file()
 
 
+def test_a_goal_reached_on_the_budgets_last_step_counts():
+    import dataclasses
+
+    from nomad_jax.sim.benchmark import benchmark_spec, run_episode
+    from nomad_jax.sim.policies import builtin_policy
+
+    spec = benchmark_spec("exploration-tiny")
+    needed = run_episode(spec, 0, builtin_policy("expert"))
+    assert needed["success"] and needed["ticks"] < spec.budget_ticks
+    exact = run_episode(dataclasses.replace(spec, budget_ticks=needed["ticks"]), 0, builtin_policy("expert"))
+    short = run_episode(dataclasses.replace(spec, budget_ticks=needed["ticks"] - 1), 0, builtin_policy("expert"))
+    assert exact["success"] and exact["ticks"] == needed["ticks"]  # its last step arrived: a success
+    assert not short["success"] and short["ticks"] == needed["ticks"] - 1
+
+
 def test_start_heading_off_says_whether_a_start_faces_its_route():
     from nomad_jax.sim.benchmark import start_heading_off_deg
     from nomad_jax.sim.layout import make_layout

@@ -131,14 +131,15 @@ def run_episode(spec: BenchmarkSpec, k: int, policy, out_dir: Path | None = None
         policy.reset(task)
         world.set_pose(start)
         world.reset_counters()
-        trail, success, t0 = [start.xy], False, time.perf_counter()
+        trail, success, ticks, t0 = [start.xy], False, 0, time.perf_counter()
         localised, hits = [], []  # (robot xy, map node it localised to) per tick; where contacts began
-        for tick in range(budget):
+        for _ in range(budget):
             pose = world.pose
             if np.linalg.norm(pose.xy - goal) < spec.success_radius:
                 success = True
                 break
             v, w = policy.act(world.render(), pose)
+            ticks += 1
             node = getattr(policy, "localised_node", None)
             if node is not None and map_poses:
                 localised.append((pose.xy, map_poses[node].xy))
@@ -147,10 +148,12 @@ def run_episode(spec: BenchmarkSpec, k: int, policy, out_dir: Path | None = None
             if world.collisions > before:
                 hits.append(world.pose.xy)
             trail.append(world.pose.xy)
+        else:  # the budget's last step counts too
+            success = bool(np.linalg.norm(world.pose.xy - goal) < spec.success_radius)
         shortest = planner.path_length(start.xy, goal)
         driven = world.path_length
         result = {"episode": k, "world_seed": ws, "success": success, "collisions": world.collisions,
-                  "ticks": tick + (0 if success else 1), "time_s": round((tick + (0 if success else 1)) * world.dt, 2),
+                  "ticks": ticks, "time_s": round(ticks * world.dt, 2),
                   "path_length_m": round(driven, 3), "shortest_m": round(shortest, 3),
                   "spl": round(float(success) * shortest / max(shortest, driven, 1e-9), 4),
                   "nearest_to_goal_m": round(float(np.linalg.norm(np.array(trail) - goal, axis=1).min()), 3),

@@ -175,10 +175,11 @@ PRESETS: dict[str, TrainConfig] = {
                         eval_batches=4, checkpoint_every=100),
     # The closed-loop recipe (issue 14; docs/results.md): the small model with flattened ConvNet encoders,
     # trained from scratch on 1000 generated simulator episodes with an arcing expert (made on first use,
-    # ~17 min here), with the distance loss weighted up from the reference's 1e-4 to 1e-3, c_t the context
+    # 17-21 min here), with the distance loss weighted up from the reference's 1e-4 to 1e-3, c_t the context
     # mean plus the goal token, no transformer layers or position table, from Flax's initialisation (runs
     # 8-20; docs/deviations.md), offline evaluation on 512 test samples every 500 steps; then one DAgger
-    # round (`training.recipe`). About 32 + 14 + 13 minutes on 2 CPU cores; `sim_eval_every=1000` adds a
+    # round (`training.recipe`). 32 + 14 + 13 minutes on 2 CPU cores in session 16, 45 + 20 + 18 in session
+    # 21 (the same code at 1.85 steps/s against 2.6; docs/results.md, run 32); `sim_eval_every=1000` adds a
     # short closed-loop benchmark on held-out worlds every 1000 steps (~2 min each).
     "sim": TrainConfig(model=_small_model(**{**_SIM_CPU_MODEL, "readout": "goal_plus_mean"}), data=_SIM_ARCS_DATA,
                        batch_size=32, steps=5000, warmup_steps=100, log_every=25, eval_every=500, eval_batches=16,
