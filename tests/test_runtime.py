@@ -262,6 +262,34 @@ def test_runtime_drives_the_simulator_benchmark(tiny_model, tmp_path):
     assert 1 <= ep["graph_nodes"] <= ep["ticks"] and ep["graph_loops"] >= 0 and "recoveries" not in ep
 
 
+def test_stop_at_goal_stops_the_robot_while_it_is_localised_at_the_goal_node(tiny_model):
+    """`stop_at_goal` (the reference's navigate.py and the ROS 2 node): zero velocity while the closest node
+    is the goal; before that, and without it, the policy's command."""
+    from nomad_jax.runtime.sim_policy import NoMaDSimPolicy
+    from nomad_jax.sim.policies import Task
+    from nomad_jax.sim.world import Pose
+
+    class Ahead(_ShapeRecorder):  # every sample: the largest step straight ahead
+        def sample(self, context, *noise):
+            return np.tile(np.array([1.0, 0.0], np.float32), (2, cfg.len_traj_pred, 1))
+
+    cfg, v = tiny_model
+    images = [np.full((24, 32, 3), 10 * i, np.uint8) for i in range(4)]
+    map_xy = np.stack([np.arange(4) * 0.4, np.zeros(4)], axis=1)
+    frame = np.zeros((24, 32, 3), np.uint8)
+    commands = {}
+    for stop in (True, False):
+        policy = Policy.from_variables(cfg, v, num_samples=2)
+        policy.graphs = Ahead(policy.graphs)
+        sim = NoMaDSimPolicy(policy, radius=1, localize="oracle", stop_at_goal=stop)
+        sim.reset(Task("navigation", images[-1], images, 0.25, map_xy=map_xy))
+        commands[stop] = [sim.act(frame, Pose(x, 0.0, 0.0)) for x in (0.0, 0.8, 1.2, 1.2)]
+        assert sim.localised_node == 3 and sim.settings()["stop_at_goal"] is stop
+    assert all(v > 0 for v, _ in commands[True][:2])  # on the route: the policy drives
+    assert commands[True][2:] == [(0.0, 0.0)] * 2  # localised at the goal node (3): stopped
+    assert all(v > 0 for v, _ in commands[False])  # without it the policy drives on past the goal
+
+
 def test_oracle_localisation_follows_the_true_position_and_heads_for_the_next_node(tiny_model):
     """`localize="oracle"` (the diagnostic that leaves only the action head to the model): the robot
     localises to the window's map node nearest to its true position and samples toward the node after it."""
@@ -359,7 +387,8 @@ def test_a_whole_route_runs_through_one_encoder_shape(tiny_model, tmp_path):
     rep = run_benchmark("navigation-tiny", sim, tmp_path, episodes=1, progress=False)
     ep = rep["episodes"][0]
     assert rep["deployment"] == {"radius": 1, "close_threshold": None, "subgoal_ahead": 2, "detect_threshold": 4.0,
-                                 "goal_hold": 0, "revisit": 0, "localize": "model", "resample_noise": True,
+                                 "goal_hold": 0, "revisit": 0, "stop_at_goal": False, "localize": "model",
+                                 "resample_noise": True,
                                  "recovery": False}  # what the numbers were driven with
     h, w = cfg.image_size
     assert ep["ticks"] > 3 and len(rec.shapes) == ep["ticks"]

@@ -38,27 +38,30 @@ SIM_CLOSE_THRESHOLD = None
 # The stuck recovery frees robots pressed against a doorframe, but moved the totals within the episode
 # noise (48 against 48 and 43 against 39 of 80 for two checkpoints; docs/results.md, session 20): optional.
 SIM_RECOVERY = False
+# Localised at the goal node, the robot stops (the reference's navigate.py and our ROS 2 node publish zero
+# velocity once closest == goal); False: it drives on with the policy, which the data never taught to stop.
+SIM_STOP_AT_GOAL = False
 
 
 class NoMaDSimPolicy:
     def __init__(self, policy: Policy, profile: RobotProfile = PROFILES["sim"], radius: int = 4,
                  close_threshold: float | None = SIM_CLOSE_THRESHOLD, detect_threshold: float = 4.0,
                  localize: str = "model", subgoal_ahead: int = SIM_SUBGOAL_AHEAD, recovery: bool = SIM_RECOVERY,
-                 goal_hold: int = 0, revisit: int = 0):
+                 goal_hold: int = 0, revisit: int = 0, stop_at_goal: bool = SIM_STOP_AT_GOAL):
         if localize not in LOCALIZERS:
             raise ValueError(f"localize must be one of {LOCALIZERS}, got {localize!r}")
         self.policy, self.profile, self.localize = policy, profile, localize
         # the pose's displacement stands in for the base's odometry (runtime.recovery)
         self.recovery = StuckRecovery() if recovery else None
         self.radius, self.close, self.detect, self.ahead = radius, close_threshold, detect_threshold, subgoal_ahead
-        self.goal_hold, self.revisit = goal_hold, revisit
+        self.goal_hold, self.revisit, self.stop_at_goal = goal_hold, revisit, stop_at_goal
         self._navigator(1), self._explorer()  # refuse a bad setting before any episode
 
     def settings(self) -> dict:
         """The deployment settings this policy runs with (recorded in benchmark reports)."""
         return {"radius": self.radius, "close_threshold": self.close, "subgoal_ahead": self.ahead,
                 "detect_threshold": self.detect, "goal_hold": self.goal_hold, "revisit": self.revisit,
-                "localize": self.localize,
+                "stop_at_goal": self.stop_at_goal, "localize": self.localize,
                 "resample_noise": self.policy.resample_noise, "recovery": self.recovery is not None}
 
     def _navigator(self, num_nodes: int) -> TopoNavigator:
@@ -108,6 +111,8 @@ class NoMaDSimPolicy:
             self.modes[mode] += 1
         if self.nav is not None:
             self.localised_node = self.nav.closest  # drawn in the benchmark's episode pictures
+            if self.stop_at_goal and self.nav.closest == self.nav.goal:
+                return 0.0, 0.0  # localised at the goal node: the reference and the ROS 2 node stop there
         v, w = waypoint_to_command(float(out.waypoint[0]), float(out.waypoint[1]), self.profile)
         return (v, w) if self.recovery is None else self.recovery.command(pose.xy, v, w, self.profile)
 

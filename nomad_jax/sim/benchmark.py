@@ -222,7 +222,7 @@ def run_benchmark(name: str, policy, out_dir: str | Path | None = None, episodes
 def load_policy(name: str, seed: int = 0, localize: str = "model", **deployment):
     """A built-in policy, or a checkpoint's through the robot runtime; `deployment`: `NoMaDSimPolicy`'s
     navigation and exploration settings (radius, close_threshold, subgoal_ahead, detect_threshold,
-    goal_hold, revisit, resample_noise, recovery), for a checkpoint only."""
+    goal_hold, revisit, stop_at_goal, resample_noise, recovery), for a checkpoint only."""
     try:
         policy = builtin_policy(name, seed)
     except KeyError:
@@ -268,6 +268,8 @@ def main(argv=None) -> int:
     nav.add_argument("--revisit", type=int, metavar="NODES",
                      help="exploration: older graph nodes outside the neighbourhood compared each tick, in "
                           "turn, so loops close (0)")
+    nav.add_argument("--stop-at-goal", choices=("on", "off"),
+                     help="navigation: stop while localised at the goal node, as the reference and the ROS 2 node do (off)")
     nav.add_argument("--recovery", choices=("on", "off"),
                      help="turn in place when driving on does not move the robot (runtime.recovery; off)")
     nav.add_argument("--episode-noise", action="store_true",
@@ -277,6 +279,7 @@ def main(argv=None) -> int:
     deployment = {k: v for k, v in (("radius", args.radius), ("close_threshold", args.close_threshold),
                                     ("subgoal_ahead", args.subgoal_ahead), ("detect_threshold", args.detect_threshold),
                                     ("goal_hold", args.goal_hold), ("revisit", args.revisit),
+                                    ("stop_at_goal", None if args.stop_at_goal is None else args.stop_at_goal == "on"),
                                     ("resample_noise", False if args.episode_noise else None),
                                     ("recovery", None if args.recovery is None else args.recovery == "on"))
                   if v is not None}
