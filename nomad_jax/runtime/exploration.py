@@ -14,8 +14,8 @@ sequences:
     tip of a branch, where unseen space begins), then the fewest visits, then the fewest hops away.
 `Explorer` drives a `Policy` with it: undirected samples while exploring, topological navigation along
 the graph path to a frontier, and goal-directed samples once the distance head puts the goal image
-within `detect_threshold` (and for `goal_hold` ticks after that, so one low prediction starts a turn to
-the goal's view that the next ticks' higher ones do not cut short).
+within `detect_threshold` (and for `goal_hold` ticks after that, so the next ticks' higher predictions do
+not cut a turn toward the goal short).
 """
 
 from __future__ import annotations
