@@ -72,6 +72,8 @@ class ExplorationGraph:
             return [], []
         h = self.hops(self.current)
         near = sorted(h, key=lambda n: (h[n], -n))[:self.max_candidates - self.revisit]
+        if not self.revisit:
+            return near, []
         others = sorted(set(range(len(self.frames))) - set(near))
         if not others:
             return near, []

@@ -111,7 +111,7 @@ class NoMaDSimPolicy:
             self.modes[mode] += 1
         if self.nav is not None:
             self.localised_node = self.nav.closest  # drawn in the benchmark's episode pictures
-            if self.stop_at_goal and self.nav.closest == self.nav.goal:
+            if self.stop_at_goal and self.nav.at_goal:
                 return 0.0, 0.0  # localised at the goal node: the reference and the ROS 2 node stop there
         v, w = waypoint_to_command(float(out.waypoint[0]), float(out.waypoint[1]), self.profile)
         return (v, w) if self.recovery is None else self.recovery.command(pose.xy, v, w, self.profile)

@@ -88,6 +88,11 @@ class TopoNavigator:
         """The largest window `nodes()` can return: 2 * radius + 2 nodes, or the whole map if smaller."""
         return min(2 * self.radius + 2, self.goal + 1)
 
+    @property
+    def at_goal(self) -> bool:
+        """Localised at the goal node (the reference's `reached_goal`)."""
+        return self.closest == self.goal
+
     def nodes(self) -> range:
         start, end = window(self.closest, self.radius, self.goal)
         return range(start, end + 1)
@@ -100,4 +105,4 @@ class TopoNavigator:
             raise ValueError(f"expected {len(nodes)} distances (nodes {nodes.start}..{nodes.stop - 1}), got {len(dists)}")
         self.closest = localize(dists, nodes.start)
         sg = subgoal(dists, nodes.start, self.close_threshold, self.ahead)
-        return self.closest, sg, self.closest == self.goal
+        return self.closest, sg, self.at_goal

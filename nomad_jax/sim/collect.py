@@ -22,9 +22,10 @@ DATASET_NAME = "minisim"
 TEST_DATA_SEED_OFFSET = 50_000  # dataset test worlds: TEST_SEEDS[50_000:], benchmarks use TEST_SEEDS[:50_000]
 
 
-def default_test_episodes(episodes: int) -> int:
-    """The test split's size when a collection does not say: a fifth of the training episodes."""
-    return max(1, episodes // 5)
+def held_out_episodes(episodes: int, test_episodes: int | None = None) -> int:
+    """The test split's size: `test_episodes`, or where a collection does not say, a fifth of the training
+    episodes."""
+    return max(1, episodes // 5) if test_episodes is None else test_episodes
 
 
 def collect(out_dir, *, episodes: int, seed: int = 0, test_episodes: int | None = None, frames: int = 100,
@@ -36,7 +37,7 @@ def collect(out_dir, *, episodes: int, seed: int = 0, test_episodes: int | None 
     from nomad_jax.sim.world import camera
 
     check_turn_speed(turn_speed)
-    test_episodes = default_test_episodes(episodes) if test_episodes is None else test_episodes
+    test_episodes = held_out_episodes(episodes, test_episodes)
     plan = {"train": [TRAIN_SEEDS[(seed * 7919 + i) % len(TRAIN_SEEDS)] for i in range(episodes)],
             "test": [TEST_SEEDS[TEST_DATA_SEED_OFFSET + (seed * 7919 + i) % 50_000] for i in range(test_episodes)]}
     report = {"dataset_name": DATASET_NAME, "seed": seed, "frames_per_episode": frames, "end_slack": 0,

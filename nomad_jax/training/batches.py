@@ -86,11 +86,10 @@ def ensure_default_data(cfg: TrainConfig) -> None:
             check_camera(name, path)
             continue
         if jax.process_index() == 0:
-            from nomad_jax.sim.collect import collect, default_test_episodes
+            from nomad_jax.sim.collect import collect, held_out_episodes
 
             settings = {"episodes": 40, "seed": 0, **entry.get("collect", {})}
-            test = settings.get("test_episodes")
-            n = settings["episodes"] + (default_test_episodes(settings["episodes"]) if test is None else test)
+            n = settings["episodes"] + held_out_episodes(settings["episodes"], settings.get("test_episodes"))
             # ~0.85 s an episode on a quiet 2-core machine (1 200 in 17 min), ~1.05 s with the other core busy
             print(f"generating the simulator dataset {name!r} at {path} ({n} episodes with the test split, about "
                   f"{max(1, round(n * 0.85 / 60))} min)...", file=sys.stderr, flush=True)
