@@ -75,6 +75,7 @@ def offline(args, cfg, variables, out: Path, tag: str) -> dict:
 
     from nomad_jax.data.pipeline import iterate
     from nomad_jax.evaluation.evaluators import DiffusionEvalLosses, SamplingMetrics
+    from nomad_jax.training.batches import MODEL_KEYS
     from nomad_jax.training.step import Objective
 
     datasets = list(cfg.data.datasets)
@@ -87,8 +88,7 @@ def offline(args, cfg, variables, out: Path, tag: str) -> dict:
                 break
             first = first or batch
             sampling.update(variables, batch)
-            diffusion.update(variables, {k: batch[k] for k in ("obs", "goal", "normalized_deltas",
-                                                               "action_mask", "distance")})
+            diffusion.update(variables, {k: batch[k] for k in MODEL_KEYS})
     if first is None:
         raise SystemExit(f"error: --split {args.split!r} of {datasets} yielded no batch")
     if args.pictures > 0:

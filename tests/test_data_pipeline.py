@@ -69,7 +69,8 @@ def test_batch_layout_labels_and_provenance(gnm_tiny_rlds, reference_dir):
             "distance": (np.int32, (8,)), "action_mask": (np.bool_, (8,)), "goal_pos": (np.float32, (8, 2)),
             "goal_is_negative": (np.bool_, (8,)), "dataset_index": (np.int32, (8,)),
             "episode_id": (np.int64, (8,)), "time": (np.int32, (8,)), "goal_episode_id": (np.int64, (8,)),
-            "goal_time": (np.int32, (8,))}
+            "goal_time": (np.int32, (8,)), "goal_actions": (np.float32, (8, 8, 2)),
+            "goal_normalized_deltas": (np.float32, (8, 8, 2)), "goal_action_mask": (np.bool_, (8,))}
     assert set(b) == set(want)
     for k, (dt, shape) in want.items():
         assert b[k].dtype == dt and b[k].shape == shape, k
@@ -90,6 +91,9 @@ def test_batch_layout_labels_and_provenance(gnm_tiny_rlds, reference_dir):
             np.testing.assert_allclose(b["actions"][i], lab["actions"], atol=1e-6)
             np.testing.assert_allclose(b["normalized_deltas"][i], lab["normalized_deltas"], atol=1e-6)
             assert b["distance"][i] == lab["distance"] and b["action_mask"][i] == lab["action_mask"]
+            # the reference's labels: a goal-shown sample learns the same as a goal-hidden one
+            np.testing.assert_array_equal(b["goal_normalized_deltas"][i], b["normalized_deltas"][i])
+            assert b["goal_action_mask"][i] == b["action_mask"][i]
             for j, t in enumerate(context_times(int(b["time"][i]))):
                 np.testing.assert_array_equal(b["obs"][i, j], frame(b["episode_id"][i], t))
             np.testing.assert_array_equal(b["goal"][i], frame(b["goal_episode_id"][i], b["goal_time"][i]))
@@ -296,3 +300,27 @@ def test_topomap_from_a_recorded_episode(gnm_tiny_rlds, tmp_path):
         load_map(tmp_path / "map")
     with pytest.raises(ValueError, match="episodes"):
         episode_frames(str(gnm_tiny_rlds), "train", 10_000)
+
+
+def test_stop_at_goal_labels_reach_the_batches(gnm_tiny_rlds, reference_dir):
+    """With `stop_at_goal_labels` a goal-shown sample's label stops at a goal within the horizon; its
+    goal-hidden label stays the trajectory's own future."""
+    cfg = DataConfig(datasets=(str(gnm_tiny_rlds),), **SMALL, stop_at_goal_labels=True)
+    names, _ = _names(gnm_tiny_rlds)
+    it = iterate(cfg, MODEL, "train", 8, seed=3)
+    near = 0
+    for b in (next(it) for _ in range(6)):
+        for i in np.flatnonzero(~b["goal_is_negative"]):
+            traj = _pickle(reference_dir, names[b["episode_id"][i]])
+            lab = compute_labels(traj["position"], traj["yaw"], int(b["time"][i]), int(b["goal_time"][i]), False,
+                                 metric_waypoint_spacing=0.25, stop_at_goal=True)
+            np.testing.assert_allclose(b["goal_actions"][i], lab["goal_actions"], atol=1e-6)
+            np.testing.assert_allclose(b["goal_normalized_deltas"][i], lab["goal_normalized_deltas"], atol=1e-6)
+            np.testing.assert_allclose(b["actions"][i], lab["actions"], atol=1e-6)
+            assert b["goal_action_mask"][i] == lab["goal_action_mask"]
+            d = int(b["distance"][i])
+            if d < 8:
+                near += 1
+                np.testing.assert_allclose(b["goal_actions"][i, d - 1:], np.repeat(b["goal_pos"][i][None], 9 - d, 0),
+                                           atol=1e-5)
+    assert near > 0

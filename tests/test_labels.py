@@ -108,3 +108,27 @@ def test_robot_path_imports_without_tensorflow():
             "bad = [m for m in ('tensorflow', 'torch', 'jax') if m in sys.modules]; assert not bad, bad")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
+
+
+def test_stop_at_goal_labels_hold_the_goal_from_its_waypoint_on():
+    """A goal d < 8 steps ahead: the goal-shown label reaches it at waypoint d and stays; the action mask
+    then covers the near goals the reference masks out (d <= 3). Further goals and negatives, and every
+    goal-hidden label, keep the trajectory's own future."""
+    rng = np.random.default_rng(1)
+    pos = np.cumsum(rng.uniform(0.1, 0.5, size=(40, 2)), axis=0)
+    yaw = rng.uniform(-np.pi, np.pi, 40)
+    kw = dict(metric_waypoint_spacing=0.3)
+    for d in (1, 3, 5, 7):
+        ref = compute_labels(pos, yaw, 5, 5 + d, False, **kw)
+        out = compute_labels(pos, yaw, 5, 5 + d, False, **kw, stop_at_goal=True)
+        np.testing.assert_array_equal(out["actions"], ref["actions"])
+        np.testing.assert_array_equal(out["normalized_deltas"], ref["normalized_deltas"])
+        np.testing.assert_allclose(out["goal_actions"][:d], ref["actions"][:d])
+        np.testing.assert_allclose(out["goal_actions"][d - 1:], np.repeat(out["goal_pos"][None], 9 - d, 0), atol=1e-5)
+        assert np.all(out["goal_normalized_deltas"][d:] == out["goal_normalized_deltas"][-1])  # zero steps
+        assert out["goal_action_mask"] and ref["goal_action_mask"] == ref["action_mask"] == (d > 3)
+    far = compute_labels(pos, yaw, 5, 17, False, **kw, stop_at_goal=True)
+    np.testing.assert_array_equal(far["goal_actions"], far["actions"])
+    neg = compute_labels(pos, yaw, 5, 5, True, **kw, stop_at_goal=True)
+    assert not neg["goal_action_mask"] and not neg["action_mask"]
+    np.testing.assert_array_equal(neg["goal_actions"], neg["actions"])

@@ -63,6 +63,34 @@ def test_distance_loss_weight_of_each_recipe():
         {"nomad": 1e-4, "demo": 0.1, "sim": 1e-3, "sim_large": 1e-3}
 
 
+def test_a_goal_shown_sample_learns_its_goal_labels_and_a_hidden_one_the_trajectorys():
+    """The diffusion loss takes a sample's target and mask from goal_normalized_deltas / goal_action_mask
+    where its goal is shown, from normalized_deltas / action_mask where it is hidden; a batch without the
+    goal labels (the reference's) learns the same either way."""
+    import jax
+    import jax.numpy as jnp
+
+    from nomad_jax.models import init_variables
+    from nomad_jax.training.batches import synthetic_batch
+    from nomad_jax.training.step import Objective
+
+    cfg = get_train_config("tiny")
+    objective, params = Objective.of(cfg), init_variables(cfg.model, 0)
+    rng = np.random.default_rng(0)
+    plain = {k: v for k, v in synthetic_batch(cfg, 4).items() if not k.startswith("goal_")}
+    plain["action_mask"] = np.array([True, True, False, True])
+    goal = {"goal_normalized_deltas": rng.uniform(-1, 1, plain["normalized_deltas"].shape).astype(np.float32),
+            "goal_action_mask": np.array([True, False, True, True])}
+    draws = dict(noise=jnp.asarray(rng.standard_normal(plain["normalized_deltas"].shape), jnp.float32),
+                 timesteps=jnp.array([0, 3, 5, 9]))
+    loss = jax.jit(lambda b, m: objective(params, b, jax.random.key(0), False, m, **draws)["diffusion_loss"])
+    hidden, shown = jnp.ones(4, bool), jnp.zeros(4, bool)
+    as_plain = {**plain, "normalized_deltas": goal["goal_normalized_deltas"], "action_mask": goal["goal_action_mask"]}
+    np.testing.assert_allclose(loss({**plain, **goal}, hidden), loss(plain, hidden), rtol=1e-6)
+    np.testing.assert_allclose(loss({**plain, **goal}, shown), loss(as_plain, shown), rtol=1e-6)
+    assert abs(float(loss({**plain, **goal}, shown)) - float(loss(plain, shown))) > 1e-3
+
+
 def test_init_scheme_draws_flax_defaults_for_the_sim_recipes():
     """`init_scheme="flax"` (the sim recipes) draws LeCun-normal kernels and zero biases; "torch" (the
     default, `nomad`) PyTorch's uniform kernels and biases, the reference's parameter tree either way."""

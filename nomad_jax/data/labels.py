@@ -15,7 +15,7 @@ from nomad_jax.config import ActionStats
 def compute_labels(positions, yaws, time: int, goal_time: int, goal_is_negative: bool, *,
                    metric_waypoint_spacing: float, waypoint_spacing: int = 1, len_traj_pred: int = 8,
                    max_goal_distance: int = 20, action_distance_range: tuple[int, int] = (3, 20),
-                   action_stats: ActionStats | None = None) -> dict[str, np.ndarray]:
+                   action_stats: ActionStats | None = None, stop_at_goal: bool = False) -> dict[str, np.ndarray]:
     """Labels of one sample at `time` of a trajectory with world poses `positions` (N, 2) m, `yaws` (N,) rad.
 
     Returns
@@ -25,7 +25,13 @@ def compute_labels(positions, yaws, time: int, goal_time: int, goal_is_negative:
       distance int: (goal_time - time) // waypoint_spacing, or max_goal_distance for a negative goal;
       action_mask bool: action_distance_range[0] < distance < action_distance_range[1] and not negative;
       goal_pos (2,) float32: the goal's position in the robot frame, dataset units (visualisation only;
-        for negatives it is, as in the reference, the current trajectory's pose at that time, meaningless).
+        for negatives it is, as in the reference, the current trajectory's pose at that time, meaningless);
+      goal_actions, goal_normalized_deltas, goal_action_mask: what a sample learns with its goal *shown*.
+        The reference's (`stop_at_goal=False`): the same as above. With `stop_at_goal`, a positive goal
+        d < len_traj_pred steps ahead holds its position from waypoint d on (the robot stops at the goal,
+        where the trajectory's own future drives past it), and the mask drops the lower bound of
+        `action_distance_range` (which exists because those near goals' actions ran past them); see
+        docs/deviations.md. A goal-hidden sample always learns the trajectory's own future.
     """
     positions = np.asarray(positions, np.float64)
     yaws = np.asarray(yaws, np.float64).reshape(-1)
@@ -41,12 +47,23 @@ def compute_labels(positions, yaws, time: int, goal_time: int, goal_is_negative:
     goal_pos = to_robot_frame(positions[min(goal_time, n - 1)], pos[0], yaw[0]) / scale
     distance = max_goal_distance if goal_is_negative else (goal_time - time) // w
     lo, hi = action_distance_range
+    mask = lo < distance < hi and not goal_is_negative
+    goal_actions, goal_mask = actions, mask
+    if stop_at_goal and not goal_is_negative:
+        goal_actions = actions.copy()
+        if 1 <= distance < len_traj_pred:
+            goal_actions[distance:] = actions[distance - 1]  # waypoint `distance` is the goal
+        goal_mask = 0 < distance < hi
+    stats = action_stats or ActionStats()
     return {
         "actions": actions.astype(np.float32),
-        "normalized_deltas": positions_to_normalized(actions, action_stats or ActionStats()).astype(np.float32),
+        "normalized_deltas": positions_to_normalized(actions, stats).astype(np.float32),
         "distance": int(distance),
-        "action_mask": bool(lo < distance < hi and not goal_is_negative),
+        "action_mask": bool(mask),
         "goal_pos": goal_pos.astype(np.float32),
+        "goal_actions": goal_actions.astype(np.float32),
+        "goal_normalized_deltas": positions_to_normalized(goal_actions, stats).astype(np.float32),
+        "goal_action_mask": bool(goal_mask),
     }
 
 

@@ -26,6 +26,7 @@ Batch layout (B = host-local batch size, T = context_size + 1, (H, W) = image_si
   obs uint8 (B, T, H, W, 3) oldest first; goal uint8 (B, H, W, 3)   -- `to_model_input` on device
   actions float32 (B, L, 2); normalized_deltas float32 (B, L, 2); distance int32 (B,);
   action_mask bool (B,); goal_pos float32 (B, 2); goal_is_negative bool (B,); dataset_index int32 (B,)
+  goal_actions, goal_normalized_deltas (B, L, 2), goal_action_mask (B,): the labels with the goal shown
   provenance: episode_id int64, time int32, goal_episode_id int64, goal_time int32 (B,)
 """
 
@@ -66,6 +67,9 @@ class DataConfig:
     num_parallel_calls: int = -1  # -1: tf.data.AUTOTUNE
     prefetch: int = 2
     ram_budget_gb: float = 4.0
+    # A goal shown d < len_traj_pred steps ahead: its action label stops there instead of running on
+    # (`labels.compute_labels`; docs/deviations.md row 39). False: the reference's labels.
+    stop_at_goal_labels: bool = False
 
     def __post_init__(self):
         if self.decode not in DECODE_MODES:
@@ -84,7 +88,9 @@ class Episodes(NamedTuple):
 # shape), where "T" stands for the context frames and "L" for the predicted waypoints.
 LABEL_FIELDS = (("time", np.int32, ()), ("goal_time", np.int32, ()), ("goal_is_negative", np.bool_, ()),
                 ("ctx", np.int32, ("T",)), ("actions", np.float32, ("L", 2)), ("normalized_deltas", np.float32, ("L", 2)),
-                ("distance", np.int32, ()), ("action_mask", np.bool_, ()), ("goal_pos", np.float32, (2,)))
+                ("distance", np.int32, ()), ("action_mask", np.bool_, ()), ("goal_pos", np.float32, (2,)),
+                ("goal_actions", np.float32, ("L", 2)), ("goal_normalized_deltas", np.float32, ("L", 2)),
+                ("goal_action_mask", np.bool_, ()))
 
 
 def _shape(template: tuple, model: ModelConfig) -> tuple[int, ...]:
@@ -129,7 +135,8 @@ def label_episode(cfg: DataConfig, model: ModelConfig, spec: DatasetSpec, seed: 
                                metric_waypoint_spacing=spec.metric_waypoint_spacing,
                                waypoint_spacing=cfg.waypoint_spacing, len_traj_pred=L,
                                max_goal_distance=cfg.max_goal_distance,
-                               action_distance_range=cfg.action_distance_range, action_stats=model.action_stats)
+                               action_distance_range=cfg.action_distance_range, action_stats=model.action_stats,
+                               stop_at_goal=cfg.stop_at_goal_labels)
                 for t, g, neg in zip(times, goal_times, negative)]
         for r, t, g, neg in zip(rows, times, goal_times, negative):
             r.update(time=t, goal_time=g, goal_is_negative=neg,

@@ -54,7 +54,8 @@ def _diffusion_eval_fn(objective):
 
 class SamplingMetrics:
     """Reference `_compute_losses_nomad`: one sampled trajectory per example for the undirected (goal
-    hidden) and goal-conditioned paths -> uc_* / gc_* action metrics; gc_dist_loss; plus the distance
+    hidden) and goal-conditioned paths -> uc_* / gc_* action metrics (gc against `goal_actions`, the
+    goal-shown labels, where the batch has them); gc_dist_loss; plus the distance
     head's rank correlation and closer-than accuracy, and the spread of `spread_samples` undirected
     samples (multimodality). Keeps per-dataset breakdowns."""
 
@@ -95,6 +96,7 @@ class SamplingMetrics:
         for i in range(len(batch["obs"])):
             self.rows.append({"uc": uc[i, 0], "gc": gc[i, 0], "dist_pred": float(dist[i, 0]),
                               "spread": spread[i], "actions": batch["actions"][i],
+                              "goal_actions": batch.get("goal_actions", batch["actions"])[i],
                               "distance": int(batch["distance"][i]), "mask": bool(batch["action_mask"][i]),
                               "negative": bool(batch["goal_is_negative"][i]),
                               "dataset": int(batch["dataset_index"][i])})
@@ -107,7 +109,10 @@ class SamplingMetrics:
             return {}
         st = lambda k: np.stack([r[k] for r in rows])  # noqa: E731
         label, mask, dist, pred = st("actions"), st("mask"), st("distance"), st("dist_pred")
-        out = {**M.action_metrics(st("uc"), label, mask, "uc"), **M.action_metrics(st("gc"), label, mask, "gc"),
+        # gc against what a goal-shown sample learns (the same labels unless they stop at the goal), on
+        # the same samples as uc
+        out = {**M.action_metrics(st("uc"), label, mask, "uc"),
+               **M.action_metrics(st("gc"), st("goal_actions"), mask, "gc"),
                "gc_dist_loss": float(np.mean((pred - dist) ** 2)),
                "dist_spearman": M.spearman(pred, dist), "dist_closer_than_accuracy": M.closer_than_accuracy(pred, dist),
                "uc_sample_spread": M.sample_spread(st("spread")), "num_samples": len(rows)}

@@ -15,7 +15,8 @@ import numpy as np
 from nomad_jax.training.config import TrainConfig
 from nomad_jax.training.processes import process_barrier
 
-MODEL_KEYS = ("obs", "goal", "normalized_deltas", "action_mask", "distance")
+MODEL_KEYS = ("obs", "goal", "normalized_deltas", "action_mask", "distance", "goal_normalized_deltas",
+              "goal_action_mask")
 
 
 def local_batch_size(cfg: TrainConfig) -> int:
@@ -56,7 +57,8 @@ def batch_spec(cfg: TrainConfig, sharding) -> dict:
     b, t, n = cfg.batch_size, cfg.model.num_frames, cfg.model.len_traj_pred
     shapes = {"obs": ((b, t, h, w, 3), np.uint8), "goal": ((b, h, w, 3), np.uint8),
               "normalized_deltas": ((b, n, 2), np.float32), "action_mask": ((b,), np.bool_),
-              "distance": ((b,), np.int32)}
+              "distance": ((b,), np.int32), "goal_normalized_deltas": ((b, n, 2), np.float32),
+              "goal_action_mask": ((b,), np.bool_)}
     return {k: jax.ShapeDtypeStruct(shape, dt, sharding=sharding) for k, (shape, dt) in shapes.items()}
 
 
@@ -64,11 +66,13 @@ def synthetic_batch(cfg: TrainConfig, batch_size: int, seed: int = 0) -> dict:
     """A fixed random batch of the model's inputs (benchmarks, the distributed check)."""
     h, w = cfg.model.image_size
     rng = np.random.default_rng(seed)
+    deltas = rng.uniform(-1, 1, (batch_size, cfg.model.len_traj_pred, 2)).astype(np.float32)
+    mask = rng.random(batch_size) < 0.8
     return {"obs": rng.integers(0, 255, (batch_size, cfg.model.num_frames, h, w, 3), np.uint8),
             "goal": rng.integers(0, 255, (batch_size, h, w, 3), np.uint8),
-            "normalized_deltas": rng.uniform(-1, 1, (batch_size, cfg.model.len_traj_pred, 2)).astype(np.float32),
-            "action_mask": rng.random(batch_size) < 0.8,
-            "distance": rng.integers(1, 21, batch_size).astype(np.int32)}
+            "normalized_deltas": deltas, "action_mask": mask,
+            "distance": rng.integers(1, 21, batch_size).astype(np.int32),
+            "goal_normalized_deltas": deltas, "goal_action_mask": mask}
 
 
 def ensure_default_data(cfg: TrainConfig) -> None:

@@ -3,7 +3,9 @@
 Loss (reference `train_nomad`, section 5 of the spec), with every mean over the *global* batch so the
 value does not depend on how many devices or processes share it:
   goal_mask_b ~ Bernoulli(goal_mask_prob); c = encode(obs, goal, goal_mask) in train mode;
-  diffusion = sum_b(action_mask_b * mse_b(eps_hat, eps)) / (sum_b action_mask_b + 0.01 B);
+  diffusion = sum_b(action_mask_b * mse_b(eps_hat, eps)) / (sum_b action_mask_b + 0.01 B), the noise added
+    to normalized_deltas (a goal-shown sample's label and mask are the batch's goal_normalized_deltas and
+    goal_action_mask where it has them: `DataConfig.stop_at_goal_labels`; the reference's are the same);
   distance  = sum_b(shown_b * (d_hat_b - d_b)^2) / (sum_b shown_b + 0.01 B), shown = ~goal_mask
   (per-sample masking: the reference's mask multiplies an already-reduced scalar, a no-op we fix;
   `distance_reduction="reference"` selects its formula, mean_b(d_hat_b - d_b)^2 * m / (m + 0.01) with m
@@ -54,7 +56,8 @@ class Objective:
     def __call__(self, params, batch: dict, rng: jax.Array, train: bool = True, goal_mask: jax.Array | None = None,
                  noise: jax.Array | None = None, timesteps: jax.Array | None = None) -> dict[str, jax.Array]:
         """batch: obs uint8 (B, T, H, W, 3), goal uint8 (B, H, W, 3), normalized_deltas (B, L, 2),
-        action_mask bool (B,), distance int (B,). goal_mask (B,), True hides the goal; noise (B, L, 2) and
+        action_mask bool (B,), distance int (B,), optionally goal_normalized_deltas (B, L, 2) and
+        goal_action_mask (B,), the labels of goal-shown samples. goal_mask (B,), True hides the goal; noise (B, L, 2) and
         timesteps (B,) int of the diffusion loss. Each is drawn from `rng` unless given."""
         model, ddpm, dt = NoMaD(self.model), DDPM(self.model.num_diffusion_iters), jnp.dtype(self.compute_dtype)
         b = batch["obs"].shape[0]
@@ -66,13 +69,15 @@ class Objective:
         obs, goal = to_model_input(batch["obs"]).astype(dt), to_model_input(batch["goal"]).astype(dt)
         c = model.apply(params, obs, goal, goal_mask, train, method=NoMaD.encode, rngs={"dropout": k_drop})
         d_hat = model.apply(params, c, method=NoMaD.predict_distance).astype(jnp.float32)
-        x0 = batch["normalized_deltas"]
+        x0, action_mask = batch["normalized_deltas"], batch["action_mask"]
+        x0 = jnp.where(goal_mask[:, None, None], x0, batch.get("goal_normalized_deltas", x0))
+        action_mask = jnp.where(goal_mask, action_mask, batch.get("goal_action_mask", action_mask))
         noise = jax.random.normal(k_noise, x0.shape, x0.dtype) if noise is None else noise
         t = jax.random.randint(k_t, (b,), 0, self.model.num_diffusion_iters) if timesteps is None else timesteps
         eps_hat = model.apply(params, ddpm.add_noise(x0, noise, t).astype(dt), t, c,
                               method=NoMaD.predict_noise).astype(jnp.float32)
         per_sample = jnp.mean((eps_hat - noise) ** 2, axis=(1, 2))
-        diffusion = masked_mean(per_sample, batch["action_mask"])
+        diffusion = masked_mean(per_sample, action_mask)
         dist_sq = (d_hat - batch["distance"].astype(d_hat.dtype)) ** 2
         if self.distance_reduction == "reference":
             shown = jnp.mean((~goal_mask).astype(dist_sq.dtype))
