@@ -45,6 +45,18 @@ def test_sample_spread():
 
 
 @pytest.mark.slow
+def test_near_goal_travel_tells_a_stop_at_the_goal_from_driving_on():
+    d = np.array([1, 2, 3, 5, 2])
+    negative = np.array([False, False, False, False, True])
+    goal = np.array([[1.0, 0], [2, 0], [3, 0], [5, 0], [9, 9]])
+    steps = np.arange(1, 9)[None, :, None] * np.array([1.0, 0])
+    drive_on = np.repeat(steps, 5, axis=0)
+    stop = np.minimum(drive_on, goal[:, None, :])
+    assert M.near_goal_travel(drive_on, goal, d, negative) == {"gc_near_goal_travel": 8.0, "near_goal_distance": 2.0}
+    assert M.near_goal_travel(stop, goal, d, negative)["gc_near_goal_travel"] == pytest.approx(2.0)
+    assert np.isnan(M.near_goal_travel(stop, goal, d, np.ones(5, bool))["gc_near_goal_travel"])
+
+
 def test_eval_on_converted_reference(reference_dir, gnm_tiny_rlds, tmp_path):
     from nomad_jax.convert.__main__ import main as convert
     from nomad_jax.eval import main
@@ -63,6 +75,7 @@ def test_eval_on_converted_reference(reference_dir, gnm_tiny_rlds, tmp_path):
              "diffusion_eval_loss (goal masking)", "dist_spearman", "dist_closer_than_accuracy", "uc_sample_spread"]
     for n in names:
         assert np.isfinite(rep[n]), n
+    assert {"gc_near_goal_travel", "near_goal_distance"} <= set(rep)  # nan without a goal 1-3 steps ahead
     assert set(rep["per_dataset"]) == {str(gnm_tiny_rlds)}
     assert (out / "pictures_model" / "sample_0.png").stat().st_size > 10_000
     assert (out / "pictures_model" / "distance.png").is_file()

@@ -97,6 +97,7 @@ class SamplingMetrics:
             self.rows.append({"uc": uc[i, 0], "gc": gc[i, 0], "dist_pred": float(dist[i, 0]),
                               "spread": spread[i], "actions": batch["actions"][i],
                               "goal_actions": batch.get("goal_actions", batch["actions"])[i],
+                              "goal_pos": batch["goal_pos"][i],
                               "distance": int(batch["distance"][i]), "mask": bool(batch["action_mask"][i]),
                               "negative": bool(batch["goal_is_negative"][i]),
                               "dataset": int(batch["dataset_index"][i])})
@@ -115,7 +116,8 @@ class SamplingMetrics:
                **M.action_metrics(st("gc"), st("goal_actions"), mask, "gc"),
                "gc_dist_loss": float(np.mean((pred - dist) ** 2)),
                "dist_spearman": M.spearman(pred, dist), "dist_closer_than_accuracy": M.closer_than_accuracy(pred, dist),
-               "uc_sample_spread": M.sample_spread(st("spread")), "num_samples": len(rows)}
+               "uc_sample_spread": M.sample_spread(st("spread")),
+               **M.near_goal_travel(st("gc"), st("goal_pos"), dist, st("negative")), "num_samples": len(rows)}
         return out
 
     def per_dataset(self) -> dict[int, dict[str, float]]:

@@ -62,3 +62,17 @@ def sample_spread(samples: np.ndarray) -> float:
     to their per-observation mean."""
     end = samples[:, :, -1, :]
     return float(np.linalg.norm(end - end.mean(axis=1, keepdims=True), axis=-1).mean())
+
+
+def near_goal_travel(pred: np.ndarray, goal_pos: np.ndarray, distance: np.ndarray, negative: np.ndarray,
+                     within: int = 3) -> dict[str, float]:
+    """Whether goal-conditioned samples stop at a goal that close: over positive goals 1..`within` steps
+    ahead (where the reference masks the action loss out), the mean length of the samples' last waypoint,
+    `gc_near_goal_travel`, beside the goals' own distance, `near_goal_distance` (dataset units). A policy
+    that stops at the goal travels about as far as the goal; one that drives on travels its usual 8 steps.
+    pred (B, L, 2), goal_pos (B, 2); nan where the batch has no such goal."""
+    sel = ~np.asarray(negative, bool) & (np.asarray(distance) >= 1) & (np.asarray(distance) <= within)
+    if not sel.any():
+        return {"gc_near_goal_travel": float("nan"), "near_goal_distance": float("nan")}
+    return {"gc_near_goal_travel": float(np.linalg.norm(pred[sel, -1], axis=-1).mean()),
+            "near_goal_distance": float(np.linalg.norm(goal_pos[sel], axis=-1).mean())}
