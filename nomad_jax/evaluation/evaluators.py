@@ -55,9 +55,10 @@ def _diffusion_eval_fn(objective):
 class SamplingMetrics:
     """Reference `_compute_losses_nomad`: one sampled trajectory per example for the undirected (goal
     hidden) and goal-conditioned paths -> uc_* / gc_* action metrics (gc against `goal_actions`, the
-    goal-shown labels, where the batch has them); gc_dist_loss; plus the distance
-    head's rank correlation and closer-than accuracy, and the spread of `spread_samples` undirected
-    samples (multimodality). Keeps per-dataset breakdowns."""
+    goal-shown labels, where the batch has them); gc_dist_loss; plus the distance head's rank
+    correlation and closer-than accuracy, the spread of `spread_samples` undirected samples
+    (multimodality) and whether the goal-conditioned samples stop at a near goal. Keeps per-dataset
+    breakdowns."""
 
     def __init__(self, model: ModelConfig, seed: int = 0, spread_samples: int = 8):
         self.model, self.k, self.rng = model, spread_samples, np.random.default_rng(seed)
