@@ -48,12 +48,12 @@ def compute_labels(positions, yaws, time: int, goal_time: int, goal_is_negative:
     distance = max_goal_distance if goal_is_negative else (goal_time - time) // w
     lo, hi = action_distance_range
     mask = lo < distance < hi and not goal_is_negative
-    goal_actions, goal_mask = actions, mask
+    goal_actions, shown_mask = actions, mask  # what a goal-shown sample learns
     if stop_at_goal and not goal_is_negative:
-        goal_actions = actions.copy()
         if 1 <= distance < len_traj_pred:
+            goal_actions = actions.copy()
             goal_actions[distance:] = actions[distance - 1]  # waypoint `distance` is the goal
-        goal_mask = 0 < distance < hi
+        shown_mask = 0 < distance < hi
     stats = action_stats or ActionStats()
     return {
         "actions": actions.astype(np.float32),
@@ -63,7 +63,7 @@ def compute_labels(positions, yaws, time: int, goal_time: int, goal_is_negative:
         "goal_pos": goal_pos.astype(np.float32),
         "goal_actions": goal_actions.astype(np.float32),
         "goal_normalized_deltas": positions_to_normalized(goal_actions, stats).astype(np.float32),
-        "goal_action_mask": bool(goal_mask),
+        "goal_action_mask": bool(shown_mask),
     }
 
 

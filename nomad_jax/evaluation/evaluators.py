@@ -55,7 +55,7 @@ def _diffusion_eval_fn(objective):
 class SamplingMetrics:
     """Reference `_compute_losses_nomad`: one sampled trajectory per example for the undirected (goal
     hidden) and goal-conditioned paths -> uc_* / gc_* action metrics (gc against `goal_actions`, the
-    goal-shown labels, where the batch has them); gc_dist_loss; plus the distance head's rank
+    goal-shown labels); gc_dist_loss; plus the distance head's rank
     correlation and closer-than accuracy, the spread of `spread_samples` undirected samples
     (multimodality) and whether the goal-conditioned samples stop at a near goal. Keeps per-dataset
     breakdowns."""
@@ -97,7 +97,7 @@ class SamplingMetrics:
         for i in range(len(batch["obs"])):
             self.rows.append({"uc": uc[i, 0], "gc": gc[i, 0], "dist_pred": float(dist[i, 0]),
                               "spread": spread[i], "actions": batch["actions"][i],
-                              "goal_actions": batch.get("goal_actions", batch["actions"])[i],
+                              "goal_actions": batch["goal_actions"][i],
                               "goal_pos": batch["goal_pos"][i],
                               "distance": int(batch["distance"][i]), "mask": bool(batch["action_mask"][i]),
                               "negative": bool(batch["goal_is_negative"][i]),
