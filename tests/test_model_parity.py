@@ -267,6 +267,19 @@ def test_wrong_frame_count_is_refused(tiny_model):
                          method=NoMaD.encode)
 
 
+def test_mish_with_one_exponential_is_the_composition_everywhere():
+    """The U-Net's Mish (n / (n + 2) with n = e (e + 2)) against x tanh(softplus(x)): values and gradients
+    from -100 to 100, finite where e^2 would overflow (x > 44) and at +-1e30."""
+    from nomad_jax.models.layers import mish
+
+    x = jnp.concatenate([jnp.linspace(-100.0, 100.0, 20001), jnp.array([0.0, 44.5, 88.0, 89.0, 1e30, -1e30])])
+    exact = lambda v: v * jnp.tanh(jax.nn.softplus(v))  # noqa: E731
+    np.testing.assert_allclose(mish(x), exact(x), rtol=1e-6, atol=1e-6)
+    g, g_exact = jax.vmap(jax.grad(mish))(x), jax.vmap(jax.grad(exact))(x)
+    assert bool(jnp.all(jnp.isfinite(mish(x)))) and bool(jnp.all(jnp.isfinite(g)))
+    np.testing.assert_allclose(g, g_exact, rtol=1e-5, atol=1e-5)
+
+
 def test_depthwise_implementations_agree():
     from nomad_jax.models.layers import DepthwiseConv2D
 

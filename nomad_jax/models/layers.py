@@ -16,7 +16,12 @@ def swish(x: jax.Array) -> jax.Array:
 
 
 def mish(x: jax.Array) -> jax.Array:
-    return x * jnp.tanh(jax.nn.softplus(x))
+    """x tanh(softplus(x)) with one exponential: tanh(log(1 + e)) = n / (n + 2), n = e (e + 2), e = exp(x).
+    Within 4e-7 relative of the composition and 9-18 % faster in the sampler on XLA:CPU (docs/performance.md);
+    above x = 20 the ratio is 1 in float32, and the clamp keeps e^2 finite."""
+    e = jnp.exp(jnp.minimum(x, 20.0))
+    n = e * (e + 2.0)
+    return x * (n / (n + 2.0))
 
 
 def group_count(channels: int, per_group: int = 16) -> int:
