@@ -290,6 +290,41 @@ def test_stop_at_goal_stops_the_robot_while_it_is_localised_at_the_goal_node(tin
     assert all(v > 0 for v, _ in commands[False])  # without it the policy drives on past the goal
 
 
+def test_orient_scans_the_start_with_the_distance_head_before_the_route_is_driven(tiny_model):
+    """`orient` (runtime.orient): a route's first ticks turn in place, each reading the distance to the
+    first subgoal; then the policy drives from a context of the view it faces (not the turn's), and the
+    next route scans again."""
+    from nomad_jax.runtime.orient import ticks_per_turn
+    from nomad_jax.runtime.sim_policy import NoMaDSimPolicy
+    from nomad_jax.sim.policies import Task
+    from nomad_jax.sim.world import Pose
+
+    class Ahead(_ShapeRecorder):
+        def sample(self, context, *noise):
+            return np.tile(np.array([1.0, 0.0], np.float32), (2, cfg.len_traj_pred, 1))
+
+    cfg, v = tiny_model
+    images = [np.full((24, 32, 3), 10 * i, np.uint8) for i in range(4)]
+    policy = Policy.from_variables(cfg, v, num_samples=2)
+    policy.graphs = Ahead(policy.graphs)
+    sim = NoMaDSimPolicy(policy, radius=1, orient=True)
+    n = ticks_per_turn(sim.profile)
+    rng = np.random.default_rng(0)
+    for _ in range(2):
+        sim.reset(Task("navigation", images[-1], images, 0.25))
+        encodes = len(policy.graphs.shapes)
+        cmds, held = [], []
+        for _ in range(2 * n):
+            cmds.append(sim.act(rng.integers(0, 255, (24, 32, 3), dtype=np.uint8), Pose(0.0, 0.0, 0.0)))
+            held.append(len(policy.queue.buf))
+        turning = next(i for i, (v, _) in enumerate(cmds) if v > 0)
+        assert held[turning - 1] > 1 and held[turning] == 1  # the route starts with its first view alone
+        assert n <= turning <= n + n // 2 and all(v == 0.0 and w != 0.0 for v, w in cmds[:turning])
+        assert len(policy.graphs.shapes) - encodes == n + (2 * n - turning)  # a distance a scan tick, then the route's
+        assert sim.episode_stats()["orient_offset_deg"] is not None and sim.settings()["orient"] is True
+    assert NoMaDSimPolicy(policy).settings()["orient"] is False
+
+
 def test_oracle_localisation_follows_the_true_position_and_heads_for_the_next_node(tiny_model):
     """`localize="oracle"` (the diagnostic that leaves only the action head to the model): the robot
     localises to the window's map node nearest to its true position and samples toward the node after it."""

@@ -433,6 +433,39 @@ def test_a_robot_driving_into_a_wall_turns_out_of_it_with_the_stuck_recovery():
     w.close()
 
 
+@pytest.mark.parametrize("target_deg", [70.0, -70.0, 180.0, 0.0])
+def test_the_heading_scan_turns_once_and_back_to_the_heading_with_the_smallest_distance(target_deg):
+    """`runtime.orient`: a full turn in place in equal steps, recording a distance per view, then the
+    shorter way back to the best view's heading; the simulator's pose follows the commands."""
+    from nomad_jax.runtime.controller import PROFILES
+    from nomad_jax.runtime.orient import HeadingScan, ticks_per_turn
+    from nomad_jax.sim.layout import make_layout
+    from nomad_jax.sim.world import Pose, World
+
+    profile, layout = PROFILES["sim"], make_layout(3, 1, 2)
+    room, start_yaw, target = layout.rooms[0], 0.3, np.radians(target_deg)
+    w = World(layout, (16, 16))
+    w.set_pose(Pose(room.center[0], room.center[1], start_yaw))
+    scan, sent = HeadingScan(profile), []
+    n = ticks_per_turn(profile)
+    assert scan.n == n and abs(scan.w) <= profile.max_w and np.isclose(n * scan.w / profile.rate, 2 * np.pi)
+    while (cmd := scan.command(None if not scan.scanning else
+                               abs((w.pose.yaw - start_yaw - target + np.pi) % (2 * np.pi) - np.pi))) is not None:
+        sent.append(cmd)
+        w.step(*cmd)
+        assert len(sent) <= n + n // 2 + 1
+    off = (w.pose.yaw - start_yaw + np.pi) % (2 * np.pi) - np.pi
+    assert abs((off - target + np.pi) % (2 * np.pi) - np.pi) <= np.pi / n + 1e-6  # the best of n views
+    assert np.isclose(off, scan.best_offset_rad, atol=1e-6) and scan.done and len(scan.scores) == n
+    assert all(v == 0.0 for v, _ in sent) and all(om == scan.w for _, om in sent[:n])
+    back = sent[n:]  # the shorter way: at most half a turn, all one way
+    assert len(back) <= n // 2 and len({om for _, om in back}) <= 1
+    assert np.linalg.norm(w.pose.xy - np.asarray(room.center)) < 1e-9 and w.collisions == 0  # in place
+    w.close()
+    with pytest.raises(ValueError, match="finite predicted distance"):
+        HeadingScan(profile).command(float("nan"))
+
+
 def test_the_stuck_recovery_leaves_driving_and_turning_in_place_alone_and_follows_the_policys_lean():
     from nomad_jax.runtime.controller import PROFILES
     from nomad_jax.runtime.recovery import StuckRecovery

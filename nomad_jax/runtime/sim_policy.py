@@ -20,6 +20,7 @@ import numpy as np
 
 from nomad_jax.runtime.controller import PROFILES, RobotProfile, waypoint_to_command
 from nomad_jax.runtime.exploration import ExplorationGraph, Explorer
+from nomad_jax.runtime.orient import HeadingScan
 from nomad_jax.runtime.policy import Policy
 from nomad_jax.runtime.recovery import StuckRecovery
 from nomad_jax.runtime.topomap import TopoNavigator, window_distances
@@ -41,13 +42,18 @@ SIM_RECOVERY = False
 # Localised at the goal node, the robot stops (the reference's navigate.py and our ROS 2 node publish zero
 # velocity once closest == goal); False: it drives on with the policy, which the data never taught to stop.
 SIM_STOP_AT_GOAL = False
+# A route can start with one turn in place to the heading that sees the subgoal closest (runtime.orient):
+# away-facing starts gain, the others lose, the totals do not move (17 against 19 of 40 for run 34;
+# docs/results.md, session 24): optional.
+SIM_ORIENT = False
 
 
 class NoMaDSimPolicy:
     def __init__(self, policy: Policy, profile: RobotProfile = PROFILES["sim"], radius: int = 4,
                  close_threshold: float | None = SIM_CLOSE_THRESHOLD, detect_threshold: float = 4.0,
                  localize: str = "model", subgoal_ahead: int = SIM_SUBGOAL_AHEAD, recovery: bool = SIM_RECOVERY,
-                 goal_hold: int = 0, revisit: int = 0, stop_at_goal: bool = SIM_STOP_AT_GOAL):
+                 goal_hold: int = 0, revisit: int = 0, stop_at_goal: bool = SIM_STOP_AT_GOAL,
+                 orient: bool = SIM_ORIENT):
         if localize not in LOCALIZERS:
             raise ValueError(f"localize must be one of {LOCALIZERS}, got {localize!r}")
         self.policy, self.profile, self.localize = policy, profile, localize
@@ -55,6 +61,7 @@ class NoMaDSimPolicy:
         self.recovery = StuckRecovery() if recovery else None
         self.radius, self.close, self.detect, self.ahead = radius, close_threshold, detect_threshold, subgoal_ahead
         self.goal_hold, self.revisit, self.stop_at_goal = goal_hold, revisit, stop_at_goal
+        self.scan = HeadingScan(profile) if orient else None
         self._navigator(1), self._explorer()  # refuse a bad setting before any episode
 
     def settings(self) -> dict:
@@ -62,7 +69,8 @@ class NoMaDSimPolicy:
         return {"radius": self.radius, "close_threshold": self.close, "subgoal_ahead": self.ahead,
                 "detect_threshold": self.detect, "goal_hold": self.goal_hold, "revisit": self.revisit,
                 "stop_at_goal": self.stop_at_goal, "localize": self.localize,
-                "resample_noise": self.policy.resample_noise, "recovery": self.recovery is not None}
+                "resample_noise": self.policy.resample_noise, "recovery": self.recovery is not None,
+                "orient": self.scan is not None}
 
     def _navigator(self, num_nodes: int) -> TopoNavigator:
         return TopoNavigator(num_nodes, self.radius, self.close, ahead=self.ahead)
@@ -83,6 +91,9 @@ class NoMaDSimPolicy:
         self.policy.reset()
         if self.recovery is not None:
             self.recovery.reset()
+        if self.scan is not None:
+            self.scan.reset()
+        self.facing = self.scan is None
         self.nav = self._navigator(len(task.map_images)) if task.map_images else None
         self.explorer = None if task.map_images else self._explorer()
         self.modes = collections.Counter()
@@ -91,6 +102,8 @@ class NoMaDSimPolicy:
         """What the runtime did this episode (benchmark reports): stuck recoveries; exploration's ticks per
         mode, its graph's nodes and the loops it closed (edges beyond a tree's)."""
         out = {} if self.recovery is None else {"recoveries": self.recovery.recoveries}
+        if self.scan is not None and self.nav is not None and self.scan.best_offset_rad is not None:
+            out["orient_offset_deg"] = round(float(np.degrees(self.scan.best_offset_rad)), 1)
         if self.explorer is not None:
             g = self.explorer.graph
             edges = sum(len(e) for e in g.edges.values()) // 2
@@ -102,6 +115,14 @@ class NoMaDSimPolicy:
         self.policy.observe(frame, self.tick * self.task.dt)
         if self.recovery is not None and self.recovery.active:
             return self.recovery.command(pose.xy, 0.0, 0.0, self.profile)
+        if self.nav is not None and self.scan is not None and not self.facing:
+            cmd = self.scan.route_command(self.policy, self.nav, self.task.map_images)
+            if cmd is not None:
+                return cmd
+            # facing the route: it starts as from a standstill, this view its only context (not the turn's)
+            self.facing = True
+            self.policy.reset()
+            self.policy.observe(frame, self.tick * self.task.dt)
         if self.nav is not None and self.localize == "oracle":
             out = self._toward_true_next_node(pose)
         elif self.nav is not None:

@@ -222,7 +222,7 @@ def run_benchmark(name: str, policy, out_dir: str | Path | None = None, episodes
 def load_policy(name: str, seed: int = 0, localize: str = "model", **deployment):
     """A built-in policy, or a checkpoint's through the robot runtime; `deployment`: `NoMaDSimPolicy`'s
     navigation and exploration settings (radius, close_threshold, subgoal_ahead, detect_threshold,
-    goal_hold, revisit, stop_at_goal, resample_noise, recovery), for a checkpoint only."""
+    goal_hold, revisit, stop_at_goal, resample_noise, recovery, orient), for a checkpoint only."""
     try:
         policy = builtin_policy(name, seed)
     except KeyError:
@@ -272,6 +272,9 @@ def main(argv=None) -> int:
                      help="navigation: stop while localised at the goal node, as the reference and the ROS 2 node do (off)")
     nav.add_argument("--recovery", choices=("on", "off"),
                      help="turn in place when driving on does not move the robot (runtime.recovery; off)")
+    nav.add_argument("--orient", choices=("on", "off"),
+                     help="navigation: turn once in place at the start, then face the heading that sees the "
+                          "subgoal closest (runtime.orient; off)")
     nav.add_argument("--episode-noise", action="store_true",
                      help="draw the diffusion noise once per episode, not every tick (Policy.resample_noise)")
     args = ap.parse_args(argv)
@@ -281,7 +284,8 @@ def main(argv=None) -> int:
                                     ("goal_hold", args.goal_hold), ("revisit", args.revisit),
                                     ("stop_at_goal", None if args.stop_at_goal is None else args.stop_at_goal == "on"),
                                     ("resample_noise", False if args.episode_noise else None),
-                                    ("recovery", None if args.recovery is None else args.recovery == "on"))
+                                    ("recovery", None if args.recovery is None else args.recovery == "on"),
+                                    ("orient", None if args.orient is None else args.orient == "on"))
                   if v is not None}
     try:
         policy = load_policy(args.policy, localize=args.localize, **deployment)
