@@ -106,6 +106,8 @@ def test_benchmark_tells_expert_from_random(name, tmp_path):
     assert all(0 <= e["start_heading_off_deg"] <= 180 for e in episodes)
     assert good["facing_away_episodes"] == sum(away)
     assert good["success_rate_facing_route"] == (1.0 if not all(away) else None)
+    # the expert turns toward its route on the spot before it drives off
+    assert all(0 <= e["drive_off_heading_off_deg"] <= 90 for e in episodes)
     assert (tmp_path / "e" / "report.json").is_file() and (tmp_path / "e" / "episode_000.png").is_file()
 
 

@@ -50,6 +50,7 @@ class BenchmarkSpec:
     seed_offset: int = 0
 
 
+DRIVE_OFF_SPEED = 0.05  # m/s: a command faster than this drives off (reports' drive_off_heading_off_deg)
 WORLD_BLOCK = 1000  # unseen world seeds per block; navigation uses TEST_SEEDS[0:10k), exploration [10k:20k)
 WORLD_BLOCKS = 10
 
@@ -133,6 +134,7 @@ def run_episode(spec: BenchmarkSpec, k: int, policy, out_dir: Path | None = None
         world.reset_counters()
         trail, success, ticks, t0 = [start.xy], False, 0, time.perf_counter()
         localised, hits = [], []  # (robot xy, map node it localised to) per tick; where contacts began
+        drive_yaw = None  # the heading at the first tick the robot drives forward (after any turn in place)
         for _ in range(budget):
             pose = world.pose
             if np.linalg.norm(pose.xy - goal) < spec.success_radius:
@@ -140,6 +142,8 @@ def run_episode(spec: BenchmarkSpec, k: int, policy, out_dir: Path | None = None
                 break
             v, w = policy.act(world.render(), pose)
             ticks += 1
+            if drive_yaw is None and v > DRIVE_OFF_SPEED:
+                drive_yaw = pose.yaw
             node = getattr(policy, "localised_node", None)
             if node is not None and map_poses:
                 localised.append((pose.xy, map_poses[node].xy))
@@ -158,6 +162,8 @@ def run_episode(spec: BenchmarkSpec, k: int, policy, out_dir: Path | None = None
                   "spl": round(float(success) * shortest / max(shortest, driven, 1e-9), 4),
                   "nearest_to_goal_m": round(float(np.linalg.norm(np.array(trail) - goal, axis=1).min()), 3),
                   "start_heading_off_deg": start_heading_off_deg(planner, start, goal),
+                  "drive_off_heading_off_deg": None if drive_yaw is None else
+                  start_heading_off_deg(planner, dataclasses.replace(start, yaw=drive_yaw), goal),
                   **getattr(policy, "episode_stats", dict)(),  # what the runtime did (NoMaDSimPolicy)
                   "wall_s": round(time.perf_counter() - t0, 2)}
         if out_dir is not None:
