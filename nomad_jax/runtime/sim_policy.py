@@ -2,7 +2,8 @@
 closed-loop benchmarks exercise exactly the code a robot runs.
 
 - navigation: the task's topological map; each tick localise in a window around the last node
-  (`TopoNavigator`), sample toward the subgoal, drive to the chosen waypoint.
+  (`TopoNavigator`), sample toward the subgoal, drive to the chosen waypoint; with `orient`, the route
+  starts with a turn in place to the heading that sees the first subgoal closest (`runtime.orient`).
 - exploration: `Explorer`: undirected samples while a topological graph grows online, a return to the
   frontier node when the surroundings are exhausted; the distance head watches the goal image, and once
   the predicted distance drops under `detect_threshold` the robot samples toward the goal instead.
