@@ -4,9 +4,8 @@ from which the distance head saw the subgoal closest.
 A robot put down facing away from its route sees none of the map's views, and the goal-conditioned
 samples rarely turn it round (in the simulator's navigation benchmark, 8 of 20 starts face more than 90
 deg off the route; run 34 reached the goal from 4 of 16 such starts over two blocks, from 15 of the
-other 24).
-The distance head already knows which way the route goes: over a full turn, the heading with the
-smallest predicted distance to the subgoal node lay within 45 deg of the route's for 19 of 20 starts.
+other 24). The distance head already knows which way the route goes: over a full turn, the heading
+with the smallest predicted distance to the subgoal node lay within 45 deg of the route's for 37 of 40.
 So the scan turns once at the profile's `max_w` in `ticks_per_turn` equal steps, recording that distance
 at each heading, then turns the shorter way back to the best one, counting ticks at the same rate (the
 base's commanded turn rate stands in for odometry; a few degrees off is harmless at a start). The
