@@ -424,7 +424,7 @@ def test_a_whole_route_runs_through_one_encoder_shape(tiny_model, tmp_path):
     assert rep["deployment"] == {"radius": 1, "close_threshold": None, "subgoal_ahead": 2, "detect_threshold": 4.0,
                                  "goal_hold": 0, "revisit": 0, "stop_at_goal": False, "localize": "model",
                                  "resample_noise": True,
-                                 "recovery": False}  # what the numbers were driven with
+                                 "recovery": False, "orient": False}  # what the numbers were driven with
     h, w = cfg.image_size
     assert ep["ticks"] > 3 and len(rec.shapes) == ep["ticks"]
     assert set(rec.shapes) == {(sim.nav.max_nodes, h, w, 3)}
