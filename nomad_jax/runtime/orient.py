@@ -63,7 +63,7 @@ class HeadingScan:
         None afterwards)."""
         if self.done:
             return None
-        if self.best_offset_rad is None:
+        if self.scanning:
             if distance is None or not math.isfinite(distance):
                 raise ValueError(f"the heading scan needs a finite predicted distance each turning tick, got {distance}")
             self.scores.append(float(distance))
@@ -83,5 +83,5 @@ class HeadingScan:
         d = None
         if self.scanning:
             _, _, dists = window_distances(policy, navigator, images)
-            d = float(dists[min(navigator.closest + navigator.ahead, navigator.goal) - navigator.nodes().start])
+            d = float(dists[navigator.ahead_of_closest])
         return self.command(d)

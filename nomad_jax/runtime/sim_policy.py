@@ -116,7 +116,7 @@ class NoMaDSimPolicy:
         self.policy.observe(frame, self.tick * self.task.dt)
         if self.recovery is not None and self.recovery.active:
             return self.recovery.command(pose.xy, 0.0, 0.0, self.profile)
-        if self.nav is not None and self.scan is not None and not self.facing:
+        if self.nav is not None and not self.facing:  # facing is True without a scan
             cmd = self.scan.route_command(self.policy, self.nav, self.task.map_images)
             if cmd is not None:
                 return cmd
@@ -144,4 +144,4 @@ class NoMaDSimPolicy:
         near = np.linalg.norm(self.task.map_xy[nodes.start:nodes.stop] - np.asarray(pose.xy), axis=1)
         self.nav.closest = nodes.start + int(np.argmin(near))
         c, _, d = window_distances(self.policy, self.nav, self.task.map_images)
-        return self.policy.toward(c, d, min(self.nav.closest + self.ahead, self.nav.goal) - self.nav.nodes().start)
+        return self.policy.toward(c, d, self.nav.ahead_of_closest)

@@ -93,6 +93,11 @@ class TopoNavigator:
         """Localised at the goal node (the reference's `reached_goal`)."""
         return self.closest == self.goal
 
+    @property
+    def ahead_of_closest(self) -> int:
+        """Index within `nodes()` of the node `ahead` past the closest (the goal at the route's end)."""
+        return min(self.closest + self.ahead, self.goal) - self.nodes().start
+
     def nodes(self) -> range:
         start, end = window(self.closest, self.radius, self.goal)
         return range(start, end + 1)
