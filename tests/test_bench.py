@@ -51,12 +51,14 @@ def test_bench_inference_exports_once_with_its_progress_off_stdout(tmp_path):
     written = export.stat().st_mtime_ns
     _bench(*args, cwd=tmp_path)
     assert export.stat().st_mtime_ns == written
-    # An export from before the token graphs counts as outdated (`--onnx auto` exports again): its ticks
-    # would encode the whole context.
+    # An export from before the token graphs or the fixed K counts as outdated (`--onnx auto` exports
+    # again): its ticks would encode the whole context, or compute the sampler's shapes at run time.
     from nomad_jax.bench.inference import current_export
 
     assert current_export(export.parent)
     meta = json.loads(export.read_text())
+    export.write_text(json.dumps({k: v for k, v in meta.items() if k != "samples_fixed"}))  # K dynamic
+    assert not current_export(export.parent)
     meta["graphs"]["onnx"] = {k: meta["graphs"]["onnx"][k] for k in ("encoder", "sampler")}
     export.write_text(json.dumps(meta))
     assert not current_export(export.parent)

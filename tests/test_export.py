@@ -26,7 +26,8 @@ def tiny_dir(tiny_model, tmp_path_factory):
 def tiny_onnx(tiny_dir, tmp_path_factory):
     out = tmp_path_factory.mktemp("onnx") / "export"
     r = subprocess.run([sys.executable, "-m", "nomad_jax.export", str(tiny_dir), "--format", "onnx",
-                        "--out", str(out), "--num-inference-steps", "3"], capture_output=True, text=True)
+                        "--out", str(out), "--num-inference-steps", "3", "--num-samples", "3"],
+                       capture_output=True, text=True)
     assert r.returncode == 0, r.stderr[-3000:]
     report = json.loads(r.stdout)
     assert "max abs error vs JAX" in r.stderr and report["max_abs_error"] <= TOL
@@ -34,7 +35,8 @@ def tiny_onnx(tiny_dir, tmp_path_factory):
 
 
 def test_onnx_graphs_match_jax_on_fresh_inputs(tiny_model, tiny_onnx):
-    """Not only the export-time check inputs: other M and K than the ones exported with, and a hidden goal."""
+    """Not only the export-time check inputs: another M than the one exported with, and a hidden goal; the
+    sampler draws the K it was exported with (fixed, so its reshapes fold) and refuses another."""
     cfg, v = tiny_model
     meta = json.loads((tiny_onnx / "export.json").read_text())
     assert meta["opset"] >= 18 and meta["check"]["passed"] and meta["normalization"]["context_spacing_s"] == 0.25
@@ -50,6 +52,9 @@ def test_onnx_graphs_match_jax_on_fresh_inputs(tiny_model, tiny_onnx):
     c = np.asarray(jx.encode(obs, goals[:1], mask[:1])[0])
     np.testing.assert_allclose(onnx.sample(c, init, z), jx.sample(c, init, z), atol=TOL)
     np.testing.assert_allclose(onnx.explore(obs, init, z), jx.explore(obs, init, z), atol=TOL)
+    assert onnx.num_samples == meta["num_samples"] == 3 and jx.num_samples is None
+    with pytest.raises(ValueError, match="draws 3 samples, not 2 .re-export with --num-samples 2"):
+        onnx.sample(c, init[:2], z[:, :2])
     # The token graphs: each frame's token, then the encoder and the undirected context from tokens.
     assert onnx.caches_frames and set(meta["graphs"]["onnx"]) == {"encoder", "sampler", "tokens", "goals", "undirected"}
     tokens = onnx.frame_tokens(obs[0])
@@ -64,7 +69,7 @@ def test_policy_runs_an_onnx_export_like_the_checkpoint(tiny_dir, tiny_onnx):
     outs = []
     for path in (tiny_onnx, tiny_dir):
         kw = {} if path == tiny_onnx else {"num_inference_steps": 3}
-        p = Policy.from_checkpoint(path, num_samples=4, seed=1, **kw)
+        p = Policy.from_checkpoint(path, num_samples=3, seed=1, **kw)
         for f in frames[:4]:
             p.observe(f)
         outs.append((p.explore(), p.navigate(frames[3:])))
@@ -75,6 +80,9 @@ def test_policy_runs_an_onnx_export_like_the_checkpoint(tiny_dir, tiny_onnx):
     np.testing.assert_allclose(n1.trajectories, n2.trajectories, atol=1e-4)
     with pytest.raises(ValueError, match="re-export"):
         Policy.from_checkpoint(tiny_onnx, num_inference_steps=5)
+    assert Policy.from_checkpoint(tiny_onnx).k == 3  # the export's K unless asked otherwise
+    with pytest.raises(ValueError, match="num_samples=4, but this export's sampler draws 3 samples"):
+        Policy.from_checkpoint(tiny_onnx, num_samples=4)
 
 
 def test_an_export_without_token_graphs_runs_the_whole_encoder_each_tick(tiny_onnx, tmp_path):
@@ -101,7 +109,7 @@ def test_an_export_without_token_graphs_runs_the_whole_encoder_each_tick(tiny_on
 def test_onnx_policy_runs_without_jax(tiny_onnx):
     """The Jetson path: loading and running an ONNX export imports neither JAX nor TensorFlow nor torch."""
     code = ("import sys, numpy as np; from nomad_jax.runtime import Policy; "
-            f"p = Policy.from_checkpoint({str(tiny_onnx)!r}, num_samples=2); "
+            f"p = Policy.from_checkpoint({str(tiny_onnx)!r}); "
             "f = np.zeros((48, 64, 3), np.uint8); p.observe(f); p.explore(); p.navigate([f, f]); "
             "bad = [m for m in ('jax', 'flax', 'tensorflow', 'torch') if m in sys.modules]; assert not bad, bad")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
@@ -154,7 +162,7 @@ def test_an_export_that_failed_its_check_is_refused_unless_asked(tiny_onnx, tmp_
     (partial / "export.json").write_text(json.dumps(meta))
     with pytest.raises(ValueError, match="failed its check against JAX"):
         Policy.from_checkpoint(partial)
-    assert Policy.from_checkpoint(partial, allow_failed_check=True, num_samples=2).config == meta_config(meta)
+    assert Policy.from_checkpoint(partial, allow_failed_check=True).config == meta_config(meta)
 
 
 def test_export_refuses_to_write_over_its_own_checkpoint(tiny_dir, capsys):

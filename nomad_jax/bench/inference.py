@@ -102,13 +102,15 @@ def _model_dir(args) -> Path:
 
 
 def current_export(directory: Path) -> bool:
-    """An ONNX export with every graph the exporter writes today (the token graphs came later)."""
+    """An ONNX export as the exporter writes it today: every graph (the token graphs came later) and the
+    sampler's K fixed (it came later too)."""
     import json
 
     from nomad_jax.runtime.onnx_graphs import GRAPH_IO
 
-    meta = directory / "export.json"
-    return meta.is_file() and set(json.loads(meta.read_text())["graphs"].get("onnx", {})) == set(GRAPH_IO)
+    path = directory / "export.json"
+    meta = json.loads(path.read_text()) if path.is_file() else {}
+    return set(meta.get("graphs", {}).get("onnx", {})) == set(GRAPH_IO) and meta.get("samples_fixed", False)
 
 
 def main(argv=None) -> None:

@@ -13,6 +13,7 @@ import json
 import sys
 
 from nomad_jax.cli import positive_float, positive_int
+from nomad_jax.runtime.controller import NUM_SAMPLES
 
 
 def main(argv=None) -> int:
@@ -21,7 +22,9 @@ def main(argv=None) -> int:
     ap.add_argument("checkpoint")
     ap.add_argument("--format", choices=("onnx", "stablehlo"), default="onnx")
     ap.add_argument("--out", required=True)
-    ap.add_argument("--num-samples", type=positive_int, default=8, help="K used for the check (K is dynamic in the graph)")
+    ap.add_argument("--num-samples", type=positive_int, default=NUM_SAMPLES,
+                    help="K, the samples a tick draws: fixed in an ONNX sampler, dynamic in StableHLO "
+                         "(default: the runtime's, %(default)s)")
     ap.add_argument("--num-inference-steps", type=positive_int, default=None,
                     help="denoising steps built into the sampler (default: all training steps)")
     ap.add_argument("--tolerance", type=positive_float, default=1e-4)

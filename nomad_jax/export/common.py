@@ -15,6 +15,7 @@ import numpy as np
 from nomad_jax import __version__
 from nomad_jax.artifacts import EXPORT_FORMAT, check_output, load_model, write_export_json
 from nomad_jax.config import ModelConfig
+from nomad_jax.runtime.controller import NUM_SAMPLES
 from nomad_jax.runtime.graphs import JaxGraphs, num_steps
 from nomad_jax.runtime.onnx_graphs import GRAPH_IO
 
@@ -23,19 +24,20 @@ TOLERANCE = 1e-4
 
 @dataclasses.dataclass(frozen=True)
 class Specs:
-    """Shapes of the graphs: M goal candidates, K samples and N frames are dynamic where the format allows."""
+    """Shapes of the graphs: M goal candidates and N frames are dynamic, K samples too unless fixed."""
 
     config: ModelConfig
     num_samples: int
     num_steps: int
 
-    def structs(self) -> dict[str, list[jax.ShapeDtypeStruct]]:
-        """The graphs' input specs, with M and K symbolic."""
+    def structs(self, fixed_samples: bool = False) -> dict[str, list[jax.ShapeDtypeStruct]]:
+        """The graphs' input specs, with M and N symbolic, and K too unless `fixed_samples` (then
+        `num_samples`)."""
         import jax.numpy as jnp
 
         c, (h, w) = self.config, self.config.image_size
         m_dim, k_dim, n_dim = jax.export.symbolic_shape("M, K, N")
-        act = (k_dim, c.len_traj_pred, c.action_dim)
+        act = (self.num_samples if fixed_samples else k_dim, c.len_traj_pred, c.action_dim)
         frame, goals = jax.ShapeDtypeStruct((1, h, w, 3), jnp.uint8), jax.ShapeDtypeStruct((m_dim, h, w, 3), jnp.uint8)
         tokens = jax.ShapeDtypeStruct((1, c.num_frames, c.encoding_size), jnp.float32)
         mask = jax.ShapeDtypeStruct((m_dim,), jnp.bool_)
@@ -87,7 +89,7 @@ def max_errors(got: dict, want: dict) -> dict[str, float]:
             for graph in got for n, a, b in zip(GRAPH_IO[graph][1], got[graph], want[graph])}
 
 
-def export_model(checkpoint: str | Path, out: str | Path, fmt: str = "onnx", *, num_samples: int = 8,
+def export_model(checkpoint: str | Path, out: str | Path, fmt: str = "onnx", *, num_samples: int = NUM_SAMPLES,
                  num_inference_steps: int | None = None, overwrite: bool = False, tolerance: float = TOLERANCE,
                  log=print) -> dict:
     """Exports CHECKPOINT (ours, a training workdir, or one converted from nomad.pth) to OUT; returns the

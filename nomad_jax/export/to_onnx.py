@@ -2,7 +2,10 @@
 
 The sampler's denoising loop is unrolled into straight-line code: jax2onnx's `Loop` lowering of our
 `lax.scan` fails ONNX shape inference, and TensorRT handles straight-line graphs best anyway (the
-parameters are shared initialisers, so unrolling costs nodes, not weights). Depthwise convolutions are
+parameters are shared initialisers, so unrolling costs nodes, not weights). Its K samples are fixed at
+export (`--num-samples`): with K symbolic, jax2onnx computes every reshape's shape at run time, 1,261
+`Shape` nodes and their `Gather`/`Concat` chains that ONNX Runtime cannot fold (13,747 nodes after its
+optimisations against 9,190; docs/performance.md). Depthwise convolutions are
 exported as grouped `Conv` (what ONNX Runtime and TensorRT have kernels for) rather than the CPU-tuned
 shifted multiply-adds; the check against JAX covers that switch. jax2onnx pins an older
 orbax-checkpoint in its metadata but never imports it, so it is installed without its dependencies
@@ -50,7 +53,7 @@ def write(stage: Path, config, variables, specs, num_inference_steps, inputs, lo
            "tokens": lambda frames: tokens(params, frames),
            "goals": lambda tk, current, goal_frames, mask: goals(params, tk, current, goal_frames, mask),
            "undirected": lambda tk: undirected(params, tk)}
-    structs = specs.structs()
+    structs = specs.structs(fixed_samples=True)
     graphs = {name: (fn, GRAPH_IO[name], structs[name]) for name, fn in fns.items()}
     files = {}
     for name, (fn, (ins, outs), shapes) in graphs.items():
@@ -64,7 +67,7 @@ def write(stage: Path, config, variables, specs, num_inference_steps, inputs, lo
     from importlib.metadata import version
 
     return files, run_graphs(g, inputs), {
-        "opset": OPSET, "jax2onnx": version("jax2onnx"), "onnxruntime": version("onnxruntime"),
+        "opset": OPSET, "jax2onnx": version("jax2onnx"), "onnxruntime": version("onnxruntime"), "samples_fixed": True,
         "inputs": _describe(graphs)}
 
 

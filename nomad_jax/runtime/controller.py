@@ -14,6 +14,7 @@ from nomad_jax.config import check_positive
 log = logging.getLogger(__name__)
 
 WAYPOINT_INDEX = 2  # the reference deployment's `--waypoint`: the third predicted waypoint
+NUM_SAMPLES = 8  # the reference deployment's `num_samples`: trajectories sampled per tick
 MIN_WAYPOINT_M = 0.05  # a waypoint nearer than this says "turn in place", not "stop" (choose_waypoint)
 
 

@@ -132,6 +132,7 @@ class JaxGraphs:
     which makes kept tokens stale."""
 
     caches_frames = True
+    num_samples = None  # any K (an ONNX export's sampler has its K fixed)
 
     def __init__(self, config: ModelConfig, variables: dict, num_inference_steps: int | None = None):
         self._setup(config, num_steps(config, num_inference_steps), jax.device_put(variables),

@@ -5,6 +5,7 @@ Reads what `python -m nomad_jax.export --format onnx` writes (export.json: `noma
     DIR/encoder.onnx   obs uint8 (1, T, H, W, 3), goals uint8 (M, H, W, 3), goal_mask bool (M,)
                        -> context (M, D), distance (M,)
     DIR/sampler.onnx   context (1, D), init_noise (K, L, 2), step_noise (n, K, L, 2) -> actions (K, L, 2)
+                       [K fixed at export (`--num-samples`), or dynamic in an export made before]
     DIR/tokens.onnx    frames uint8 (N, H, W, 3) -> tokens (N, D), one observation token per frame
     DIR/goals.onnx     tokens (1, T, D), current uint8 (1, H, W, 3), goals (M, H, W, 3), goal_mask (M,)
                        -> context (M, D), distance (M,)   [the encoder from the context's tokens]
@@ -73,6 +74,8 @@ class OnnxGraphs:
             if got != (ins, outs):
                 raise ValueError(f"{path}: graph inputs/outputs {got}, expected {(ins, outs)}")
             self._sessions[name] = sess
+        k = self._sessions["sampler"].get_inputs()[1].shape[0]
+        self.num_samples = k if isinstance(k, int) else None  # the K the sampler draws (None: any)
 
     def frame_tokens(self, frames: np.ndarray) -> np.ndarray:
         """uint8 (N, H, W, 3) -> observation tokens (N, D)."""
@@ -101,6 +104,9 @@ class OnnxGraphs:
         return c, d
 
     def sample(self, context, init: np.ndarray, z: np.ndarray) -> np.ndarray:
+        if self.num_samples is not None and len(init) != self.num_samples:
+            raise ValueError(f"this export's sampler draws {self.num_samples} samples, not {len(init)} "
+                             f"(re-export with --num-samples {len(init)})")
         return self._sessions["sampler"].run(None, {"context": np.asarray(context, np.float32),
                                                     "init_noise": np.asarray(init, np.float32),
                                                     "step_noise": np.asarray(z, np.float32)})[0]

@@ -19,7 +19,7 @@ import numpy as np
 from nomad_jax.actions import normalized_to_positions, to_metres
 from nomad_jax.config import ModelConfig, Normalization
 from nomad_jax.data.preprocess import crop_and_resize
-from nomad_jax.runtime.controller import MIN_WAYPOINT_M, WAYPOINT_INDEX, choose_waypoint
+from nomad_jax.runtime.controller import MIN_WAYPOINT_M, NUM_SAMPLES, WAYPOINT_INDEX, choose_waypoint
 
 
 def check_frame(frame) -> np.ndarray:
@@ -100,12 +100,17 @@ class Policy:
     them (context queue, noise, units, sample choice) is the same NumPy code for both.
     """
 
-    def __init__(self, graphs, normalization: Normalization = Normalization(), *, num_samples: int = 8,
+    def __init__(self, graphs, normalization: Normalization = Normalization(), *, num_samples: int | None = None,
                  waypoint_index: int = WAYPOINT_INDEX, min_waypoint_m: float = MIN_WAYPOINT_M,
                  context_spacing_s: float | None = None, seed: int = 0, resample_noise: bool = True):
         self.graphs, self.config, self.norm = graphs, graphs.config, normalization
+        fixed = graphs.num_samples  # an ONNX export's K, or None: any
+        num_samples = (fixed or NUM_SAMPLES) if num_samples is None else num_samples
         if not (isinstance(num_samples, int) and num_samples >= 1):
             raise ValueError(f"num_samples must be an integer >= 1, got {num_samples!r}")
+        if fixed is not None and num_samples != fixed:
+            raise ValueError(f"num_samples={num_samples}, but this export's sampler draws {fixed} samples "
+                             f"(re-export with --num-samples {num_samples})")
         if not (isinstance(waypoint_index, int) and 0 <= waypoint_index < self.config.len_traj_pred):
             raise ValueError(f"waypoint_index must be in 0 ... {self.config.len_traj_pred - 1} (the model predicts "
                              f"{self.config.len_traj_pred} waypoints), got {waypoint_index!r}")

@@ -146,6 +146,8 @@ def compile_train_step(cfg: TrainConfig, mesh, shardings: TrainState, state: Tra
     key = (Objective.of(cfg), cfg.weight_decay, cfg.clip_norm, cfg.ema_power, cfg.ema_max_decay, mesh, treedef,
            tuple(leaves))
     if key not in _COMPILED:
-        _COMPILED[key] = make_train_step(cfg, mesh, shardings).lower(state, batch, jnp.float32(0)).compile()
+        lowered = make_train_step(cfg, mesh, shardings).lower(state, batch, jnp.float32(0))
+        release_freed_memory()  # the tracer's garbage (~90 MB for `nomad`), else resident under the compile's peak
+        _COMPILED[key] = lowered.compile()
         release_freed_memory()  # the compiler's freed heap, else resident under the step's buffers
     return _COMPILED[key]
