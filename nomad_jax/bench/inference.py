@@ -110,7 +110,8 @@ def current_export(directory: Path) -> bool:
 
     path = directory / "export.json"
     meta = json.loads(path.read_text()) if path.is_file() else {}
-    return set(meta.get("graphs", {}).get("onnx", {})) == set(GRAPH_IO) and meta.get("samples_fixed", False)
+    k = meta.get("inputs", {}).get("sampler", {}).get("init_noise", ["K"])[0]  # the recorded shape: "8" or "K"
+    return set(meta.get("graphs", {}).get("onnx", {})) == set(GRAPH_IO) and k.isdigit()
 
 
 def main(argv=None) -> None:

@@ -67,7 +67,7 @@ def write(stage: Path, config, variables, specs, num_inference_steps, inputs, lo
     from importlib.metadata import version
 
     return files, run_graphs(g, inputs), {
-        "opset": OPSET, "jax2onnx": version("jax2onnx"), "onnxruntime": version("onnxruntime"), "samples_fixed": True,
+        "opset": OPSET, "jax2onnx": version("jax2onnx"), "onnxruntime": version("onnxruntime"),
         "inputs": _describe(graphs)}
 
 
