@@ -29,6 +29,13 @@ def positive_float(text: str) -> float:
     return v
 
 
+def non_negative_float(text: str) -> float:
+    v = float(text)
+    if not (math.isfinite(v) and v >= 0):
+        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
+    return v
+
+
 def parse_overrides(items: list[str]) -> dict:
     """["lr=3e-4", "data.datasets=('a',)"] -> {"lr": 3e-4, ...}: values as Python literals, else strings."""
     over = {}

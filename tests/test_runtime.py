@@ -170,6 +170,12 @@ def test_noise_held_for_an_episode_gives_the_same_samples_for_the_same_view(tiny
 
     a, b = two_ticks()
     assert not np.allclose(a, b)
+    p.reset(episode=7)  # an episode's seed: the same draws whatever was drawn before
+    p.observe(frame)
+    first = p.explore().trajectories
+    p.reset(episode=7)
+    p.observe(frame)
+    np.testing.assert_array_equal(p.explore().trajectories, first)
     try:
         p.resample_noise = False
         c, d = two_ticks()
@@ -178,6 +184,56 @@ def test_noise_held_for_an_episode_gives_the_same_samples_for_the_same_view(tiny
         assert not np.allclose(c, e)
     finally:
         p.resample_noise = True
+
+
+def test_guided_samples_weigh_the_goal_shown_and_hidden_chains(tiny_model):
+    """Classifier-free guidance (`JaxGraphs.sample_guided`): at guidance 1 the goal-shown chain, at 0 the
+    goal-hidden one, at 2 the chain whose every step takes eps_hidden + 2 (eps_shown - eps_hidden) from
+    the model's `predict_noise`; a policy guides toward a subgoal with its frames' hidden context, and
+    graphs without a guided sampler (an export) refuse guidance at construction."""
+    import jax
+    import jax.numpy as jnp
+
+    from nomad_jax.diffusion import DDPM
+    from nomad_jax.models.nomad import NoMaD
+    from nomad_jax.runtime.graphs import JaxGraphs
+
+    cfg, v = tiny_model
+    g, rng = JaxGraphs(cfg, v), np.random.default_rng(0)
+    shown, hidden = (jnp.asarray(rng.standard_normal((1, cfg.encoding_size)), jnp.float32) for _ in range(2))
+    k = 3
+    init = rng.standard_normal((k, cfg.len_traj_pred, 2)).astype(np.float32)
+    z = rng.standard_normal((g.num_steps,) + init.shape).astype(np.float32)
+    np.testing.assert_allclose(g.sample_guided(shown, hidden, 1.0, init, z), g.sample(shown, init, z), atol=1e-5)
+    np.testing.assert_allclose(g.sample_guided(shown, hidden, 0.0, init, z), g.sample(hidden, init, z), atol=1e-5)
+    model = NoMaD(cfg)
+
+    def eps(x, t):
+        e_s, e_h = (model.apply(v, x, jnp.broadcast_to(t, (k,)), jnp.broadcast_to(c, (k, c.shape[1])),
+                                method=NoMaD.predict_noise) for c in (shown, hidden))
+        return e_h + 2.0 * (e_s - e_h)
+
+    want = jax.jit(lambda i, s: DDPM(cfg.num_diffusion_iters).sample(eps, i, s))(init, z)
+    np.testing.assert_allclose(g.sample_guided(shown, hidden, 2.0, init, z), want, atol=1e-5)
+    assert not np.allclose(want, g.sample(shown, init, z), atol=1e-3)  # guidance changes the samples
+
+    policy, calls = Policy(JaxGraphs(cfg, v), num_samples=k, seed=1, guidance=2.0), []
+    sample_guided = policy.graphs.sample_guided
+    policy.graphs.sample_guided = lambda *a: (calls.append(a), sample_guided(*a))[1]
+    goals = [rng.integers(0, 255, (120, 160, 3), np.uint8) for _ in range(2)]
+    out = policy.navigate(goals, rng.integers(0, 255, (120, 160, 3), np.uint8), subgoal=1)
+    (got_shown, got_hidden, w, _, _), = calls
+    c, _ = policy.distances(goals)
+    tokens = policy.graphs.frame_tokens(policy.queue.frames())[None]
+    np.testing.assert_allclose(got_shown, c[1:2], atol=1e-6)
+    np.testing.assert_allclose(got_hidden, policy.graphs.undirected_context(tokens), atol=1e-5)
+    assert w == 2.0 and out.trajectories.shape == (k, cfg.len_traj_pred, 2)
+    no_guide = JaxGraphs(cfg, v)
+    no_guide.guides = False
+    with pytest.raises(ValueError, match="guidance=2.0 needs the guided sampler"):
+        Policy(no_guide, guidance=2.0)
+    with pytest.raises(ValueError, match="guidance must be a finite number"):
+        Policy(g, guidance=float("nan"))
 
 
 def test_each_camera_frame_is_encoded_once_and_ticks_match_the_whole_encoder(tiny_model):
@@ -423,7 +479,7 @@ def test_a_whole_route_runs_through_one_encoder_shape(tiny_model, tmp_path):
     ep = rep["episodes"][0]
     assert rep["deployment"] == {"radius": 1, "close_threshold": None, "subgoal_ahead": 2, "detect_threshold": 4.0,
                                  "goal_hold": 0, "revisit": 0, "stop_at_goal": False, "localize": "model",
-                                 "resample_noise": True,
+                                 "seed": 0, "resample_noise": True, "guidance": 1.0,
                                  "recovery": False, "orient": False}  # what the numbers were driven with
     h, w = cfg.image_size
     assert ep["ticks"] > 3 and len(rec.shapes) == ep["ticks"]

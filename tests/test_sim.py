@@ -126,6 +126,20 @@ def test_a_goal_reached_on_the_budgets_last_step_counts():
     assert not short["success"] and short["ticks"] == needed["ticks"] - 1
 
 
+def test_an_episode_replays_alone_with_its_own_draws():
+    """A policy's random draws in an episode come from its seed and the episode's (`Task.seed`), not from
+    what the episodes before it drew: episode 1 run alone is episode 1 of the benchmark, tick for tick."""
+    from nomad_jax.sim.benchmark import benchmark_spec, run_benchmark, run_episode
+    from nomad_jax.sim.policies import builtin_policy
+
+    both = run_benchmark("exploration-tiny", builtin_policy("random"), progress=False)["episodes"]
+    alone = run_episode(benchmark_spec("exploration-tiny"), 1, builtin_policy("random"))
+    keys = ("ticks", "path_length_m", "collisions", "nearest_to_goal_m")
+    assert [alone[k] for k in keys] == [both[1][k] for k in keys]
+    other = run_episode(benchmark_spec("exploration-tiny"), 1, builtin_policy("random", seed=1))
+    assert [other[k] for k in keys] != [alone[k] for k in keys]  # the policy's seed still matters
+
+
 def test_start_heading_off_says_whether_a_start_faces_its_route():
     from nomad_jax.sim.benchmark import start_heading_off_deg
     from nomad_jax.sim.layout import make_layout

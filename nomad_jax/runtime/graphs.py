@@ -76,6 +76,30 @@ def sampler_fn(config: ModelConfig, num_inference_steps: int | None = None, unro
     return sample
 
 
+def guided_sampler_fn(config: ModelConfig, num_inference_steps: int | None = None) -> Callable:
+    """(params, shown (1, D), hidden (1, D), guidance (), init_noise (K, L, 2), step_noise) -> x_0 under
+    classifier-free guidance: each step's noise estimate is eps_hidden + guidance * (eps_shown - eps_hidden),
+    from the goal-shown and goal-hidden contexts of one observation (goal masking trains both). guidance 1
+    is `sampler_fn` on `shown`; above 1 the samples follow the goal more than the data's average does."""
+    model, ddpm = NoMaD(config), DDPM(config.num_diffusion_iters)
+    ts = ddpm.timesteps(num_inference_steps)
+
+    def sample(params, shown, hidden, guidance, init_noise, step_noise):
+        n, k = len(ts), init_noise.shape[0]
+        both = jnp.concatenate([shown, hidden])
+        films = model.apply(params, jnp.asarray(np.tile(ts, 2)), jnp.repeat(both, n, axis=0), method=NoMaD.noise_film)
+        films = tuple(b.reshape(2, n, -1).swapaxes(0, 1) for b in films)  # (n, 2, C): step, then context
+
+        def eps(x, t, f):  # one U-Net pass over both halves: 2K rows
+            e = model.apply(params, jnp.concatenate([x, x]), tuple(jnp.repeat(b, k, axis=0) for b in f),
+                            method=NoMaD.predict_noise_with_film)
+            return e[k:] + guidance * (e[:k] - e[k:])
+
+        return ddpm.sample(eps, init_noise, step_noise, num_inference_steps=num_inference_steps, step_inputs=films)
+
+    return sample
+
+
 def num_steps(config: ModelConfig, num_inference_steps: int | None = None) -> int:
     return len(DDPM(config.num_diffusion_iters).timesteps(num_inference_steps))
 
@@ -119,6 +143,12 @@ def model_graphs(config: ModelConfig, num_inference_steps: int | None = None) ->
 
 
 @functools.lru_cache(maxsize=16)
+def model_guided_sampler(config: ModelConfig, num_inference_steps: int | None = None) -> Callable:
+    """`jax.jit` of `guided_sampler_fn`, shared like `model_graphs`."""
+    return jax.jit(guided_sampler_fn(config, num_inference_steps), compiler_options=sampler_compiler_options())
+
+
+@functools.lru_cache(maxsize=16)
 def model_token_graphs(config: ModelConfig) -> tuple[Callable, Callable, Callable]:
     """`jax.jit` of `token_fns`, shared like `model_graphs`."""
     return tuple(jax.jit(f) for f in token_fns(config))
@@ -133,11 +163,13 @@ class JaxGraphs:
 
     caches_frames = True
     num_samples = None  # any K (an ONNX export's sampler has its K fixed)
+    guides = True  # has `sample_guided` (classifier-free guidance)
 
     def __init__(self, config: ModelConfig, variables: dict, num_inference_steps: int | None = None):
         self._setup(config, num_steps(config, num_inference_steps), jax.device_put(variables),
                     model_graphs(config, num_inference_steps))
         self._tokens, self._goals_from_tokens, self._undirected_from_tokens = model_token_graphs(config)
+        self._guided = model_guided_sampler(config, num_inference_steps)
 
     def _setup(self, config: ModelConfig, n_steps: int, params, graphs: tuple[Callable, Callable, Callable]) -> None:
         self.config, self.num_steps, self.params = config, n_steps, params
@@ -174,6 +206,11 @@ class JaxGraphs:
     def sample(self, context, init: np.ndarray, z: np.ndarray) -> np.ndarray:
         return np.asarray(self._sample(self.params, context, init, z))
 
+    def sample_guided(self, shown, hidden, guidance: float, init: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """`sample` under classifier-free guidance (`guided_sampler_fn`): contexts (1, D) with the goal
+        shown and hidden."""
+        return np.asarray(self._guided(self.params, shown, hidden, np.float32(guidance), init, z))
+
     def explore(self, obs: np.ndarray, init: np.ndarray, z: np.ndarray) -> np.ndarray:
         """The goal-hidden context (the goal encoder skipped), then K samples from it."""
         return np.asarray(self._explore(self.params, obs, init, z))
@@ -183,6 +220,7 @@ class StableHLOGraphs(JaxGraphs):
     """The graphs of a `--format stablehlo` export (`jax.export` modules, weights inside), on JAX."""
 
     caches_frames = False  # the export holds the whole encoder only
+    guides = False
 
     def __init__(self, directory, meta: dict):
         from pathlib import Path

@@ -37,6 +37,7 @@ class OnnxGraphs:
     sampler, and the token graphs where the export has them: then `caches_frames`)."""
 
     weights_version = 0  # an export's weights never change
+    guides = False  # no guided sampler graph (`JaxGraphs.sample_guided`)
 
     def __init__(self, directory: str | Path, providers: list[str] | None = None, meta: dict | None = None):
         try:

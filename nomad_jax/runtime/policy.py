@@ -102,7 +102,8 @@ class Policy:
 
     def __init__(self, graphs, normalization: Normalization = Normalization(), *, num_samples: int | None = None,
                  waypoint_index: int = WAYPOINT_INDEX, min_waypoint_m: float = MIN_WAYPOINT_M,
-                 context_spacing_s: float | None = None, seed: int = 0, resample_noise: bool = True):
+                 context_spacing_s: float | None = None, seed: int = 0, resample_noise: bool = True,
+                 guidance: float = 1.0):
         self.graphs, self.config, self.norm = graphs, graphs.config, normalization
         fixed = graphs.num_samples  # an ONNX export's K, or None: any
         num_samples = (fixed or NUM_SAMPLES) if num_samples is None else num_samples
@@ -119,10 +120,18 @@ class Policy:
         spacing = normalization.context_spacing_s if context_spacing_s is None else context_spacing_s
         if not (isinstance(spacing, (int, float)) and np.isfinite(spacing) and spacing > 0):
             raise ValueError(f"context_spacing_s must be a finite number of seconds > 0, got {spacing!r}")
+        if not (isinstance(guidance, (int, float)) and np.isfinite(guidance) and guidance >= 0):
+            raise ValueError(f"guidance must be a finite number >= 0 (1: none), got {guidance!r}")
+        if guidance != 1 and not getattr(graphs, "guides", False):
+            raise ValueError(f"guidance={guidance} needs the guided sampler of a checkpoint run on JAX; an "
+                             "export's sampler has none (use guidance 1)")
+        # Classifier-free guidance of goal-conditioned samples (`JaxGraphs.sample_guided`): 1 samples from
+        # the goal-shown context alone (the reference); above 1 the goal's pull is amplified.
+        self.guidance = float(guidance)
         self.k, self.waypoint_index, self.min_waypoint = num_samples, waypoint_index, float(min_waypoint_m)
         self.queue = ContextQueue(self.config.num_frames, spacing, self.config.image_size)
         self.n_steps = graphs.num_steps
-        self.rng, self._t = np.random.default_rng(seed), 0.0
+        self.seed, self.rng, self._t = seed, np.random.default_rng(seed), 0.0
         # True: fresh diffusion noise every tick (the reference). False: one draw per episode (`reset`), so
         # from tick to tick the samples change only with what the robot sees and the chosen one does not
         # jump between modes (turn left / turn right) on the draw alone.
@@ -167,7 +176,11 @@ class Policy:
         return cls.from_variables(config, variables, norm, num_inference_steps=num_inference_steps, **kw)
 
     # -- context ----------------------------------------------------------------------------------
-    def reset(self) -> None:
+    def reset(self, episode: int | None = None) -> None:
+        """A new episode: the context emptied. `episode`: its seed; the noise then comes from (`seed`,
+        `episode`), so an episode's draws do not depend on how many ticks the episodes before it took."""
+        if episode is not None:
+            self.rng = np.random.default_rng([self.seed, episode])
         self.queue.reset()
         self._t = 0.0
         self._held_noise = None
@@ -272,5 +285,10 @@ class Policy:
         if not 0 <= subgoal < len(distances):
             raise ValueError(f"subgoal {subgoal} is not one of the {len(distances)} goal candidates (0 ... "
                              f"{len(distances) - 1})")
-        out = self.graphs.sample(contexts[subgoal:subgoal + 1], *self._noise())
+        shown = contexts[subgoal:subgoal + 1]
+        if self.guidance == 1:
+            out = self.graphs.sample(shown, *self._noise())
+        else:  # the goal-hidden context of the same frames (their tokens are kept: no encoder pass)
+            hidden = self.graphs.undirected_context(self._context_tokens())
+            out = self.graphs.sample_guided(shown, hidden, self.guidance, *self._noise())
         return self._output(out, distances=distances, subgoal=subgoal)

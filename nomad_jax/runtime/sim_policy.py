@@ -70,7 +70,9 @@ class NoMaDSimPolicy:
         return {"radius": self.radius, "close_threshold": self.close, "subgoal_ahead": self.ahead,
                 "detect_threshold": self.detect, "goal_hold": self.goal_hold, "revisit": self.revisit,
                 "stop_at_goal": self.stop_at_goal, "localize": self.localize,
-                "resample_noise": self.policy.resample_noise, "recovery": self.recovery is not None,
+                "seed": self.policy.seed, "resample_noise": self.policy.resample_noise,
+                "guidance": self.policy.guidance,
+                "recovery": self.recovery is not None,
                 "orient": self.scan is not None}
 
     def _navigator(self, num_nodes: int) -> TopoNavigator:
@@ -81,15 +83,16 @@ class NoMaDSimPolicy:
                         close_threshold=self.close, goal_hold=self.goal_hold)
 
     @classmethod
-    def from_checkpoint(cls, path, resample_noise: bool = True, **kw) -> "NoMaDSimPolicy":
-        """`resample_noise` is the policy's own (`Policy.resample_noise`); `kw` the deployment's settings."""
-        return cls(Policy.from_checkpoint(path, resample_noise=resample_noise), **kw)
+    def from_checkpoint(cls, path, resample_noise: bool = True, guidance: float = 1.0, seed: int = 0,
+                        **kw) -> "NoMaDSimPolicy":
+        """`resample_noise`, `guidance` and `seed` are the policy's own (`Policy`); `kw` the deployment's."""
+        return cls(Policy.from_checkpoint(path, resample_noise=resample_noise, guidance=guidance, seed=seed), **kw)
 
     def reset(self, task) -> None:
         if self.localize == "oracle" and task.map_images and task.map_xy is None:
             raise ValueError("localize='oracle' needs the task's map node positions (Task.map_xy)")
         self.task, self.tick, self.localised_node = task, 0, None
-        self.policy.reset()
+        self.policy.reset(episode=task.seed)
         if self.recovery is not None:
             self.recovery.reset()
         if self.scan is not None:

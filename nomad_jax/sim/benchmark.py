@@ -7,7 +7,8 @@
   `success_radius` of the goal before the budget ends. SPL = success * shortest / max(shortest, driven).
 - exploration: the robot starts in an unseen floor and must find the place shown by a goal image (in
   another room) within the budget; success when it comes within `success_radius` (the given detector).
-Episodes, seeds and budgets are fixed per benchmark. `--worlds B` runs the same benchmark in block B of
+Episodes, seeds and budgets are fixed per benchmark; a policy draws each episode's random numbers from
+its own `--seed` and the episode's world seed (`Task.seed`), so an episode replays alone. `--worlds B` runs the same benchmark in block B of
 unseen worlds (block 0, the default, is the fixed one; each block holds `WORLD_BLOCK` world seeds, all
 disjoint from the training worlds and from the other blocks), so results can be checked on worlds nothing
 was tuned on. Writes DIR/report.json and DIR/episode_XXX.png.
@@ -25,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from nomad_jax.cli import positive_float, positive_int
+from nomad_jax.cli import non_negative_float, non_negative_int, positive_float, positive_int
 from nomad_jax.runtime.sim_policy import LOCALIZERS, NoMaDSimPolicy  # the robot runtime's policy
 from nomad_jax.sim import TEST_SEEDS
 from nomad_jax.sim.layout import make_layout
@@ -120,7 +121,7 @@ def make_task(spec: BenchmarkSpec, world: World, planner: Planner, start: Pose, 
         map_images, map_poses, budget = [], [], spec.budget_ticks
         goal_image = world.render_at(Pose(float(goal[0]), float(goal[1]), yaw))
     task = Task(spec.kind, goal_image, map_images, world.dt, world.layout, np.asarray(goal),
-                np.array([p.xy for p in map_poses]) if map_poses else None)
+                np.array([p.xy for p in map_poses]) if map_poses else None, seed=ws)
     return task, map_poses, budget
 
 
@@ -228,7 +229,7 @@ def run_benchmark(name: str, policy, out_dir: str | Path | None = None, episodes
 def load_policy(name: str, seed: int = 0, localize: str = "model", **deployment):
     """A built-in policy, or a checkpoint's through the robot runtime; `deployment`: `NoMaDSimPolicy`'s
     navigation and exploration settings (radius, close_threshold, subgoal_ahead, detect_threshold,
-    goal_hold, revisit, stop_at_goal, resample_noise, recovery, orient), for a checkpoint only."""
+    goal_hold, revisit, stop_at_goal, resample_noise, guidance, recovery, orient), for a checkpoint only."""
     try:
         policy = builtin_policy(name, seed)
     except KeyError:
@@ -241,7 +242,7 @@ def load_policy(name: str, seed: int = 0, localize: str = "model", **deployment)
         return policy
     if not Path(name).exists():
         raise FileNotFoundError(f"--policy {name!r} is neither 'expert', 'oracle', 'random' nor a checkpoint directory")
-    return NoMaDSimPolicy.from_checkpoint(name, localize=localize, **deployment)
+    return NoMaDSimPolicy.from_checkpoint(name, localize=localize, seed=seed, **deployment)
 
 
 def threshold_or_off(text: str) -> float | None:
@@ -257,6 +258,9 @@ def main(argv=None) -> int:
     ap.add_argument("--episodes", type=positive_int, help="override the episode count (numbers then not comparable)")
     ap.add_argument("--worlds", type=int, default=0, choices=range(WORLD_BLOCKS), metavar="BLOCK",
                     help=f"block of unseen worlds, 0 ... {WORLD_BLOCKS - 1} (0: the fixed benchmark worlds)")
+    ap.add_argument("--seed", type=non_negative_int, default=0,
+                    help="the policy's seed (0): a checkpoint's diffusion noise, the random walk's turns; each "
+                         "episode draws from it and the episode's world seed")
     ap.add_argument("--localize", choices=LOCALIZERS, default="model",
                     help="a checkpoint's navigation: 'oracle' localises from the true position (a diagnostic: "
                          "only the action head is the model's)")
@@ -281,6 +285,9 @@ def main(argv=None) -> int:
     nav.add_argument("--orient", choices=("on", "off"),
                      help="navigation: turn once in place at the start, then face the heading that sees the "
                           "subgoal closest (runtime.orient; off)")
+    nav.add_argument("--guidance", type=non_negative_float, metavar="W",
+                     help="classifier-free guidance of goal-conditioned samples: eps_hidden + W (eps_shown - "
+                          "eps_hidden) (1, the default: none, as the reference)")
     nav.add_argument("--episode-noise", action="store_true",
                      help="draw the diffusion noise once per episode, not every tick (Policy.resample_noise)")
     args = ap.parse_args(argv)
@@ -290,11 +297,12 @@ def main(argv=None) -> int:
                                     ("goal_hold", args.goal_hold), ("revisit", args.revisit),
                                     ("stop_at_goal", None if args.stop_at_goal is None else args.stop_at_goal == "on"),
                                     ("resample_noise", False if args.episode_noise else None),
+                                    ("guidance", args.guidance),
                                     ("recovery", None if args.recovery is None else args.recovery == "on"),
                                     ("orient", None if args.orient is None else args.orient == "on"))
                   if v is not None}
     try:
-        policy = load_policy(args.policy, localize=args.localize, **deployment)
+        policy = load_policy(args.policy, seed=args.seed, localize=args.localize, **deployment)
         if Path(args.policy).exists():
             from nomad_jax.artifacts import check_output
 

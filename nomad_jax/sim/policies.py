@@ -31,6 +31,10 @@ class Task:
     layout: Layout | None = None
     goal_xy: np.ndarray | None = None
     map_xy: np.ndarray | None = None  # navigation: (N, 2) m, world frame: where each map node was taken
+    # The episode's own seed (the benchmarks: its world's): a policy that draws random numbers draws an
+    # episode's from its own seed and this one, so each episode replays alone and two policies compared
+    # on a benchmark meet the same draws episode by episode, whatever the episodes before them did.
+    seed: int = 0
 
 
 class Policy(Protocol):
@@ -89,9 +93,10 @@ class RandomWalkPolicy:
     """Drives straight at a random speed and turns by a random amount every couple of seconds."""
 
     def __init__(self, seed: int = 0, max_v: float = 0.4):
-        self.rng, self.max_v = np.random.default_rng(seed), max_v
+        self.seed, self.max_v = seed, max_v
 
     def reset(self, task: Task) -> None:
+        self.rng = np.random.default_rng([self.seed, task.seed])
         self.left, self.cmd = 0, (0.0, 0.0)
 
     def act(self, frame, pose: Pose) -> tuple[float, float]:
