@@ -8,10 +8,10 @@
 - exploration: the robot starts in an unseen floor and must find the place shown by a goal image (in
   another room) within the budget; success when it comes within `success_radius` (the given detector).
 Episodes, seeds and budgets are fixed per benchmark; a policy draws each episode's random numbers from
-its own `--seed` and the episode's world seed (`Task.seed`), so an episode replays alone. `--worlds B` runs the same benchmark in block B of
-unseen worlds (block 0, the default, is the fixed one; each block holds `WORLD_BLOCK` world seeds, all
-disjoint from the training worlds and from the other blocks), so results can be checked on worlds nothing
-was tuned on. Writes DIR/report.json and DIR/episode_XXX.png.
+its own `--seed` and the episode's world seed (`Task.seed`), so an episode replays alone. `--worlds B`
+runs the same benchmark in block B of unseen worlds (block 0, the default, is the fixed one; each block
+holds `WORLD_BLOCK` world seeds, all disjoint from the training worlds and from the other blocks), so
+results can be checked on worlds nothing was tuned on. Writes DIR/report.json and DIR/episode_XXX.png.
 """
 
 from __future__ import annotations
