@@ -93,7 +93,7 @@ class RandomWalkPolicy:
     """Drives straight at a random speed and turns by a random amount every couple of seconds."""
 
     def __init__(self, seed: int = 0, max_v: float = 0.4):
-        self.seed, self.max_v = seed, max_v
+        self.seed, self.max_v, self.rng = seed, max_v, np.random.default_rng(seed)
 
     def reset(self, task: Task) -> None:
         self.rng = np.random.default_rng([self.seed, task.seed])
