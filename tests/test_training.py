@@ -155,6 +155,37 @@ def test_freed_heap_goes_back_to_the_os_after_a_compile():
     libc.free(keep)
 
 
+def test_the_compiled_step_is_the_one_program_step():
+    """`compile_train_step` runs the gradients and the update as two programs (for the compiler's peak
+    memory): two steps of it give `train_step`'s losses, parameters, EMA, optimizer state and key."""
+    import jax
+    import jax.numpy as jnp
+
+    from nomad_jax.training.batches import synthetic_batch
+    from nomad_jax.training.mesh import batch_sharding, make_mesh
+    from nomad_jax.training.state import create_state, make_optimizer
+    from nomad_jax.training.step import Objective, compile_train_step, train_step
+
+    cfg = get_train_config("tiny")
+    mesh = make_mesh()
+    state, shardings = create_state(cfg, mesh)
+    batch = jax.device_put(synthetic_batch(cfg, cfg.batch_size), batch_sharding(mesh))
+    objective, tx = Objective.of(cfg), make_optimizer(cfg)
+    one = jax.jit(lambda st, b, lr: train_step(st, b, lr, objective, tx, cfg.ema_power, cfg.ema_max_decay))
+    two = compile_train_step(cfg, mesh, shardings, state, batch)
+    a = b = state
+    for lr in (1e-3, 5e-4):
+        a, ma = one(a, batch, jnp.float32(lr))
+        b, mb = two(b, batch, jnp.float32(lr))
+        assert set(ma) == set(mb)
+        for k in ma:
+            np.testing.assert_allclose(float(mb[k]), float(ma[k]), rtol=1e-6 if k == "grad_norm" else 0, err_msg=k)
+    assert int(b.step) == int(a.step) == 2
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=1e-6, atol=1e-7)
+    assert two.flops() > 0 and two.temp_bytes() > 0
+
+
 def test_batches_go_to_the_devices_two_ahead_in_order():
     """The loop's batches: each host batch placed once, in order, two on the devices while a step runs
     (its own and the next)."""

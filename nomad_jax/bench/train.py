@@ -41,8 +41,7 @@ def _measure(args, batch_size: int) -> dict:
     t = time.perf_counter()
     compiled = compile_train_step(cfg, mesh, shardings, state, batch)
     compile_s = time.perf_counter() - t
-    cost, mem = compiled.cost_analysis(), compiled.memory_analysis()
-    flops = (cost[0] if isinstance(cost, (list, tuple)) else cost or {}).get("flops")
+    flops, temp = compiled.flops(), compiled.temp_bytes()
     state, m = compiled(state, batch, lr)
     jax.block_until_ready(m)
     t = time.perf_counter()
@@ -55,7 +54,7 @@ def _measure(args, batch_size: int) -> dict:
     tflops = flops / (dt / args.steps) / 1e12 if flops else None
     return {"batch_size": batch_size, "compute_dtype": dtype, "samples_per_s": round(args.steps * batch_size / dt, 2),
             "step_s": round(dt / args.steps, 4), "compile_s": round(compile_s, 1),
-            "xla_temp_mb": round(mem.temp_size_in_bytes / 2**20, 1) if mem is not None else None,
+            "xla_temp_mb": round(temp / 2**20, 1) if temp is not None else None,
             "xla_gflop_per_step": round(flops / 1e9, 1) if flops else None,
             "achieved_tflops": round(tflops, 3) if tflops else None, "peak_tflops": peak,
             "fraction_of_peak": round(tflops / peak, 4) if tflops and peak else None, "device_kind": kind}

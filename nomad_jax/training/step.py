@@ -100,54 +100,105 @@ def compute_dtype(cfg: TrainConfig) -> str:
     return "float32" if cpu else "bfloat16"
 
 
-def train_step(state: TrainState, batch: dict, lr: jax.Array, objective: Objective, tx, ema_power: float = 0.75,
-               ema_max_decay: float = 0.9999, draws: dict | None = None) -> tuple[TrainState, dict]:
-    """One AdamW + EMA step. `draws` ({goal_mask, noise, timesteps}) replaces the step's own random
-    draws, for replaying another implementation's."""
-    rng = jax.random.wrap_key_data(state.rng)
-    rng, step_rng = jax.random.split(rng)
-    step_rng = jax.random.fold_in(step_rng, state.step)
+def _step_keys(state: TrainState) -> tuple[jax.Array, jax.Array]:
+    """(the state's next key data, this step's key): the same split wherever a step part needs it."""
+    rng, step_rng = jax.random.split(jax.random.wrap_key_data(state.rng))
+    return jax.random.key_data(rng), jax.random.fold_in(step_rng, state.step)
+
+
+def gradients(state: TrainState, batch: dict, objective: Objective, draws: dict | None = None) -> tuple[dict, dict]:
+    """(the loss's gradients w.r.t. `state.params`, the step's losses). `draws` ({goal_mask, noise,
+    timesteps}) replaces the step's own random draws, for replaying another implementation's."""
+    _, step_rng = _step_keys(state)
 
     def loss_fn(params):
         out = objective(params, batch, step_rng, **(draws or {}))
         return out["loss"], out
 
     grads, metrics = jax.grad(loss_fn, has_aux=True)(state.params)
-    metrics = {k: v for k, v in metrics.items() if k != "dist_sq"}
+    return grads, {k: v for k, v in metrics.items() if k != "dist_sq"}
+
+
+def apply_gradients(state: TrainState, grads: dict, lr: jax.Array, tx, ema_power: float = 0.75,
+                    ema_max_decay: float = 0.9999) -> tuple[TrainState, jax.Array]:
+    """One AdamW + EMA update of `state` by `grads` -> (the next state, the gradients' global norm)."""
     updates, opt_state = tx.update(grads, state.opt_state, state.params)
     updates = jax.tree.map(lambda u: -lr * u, updates)
     params = optax.apply_updates(state.params, updates)
     ema = ema_update(state.ema_params, params, ema_decay(state.step, ema_power, ema_max_decay))
-    metrics = {**metrics, "grad_norm": optax.global_norm(grads)}
-    return TrainState(state.step + 1, params, ema, opt_state, jax.random.key_data(rng)), metrics
+    rng, _ = _step_keys(state)
+    return TrainState(state.step + 1, params, ema, opt_state, rng), optax.global_norm(grads)
 
 
-def make_train_step(cfg: TrainConfig, mesh, shardings: TrainState):
-    """The jitted, sharded step `(state, global batch, lr) -> (state, metrics)`, state donated."""
-    objective, tx = Objective.of(cfg), make_optimizer(cfg)
+def train_step(state: TrainState, batch: dict, lr: jax.Array, objective: Objective, tx, ema_power: float = 0.75,
+               ema_max_decay: float = 0.9999, draws: dict | None = None) -> tuple[TrainState, dict]:
+    """One AdamW + EMA step, `gradients` then `apply_gradients` (as one function; the compiled step runs
+    them as two programs)."""
+    grads, metrics = gradients(state, batch, objective, draws)
+    state, grad_norm = apply_gradients(state, grads, lr, tx, ema_power, ema_max_decay)
+    return state, {**metrics, "grad_norm": grad_norm}
 
-    def step(state, batch, lr):
-        return train_step(state, batch, lr, objective, tx, cfg.ema_power, cfg.ema_max_decay)
 
-    return jax.jit(step, donate_argnums=0, in_shardings=(shardings, batch_sharding(mesh), replicated(mesh)),
-                   out_shardings=(shardings, replicated(mesh)))
+@dataclasses.dataclass(frozen=True)
+class CompiledTrainStep:
+    """`(state, global batch, lr) -> (state, metrics)` as two compiled programs, the gradients and then the
+    update (state donated). Compiled apart, the compiler's peak host memory is the larger program's, not
+    both together (`nomad` at batch 32 on CPU: ~2.25 against ~2.8 GB, docs/performance.md); the losses
+    are the one-program step's to the bit, the gradient norm to float32 rounding (its sum's order)."""
+
+    grads: jax.stages.Compiled
+    update: jax.stages.Compiled
+
+    def __call__(self, state: TrainState, batch: dict, lr: jax.Array) -> tuple[TrainState, dict]:
+        grads, metrics = self.grads(state, batch)
+        state, grad_norm = self.update(state, grads, lr)
+        return state, {**metrics, "grad_norm": grad_norm}
+
+    def flops(self) -> float | None:
+        """XLA's FLOP count of one step (both programs), None where the backend gives none."""
+        total = 0.0
+        for program in (self.grads, self.update):
+            cost = program.cost_analysis()
+            cost = (cost[0] if isinstance(cost, (list, tuple)) else cost) or {}
+            if cost.get("flops") is None:
+                return None
+            total += cost["flops"]
+        return total
+
+    def temp_bytes(self) -> int | None:
+        """XLA's temporary memory of the step: the larger program's (they run one after the other)."""
+        mems = [program.memory_analysis() for program in (self.grads, self.update)]
+        return None if any(m is None for m in mems) else max(m.temp_size_in_bytes for m in mems)
+
+
+def _compile(fn, *args):
+    lowered = fn.lower(*args)
+    release_freed_memory()  # the tracer's garbage (~90 MB for `nomad`), else resident under the compile's peak
+    compiled = lowered.compile()
+    release_freed_memory()  # the compiler's freed heap, else resident under the step's buffers
+    return compiled
 
 
 _COMPILED: dict = {}
 
 
-def compile_train_step(cfg: TrainConfig, mesh, shardings: TrainState, state: TrainState, batch: dict):
-    """`make_train_step` compiled ahead of time for the shapes of `state` and `batch` (so the processes
-    of a job can line up after compiling). Training, the benchmark and the distributed check all run
-    this. Memoised in the process by what the program depends on (objective, optimizer, EMA, mesh,
-    shardings, shapes): runs that differ in schedule, data, logging or checkpointing reuse one executable."""
+def compile_train_step(cfg: TrainConfig, mesh, shardings: TrainState, state: TrainState,
+                       batch: dict) -> CompiledTrainStep:
+    """The sharded train step compiled ahead of time for the shapes of `state` and `batch` (so the
+    processes of a job can line up after compiling). Training, the benchmark and the distributed check all
+    run this. Memoised in the process by what the programs depend on (objective, optimizer, EMA, mesh,
+    shardings, shapes): runs that differ in schedule, data, logging or checkpointing reuse them."""
     avals = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), (state, batch))
     leaves, treedef = jax.tree.flatten((shardings, avals))
     key = (Objective.of(cfg), cfg.weight_decay, cfg.clip_norm, cfg.ema_power, cfg.ema_max_decay, mesh, treedef,
            tuple(leaves))
     if key not in _COMPILED:
-        lowered = make_train_step(cfg, mesh, shardings).lower(state, batch, jnp.float32(0))
-        release_freed_memory()  # the tracer's garbage (~90 MB for `nomad`), else resident under the compile's peak
-        _COMPILED[key] = lowered.compile()
-        release_freed_memory()  # the compiler's freed heap, else resident under the step's buffers
+        objective, tx, rep = Objective.of(cfg), make_optimizer(cfg), replicated(mesh)
+        grads = jax.jit(lambda st, b: gradients(st, b, objective), in_shardings=(shardings, batch_sharding(mesh)),
+                        out_shardings=(shardings.params, rep))
+        update = jax.jit(lambda st, g, lr: apply_gradients(st, g, lr, tx, cfg.ema_power, cfg.ema_max_decay),
+                         donate_argnums=0, in_shardings=(shardings, shardings.params, rep),
+                         out_shardings=(shardings, rep))
+        _COMPILED[key] = CompiledTrainStep(_compile(grads, state, batch),
+                                           _compile(update, state, avals[0].params, jnp.float32(0)))
     return _COMPILED[key]
