@@ -236,6 +236,52 @@ def test_guided_samples_weigh_the_goal_shown_and_hidden_chains(tiny_model):
         Policy(g, guidance=float("nan"))
 
 
+def test_weights_compiled_in_give_the_shared_programs_outputs(tiny_model):
+    """`JaxGraphs(fold_weights=True)` (the CPU default: the weights compiled in as constants) gives every
+    graph's outputs of the shared programs that take the weights as an argument, and after `update` the
+    new weights' outputs, not the old ones'."""
+    import jax
+    import jax.numpy as jnp
+
+    from nomad_jax.runtime.graphs import JaxGraphs, fold_weights_default
+
+    cfg, v = tiny_model
+    assert fold_weights_default() == (jax.default_backend() == "cpu")
+    rng = np.random.default_rng(2)
+    h, w = cfg.image_size
+    obs = rng.integers(0, 255, (1, cfg.num_frames, h, w, 3), np.uint8)
+    goals = rng.integers(0, 255, (2, h, w, 3), np.uint8)
+    mask = np.array([False, True])
+    init = rng.standard_normal((3, cfg.len_traj_pred, 2)).astype(np.float32)
+    shown, hidden = (jnp.asarray(rng.standard_normal((1, cfg.encoding_size)), jnp.float32) for _ in range(2))
+
+    def outputs(g):
+        z = rng.standard_normal((g.num_steps,) + init.shape).astype(np.float32)
+        tokens = g.frame_tokens(obs[0])[None]
+        c, d = g.encode(obs, goals, mask)
+        ct, dt = g.encode_tokens(tokens, obs[:, -1], goals, mask)
+        return [np.asarray(x) for x in (tokens, c, d, ct, dt, g.undirected_context(tokens), g.sample(shown, init, z),
+                                        g.sample_guided(shown, hidden, 2.0, init, z), g.explore(obs, init, z),
+                                        g.explore_tokens(tokens, init, z))]
+
+    folded, shared = JaxGraphs(cfg, v, fold_weights=True), JaxGraphs(cfg, v, fold_weights=False)
+    assert folded.params is None and shared.params is not None
+    state = rng.bit_generator.state
+    before = outputs(folded)
+    rng.bit_generator.state = state
+    for a, b in zip(before, outputs(shared)):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+    changed = jax.tree.map(lambda x: x * 1.5, v)
+    for g in (folded, shared):
+        g.update(changed)
+    assert folded.weights_version == shared.weights_version == 1
+    z = rng.standard_normal((folded.num_steps,) + init.shape).astype(np.float32)
+    after = [(g.frame_tokens(obs[0]), g.sample(shown, init, z)) for g in (folded, shared)]
+    for a, b in zip(*after):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+    assert not np.allclose(after[0][0], before[0][0], atol=1e-3)  # the new weights, not the compiled-in old ones
+
+
 def test_each_camera_frame_is_encoded_once_and_ticks_match_the_whole_encoder(tiny_model):
     """Tick by tick with a new frame each (a robot's steady state), a policy that keeps each frame's
     observation token encodes only the new frame, and its explore and navigate outputs equal those of a

@@ -11,7 +11,9 @@ inside the encoder graph, so an edge runtime only resizes.
 
 from __future__ import annotations
 
+import collections
 import functools
+import hashlib
 from typing import Callable
 
 import jax
@@ -154,8 +156,55 @@ def model_token_graphs(config: ModelConfig) -> tuple[Callable, Callable, Callabl
     return tuple(jax.jit(f) for f in token_fns(config))
 
 
+def fold_weights_default() -> bool:
+    """Whether `JaxGraphs` compiles the weights in: on CPU, where it pays (docs/performance.md)."""
+    return jax.default_backend() == "cpu"
+
+
+def _folded(fn: Callable, params) -> Callable:
+    """`fn(params, *inputs)` as `g(_, *inputs)` with `params` closed over, so `jax.jit` compiles them in as
+    constants: XLA:CPU then lays the weights out for its kernels once, at compile time, instead of in
+    every call (the `nomad` sampler 20 against 36 ms, a frame's token 8.6 against 15 ms)."""
+    return lambda _, *inputs: fn(params, *inputs)
+
+
+def weights_digest(variables) -> str:
+    """A fingerprint of a weights tree: its paths, dtypes, shapes and bytes."""
+    h = hashlib.blake2b(digest_size=16)
+    for path, leaf in jax.tree_util.tree_leaves_with_path(variables):
+        a = np.ascontiguousarray(np.asarray(leaf))
+        h.update(f"{jax.tree_util.keystr(path)}:{a.dtype}:{a.shape};".encode())
+        h.update(a.data)
+    return h.hexdigest()
+
+
+_FOLDED: collections.OrderedDict = collections.OrderedDict()
+_FOLDED_KEPT = 4  # sets of programs with compiled-in weights kept in the process, the newest
+
+
+def folded_graphs(config: ModelConfig, num_inference_steps: int | None, variables: dict) -> tuple[Callable, ...]:
+    """(encode, sample, explore, tokens, goals_from_tokens, undirected_from_tokens, guided) with `variables`
+    compiled in, shared by every `JaxGraphs` of the same model and weights in the process (a benchmark's
+    policies, tests), like `model_graphs` is for the programs that take the weights as an argument."""
+    key = (config, num_inference_steps, weights_digest(variables))
+    if key not in _FOLDED:
+        params, n = jax.device_put(variables), num_inference_steps
+        graphs = jit_graphs(*(_folded(f, params) for f in (encoder_fn(config), sampler_fn(config, n),
+                                                            undirected_fn(config))))
+        tokens = tuple(jax.jit(_folded(f, params)) for f in token_fns(config))
+        guided = jax.jit(_folded(guided_sampler_fn(config, n), params), compiler_options=sampler_compiler_options())
+        _FOLDED[key] = graphs + tokens + (guided,)
+        while len(_FOLDED) > _FOLDED_KEPT:
+            _FOLDED.popitem(last=False)
+    _FOLDED.move_to_end(key)
+    return _FOLDED[key]
+
+
 class JaxGraphs:
-    """The graphs compiled with `jax.jit` (once per input shape) over device-resident parameters.
+    """The graphs compiled with `jax.jit` (once per input shape), the weights either compiled in
+    (`fold_weights`, the default on CPU: programs per model and weights, `folded_graphs`, so `update`
+    to new weights compiles again) or device-resident arguments of programs every instance of the model
+    shares (`model_graphs`).
 
     `caches_frames`: the policy may keep each camera frame's observation token (`frame_tokens`) and run
     the tick from tokens (`encode_tokens`, `explore_tokens`); `weights_version` changes with the weights,
@@ -165,20 +214,34 @@ class JaxGraphs:
     num_samples = None  # any K (an ONNX export's sampler has its K fixed)
     guides = True  # has `sample_guided` (classifier-free guidance)
 
-    def __init__(self, config: ModelConfig, variables: dict, num_inference_steps: int | None = None):
-        self._setup(config, num_steps(config, num_inference_steps), jax.device_put(variables),
-                    model_graphs(config, num_inference_steps))
-        self._tokens, self._goals_from_tokens, self._undirected_from_tokens = model_token_graphs(config)
-        self._guided = model_guided_sampler(config, num_inference_steps)
+    def __init__(self, config: ModelConfig, variables: dict, num_inference_steps: int | None = None,
+                 fold_weights: bool | None = None):
+        self.fold_weights = fold_weights_default() if fold_weights is None else bool(fold_weights)
+        self._inference_steps = num_inference_steps
+        self._setup(config, num_steps(config, num_inference_steps), None, None)
+        self._load(variables)
 
-    def _setup(self, config: ModelConfig, n_steps: int, params, graphs: tuple[Callable, Callable, Callable]) -> None:
+    def _setup(self, config: ModelConfig, n_steps: int, params, graphs: tuple[Callable, Callable, Callable] | None):
         self.config, self.num_steps, self.params = config, n_steps, params
-        self._encode, self._sample, self._explore = graphs
+        if graphs is not None:
+            self._encode, self._sample, self._explore = graphs
         self.weights_version = 0
 
+    def _load(self, variables: dict) -> None:
+        config, n = self.config, self._inference_steps
+        if self.fold_weights:
+            self.params = None  # inside the programs
+            graphs = folded_graphs(config, n, variables)
+        else:
+            self.params = jax.device_put(variables)
+            graphs = model_graphs(config, n) + model_token_graphs(config) + (model_guided_sampler(config, n),)
+        (self._encode, self._sample, self._explore, self._tokens, self._goals_from_tokens,
+         self._undirected_from_tokens, self._guided) = graphs
+
     def update(self, variables: dict) -> None:
-        """New weights of the same model, keeping the compiled programs (e.g. evaluation during training)."""
-        self.params = jax.device_put(variables)
+        """New weights of the same model (e.g. evaluation during training): the shared programs kept, or
+        with the weights compiled in, programs compiled for them on their first calls."""
+        self._load(variables)
         self.weights_version += 1
 
     def frame_tokens(self, frames: np.ndarray) -> np.ndarray:
