@@ -136,24 +136,27 @@ def jit_graphs(enc: Callable, samp: Callable, undirected: Callable | None = None
     return jax.jit(enc), sample, lambda params, obs, init, z: sample(params, context(params, obs), init, z)
 
 
+def _programs(config: ModelConfig, num_inference_steps: int | None, wrap: Callable = lambda f: f) -> tuple:
+    """(encode, sample, explore, tokens, goals_from_tokens, undirected_from_tokens, guided): every graph a
+    `JaxGraphs` runs, each function `wrap`ped before `jax.jit`, the samplers with their compiler options."""
+    n = num_inference_steps
+    graphs = jit_graphs(*(wrap(f) for f in (encoder_fn(config), sampler_fn(config, n), undirected_fn(config))))
+    tokens = tuple(jax.jit(wrap(f)) for f in token_fns(config))
+    guided = jax.jit(wrap(guided_sampler_fn(config, n)), compiler_options=sampler_compiler_options())
+    return graphs + tokens + (guided,)
+
+
 @functools.lru_cache(maxsize=16)
+def model_programs(config: ModelConfig, num_inference_steps: int | None = None) -> tuple[Callable, ...]:
+    """`_programs` with the weights an argument, shared by every `JaxGraphs` of the model in the process:
+    a second policy of the same model (periodic closed-loop evaluation, a benchmark's episodes, tests)
+    reuses the programs compiled for the first instead of tracing and compiling again."""
+    return _programs(config, num_inference_steps)
+
+
 def model_graphs(config: ModelConfig, num_inference_steps: int | None = None) -> tuple[Callable, Callable, Callable]:
-    """The jitted graphs of one model, shared by every `JaxGraphs` of it in the process: the weights are an
-    argument, so a second policy of the same model (periodic closed-loop evaluation, a benchmark's
-    episodes, tests) reuses the programs compiled for the first instead of tracing and compiling again."""
-    return jit_graphs(encoder_fn(config), sampler_fn(config, num_inference_steps), undirected_fn(config))
-
-
-@functools.lru_cache(maxsize=16)
-def model_guided_sampler(config: ModelConfig, num_inference_steps: int | None = None) -> Callable:
-    """`jax.jit` of `guided_sampler_fn`, shared like `model_graphs`."""
-    return jax.jit(guided_sampler_fn(config, num_inference_steps), compiler_options=sampler_compiler_options())
-
-
-@functools.lru_cache(maxsize=16)
-def model_token_graphs(config: ModelConfig) -> tuple[Callable, Callable, Callable]:
-    """`jax.jit` of `token_fns`, shared like `model_graphs`."""
-    return tuple(jax.jit(f) for f in token_fns(config))
+    """(encode, sample, explore) of `model_programs`."""
+    return model_programs(config, num_inference_steps)[:3]
 
 
 def fold_weights_default() -> bool:
@@ -183,17 +186,12 @@ _FOLDED_KEPT = 4  # sets of programs with compiled-in weights kept in the proces
 
 
 def folded_graphs(config: ModelConfig, num_inference_steps: int | None, variables: dict) -> tuple[Callable, ...]:
-    """(encode, sample, explore, tokens, goals_from_tokens, undirected_from_tokens, guided) with `variables`
-    compiled in, shared by every `JaxGraphs` of the same model and weights in the process (a benchmark's
-    policies, tests), like `model_graphs` is for the programs that take the weights as an argument."""
+    """`_programs` with `variables` compiled in, shared by every `JaxGraphs` of the same model and weights in
+    the process (a benchmark's policies, tests), as `model_programs` is where the weights are an argument."""
     key = (config, num_inference_steps, weights_digest(variables))
     if key not in _FOLDED:
-        params, n = jax.device_put(variables), num_inference_steps
-        graphs = jit_graphs(*(_folded(f, params) for f in (encoder_fn(config), sampler_fn(config, n),
-                                                            undirected_fn(config))))
-        tokens = tuple(jax.jit(_folded(f, params)) for f in token_fns(config))
-        guided = jax.jit(_folded(guided_sampler_fn(config, n), params), compiler_options=sampler_compiler_options())
-        _FOLDED[key] = graphs + tokens + (guided,)
+        params = jax.device_put(variables)
+        _FOLDED[key] = _programs(config, num_inference_steps, lambda f: _folded(f, params))
         while len(_FOLDED) > _FOLDED_KEPT:
             _FOLDED.popitem(last=False)
     _FOLDED.move_to_end(key)
@@ -204,7 +202,7 @@ class JaxGraphs:
     """The graphs compiled with `jax.jit` (once per input shape), the weights either compiled in
     (`fold_weights`, the default on CPU: programs per model and weights, `folded_graphs`, so `update`
     to new weights compiles again) or device-resident arguments of programs every instance of the model
-    shares (`model_graphs`).
+    shares (`model_programs`).
 
     `caches_frames`: the policy may keep each camera frame's observation token (`frame_tokens`) and run
     the tick from tokens (`encode_tokens`, `explore_tokens`); `weights_version` changes with the weights,
@@ -234,7 +232,7 @@ class JaxGraphs:
             graphs = folded_graphs(config, n, variables)
         else:
             self.params = jax.device_put(variables)
-            graphs = model_graphs(config, n) + model_token_graphs(config) + (model_guided_sampler(config, n),)
+            graphs = model_programs(config, n)
         (self._encode, self._sample, self._explore, self._tokens, self._goals_from_tokens,
          self._undirected_from_tokens, self._guided) = graphs
 
