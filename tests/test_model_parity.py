@@ -313,7 +313,8 @@ def test_conv_implementations_agree():
     cases = [(lambda i, k=k, s=s, b=b: MatmulConv2D(5, k, s, b, impl=i), x2) for k, s, b in ((3, 2, True), (3, 1, False),
                                                                                              (1, 1, True))]
     cases += [(lambda i: MatmulConv1D(4, 5, 1, (2, 2), impl=i), x1), (lambda i: MatmulConv1D(4, 3, 2, (1, 1), impl=i), x1),
-              (lambda i: MatmulConvTranspose1D(4, 4, 2, 1, impl=i), x1)]
+              (lambda i: MatmulConvTranspose1D(4, 4, 2, 1, impl=i), x1),
+              (lambda i: MatmulConvTranspose1D(4, 6, 3, 2, impl=i), x1)]
     for make, x in cases:
         _assert_same_function(make("matmul"), make("conv"), x)
     with pytest.raises(ValueError, match="conv_impl='cudnn'"):

@@ -137,13 +137,20 @@ def jit_graphs(enc: Callable, samp: Callable, undirected: Callable | None = None
 
 
 def _programs(config: ModelConfig, num_inference_steps: int | None, wrap: Callable = lambda f: f) -> tuple:
-    """(encode, sample, explore, tokens, goals_from_tokens, undirected_from_tokens, guided): every graph a
-    `JaxGraphs` runs, each function `wrap`ped before `jax.jit`, the samplers with their compiler options."""
-    n = num_inference_steps
-    graphs = jit_graphs(*(wrap(f) for f in (encoder_fn(config), sampler_fn(config, n), undirected_fn(config))))
-    tokens = tuple(jax.jit(wrap(f)) for f in token_fns(config))
-    guided = jax.jit(wrap(guided_sampler_fn(config, n)), compiler_options=sampler_compiler_options())
-    return graphs + tokens + (guided,)
+    """(encode, sample, explore, tokens, goals_from_tokens, undirected_from_tokens, guided,
+    explore_from_tokens): every graph a `JaxGraphs` runs, each function `wrap`ped before `jax.jit`, the
+    samplers with their compiler options. `explore_from_tokens(params, tokens, init, z)` is the
+    goal-hidden context and the samples in one program: an exploration tick's second and last call."""
+    n, options = num_inference_steps, sampler_compiler_options()
+    samp = sampler_fn(config, n)
+    graphs = jit_graphs(*(wrap(f) for f in (encoder_fn(config), samp, undirected_fn(config))))
+    token_graphs = token_fns(config)
+    tokens = tuple(jax.jit(wrap(f)) for f in token_graphs)
+    guided = jax.jit(wrap(guided_sampler_fn(config, n)), compiler_options=options)
+    undirected = token_graphs[2]
+    explore = jax.jit(wrap(lambda params, toks, init, z: samp(params, undirected(params, toks), init, z)),
+                      compiler_options=options)
+    return graphs + tokens + (guided, explore)
 
 
 @functools.lru_cache(maxsize=16)
@@ -234,7 +241,7 @@ class JaxGraphs:
             self.params = jax.device_put(variables)
             graphs = model_programs(config, n)
         (self._encode, self._sample, self._explore, self._tokens, self._goals_from_tokens,
-         self._undirected_from_tokens, self._guided) = graphs
+         self._undirected_from_tokens, self._guided, self._explore_from_tokens) = graphs
 
     def update(self, variables: dict) -> None:
         """New weights of the same model (e.g. evaluation during training): the shared programs kept, or
@@ -256,8 +263,8 @@ class JaxGraphs:
         return self._undirected_from_tokens(self.params, tokens)
 
     def explore_tokens(self, tokens: np.ndarray, init: np.ndarray, z: np.ndarray) -> np.ndarray:
-        """`explore` from the context's tokens (1, T, D)."""
-        return np.asarray(self._sample(self.params, self.undirected_context(tokens), init, z))
+        """`explore` from the context's tokens (1, T, D), in one compiled call."""
+        return np.asarray(self._explore_from_tokens(self.params, tokens, init, z))
 
     def encode(self, obs: np.ndarray, goals: np.ndarray, goal_mask: np.ndarray):
         """Contexts stay on the device (they feed `sample`); distances come back as NumPy."""
