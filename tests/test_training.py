@@ -63,6 +63,16 @@ def test_distance_loss_weight_of_each_recipe():
         {"nomad": 1e-4, "demo": 0.1, "sim": 1e-3, "sim_large": 1e-3}
 
 
+def test_the_accelerator_recipe_is_the_cpu_recipe_scaled_up():
+    """`sim_large` (launch/sim_gpu.sh) keeps what the CPU recipe showed the closed loop needs: the
+    arcing expert's data and DAgger rounds (two: the second still helped, runs 40-43), with the
+    reference-size model and batch."""
+    sim, large = get_train_config("sim"), get_train_config("sim_large")
+    assert large.data.datasets == sim.data.datasets == ("minisim_arcs",)
+    assert large.dagger.rounds == 2 and sim.dagger.rounds == 1
+    assert (large.model.backbone, large.batch_size) == ("efficientnet", 256)
+
+
 def test_a_goal_shown_sample_learns_its_goal_labels_and_a_hidden_one_the_trajectorys():
     """The diffusion loss takes a sample's target and mask from goal_normalized_deltas / goal_action_mask
     where its goal is shown, from normalized_deltas / action_mask where it is hidden; a batch without the

@@ -158,9 +158,8 @@ _SIM_TRAIN = dict(lr=3e-4, alpha=0.1, distance_bias_init=True, init_scheme="flax
 # undirected one) and the distance loss weighted down to 1e-3 (with 0.1 its gradient was ~95 % of what
 # reached the encoders; 0.01 in run 17 and 1e-3 in run 18 each put the goal-conditioned path further
 # ahead and moved the closed loop). The `demo`, 300 steps on 40 episodes, keeps 0.1 and the goal readout.
-_SIM_LARGE_DATA = DataConfig(datasets=("minisim_large",), shuffle_buffer=20000)
 _SIM_ALPHA = 1e-3
-# Where sessions 16-17 took it: the same 1000 episodes driven by an expert that arcs round instead of
+# Where sessions 16-17 took it: 1000 episodes (`minisim_large`'s worlds) driven by an expert that arcs round instead of
 # turning in place (`minisim_arcs`, run 20), then one DAgger round (run 21: 27 of the 80 closed-loop
 # episodes of both benchmarks on both held-out blocks, against 8 without it; deviation 38).
 _SIM_ARCS_DATA = DataConfig(datasets=("minisim_arcs",), shuffle_buffer=20000)
@@ -185,12 +184,14 @@ PRESETS: dict[str, TrainConfig] = {
                        batch_size=32, steps=5000, warmup_steps=100, log_every=25, eval_every=500, eval_batches=16,
                        **{**_SIM_TRAIN, "alpha": _SIM_ALPHA}, checkpoint_every=500, sim_eval_every=0,
                        sim_eval_episodes=4, dagger=DaggerConfig(rounds=1)),
-    # The same recipe at accelerator scale (launch/sim_gpu.sh): the reference-size model at 96 px on 1000
-    # generated episodes, batch 256.
-    "sim_large": TrainConfig(model=get_model_config("nomad", **_SIM_MODEL), data=_SIM_LARGE_DATA, batch_size=256,
+    # The same recipe at accelerator scale (launch/sim_gpu.sh): the reference-size model at 96 px, batch 256,
+    # on the CPU recipe's data (the arcing expert), then two DAgger rounds (the second still moved the
+    # closed loop on the CPU recipe, runs 40-43: 33.5 -> 39.5 of 80 over two draws; later ones did not).
+    "sim_large": TrainConfig(model=get_model_config("nomad", **_SIM_MODEL), data=_SIM_ARCS_DATA, batch_size=256,
                              steps=20000, warmup_steps=500, log_every=50, eval_every=1000,
                              **{**_SIM_TRAIN, "alpha": _SIM_ALPHA},
-                             eval_batches=8, checkpoint_every=1000, sim_eval_every=2000, sim_eval_episodes=8),
+                             eval_batches=8, checkpoint_every=1000, sim_eval_every=2000, sim_eval_episodes=8,
+                             dagger=DaggerConfig(rounds=2)),
     # Seconds: the tests' configuration. The `tiny` model with the CPU recipes' flattened ConvNet encoders:
     # training through both tiny EfficientNets took twice the compile time (a 4-step run: 81 s -> 36 s cold);
     # the EfficientNets' inference, export and gradients are tested on the `tiny` model itself.
