@@ -313,6 +313,31 @@ def test_each_camera_frame_is_encoded_once_and_ticks_match_the_whole_encoder(tin
     np.testing.assert_allclose(cached.explore().trajectories, whole.explore().trajectories, rtol=1e-5, atol=1e-5)
 
 
+def test_goal_images_are_resized_once_and_again_after_a_change_in_place(tiny_policy, monkeypatch):
+    """A map's goal frames come back every tick: each distinct frame is cropped and resized once, and a
+    frame whose pixels change in place is resized again (its distance is the fresh frame's)."""
+    import nomad_jax.runtime.policy as policy_module
+
+    resized = []
+    resize = policy_module.crop_and_resize
+    monkeypatch.setattr(policy_module, "crop_and_resize", lambda f, size: (resized.append(1), resize(f, size))[1])
+    rng = np.random.default_rng(9)
+    tiny_policy.reset()
+    for _ in range(4):
+        tiny_policy.observe(rng.integers(0, 255, (120, 160, 3), np.uint8))
+    goals = [rng.integers(0, 255, (120, 160, 3), np.uint8) for _ in range(3)]
+    before = len(resized)
+    _, d1 = tiny_policy.distances(goals)
+    _, d2 = tiny_policy.distances(goals)
+    assert len(resized) - before == 3 and np.array_equal(d1, d2)
+    goals[1][:] = rng.integers(0, 255, (120, 160, 3), np.uint8)  # the same array, new pixels
+    _, d3 = tiny_policy.distances(goals)
+    assert len(resized) - before == 4
+    _, fresh = tiny_policy.distances([g.copy() for g in goals])
+    np.testing.assert_array_equal(d3, fresh)
+    assert d3[1] != d1[1] and d3[0] == d1[0]
+
+
 def test_medoid_choice_ignores_an_outlier():
     t = np.zeros((6, 8, 2))
     t[:, :, 0] = np.linspace(0.1, 0.8, 8)

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import hashlib
 from pathlib import Path
 
 import numpy as np
@@ -29,6 +30,9 @@ def check_frame(frame) -> np.ndarray:
     if frame.ndim != 3 or frame.shape[-1] != 3 or min(frame.shape[:2]) < 2:
         raise ValueError(f"camera frames must be (H, W, 3) RGB, got shape {frame.shape}")
     return frame
+
+
+GOAL_CACHE = 256  # resized goal images a policy keeps: a map window's nodes and more (~7 MB at 96 px)
 
 
 class ContextQueue:
@@ -140,6 +144,9 @@ class Policy:
         # each camera frame is encoded once, not once per tick it stays in the context.
         self._tokens: dict[float, np.ndarray] = {}
         self._tokens_version = None
+        # Goal images resized for the model, by content: a map's nodes come back every tick, and their
+        # crop and resize (~0.3 ms each) was most of a navigation tick's host work.
+        self._goal_images: collections.OrderedDict[tuple, np.ndarray] = collections.OrderedDict()
 
     @classmethod
     def from_variables(cls, config: ModelConfig, variables: dict, normalization: Normalization = Normalization(),
@@ -212,6 +219,20 @@ class Policy:
         self._tokens = {t: self._tokens[t] for t, _ in entries}
         return np.stack([self._tokens[t] for t, _ in entries])[None]
 
+    def _goal_image(self, frame) -> np.ndarray:
+        """The model's input for one goal frame, kept for the last `GOAL_CACHE` distinct frames (keyed by a
+        digest of their pixels, so a frame changed in place is resized again)."""
+        frame = np.ascontiguousarray(check_frame(frame))
+        key = (frame.shape, hashlib.blake2b(frame.data, digest_size=16).digest())
+        image = self._goal_images.get(key)
+        if image is None:
+            image = self._goal_images[key] = crop_and_resize(frame, self.config.image_size)
+            if len(self._goal_images) > GOAL_CACHE:
+                self._goal_images.popitem(last=False)
+        else:
+            self._goal_images.move_to_end(key)
+        return image
+
     def _noise(self):
         if not self.resample_noise and self._held_noise is not None:
             return self._held_noise
@@ -245,7 +266,7 @@ class Policy:
         distances returned are the real candidates' only (contexts keep the padded rows)."""
         if isinstance(goal_frames, np.ndarray) and goal_frames.ndim == 3:
             raise ValueError("goal_frames is one image; pass a list of (H, W, 3) frames, e.g. [frame]")
-        goals = [crop_and_resize(check_frame(g), self.config.image_size) for g in goal_frames]
+        goals = [self._goal_image(g) for g in goal_frames]
         if not goals:
             raise ValueError("navigate needs at least one goal image")
         m = len(goals)
