@@ -159,9 +159,9 @@ _SIM_TRAIN = dict(lr=3e-4, alpha=0.1, distance_bias_init=True, init_scheme="flax
 # reached the encoders; 0.01 in run 17 and 1e-3 in run 18 each put the goal-conditioned path further
 # ahead and moved the closed loop). The `demo`, 300 steps on 40 episodes, keeps 0.1 and the goal readout.
 _SIM_ALPHA = 1e-3
-# Where sessions 16-17 took it: 1000 episodes (`minisim_large`'s worlds) driven by an expert that arcs round instead of
-# turning in place (`minisim_arcs`, run 20), then one DAgger round (run 21: 27 of the 80 closed-loop
-# episodes of both benchmarks on both held-out blocks, against 8 without it; deviation 38).
+# Where sessions 16-17 took it: 1000 episodes (`minisim_large`'s worlds) driven by an expert that arcs
+# round instead of turning in place (`minisim_arcs`, run 20), then one DAgger round (run 21: 27 of the 80
+# closed-loop episodes of both benchmarks on both held-out blocks, against 8 without it; deviation 38).
 _SIM_ARCS_DATA = DataConfig(datasets=("minisim_arcs",), shuffle_buffer=20000)
 
 PRESETS: dict[str, TrainConfig] = {
