@@ -229,13 +229,8 @@ class MatmulConv1D(nn.Module):
 
 class MatmulConvTranspose1D(nn.Module):
     """torch ConvTranspose1d(k, stride, padding) in (B, L, C); kernel (k, C_out, C_in) (torch's weight
-    permuted (2, 1, 0), flax's `transpose_kernel=True` layout) + bias.
-
-    The matmul form scatters instead of gathering: each input step times the kernel gives its k output
-    taps (one matmul contracting C_in, the kernel as stored), overlap-added s apart. That is half the
-    work of correlating a zero-dilated input with the flipped kernel and needs no flipped copy of the
-    kernel, which XLA would redo inside a sampler's loop. `impl` "conv" (and a kernel that is no
-    multiple of the stride): the native input-dilated convolution."""
+    permuted (2, 1, 0), flax's `transpose_kernel=True` layout) + bias. Dilate, pad k-1-p, correlate with
+    the flipped kernel: as one matmul, or (`impl` "conv") as the native input-dilated convolution."""
 
     features: int
     kernel_size: int = 4
@@ -246,16 +241,16 @@ class MatmulConvTranspose1D(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         k, s, c = self.kernel_size, self.strides, x.shape[-1]
-        kernel = self.param("kernel", nn.initializers.lecun_normal(), (k, self.features, c)).astype(x.dtype)
-        bias = self.param("bias", nn.initializers.zeros, (self.features,)).astype(x.dtype)
+        kernel = self.param("kernel", nn.initializers.lecun_normal(), (k, self.features, c))
+        bias = self.param("bias", nn.initializers.zeros, (self.features,))
         b, length = x.shape[:2]
-        if conv_impl(self.impl) == "conv" or k % s:
-            pad = k - 1 - self.padding
-            w = jnp.transpose(kernel[::-1], (0, 2, 1))  # (k, C_in, C_out), flipped
+        pad = k - 1 - self.padding
+        w = jnp.transpose(kernel[::-1], (0, 2, 1)).astype(x.dtype)  # (k, C_in, C_out), flipped
+        if conv_impl(self.impl) == "conv":
             return jax.lax.conv_general_dilated(x, w, (1,), [(pad, pad)], lhs_dilation=(s,),
-                                                dimension_numbers=("NWC", "WIO", "NWC")) + bias
-        taps = jnp.einsum("blc,koc->blko", x, kernel).reshape(b, length, k // s, s, self.features)
-        n = k // s  # taps of one input step landing in each stride-long output block
-        full = sum(jnp.pad(taps[:, :, a], ((0, 0), (a, n - 1 - a), (0, 0), (0, 0))) for a in range(n))
-        full = full.reshape(b, (length + n - 1) * s, self.features)  # length (L - 1) s + k
-        return full[:, self.padding:full.shape[1] - self.padding] + bias
+                                                dimension_numbers=("NWC", "WIO", "NWC")) + bias.astype(x.dtype)
+        xd = jnp.zeros((b, (length - 1) * s + 1, c), x.dtype).at[:, ::s].set(x)
+        xp = jnp.pad(xd, ((0, 0), (pad, pad), (0, 0)))
+        out_len = xp.shape[1] - k + 1
+        y = matmul(_taps_1d(xp, k, 1, out_len).reshape(-1, k * c), w.reshape(k * c, self.features))
+        return y.reshape(b, out_len, self.features) + bias.astype(x.dtype)
