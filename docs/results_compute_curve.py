@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from nomad_jax.evaluation.pictures import pyplot
+from nomad_jax.sim.compare import GOALS  # issue 14's success goals
 
 BASE, ROUND = 5000 * 32, 2000 * 32
 # (label, DAgger rounds, {seed: scores}, drawn this many thousand samples aside so points of one x do not
@@ -25,7 +26,6 @@ RUNS = [
     ("run 43: round 4", 4, {0: (6, 11, 9, 12), 1: (8, 10, 9, 11)}, 0),
     ("run 45: the reference's U-Net width", 1, {0: (9, 4, 12, 7), 1: (6, 7, 10, 11)}, 5),
 ]
-GOALS = {"navigation": 0.9, "exploration": 0.8}  # issue 14
 
 
 def main(out: str = "docs/results_compute_curve.png") -> None:
@@ -33,14 +33,12 @@ def main(out: str = "docs/results_compute_curve.png") -> None:
     fig, (ax, bx) = plt.subplots(1, 2, figsize=(12, 4.5))
     markers = iter("osD^vPX")
     for label, rounds, seeds, dx in RUNS:
-        scores = np.array([s for s in seeds.values() if None not in s], float)
-        if not len(scores):
-            continue
+        scores = np.array(list(seeds.values()), float)
         x = (BASE + rounds * ROUND) / 1e3 + dx
         m = next(markers)
         ax.scatter([x] * len(scores), scores.sum(1), marker=m, label=f"{label} ({len(scores)} draws)")
         ax.plot([x - 3, x + 3], [scores.sum(1).mean()] * 2, c="k", lw=1)
-        for kind, cols, c in (("navigation", [0, 1], "C0"), ("exploration", [2, 3], "C1")):
+        for cols, c in (([0, 1], "C0"), ([2, 3], "C1")):  # navigation, exploration
             rate = scores[:, cols].sum() / (20 * len(cols) * len(scores))
             bx.scatter([x], [rate], marker=m, c=c)
     goal = 40 * GOALS["navigation"] + 40 * GOALS["exploration"]
