@@ -87,6 +87,9 @@ class ModelConfig:
     # on XLA:CPU). -1: on CPU for large batches (see efficientnet._chunk_size), off elsewhere; 0: off.
     # Same result (GroupNorm is per frame).
     encoder_chunk: int = -1
+    # How many devices split the batch in the program being built (the train step sets it from its mesh):
+    # encoder chunks are then cut within each device's own rows, so no device needs another's frames.
+    batch_shards: int = 1
     # The image backbone of both encoders: "efficientnet" (the reference's EfficientNet-B0, scaled by the
     # coefficients above) or "convnet" (models.convnet: 3x3 stride-2 convs of `convnet_widths`, GroupNorm,
     # ReLU; the CPU simulator recipe, docs/deviations.md), pooled by `convnet_pool`: "mean" over space or
@@ -112,6 +115,18 @@ class ModelConfig:
         if not (isinstance(self.distance_negative_slope, (int, float)) and 0 <= self.distance_negative_slope < 1):
             raise ValueError(f"model distance_negative_slope={self.distance_negative_slope!r}: must be in [0, 1)")
 
+    def for_platform(self, platform: str, batch_shards: int = 1) -> "ModelConfig":
+        """This config with its "auto" implementation choices made for the devices a program is compiled
+        for ("cpu", "gpu", "tpu"), not for the process's default backend: a TPU program compiled on a CPU
+        host gets the native convolutions and no encoder chunking. On CPU the chunking stays the
+        batch-size rule of `efficientnet._chunk_size`. Same parameters and result either way."""
+        cpu = platform == "cpu"
+        forms = {"depthwise_impl": "shift" if cpu else "conv", "conv_impl": "matmul" if cpu else "conv"}
+        out = {k: v for k, v in forms.items() if getattr(self, k) == "auto"}
+        if self.encoder_chunk < 0 and not cpu:
+            out["encoder_chunk"] = 0
+        return dataclasses.replace(self, **out, batch_shards=batch_shards)
+
     @property
     def num_frames(self) -> int:
         return self.context_size + 1
@@ -126,6 +141,8 @@ class ModelConfig:
 
 
 READOUTS = ("mean", "goal", "goal_plus_mean")
+# How a program computes the model, not what it computes: free to differ between a checkpoint and a run.
+IMPLEMENTATION_FIELDS = ("depthwise_impl", "conv_impl", "encoder_chunk", "batch_shards")
 DEPTHWISE_IMPLS = ("auto", "shift", "conv")
 CONV_IMPLS = ("auto", "matmul", "conv")
 

@@ -1,5 +1,6 @@
 """python -m nomad_jax.train --config PRESET --workdir DIR [--steps N] [--resume] [--data NAME|PATH]
                             [--init-from MODEL_DIR] [key=value overrides...]
+   python -m nomad_jax.train --config PRESET --compile-only --topology v5e:16x16 [--fsdp N] [key=value ...]
 
 The same code on a laptop CPU, a GPU box, SLURM and TPU pods: one mesh over all devices, a jit-compiled
 step with explicit shardings and donated state, host-local batches assembled into global arrays, orbax
@@ -28,7 +29,7 @@ def parse_args(argv=None):
     ap = argparse.ArgumentParser(prog="python -m nomad_jax.train", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--config", default="demo", help="preset: " + " | ".join(PRESETS))
-    ap.add_argument("--workdir", required=True)
+    ap.add_argument("--workdir", help="the run directory (not with --compile-only)")
     ap.add_argument("--steps", type=int)
     ap.add_argument("--resume", action="store_true", help="continue the run in WORKDIR")
     ap.add_argument("--data", action="append", help="registry name or TFDS dir (repeat for a mixture)")
@@ -37,6 +38,11 @@ def parse_args(argv=None):
     ap.add_argument("--num-processes", type=int)
     ap.add_argument("--process-id", type=int)
     ap.add_argument("--wandb", action="store_true", help="also log to Weights & Biases")
+    ap.add_argument("--compile-only", action="store_true",
+                    help="compile the step for --topology and print its per-chip memory, cost and a roofline "
+                         "estimate as JSON; no devices, data or workdir needed (docs/scaling.md)")
+    ap.add_argument("--topology", help="with --compile-only: v5e:16x16, v4:4x4x4, v5p:2x4x4, v6e:16x16, cpu:N, ...")
+    ap.add_argument("--fsdp", type=int, help="devices per parameter shard (the fsdp key)")
     ap.add_argument("overrides", nargs="*", help="dotted key=value, e.g. lr=3e-4 data.shuffle_buffer=100")
     return ap.parse_args(argv)
 
@@ -49,6 +55,8 @@ def build_config(args) -> TrainConfig:
         over["data.datasets"] = tuple(args.data)
     if args.init_from:
         over["init_from"] = args.init_from
+    if args.fsdp is not None:
+        over["fsdp"] = args.fsdp
     return apply_overrides(get_train_config(args.config), over)
 
 
@@ -77,8 +85,38 @@ def check_resume(cfg: TrainConfig, workdir: Path) -> None:
                          f"above {step} to train on")
 
 
+def compile_only(args) -> int:
+    """--compile-only: the step compiled for --topology, its report on stdout (training.compile_check)."""
+    from nomad_jax.training.compile_check import compile_check, fit_error
+    from nomad_jax.training.topology import parse
+
+    try:
+        if not args.topology:
+            raise ValueError("--compile-only needs --topology (e.g. v5e:16x16, or cpu:8 for this host's CPU)")
+        if args.workdir or args.resume:
+            raise ValueError("--compile-only writes nothing: drop --workdir / --resume")
+        kind, dims = parse(args.topology)
+        if kind == "cpu":  # before the CPU backend starts: it is made with its device count
+            jax.config.update("jax_num_cpu_devices", dims[0])
+        report = compile_check(build_config(args), args.topology)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(json.dumps(report, indent=2))
+    refusal = fit_error(report)
+    if refusal:
+        print(f"error: {refusal}", file=sys.stderr)
+        return 2
+    return 0
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
+    if args.compile_only:
+        return compile_only(args)
+    if not args.workdir:
+        print("error: --workdir is required (the run directory)", file=sys.stderr)
+        return 2
     workdir = Path(args.workdir)
     try:  # everything a user can get wrong is refused here, in one line, before anything is written
         cfg = build_config(args)

@@ -112,8 +112,9 @@ class MBConvBlock(nn.Module):
 
 def _chunk_size(chunk: int, frames: int, height: int, width: int, channels_scale: float) -> int:
     """`chunk` < 0 (auto): on CPU, chunks of what 16 full-width 96x96 frames hold (~14 MB per activation,
-    the measured sweet spot), used only once the batch fills at least 2 such chunks: smaller batches
-    (the demo at 64 px, the test models) stay in cache anyway and run faster unchunked. Elsewhere off."""
+    the measured sweet spot), used only once a device's `frames` fill at least 2 such chunks: smaller
+    batches (the demo at 64 px, the test models) stay in cache anyway and run faster unchunked. Elsewhere
+    off (`ModelConfig.for_platform` makes that explicit for a program compiled for another platform)."""
     if chunk >= 0:
         return chunk
     most = max(1, round(16 * 96 * 96 / (height * width * channels_scale)))
@@ -126,8 +127,10 @@ class EfficientNet(nn.Module):
     The reference applies Dropout(0.2) after pooling (`include_top`); that is done here too (train only).
     With `chunk` > 0 and more frames than that, the trunk runs chunk by chunk in a `scan` whose body is
     rematerialised for the backward pass: the working set of one chunk stays in cache on a CPU, and
-    the activations kept for the backward pass shrink to the chunks' inputs. Parameters are shared
-    across chunks and named as without chunking; drop-connect draws differ per chunk.
+    the activations kept for the backward pass shrink to the chunks' inputs. With the batch split over
+    `shards` devices, each chunk takes the same number of frames from every device's own rows, so the
+    chunking is per shard: no device ever holds another's frames. Parameters are shared across chunks
+    and named as without chunking; drop-connect draws differ per chunk.
     """
 
     width: float = 1.0
@@ -137,17 +140,24 @@ class EfficientNet(nn.Module):
     depthwise_impl: str = "auto"
     conv_impl: str = "auto"
     chunk: int = 0
+    shards: int = 1
 
     def __call__(self, x: jax.Array, train: bool = False) -> jax.Array:
-        n, most = x.shape[0], _chunk_size(self.chunk, x.shape[0], x.shape[1], x.shape[2], self.width)
-        if most and n > most:
-            chunks = -(-n // most)
-            chunk = -(-n // chunks)  # equal chunks of at most `most` frames: padding < one frame per chunk
-            pad = chunks * chunk - n
-            xs = jnp.pad(x, ((0, pad),) + ((0, 0),) * 3).reshape((-1, chunk) + x.shape[1:])
+        n, rest = x.shape[0], x.shape[1:]
+        shards = self.shards if n % self.shards == 0 else 1
+        local = n // shards  # frames on each device
+        most = _chunk_size(self.chunk, local, x.shape[1], x.shape[2], self.width)
+        if most and local > most:
+            chunks = -(-local // most)
+            chunk = -(-local // chunks)  # equal chunks of at most `most` frames: padding < one frame per chunk
+            pad = chunks * chunk - local
+            xs = jnp.pad(x.reshape((shards, local) + rest), ((0, 0), (0, pad)) + ((0, 0),) * len(rest))
+            xs = xs.reshape((shards, chunks, chunk) + rest).swapaxes(0, 1).reshape((chunks, shards * chunk) + rest)
             trunk = nn.scan(nn.remat(lambda m, c, xc: (c, m.trunk(xc, train)), prevent_cse=False),
                             variable_broadcast="params", split_rngs={"params": False, "dropout": True})
-            x = trunk(self, None, xs)[1].reshape(n + pad, -1)[:n]
+            ys = trunk(self, None, xs)[1]  # (chunks, shards * chunk, F)
+            ys = ys.reshape(chunks, shards, chunk, -1).swapaxes(0, 1).reshape(shards, chunks * chunk, -1)
+            x = ys[:, :local].reshape(n, -1)
         else:
             x = self.trunk(x, train)
         if train and self.dropout_rate > 0:  # nn.Dropout's rule, written out (no submodule outside `trunk`)

@@ -18,7 +18,7 @@ def backbone(cfg: ModelConfig) -> nn.Module:
         return ConvNet(cfg.convnet_widths, cfg.convnet_pool, cfg.conv_impl)
     return EfficientNet(width=cfg.width_coefficient, depth=cfg.depth_coefficient, drop_connect_rate=cfg.drop_connect_rate,
                         dropout_rate=cfg.efficientnet_dropout, depthwise_impl=cfg.depthwise_impl, conv_impl=cfg.conv_impl,
-                        chunk=cfg.encoder_chunk)
+                        chunk=cfg.encoder_chunk, shards=cfg.batch_shards)
 
 
 class Layers(nn.Module):

@@ -85,7 +85,7 @@ def evaluate(cfg: TrainConfig, params, sharding) -> dict:
     """Test-split metrics with the reference's names, on the given (EMA) weights."""
     from nomad_jax.evaluation.evaluators import DiffusionEvalLosses, SamplingMetrics
 
-    losses_ev = DiffusionEvalLosses(Objective.of(cfg))
+    losses_ev = DiffusionEvalLosses(Objective.of(cfg, sharding.mesh))
     sampling = SamplingMetrics(cfg.model) if cfg.eval_sampling and jax.process_count() == 1 else None
     with make_batches(cfg, "test", train=False) as batches:
         for _ in range(cfg.eval_batches):

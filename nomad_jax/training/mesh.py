@@ -10,12 +10,14 @@ from jax.sharding import PartitionSpec as P
 DATA, FSDP = "data", "fsdp"
 
 
-def make_mesh(fsdp: int = 1) -> jax.sharding.Mesh:
-    """(data, fsdp) over all devices of all processes; batches split over both axes."""
-    n = jax.device_count()
+def make_mesh(fsdp: int = 1, devices=None) -> jax.sharding.Mesh:
+    """(data, fsdp) over `devices` (default: all devices of all processes; or a slice's compile-only
+    devices, `training.topology`); batches split over both axes."""
+    devices = jax.devices() if devices is None else list(devices)
+    n = len(devices)
     if n % fsdp:
         raise ValueError(f"fsdp={fsdp} does not divide the {n} devices")
-    devices = np.asarray(jax.devices()).reshape(n // fsdp, fsdp)
+    devices = np.asarray(devices).reshape(n // fsdp, fsdp)
     auto = getattr(jax.sharding, "AxisType", None)
     if auto is not None:
         return jax.sharding.Mesh(devices, (DATA, FSDP), axis_types=(auto.Auto, auto.Auto))

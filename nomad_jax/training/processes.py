@@ -10,6 +10,8 @@ import sys
 import jax
 import numpy as np
 
+from nomad_jax.hosts import tpu_chips
+
 log = logging.getLogger(__name__)
 
 
@@ -19,8 +21,8 @@ def init_distributed(coordinator_address: str | None = None, num_processes: int 
     touches a device."""
     if coordinator_address:
         jax.distributed.initialize(coordinator_address, num_processes, process_id, initialization_timeout=120)
-    elif int(os.environ.get("SLURM_NTASKS", "1")) > 1 or os.environ.get("TPU_WORKER_HOSTNAMES"):
-        jax.distributed.initialize()
+    elif int(os.environ.get("SLURM_NTASKS", "1")) > 1 or tpu_chips():
+        jax.distributed.initialize()  # SLURM's or the TPU VM's own description of the job
     if jax.process_count() > 1 and jax.default_backend() == "cpu":
         _no_persistent_cache_on_cpu()
 

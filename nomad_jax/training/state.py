@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from nomad_jax.config import IMPLEMENTATION_FIELDS
 from nomad_jax.training.config import TrainConfig
 from nomad_jax.training.mesh import param_sharding, replicated
 
@@ -77,27 +78,42 @@ def initial_params(cfg: TrainConfig) -> dict:
 def check_same_model(theirs, ours, what: str) -> None:
     """Refuses a model config that differs from the run's, naming every differing field and both values
     (the CPU/accelerator implementation choices excepted)."""
-    impl = {"depthwise_impl", "conv_impl", "encoder_chunk"}
     diff = [f"model.{f.name} is {getattr(theirs, f.name)!r} there but {getattr(ours, f.name)!r} in this run"
-            for f in dataclasses.fields(ours) if f.name not in impl and getattr(theirs, f.name) != getattr(ours, f.name)]
+            for f in dataclasses.fields(ours)
+            if f.name not in IMPLEMENTATION_FIELDS and getattr(theirs, f.name) != getattr(ours, f.name)]
     if diff:
         raise ValueError(f"{what}: " + "; ".join(diff) + " (override those keys or pick a matching preset)")
+
+
+def _init_fn(cfg: TrainConfig):
+    """params -> the run's first TrainState (the `make_optimizer(cfg)` state, EMA = params)."""
+    tx, key = make_optimizer(cfg), jax.random.key_data(jax.random.key(cfg.seed))
+
+    def init(p):
+        return TrainState(jnp.zeros((), jnp.int32), p, jax.tree.map(jnp.copy, p), tx.init(p), key)
+
+    return init
 
 
 def create_state(cfg: TrainConfig, mesh) -> tuple[TrainState, TrainState]:
     """(state, its shardings): parameters drawn on the host and placed shard by shard; the rest (the
     `make_optimizer(cfg)` state) created sharded by jit(init) from its `eval_shape`."""
-    tx = make_optimizer(cfg)
     host = initial_params(cfg)
     p_shard = param_sharding(mesh, host, cfg.fsdp_min_size)
     params = jax.tree.map(lambda x, s: jax.make_array_from_callback(x.shape, s, lambda i: x[i]), host, p_shard)
-    key = jax.random.key_data(jax.random.key(cfg.seed))
-
-    def init(p):
-        return TrainState(jnp.zeros((), jnp.int32), p, jax.tree.map(jnp.copy, p), tx.init(p), key)
-
+    init = _init_fn(cfg)
     shardings = state_shardings(jax.eval_shape(init, params), mesh, cfg.fsdp_min_size)
     return jax.jit(init, out_shardings=shardings)(params), shardings
+
+
+def abstract_train_state(cfg: TrainConfig, mesh) -> tuple[TrainState, TrainState]:
+    """(the run's state as ShapeDtypeStructs on its shardings, the shardings), with nothing allocated or
+    read: what the step is compiled for on devices this process does not have (`training.compile_check`)."""
+    from nomad_jax.models.nomad import param_shapes
+
+    abstract = jax.eval_shape(_init_fn(cfg), param_shapes(cfg.model))
+    shardings = state_shardings(abstract, mesh, cfg.fsdp_min_size)
+    return abstract_state(abstract, shardings), shardings
 
 
 def state_shardings(abstract: TrainState, mesh, min_size: int) -> TrainState:

@@ -50,8 +50,14 @@ class Objective:
     compute_dtype: str = "float32"  # the model's activations; parameters are cast to it per call
 
     @classmethod
-    def of(cls, cfg: TrainConfig) -> "Objective":
-        return cls(cfg.model, cfg.goal_mask_prob, cfg.alpha, cfg.distance_reduction, compute_dtype(cfg))
+    def of(cls, cfg: TrainConfig, mesh=None) -> "Objective":
+        """The run's objective as a program over `mesh` computes it: implementation choices and the
+        activations' dtype for the mesh's platform, encoder chunks per batch shard (without a mesh: the
+        default backend, one shard)."""
+        platform = mesh_platform(mesh)
+        shards = mesh.size if mesh is not None else 1
+        return cls(cfg.model.for_platform(platform, shards), cfg.goal_mask_prob, cfg.alpha, cfg.distance_reduction,
+                   compute_dtype(cfg, platform))
 
     def __call__(self, params, batch: dict, rng: jax.Array, train: bool = True, goal_mask: jax.Array | None = None,
                  noise: jax.Array | None = None, timesteps: jax.Array | None = None) -> dict[str, jax.Array]:
@@ -88,9 +94,16 @@ class Objective:
                 "dist_loss": distance, "diffusion_mse_unmasked": jnp.mean(per_sample), "dist_sq": dist_sq}
 
 
-def compute_dtype(cfg: TrainConfig) -> str:
-    """The activations' dtype `cfg.compute_dtype` names; "auto" is bfloat16 on the accelerators only."""
-    cpu = jax.default_backend() == "cpu"
+def mesh_platform(mesh=None) -> str:
+    """The platform ("cpu", "gpu", "tpu") of the devices a program over `mesh` runs on; without a mesh the
+    process's default backend. A TPU program compiled on a CPU host is a "tpu" program."""
+    return jax.default_backend() if mesh is None else mesh.devices.flat[0].platform
+
+
+def compute_dtype(cfg: TrainConfig, platform: str | None = None) -> str:
+    """The activations' dtype `cfg.compute_dtype` names for `platform` (default: the default backend's);
+    "auto" is bfloat16 on the accelerators only."""
+    cpu = (platform or jax.default_backend()) == "cpu"
     if cfg.compute_dtype == "bfloat16" and cpu:
         warnings.warn(  # shown once per calling line, however many objectives a run builds
             "compute_dtype=bfloat16 on CPU: XLA:CPU runs it no faster than float32, and its LLVM backend can "
@@ -190,10 +203,10 @@ def compile_train_step(cfg: TrainConfig, mesh, shardings: TrainState, state: Tra
     shardings, shapes): runs that differ in schedule, data, logging or checkpointing reuse them."""
     avals = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), (state, batch))
     leaves, treedef = jax.tree.flatten((shardings, avals))
-    key = (Objective.of(cfg), cfg.weight_decay, cfg.clip_norm, cfg.ema_power, cfg.ema_max_decay, mesh, treedef,
-           tuple(leaves))
+    objective = Objective.of(cfg, mesh)
+    key = (objective, cfg.weight_decay, cfg.clip_norm, cfg.ema_power, cfg.ema_max_decay, mesh, treedef, tuple(leaves))
     if key not in _COMPILED:
-        objective, tx, rep = Objective.of(cfg), make_optimizer(cfg), replicated(mesh)
+        tx, rep = make_optimizer(cfg), replicated(mesh)
         grads = jax.jit(lambda st, b: gradients(st, b, objective), in_shardings=(shardings, batch_sharding(mesh)),
                         out_shardings=(shardings.params, rep))
         update = jax.jit(lambda st, g, lr: apply_gradients(st, g, lr, tx, cfg.ema_power, cfg.ema_max_decay),

@@ -1,0 +1,30 @@
+"""What kind of host this is, from the operating system alone (no JAX: read before any backend loads)."""
+
+from __future__ import annotations
+
+import glob
+import os
+
+GOOGLE_PCI_VENDOR = "0x1ae0"  # the PCI vendor of TPU chips, as a TPU VM lists them
+
+
+def tpu_chips() -> int:
+    """The TPU chips attached to this host (0 on any machine that is not a TPU VM)."""
+    n = 0
+    for path in glob.glob("/sys/bus/pci/devices/*/vendor"):
+        try:
+            with open(path) as f:
+                n += f.read().strip() == GOOGLE_PCI_VENDOR
+        except OSError:
+            continue
+    return n
+
+
+def quiet_tpu_compiler_without_tpu() -> None:
+    """With the TPU compiler installed (the `[tpu]` extra, for compiling slices without one), JAX tries a TPU
+    backend at every start and libtpu, finding no TPU VM's settings, logs a page of errors before JAX falls
+    back. On a host with no TPU chip these two settings say there is no slice to find, and it starts
+    quietly; a TPU VM is left as it is. Settings the user made win."""
+    if tpu_chips() == 0:
+        os.environ.setdefault("TPU_ACCELERATOR_TYPE", "v5litepod-1")
+        os.environ.setdefault("TPU_WORKER_HOSTNAMES", "localhost")
