@@ -24,7 +24,10 @@ def quiet_tpu_compiler_without_tpu() -> None:
     """With the TPU compiler installed (the `[tpu]` extra, for compiling slices without one), JAX tries a TPU
     backend at every start and libtpu, finding no TPU VM's settings, logs a page of errors before JAX falls
     back. On a host with no TPU chip these two settings say there is no slice to find, and it starts
-    quietly; a TPU VM is left as it is. Settings the user made win."""
+    quietly; and as no process here can hold a chip, libtpu's one-process-per-host lock (/tmp/libtpu_lockfile)
+    is lifted, so parallel jobs and test workers each compile for slices. A TPU VM is left as it is.
+    Settings the user made win."""
     if tpu_chips() == 0:
         os.environ.setdefault("TPU_ACCELERATOR_TYPE", "v5litepod-1")
         os.environ.setdefault("TPU_WORKER_HOSTNAMES", "localhost")
+        os.environ.setdefault("ALLOW_MULTIPLE_LIBTPU_LOAD", "1")

@@ -13,8 +13,11 @@ follows from it. Nothing here has run on the chips.
 from __future__ import annotations
 
 import dataclasses
+import math
 import re
 import time
+
+import jax
 
 from nomad_jax.training.config import TrainConfig
 from nomad_jax.training.topology import GiB, Target, target
@@ -117,6 +120,10 @@ def roofline(programs: dict, tgt: Target, per_chip_batch: int) -> dict | None:
             "chip": dataclasses.asdict(chip)}
 
 
+LEVERS = ("lower batch_size, raise --fsdp (shards parameters and optimizer state), or set model.encoder_chunk=N "
+          "(frames per encoder chunk: keeps only the chunks' inputs for the backward pass)")
+
+
 def fit_error(report: dict) -> str | None:
     """The one-line refusal of a configuration whose step does not fit a chip's memory, or None."""
     cap = report["hbm_capacity_bytes"]
@@ -127,9 +134,7 @@ def fit_error(report: dict) -> str | None:
     gib = lambda b: f"{b / GiB:.2f} GiB"  # noqa: E731
     return (f"--topology {report['topology']}: the {worst[0]} program needs {gib(mem['in_use'])} per chip (arguments "
             f"{gib(mem['arguments'])}, temporaries {gib(mem['temporaries'])}, outputs {gib(mem['outputs'])}, code "
-            f"{gib(mem['code'])}) of the chip's {gib(cap)} at {report['batch']['per_chip']} samples per chip; "
-            "lower batch_size, raise --fsdp (shards parameters and optimizer state), or set model.encoder_chunk=N "
-            "(frames per encoder chunk: keeps only the chunks' inputs for the backward pass)")
+            f"{gib(mem['code'])}) of the chip's {gib(cap)} at {report['batch']['per_chip']} samples per chip; {LEVERS}")
 
 
 def compile_check(cfg: TrainConfig, topology: str) -> dict:
@@ -147,18 +152,34 @@ def compile_check(cfg: TrainConfig, topology: str) -> dict:
                          f"{topology}: choose a multiple of {chips}")
     mesh = make_mesh(cfg.fsdp, tgt.devices)
     state, shardings = abstract_train_state(cfg, mesh)
+    per_chip = cfg.batch_size // chips
     t0 = time.perf_counter()
-    step = compile_train_step(cfg, mesh, shardings, state, batch_spec(cfg, batch_sharding(mesh)))
+    cache_s = jax.config.jax_persistent_cache_min_compile_time_secs
+    try:  # a compile-only executable cannot be loaded back from JAX's persistent cache: never write one there
+        if tgt.platform != jax.default_backend():
+            jax.config.update("jax_persistent_cache_min_compile_time_secs", float("inf"))
+        step = compile_train_step(cfg, mesh, shardings, state, batch_spec(cfg, batch_sharding(mesh)))
+    except Exception as e:  # the TPU compiler refuses a program that cannot fit: say so with its numbers
+        text = str(e)
+        if "RESOURCE_EXHAUSTED" not in text:
+            raise
+        need = re.search(r"required for HLO temporaries \(([\d.]+\w?)\) exceeds available HBM \(([\d.]+\w?)\)", text)
+        numbers = (f"{need.group(1)} of temporaries per chip, over the {need.group(2)} of HBM the chip leaves them"
+                   if need else text.strip().splitlines()[0][:200])
+        raise ValueError(f"--topology {topology}: the train step does not fit at {per_chip} samples per chip: "
+                         f"{numbers}; {LEVERS}") from None
+    finally:
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", cache_s)
     compile_s = time.perf_counter() - t0
     programs = {"gradients": analyse(step.grads), "update": analyse(step.update)}
     objective = Objective.of(cfg, mesh)
-    per_chip = cfg.batch_size // chips
     in_use = max(p["hbm_bytes"]["in_use"] for p in programs.values())
     loops = [n for p in programs.values() for n in p["loop_trip_counts"] if n > 1]
     report = {
         "topology": topology, "platform": tgt.platform, "device_kind": tgt.devices[0].device_kind,
         "chips": chips, "hosts": tgt.hosts, "mesh": {DATA: mesh.shape[DATA], FSDP: mesh.shape[FSDP]},
         "batch": {"global": cfg.batch_size, "per_chip": per_chip},
+        "parameters": sum(math.prod(x.shape) for x in jax.tree.leaves(state.params)),
         "compute_dtype": objective.compute_dtype,
         "forms": {k: getattr(objective.model, k) for k in ("depthwise_impl", "conv_impl", "encoder_chunk",
                                                           "batch_shards")},

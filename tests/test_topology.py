@@ -1,0 +1,168 @@
+"""The train step compiled for TPU slices on this CPU host (`--compile-only --topology`, libtpu's
+compile-only devices): the program is the accelerator's, per-chip memory does not grow with the slice,
+data parallelism moves gradients and nothing batch-sized, fsdp divides the state, and a configuration
+that cannot fit is refused with its numbers. The tiny model; the full `nomad` compile is a slow test."""
+
+from __future__ import annotations
+
+import json
+import re
+import subprocess
+import sys
+
+import pytest
+
+pytest.importorskip("libtpu", reason="the TPU compiler is the [tpu] extra (in [dev]): pip install -e '.[tpu]'")
+
+# The tiny model with its EfficientNets (the `tiny` training preset trains ConvNet encoders), 8 frames per
+# encoder chunk so the chunked (scanned) encoder is what gets partitioned.
+EFFICIENTNET = {"model.backbone": "efficientnet", "model.encoder_chunk": 8}
+
+
+def check(topology: str, per_chip: int = 8, **overrides) -> dict:
+    from nomad_jax.training.compile_check import compile_check
+    from nomad_jax.training.config import get_train_config
+    from nomad_jax.training.topology import parse
+
+    chips = 1
+    for d in parse(topology)[1]:
+        chips *= d
+    return compile_check(get_train_config("tiny", batch_size=per_chip * chips, **overrides), topology)
+
+
+@pytest.fixture(scope="module")
+def v5e_4():
+    """(the report of the chunked tiny step on a v5e-4, its partitioned gradient program's HLO)."""
+    from nomad_jax.training.batches import batch_spec
+    from nomad_jax.training.config import get_train_config
+    from nomad_jax.training.mesh import batch_sharding, make_mesh
+    from nomad_jax.training.state import abstract_train_state
+    from nomad_jax.training.step import compile_train_step
+    from nomad_jax.training.topology import target
+
+    report = check("v5e:2x2", **EFFICIENTNET)
+    cfg = get_train_config("tiny", batch_size=32, **EFFICIENTNET)
+    mesh = make_mesh(1, target("v5e:2x2").devices)
+    state, shardings = abstract_train_state(cfg, mesh)
+    step = compile_train_step(cfg, mesh, shardings, state, batch_spec(cfg, batch_sharding(mesh)))  # memoised
+    return report, step.grads.as_text()
+
+
+def test_forms_follow_the_platform_compiled_for(v5e_4):
+    """In this CPU process a TPU program still gets the TPU's forms: native (grouped) convolutions, no
+    matmul or shifted-slice stand-ins, bfloat16 activations."""
+    import jax
+
+    from nomad_jax.config import get_model_config
+
+    assert jax.default_backend() == "cpu"
+    report, hlo = v5e_4
+    assert report["platform"] == "tpu" and report["compute_dtype"] == "bfloat16"
+    assert report["forms"] == {"depthwise_impl": "conv", "conv_impl": "conv", "encoder_chunk": 8, "batch_shards": 4}
+    convs = re.findall(r"= [^\n]* convolution\(", hlo)
+    assert len(convs) > 20 and "feature_group_count=" in hlo  # the depthwise convolutions are native ones
+    # What the CPU forms choose, for contrast; explicit choices are kept on every platform.
+    cfg = get_model_config("tiny")
+    assert (cfg.for_platform("cpu").conv_impl, cfg.for_platform("cpu").depthwise_impl) == ("matmul", "shift")
+    assert cfg.for_platform("tpu").encoder_chunk == 0 and cfg.for_platform("cpu").encoder_chunk == -1
+    forced = get_model_config("tiny", conv_impl="matmul", encoder_chunk=16).for_platform("tpu", 8)
+    assert (forced.conv_impl, forced.encoder_chunk, forced.batch_shards) == ("matmul", 16, 8)
+
+
+def test_data_parallel_step_moves_gradients_only_and_its_memory_stays_flat(v5e_4):
+    """4 -> 16 chips at 8 samples per chip, the encoder chunked: per-chip temporaries within 10 %, no
+    collective but all-reduces (no all-gather of the batch's images), and those all-reduces move about
+    the parameters once (in the activations' dtype, bfloat16: the gradients are summed as computed)."""
+    small, _ = v5e_4
+    large = check("v5e:4x4", **EFFICIENTNET)
+    assert (small["chips"], large["chips"], large["hosts"]) == (4, 16, 4)
+    t_small, t_large = small["temporaries_bytes"], large["temporaries_bytes"]
+    assert abs(t_large - t_small) <= 0.1 * t_small, (t_small, t_large)
+    for report in (small, large):
+        grads = report["programs"]["gradients"]["collectives"]
+        assert set(grads) == {"all-reduce"}, grads
+        assert not report["programs"]["update"]["collectives"]
+        assert 0.9 <= grads["all-reduce"]["bytes"] / (2 * report["parameters"]) <= 1.1, grads
+
+
+def test_fsdp_divides_the_state_each_chip_holds():
+    """fsdp=4 on 4 chips: the update program's arguments per chip (parameters, EMA, Adam moments,
+    gradients) shrink by 4 on the leaves fsdp shards and keep the rest (leaves under `fsdp_min_size`,
+    replicated), within 10 %; the step gathers parameters to use them. (The U-Net at the reference's widths:
+    the tiny model's leaves are too small to shard, a TPU pads each to its tiles.)"""
+    import math
+
+    import jax
+
+    from nomad_jax.models.nomad import param_shapes
+    from nomad_jax.training.config import get_train_config
+    from nomad_jax.training.mesh import make_mesh, param_sharding
+    from nomad_jax.training.topology import target
+
+    wide = {"model.down_dims": (64, 128, 256), "model.diffusion_step_embed_dim": 256}
+    full = check("v5e:2x2", **wide)
+    sharded = check("v5e:2x2", fsdp=4, **wide)
+    assert sharded["mesh"] == {"data": 1, "fsdp": 4}
+    cfg = get_train_config("tiny", fsdp=4, **wide)
+    shapes = jax.tree.leaves(param_shapes(cfg.model))
+    specs = jax.tree.leaves(param_sharding(make_mesh(4, target("v5e:2x2").devices), shapes, cfg.fsdp_min_size))
+    split = sum(math.prod(x.shape) for x, s in zip(shapes, specs) if any(s.spec)) / sum(
+        math.prod(x.shape) for x in shapes)
+    assert 0.5 < split < 1
+    a_full = full["programs"]["update"]["hbm_bytes"]["arguments"]
+    a_sharded = sharded["programs"]["update"]["hbm_bytes"]["arguments"]
+    assert a_sharded == pytest.approx(a_full * (1 - split + split / 4), rel=0.1), (a_full, a_sharded, split)
+    assert "all-gather" in sharded["programs"]["gradients"]["collectives"]
+
+
+def test_a_configuration_that_cannot_fit_is_refused_with_its_numbers(capsys):
+    from nomad_jax.train import main
+
+    assert main(["--config", "tiny", "--compile-only", "--topology", "v5e:2x2", "batch_size=1048576"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    assert re.search(r"does not fit at 262144 samples per chip: [\d.]+G of temporaries per chip, over the "
+                     r"[\d.]+G of HBM", err[0]) and "--fsdp" in err[0] and "batch_size" in err[0]
+
+
+def test_compile_only_prints_one_json_object_and_refuses_what_it_cannot_compile(capsys):
+    from nomad_jax.train import main
+
+    assert main(["--config", "tiny", "--compile-only", "--topology", "v6e:2x2", "batch_size=16"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    est = report["estimate"]
+    assert est["is_estimate"] and est["step_s"] > 0 and est["chip"]["source"].startswith("https://")
+    assert est["samples_per_s_per_slice"] == pytest.approx(4 * est["samples_per_s_per_chip"])
+    assert report["hbm_in_use_bytes"] < report["hbm_capacity_bytes"] and report["fits"]
+    for argv, says in ((["--topology", "v5e:3x3x3"], "v5e slice is named by 2"),
+                       (["--topology", "tpu9:2x2"], "expected v4:AxBxC"),
+                       (["--topology", "v5e:2x2", "batch_size=10"], "does not split over the 4 chips"),
+                       ([], "needs --topology"),
+                       (["--topology", "v5e:2x2", "--workdir", "w"], "writes nothing")):
+        assert main(["--config", "tiny", "--compile-only", *argv]) == 2
+        assert says in capsys.readouterr().err
+
+
+def test_cpu_devices_chunk_per_shard_too(tmp_path):
+    """`cpu:4`, this host's own devices: the CPU forms, and the chunked encoder still moves no images
+    between devices."""
+    out = subprocess.run([sys.executable, "-m", "nomad_jax.train", "--config", "tiny", "--compile-only",
+                          "--topology", "cpu:4", "batch_size=64", "model.backbone=efficientnet",
+                          "model.encoder_chunk=8"], capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-2000:]
+    report = json.loads(out.stdout)
+    assert report["forms"]["conv_impl"] == "matmul" and report["estimate"] is None
+    assert set(report["programs"]["gradients"]["collectives"]) <= {"all-reduce"}
+    assert report["per_step_per_chip"]["cost_counts_loop_bodies_once"]
+
+
+@pytest.mark.slow
+def test_nomad_compiles_for_a_v5e_256_on_this_host():
+    """The acceptance check: the full model for 256 chips at 32 per chip, on 2 CPU cores."""
+    out = subprocess.run([sys.executable, "-m", "nomad_jax.train", "--config", "nomad", "--compile-only",
+                          "--topology", "v5e:16x16", "batch_size=8192"], capture_output=True, text=True, timeout=900)
+    assert out.returncode == 0, out.stderr[-2000:]
+    report = json.loads(out.stdout)
+    assert (report["chips"], report["hosts"], report["batch"]["per_chip"]) == (256, 64, 32)
+    assert set(report["programs"]["gradients"]["collectives"]) == {"all-reduce"}
+    assert report["fits"]
