@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from nomad_jax.config import ModelConfig, Normalization
+from nomad_jax.paths import absolute, as_path, is_remote
 
 MODEL_FORMAT = "nomad_jax.model/1"
 MODEL_JSON = "model.json"
@@ -44,21 +45,27 @@ log = logging.getLogger(__name__)
 
 
 # -- outputs ------------------------------------------------------------------------------------------
-def _inside(a: Path, b: Path) -> bool:
-    """Whether a is b or lies inside it (both resolved)."""
-    return a == b or b in a.parents
+def _inside(a, b) -> bool:
+    """Whether a is b or lies inside it (both resolved local paths, or both URLs)."""
+    a, b = str(a).rstrip("/"), str(b).rstrip("/")
+    return a == b or a.startswith(b + "/")
 
 
-def check_output(out: str | Path, *, flag: str, inputs: tuple = (), overwrite: bool = False) -> Path:
-    """The absolute output directory `out` of a command, refused (one line naming `flag`) when it is a
-    file, when it is non-empty and `overwrite` is off, or when it is, contains or lies inside one of
-    `inputs` (so no output can delete or overwrite what it reads)."""
-    path = Path(out).absolute()
-    real = Path(os.path.realpath(path))
+def _real(path):
+    """`path` with its links resolved (a URL as it is)."""
+    return path if is_remote(path) else Path(os.path.realpath(absolute(path)))
+
+
+def check_output(out, *, flag: str, inputs: tuple = (), overwrite: bool = False):
+    """The absolute output directory `out` of a command (local, or gs://), refused (one line naming
+    `flag`) when it is a file, when it is non-empty and `overwrite` is off, or when it is, contains or lies
+    inside one of `inputs` (so no output can delete or overwrite what it reads)."""
+    path = absolute(out, flag)
+    real = _real(path)
     for src in inputs:
         if src is None:
             continue
-        s = Path(os.path.realpath(Path(src).absolute()))
+        s = _real(as_path(src))
         if _inside(real, s) or _inside(s, real):
             raise ValueError(f"{flag} {out} overlaps the input {src}; choose an output outside every input")
     if path.exists() and not path.is_dir():
@@ -70,7 +77,7 @@ def check_output(out: str | Path, *, flag: str, inputs: tuple = (), overwrite: b
 
 def read_format_json(directory: str | Path, name: str, fmt: str, kind: str) -> dict:
     """DIR/name parsed, refused unless its "format" is `fmt`."""
-    path = Path(directory) / name
+    path = as_path(directory) / name
     if not path.is_file():
         raise FileNotFoundError(f"{directory} is not a nomad_jax {kind}: no {name}")
     try:
@@ -90,7 +97,7 @@ def _json(obj: Any) -> str:
 
 # -- model directories --------------------------------------------------------------------------------
 def is_model_dir(directory: str | Path) -> bool:
-    return (Path(directory) / MODEL_JSON).is_file()
+    return (as_path(directory) / MODEL_JSON).is_file()
 
 
 def save_model(directory: str | Path, config: ModelConfig, variables: dict, *,
@@ -123,7 +130,7 @@ def load_model(directory: str | Path, use_ema: bool = True) -> tuple[ModelConfig
     import jax
     import orbax.checkpoint as ocp
 
-    directory = Path(directory).absolute()
+    directory = absolute(directory)
     if not is_model_dir(directory) and is_run_dir(directory):
         state, meta = restore_numpy(directory)
         config = ModelConfig.from_dict(meta["model"])
@@ -158,11 +165,11 @@ def check_params(config: ModelConfig, params: dict, where: str | Path) -> None:
 
 # -- run directories ----------------------------------------------------------------------------------
 def is_run_dir(directory: str | Path) -> bool:
-    return (Path(directory) / CHECKPOINTS).is_dir()
+    return (as_path(directory) / CHECKPOINTS).is_dir()
 
 
 def checkpoint_dir(workdir: str | Path) -> Path:
-    return Path(workdir).absolute() / CHECKPOINTS
+    return absolute(workdir) / CHECKPOINTS
 
 
 def saved_steps(workdir: str | Path) -> list[int]:
@@ -238,7 +245,7 @@ def restore_numpy(workdir: str | Path, step: int | None = None, state: bool = Tr
 
 # -- export directories -------------------------------------------------------------------------------
 def is_export(directory: str | Path) -> bool:
-    return (Path(directory) / EXPORT_JSON).is_file()
+    return (as_path(directory) / EXPORT_JSON).is_file()
 
 
 def read_export(directory: str | Path, allow_failed_check: bool = False) -> dict:
@@ -250,5 +257,5 @@ def read_export(directory: str | Path, allow_failed_check: bool = False) -> dict
     return meta
 
 
-def write_export_json(directory: Path, meta: dict) -> None:
-    (Path(directory) / EXPORT_JSON).write_text(_json(meta))
+def write_export_json(directory, meta: dict) -> None:
+    (as_path(directory) / EXPORT_JSON).write_text(_json(meta))

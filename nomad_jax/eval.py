@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from nomad_jax.cli import positive_int
+from nomad_jax.paths import absolute, as_path, is_remote
 
 REFERENCE_DEFAULTS = "model directory: its model config with the reference's goal_mask_prob 0.5 and alpha 1e-4"
 
@@ -143,7 +144,13 @@ def learning_curve(checkpoint: Path, cfg, out: Path) -> None:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    ckpt, out = Path(args.checkpoint), Path(args.out)
+    try:
+        ckpt, out = absolute(args.checkpoint, "--checkpoint"), as_path(args.out, "--out")
+        if is_remote(out):
+            raise ValueError(f"--out {args.out}: the report and its pictures are written to a local directory")
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     try:
         variants = weights(ckpt)
         cfg, source = eval_config(ckpt, next(iter(variants.values()))[0], args.data)

@@ -14,11 +14,11 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from pathlib import Path
 
 import jax
 
 from nomad_jax.cli import parse_overrides
+from nomad_jax.paths import absolute
 from nomad_jax.training.batches import ensure_default_data
 from nomad_jax.training.config import PRESETS, TrainConfig, apply_overrides, get_train_config
 from nomad_jax.training.processes import init_distributed
@@ -60,7 +60,7 @@ def build_config(args) -> TrainConfig:
     return apply_overrides(get_train_config(args.config), over)
 
 
-def check_workdir(workdir: Path, resume: bool) -> None:
+def check_workdir(workdir, resume: bool) -> None:
     if workdir.exists() and not workdir.is_dir():
         raise ValueError(f"--workdir {workdir} is a file, not a directory")
     if resume or not workdir.exists() or not any(workdir.iterdir()):
@@ -68,14 +68,14 @@ def check_workdir(workdir: Path, resume: bool) -> None:
     raise ValueError(f"--workdir {workdir} is not empty; pass --resume to continue that run or choose another workdir")
 
 
-def saved_step(workdir: Path) -> int | None:
+def saved_step(workdir) -> int | None:
     from nomad_jax.artifacts import saved_steps
 
     steps = saved_steps(workdir)
     return steps[-1] if steps else None
 
 
-def check_resume(cfg: TrainConfig, workdir: Path) -> None:
+def check_resume(cfg: TrainConfig, workdir) -> None:
     """A resumed run must not be asked for fewer steps than it has already made (with DAgger rounds, the
     last round's fine-tune is what trains in WORKDIR itself)."""
     step, steps = saved_step(workdir), final_steps(cfg)
@@ -117,8 +117,8 @@ def main(argv=None) -> int:
     if not args.workdir:
         print("error: --workdir is required (the run directory)", file=sys.stderr)
         return 2
-    workdir = Path(args.workdir)
     try:  # everything a user can get wrong is refused here, in one line, before anything is written
+        workdir = absolute(args.workdir, "--workdir")
         cfg = build_config(args)
         check_workdir(workdir, args.resume)
         if args.resume:

@@ -7,6 +7,8 @@ import json
 import os
 from pathlib import Path
 
+from nomad_jax.paths import as_path
+
 REGISTRY_FILE = Path(os.environ.get("NOMAD_DATA_REGISTRY",
                                     Path(__file__).resolve().parents[2] / "data" / "datasets.json"))
 CONVERSION_FILE = "nomad_conversion.json"  # written beside dataset_info.json by our converters
@@ -43,9 +45,7 @@ def load_registry(path: Path = REGISTRY_FILE) -> dict[str, dict]:
 
 
 def _is_tfds_dir(path: str) -> bool:
-    if path.startswith("gs://"):
-        return True
-    return (Path(path) / "dataset_info.json").is_file()
+    return (as_path(path, "--data") / "dataset_info.json").is_file()
 
 
 def _spec(name: str, path: str, entry: dict) -> DatasetSpec:
@@ -67,10 +67,10 @@ def resolve(name_or_path: str) -> DatasetSpec:
         entry = reg[name_or_path]
         path = None
         if os.environ.get("NOMAD_DATA_DIR"):
-            path = str(Path(os.environ["NOMAD_DATA_DIR"]) / name_or_path)
+            path = str(as_path(os.environ["NOMAD_DATA_DIR"], "$NOMAD_DATA_DIR") / name_or_path)
         path = path if path and _is_tfds_dir(path) else entry.get("path")
         if not path or not _is_tfds_dir(path):
-            looked = [str(Path(os.environ["NOMAD_DATA_DIR"]) / name_or_path)] if os.environ.get("NOMAD_DATA_DIR") else []
+            looked = [path] if os.environ.get("NOMAD_DATA_DIR") else []
             looked += [entry["path"]] if entry.get("path") else []
             raise FileNotFoundError(
                 f"dataset {name_or_path!r} is registered but not found (looked in {' and '.join(looked) or 'no place: '
@@ -78,11 +78,11 @@ def resolve(name_or_path: str) -> DatasetSpec:
                 "or pass --data PATH")
         return _spec(name_or_path, path, _with_conversion_meta(path, entry, name_or_path))
     if _is_tfds_dir(name_or_path):
-        conv = Path(name_or_path) / CONVERSION_FILE
+        conv = as_path(name_or_path) / CONVERSION_FILE
         if conv.is_file():
             name = json.loads(conv.read_text())["dataset_name"]
             return _spec(name, str(name_or_path), _with_conversion_meta(name_or_path, reg.get(name, {}), name))
-        info = json.loads((Path(name_or_path) / "dataset_info.json").read_text())
+        info = json.loads((as_path(name_or_path) / "dataset_info.json").read_text())
         if info.get("name") in reg:
             return _spec(info["name"], str(name_or_path), reg[info["name"]])
         raise ValueError(f"{name_or_path}: dataset {info.get('name')!r} is not in the registry "
@@ -99,7 +99,7 @@ def check_camera(name: str, path: str | Path) -> None:
     """
     from nomad_jax.sim.world import camera  # numpy only: the simulator's one definition of its camera
 
-    meta = Path(path) / CONVERSION_FILE
+    meta = as_path(path) / CONVERSION_FILE
     rendered = json.loads(meta.read_text()).get("camera") if meta.is_file() else None
     if rendered != camera():
         raise ValueError(f"dataset {name!r} at {path} was rendered with camera {rendered} (None: before cameras "
@@ -111,8 +111,8 @@ def _with_conversion_meta(path: str, entry: dict, name: str) -> dict:
     """Our converters measure the spacing and record the end slack: they win over registry defaults."""
     if entry.get("format") == "sim":
         check_camera(name, path)
-    conv = Path(path) / CONVERSION_FILE
-    if path.startswith("gs://") or not conv.is_file():
+    conv = as_path(path) / CONVERSION_FILE
+    if not conv.is_file():
         return entry
     meta = json.loads(conv.read_text())
     return {**entry, "metric_waypoint_spacing": meta["metric_waypoint_spacing"],

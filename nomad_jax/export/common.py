@@ -15,6 +15,7 @@ import numpy as np
 from nomad_jax import __version__
 from nomad_jax.artifacts import EXPORT_FORMAT, check_output, load_model, write_export_json
 from nomad_jax.config import ModelConfig
+from nomad_jax.paths import absolute
 from nomad_jax.runtime.controller import NUM_SAMPLES
 from nomad_jax.runtime.graphs import JaxGraphs, num_steps
 from nomad_jax.runtime.onnx_graphs import GRAPH_IO
@@ -113,7 +114,7 @@ def export_model(checkpoint: str | Path, out: str | Path, fmt: str = "onnx", *, 
     errors = max_errors(got, want)
     meta = {"format": EXPORT_FORMAT, "model": config.to_dict(), "normalization": norm.to_dict(),
             "num_steps": specs.num_steps, "num_inference_steps": num_inference_steps,
-            "num_samples": num_samples, "graphs": {fmt: files}, "source": str(Path(checkpoint).absolute()),
+            "num_samples": num_samples, "graphs": {fmt: files}, "source": str(absolute(checkpoint)),
             "check": {"max_abs_error": errors, "tolerance": tolerance, "passed": max(errors.values()) <= tolerance},
             "export_s": round(time.perf_counter() - t, 1), "nomad_jax": __version__, "jax": jax.__version__, **extra}
     write_export_json(stage, meta)

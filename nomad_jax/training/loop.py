@@ -15,7 +15,6 @@ import json
 import logging
 import sys
 import time
-from pathlib import Path
 from typing import Callable, Iterator
 
 import jax
@@ -23,6 +22,7 @@ import jax.numpy as jnp
 
 from nomad_jax.artifacts import RUN_CONFIG, RUN_FORMAT, RUN_METRICS, restore_numpy, saved_steps
 from nomad_jax.config import ModelConfig, Normalization
+from nomad_jax.paths import absolute, as_path, is_remote
 from nomad_jax.training.batches import batch_spec, make_batches, on_device, to_global
 from nomad_jax.training.checkpoints import Checkpointer
 from nomad_jax.training.config import TrainConfig
@@ -49,14 +49,19 @@ def run_meta(cfg: TrainConfig) -> dict:
 class Logger:
     """metrics.jsonl (one object per logged step), TensorBoard scalars, optional W&B; process 0 only."""
 
-    def __init__(self, workdir: Path, cfg: TrainConfig, use_wandb: bool):
+    def __init__(self, workdir, cfg: TrainConfig, use_wandb: bool):
         self.on = jax.process_index() == 0
-        self.file = open(Path(workdir) / RUN_METRICS, "a") if self.on else None
+        self.path = as_path(workdir) / RUN_METRICS
+        # Object storage has no append: there the file is rewritten whole at every log (thousands of lines
+        # at most); a local one is appended to.
+        self.remote = is_remote(self.path)
+        self.lines = self.path.read_text() if self.on and self.remote and self.path.exists() else ""
+        self.file = open(self.path, "a") if self.on and not self.remote else None
         self.tb = self.wandb = None
         if self.on:
             from tensorboardX import SummaryWriter
 
-            self.tb = SummaryWriter(str(Path(workdir) / "tensorboard"))
+            self.tb = SummaryWriter(str(self.path.parent / "tensorboard"))
             if use_wandb:
                 import wandb
 
@@ -65,8 +70,13 @@ class Logger:
     def log(self, step: int, metrics: dict) -> None:
         if not self.on:
             return
-        self.file.write(json.dumps({"step": step, **metrics}) + "\n")
-        self.file.flush()
+        line = json.dumps({"step": step, **metrics}) + "\n"
+        if self.remote:
+            self.lines += line
+            self.path.write_text(self.lines)
+        else:
+            self.file.write(line)
+            self.file.flush()
         for k, v in metrics.items():
             self.tb.add_scalar(k, v, step)
         self.tb.flush()
@@ -76,6 +86,7 @@ class Logger:
     def close(self) -> None:
         if self.file:
             self.file.close()
+        if self.tb:
             self.tb.close()
         if self.wandb:
             self.wandb.finish()
@@ -99,7 +110,7 @@ def evaluate(cfg: TrainConfig, params, sharding) -> dict:
     return {f"{k} (test)": v for k, v in out.items() if k != "num_samples"}
 
 
-def closed_loop_evaluator(cfg: TrainConfig, meta: dict, workdir: Path):
+def closed_loop_evaluator(cfg: TrainConfig, meta: dict, workdir):
     """state -> short closed-loop benchmark metrics on the EMA weights (`evaluation.closed_loop`); the
     episode pictures go to WORKDIR/sim_eval/<step>/<benchmark>/. Single-process runs only."""
     from nomad_jax.evaluation.closed_loop import ClosedLoop
@@ -188,13 +199,13 @@ def _set_aside_unreadable(ckpt: Checkpointer, restored: int) -> None:
     ckpt.manager.reload()
 
 
-def train(cfg: TrainConfig, workdir: str | Path, resume: bool, use_wandb: bool = False,
+def train(cfg: TrainConfig, workdir, resume: bool, use_wandb: bool = False,
           stop_at: int | None = None) -> dict:
     """Runs (or continues) the run in `workdir` to cfg.steps (or stops after step `stop_at`, as if
     preempted there). Returns the last logged metrics."""
     from tqdm import tqdm
 
-    workdir = Path(workdir)
+    workdir = absolute(workdir, "--workdir")
     resume = resume and bool(saved_steps(workdir))
     if resume:
         saved = ModelConfig.from_dict(restore_numpy(workdir, state=False)[1]["model"])

@@ -17,6 +17,7 @@ import json
 import sys
 from pathlib import Path
 
+from nomad_jax.paths import absolute
 from nomad_jax.training.config import TrainConfig
 
 
@@ -35,7 +36,7 @@ def final_steps(cfg: TrainConfig) -> int:
 
 def stages(cfg: TrainConfig, workdir: str | Path) -> list[Stage]:
     """The base schedule, then one fine-tune per round on the run's data and the rounds' branches so far."""
-    workdir, d = Path(workdir).absolute(), cfg.dagger  # absolute: the stages' configs name these paths
+    workdir, d = absolute(workdir, "--workdir"), cfg.dagger  # absolute: the stages' configs name these paths
     if not d.rounds:
         return [Stage("train", cfg, workdir)]
     base = dataclasses.replace(cfg, dagger=dataclasses.replace(d, rounds=0))
@@ -93,7 +94,7 @@ def run_recipe(cfg: TrainConfig, workdir: str | Path, resume: bool, use_wandb: b
     from nomad_jax.artifacts import saved_steps
     from nomad_jax.training.loop import train
 
-    workdir = Path(workdir).absolute()
+    workdir = absolute(workdir, "--workdir")
     plan = stages(cfg, workdir)
     if len(plan) > 1 and jax.process_count() > 1:
         raise ValueError(f"dagger.rounds={cfg.dagger.rounds}: the simulator drives in one process; run the "

@@ -1,0 +1,121 @@
+"""docs/scaling.md's table and docs/scaling.png from compile-only reports of the `nomad` preset.
+
+    python docs/scaling.py run      # compile what docs/scaling/ lacks (one `--compile-only` at a time, ~5 min each)
+    python docs/scaling.py render   # the markdown table on stdout, the plot to docs/scaling.png
+
+Each report is `python -m nomad_jax.train --config nomad --compile-only --topology T batch_size=B`, kept as
+docs/scaling/<T>_<B>.json. Per-chip figures at a fixed per-chip batch do not depend on the slice's size
+(pinned by tests/test_topology.py, and by the v5e compiles at 32 per chip from 4 to 256 chips here), so a
+row whose (chip, per-chip batch) was compiled on another slice of that chip takes its figures from there
+and says so.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+REPORTS = HERE / "scaling"
+# (name, topology, chips); the slices a NoMaD user would train on, smallest first per chip
+SLICES = [("v5e-4", "v5e:2x2", 4), ("v5e-16", "v5e:4x4", 16), ("v5e-64", "v5e:8x8", 64),
+          ("v5e-256", "v5e:16x16", 256), ("v4-32", "v4:2x2x4", 16), ("v4-128", "v4:4x4x4", 64),
+          ("v5p-64", "v5p:2x4x4", 32), ("v6e-256", "v6e:16x16", 256)]
+REFERENCE_BATCH = 256
+# Compiled in this order (the table's 32 and 64 per chip on each chip's smallest slice, the reference's
+# global 256 on every slice, then the v5e points of the plot); everything else is derived.
+COMPILES = [("v5e:2x2", 128), ("v5e:16x16", 8192), ("v5e:2x2", 256), ("v4:2x2x4", 512), ("v4:2x2x4", 1024),
+            ("v5p:2x4x4", 1024), ("v5p:2x4x4", 2048), ("v6e:2x2", 128), ("v6e:2x2", 256), ("v5e:4x4", 256),
+            ("v5e:8x8", 256), ("v5e:16x16", 256), ("v4:2x2x4", 256), ("v4:4x4x4", 256), ("v5p:2x4x4", 256),
+            ("v6e:16x16", 256), ("v5e:4x4", 512), ("v5e:8x8", 2048)]
+
+
+def path(topology: str, batch: int) -> Path:
+    return REPORTS / f"{topology.replace(':', '_')}_{batch}.json"
+
+
+def run() -> None:
+    REPORTS.mkdir(exist_ok=True)
+    for topology, batch in COMPILES:
+        out = path(topology, batch)
+        if out.exists():
+            continue
+        print(f"compiling nomad for {topology} at batch_size={batch}", file=sys.stderr, flush=True)
+        res = subprocess.run([sys.executable, "-m", "nomad_jax.train", "--config", "nomad", "--compile-only",
+                              "--topology", topology, f"batch_size={batch}"], capture_output=True, text=True)
+        if res.returncode != 0 and not res.stdout.strip():
+            print(res.stderr[-2000:], file=sys.stderr)
+            continue
+        report = json.loads(res.stdout)
+        for p in report["programs"].values():
+            p["top_fusions"] = p["top_fusions"][:5]
+        out.write_text(json.dumps(report, indent=1))
+
+
+def reports() -> dict:
+    return {(r["device_kind"], r["batch"]["per_chip"]): r | {"_file": f.name}
+            for f in sorted(REPORTS.glob("*.json")) for r in [json.loads(f.read_text())]}
+
+
+def row(name: str, topology: str, chips: int, per_chip: int, known: dict, hosts: dict) -> str:
+    kind = next(r["device_kind"] for r in known.values() if r["topology"].split(":")[0] == topology.split(":")[0])
+    r = known.get((kind, per_chip))
+    if r is None:
+        return f"| {name} | {per_chip} | {per_chip * chips} | (not compiled) |||||||"
+    est, step = r["estimate"], r["per_step_per_chip"]
+    sps_chip = est["samples_per_s_per_chip"]
+    sps_slice = sps_chip * chips
+    host_rate = sps_chip * chips / hosts[topology]
+    direct = r["topology"] == topology
+    src = "compiled" if direct else f"from {r['topology']}"
+    mib = r["hbm_in_use_bytes"] / 2**20
+    return (f"| {name} | {per_chip} | {per_chip * chips} | {mib:,.0f} MiB of {r['hbm_capacity_bytes'] / 2**30:.0f} GiB "
+            f"| {est['step_s'] * 1e3:.1f} ms | {sps_chip:,.0f} | {sps_slice:,.0f} | {step['collective_bytes'] / 2**20:.1f} MiB "
+            f"| {host_rate:,.0f} | {est['reference_epoch_samples'] / sps_slice / 3600:.2f} h | {src} |")
+
+
+def render() -> None:
+    known = reports()
+    from nomad_jax.training.topology import target
+
+    hosts = {t: target(t).hosts for _, t, _ in SLICES}
+    print("| slice | per chip | global batch | HBM per chip (est. use of capacity) | step (est.) | samples/s per chip "
+          "(est.) | samples/s per slice (est.) | collective bytes per step per chip | input samples/s per host "
+          "(est.) | reference epoch (est.) | figures |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for name, topology, chips in SLICES:
+        per_chips = sorted({32, 64, REFERENCE_BATCH // chips} - {0})
+        for per_chip in per_chips:
+            print(row(name, topology, chips, per_chip, known, hosts))
+    plot(known)
+
+
+def plot(known: dict) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    pts = sorted((r["chips"], r) for f in REPORTS.glob("v5e_*.json") for r in [json.loads(f.read_text())]
+                 if r["batch"]["per_chip"] == 32)
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+    for ax, key, label in ((axes[0], "temporaries_bytes", "temporaries per chip (MiB)"),
+                           (axes[1], "collective_bytes", "collective bytes per step per chip (MiB)")):
+        xs = [c for c, _ in pts]
+        ys = [(r[key] if key in r else r["per_step_per_chip"][key]) / 2**20 for _, r in pts]
+        ax.plot(xs, ys, "o-", label="nomad, 32 samples per chip (compiled)")
+        ax.set_xscale("log", base=2)
+        ax.set_ylim(0, max(ys) * 1.3)
+        ax.set_xlabel("v5e chips in the slice")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+        ax.legend(loc="lower right")
+    fig.suptitle("The train step per chip as the slice grows (XLA's compiled TPU programs, no TPU run)")
+    fig.tight_layout()
+    fig.savefig(HERE / "scaling.png", dpi=110)
+
+
+if __name__ == "__main__":
+    {"run": run, "render": render}[sys.argv[1] if len(sys.argv) > 1 else "render"]()

@@ -1,0 +1,68 @@
+"""Paths of run, model, export and dataset directories: local ones as `pathlib.Path`, unchanged, and object
+storage (`gs://bucket/...`) through `etils.epath`, the layer orbax, TFDS and big_vision use.
+
+One gs:// layer for every file a run touches: epath over gcsfs (`EPATH_USE_TF=false`), so the metadata,
+configs and metrics of a run, orbax's directories and TFDS's dataset_info go the same way; orbax writes its
+arrays through tensorstore, TensorBoard through google-cloud-storage, and tf.data reads TFRecords through
+TensorFlow's own GCS filesystem. `STORAGE_EMULATOR_HOST` (the standard variable) points all of them that
+can be pointed at an emulator (`use_storage_emulator`; docs/scaling.md, "Object storage").
+
+A URL of any other scheme, or a mangled one (`gs:/b`, what `pathlib.Path("gs://b")` makes of it), is
+refused: nothing may become a local directory named `gs:` by accident.
+"""
+
+from __future__ import annotations
+
+import os
+import pathlib
+import re
+
+SCHEMES = ("gs",)
+_URL = re.compile(r"^([A-Za-z][A-Za-z0-9+.\-]*):/")
+
+
+def is_remote(path) -> bool:
+    """Whether `path` names object storage (gs://)."""
+    return os.fspath(path).startswith(tuple(f"{s}://" for s in SCHEMES))
+
+
+def as_path(path, flag: str = "path"):
+    """`path` as a local `pathlib.Path`, or an `epath.Path` for gs://; a one-line error naming `flag` for
+    any other URL. Accepts what it returns."""
+    if not isinstance(path, (str, os.PathLike)):
+        raise ValueError(f"{flag} {path!r}: expected a path")
+    text = os.fspath(path)
+    if is_remote(text):
+        from etils import epath
+
+        return path if isinstance(path, epath.Path) else epath.Path(text)
+    m = _URL.match(text)
+    if m and len(m.group(1)) > 1:  # "C:/..." is a Windows drive, not a URL
+        raise ValueError(f"{flag} {text}: {m.group(1)}:// is not a storage this supports (local paths and "
+                         f"{', '.join(s + '://' for s in SCHEMES)} are)")
+    return pathlib.Path(text)
+
+
+def absolute(path, flag: str = "path"):
+    """The absolute form of a local path; an object-storage URL is absolute already."""
+    p = as_path(path, flag)
+    return p if is_remote(p) else p.absolute()
+
+
+def use_storage_emulator() -> None:
+    """With `STORAGE_EMULATOR_HOST` set (http://host:port of a GCS emulator), the settings that point each
+    gs:// client at it: tensorstore (orbax's arrays) takes its own URL variable and a test token, gcsfs
+    needs no credentials and no storage-control API (which emulators lack; it waits a minute for it
+    otherwise). google-cloud-storage (TensorBoard) reads the variable itself. TensorFlow's filesystem
+    honours no such setting (checked with tensorflow 2.22): tf.data's TFRecord reads still go to GCS.
+    Always: epath's gs:// backend is gcsfs, not TensorFlow's, so one layer serves every file of a run.
+    Settings the user made win."""
+    os.environ.setdefault("EPATH_USE_TF", "false")
+    host = os.environ.get("STORAGE_EMULATOR_HOST")
+    if not host:
+        return
+    url = host if "://" in host else f"http://{host}"
+    os.environ.setdefault("TENSORSTORE_GCS_HTTP_URL", url)
+    os.environ.setdefault("GOOGLE_AUTH_TOKEN_FOR_TESTING", "emulator")
+    os.environ.setdefault("FSSPEC_GCS_TOKEN", "anon")
+    os.environ.setdefault("GCSFS_EXPERIMENTAL_ZB_HNS_SUPPORT", "false")
