@@ -66,3 +66,12 @@ def use_storage_emulator() -> None:
     os.environ.setdefault("GOOGLE_AUTH_TOKEN_FOR_TESTING", "emulator")
     os.environ.setdefault("FSSPEC_GCS_TOKEN", "anon")
     os.environ.setdefault("GCSFS_EXPERIMENTAL_ZB_HNS_SUPPORT", "false")
+
+
+def upload_tree(local, remote, last: tuple[str, ...] = ()) -> None:
+    """Copies the files below the local directory `local` to `remote` (an object-storage prefix); the
+    files named in `last` after all others (a reader's marker of a complete directory)."""
+    local, remote = pathlib.Path(local), as_path(remote)
+    files = sorted((f for f in local.rglob("*") if f.is_file()), key=lambda f: (f.name in last, str(f)))
+    for f in files:
+        (remote / f.relative_to(local).as_posix()).write_bytes(f.read_bytes())

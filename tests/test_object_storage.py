@@ -1,7 +1,7 @@
 """A run directory on object storage (gs://), for real, against a GCS emulator this test starts on loopback
 (tests/gcs_emulator.py): training writes everything there, a SIGKILLed run resumes from the bucket to the
 uninterrupted run's weights bit for bit, eval and export read the run from the bucket, and a TFDS dataset
-in the bucket resolves. The product is pointed at the emulator by STORAGE_EMULATOR_HOST alone."""
+written to the bucket resolves. The product is pointed at the emulator by STORAGE_EMULATOR_HOST alone."""
 
 from __future__ import annotations
 
@@ -110,26 +110,26 @@ def test_a_run_on_object_storage_trains_resumes_evaluates_and_exports(emulator, 
     assert json.loads((tmp_path / "export" / "export.json").read_text())["source"] == whole
 
 
-def test_a_dataset_in_the_bucket_resolves_up_to_tensorflows_reader(emulator, minisim_tiny):
-    """A TFDS directory copied to the bucket: its dataset_info and conversion record read through the
-    product's gs:// layer (name, spacing, splits). The TFRecords themselves are tf.data's to read, through
-    TensorFlow's own GCS filesystem, which honours no emulator setting: on a pod it reads the real bucket."""
+def test_a_dataset_written_to_the_bucket_resolves_up_to_tensorflows_reader(emulator):
+    """`sim.collect gs://...` stages the dataset on local disk and uploads it, dataset_info.json last;
+    its dataset_info and conversion record then read through the product's gs:// layer (name, spacing,
+    splits). The TFRecords themselves are tf.data's to read, through TensorFlow's own GCS filesystem,
+    which honours no emulator setting: on a pod it reads the real bucket."""
     _, env = emulator
-    code = (
-        "import pathlib, sys; import nomad_jax; from etils import epath\n"
-        "src, dst = pathlib.Path(sys.argv[1]), epath.Path(sys.argv[2])\n"
-        "for f in src.rglob('*'):\n"
-        "    if f.is_file():\n"
-        "        t = dst / f.relative_to(src); t.parent.mkdir(parents=True, exist_ok=True); t.write_bytes(f.read_bytes())\n"
-        "from nomad_jax.data.registry import resolve\n"
-        "import tensorflow_datasets as tfds\n"
-        "spec = resolve(sys.argv[2]); b = tfds.builder_from_directory(spec.path)\n"
-        "print(spec.name, spec.metric_waypoint_spacing > 0, b.info.splits['train'].num_examples, sorted(b.info.splits))")
-    out = subprocess.run([sys.executable, "-c", code, str(minisim_tiny), f"gs://{BUCKET}/data/minisim"], cwd=REPO,
-                         env=env, capture_output=True, text=True, timeout=300)
+    out = f"gs://{BUCKET}/data/minisim"
+    made = run(env, "nomad_jax.sim.collect", out, "--episodes", "2", "--test-episodes", "1", "--frames", "20",
+               "--image-size", "24", "32", timeout=300)
+    assert made.returncode == 0, made.stderr[-3000:]
+    code = ("import sys; import nomad_jax; import tensorflow_datasets as tfds\n"
+            "from nomad_jax.data.registry import resolve\n"
+            "spec = resolve(sys.argv[1]); b = tfds.builder_from_directory(spec.path)\n"
+            "print(spec.name, spec.metric_waypoint_spacing > 0, b.info.splits['train'].num_examples, "
+            "sorted(b.info.splits))")
+    out = subprocess.run([sys.executable, "-c", code, out], cwd=REPO, env=env, capture_output=True, text=True,
+                         timeout=300)
     assert out.returncode == 0, out.stderr[-3000:]
     name, spaced, episodes, splits = out.stdout.split(maxsplit=3)
-    assert (name, spaced, episodes, splits.strip()) == ("minisim", "True", "3", "['test', 'train']"), out.stdout
+    assert (name, spaced, episodes, splits.strip()) == ("minisim", "True", "2", "['test', 'train']"), out.stdout
 
 
 @pytest.mark.parametrize("workdir, says", [("s3://bucket/run", "s3:// is not a storage this supports"),

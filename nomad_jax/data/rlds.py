@@ -20,6 +20,7 @@ import numpy as np
 from nomad_jax.artifacts import check_output
 from nomad_jax.data.registry import CONVERSION_FILE
 from nomad_jax.data.tf_setup import import_tf
+from nomad_jax.paths import is_remote, upload_tree
 
 VERSION = "1.0.0"
 
@@ -80,8 +81,11 @@ def write_rlds(out_dir: str | Path, dataset_name: str, splits: dict[str, Iterabl
     _, tfds = import_tf()
 
     out_dir = check_output(out_dir, flag="OUT", inputs=inputs, overwrite=overwrite)
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
+    remote = is_remote(out_dir)
+    if not remote:
+        out_dir.parent.mkdir(parents=True, exist_ok=True)
+    # Staged beside OUT (one rename when complete), or for object storage on local disk, then uploaded
+    staging = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=None if remote else out_dir.parent))
     try:
         keyed = {split: _keyed(eps) for split, eps in splits.items()}
         with contextlib.redirect_stdout(io.StringIO()):  # TFDS prints "Downloading and preparing ..."
@@ -92,8 +96,11 @@ def write_rlds(out_dir: str | Path, dataset_name: str, splits: dict[str, Iterabl
         meta = conversion_meta() if callable(conversion_meta) else conversion_meta
         (built / CONVERSION_FILE).write_text(json.dumps(meta, indent=2))
         if out_dir.exists():
-            shutil.rmtree(out_dir)
-        built.rename(out_dir)
+            out_dir.rmtree() if remote else shutil.rmtree(out_dir)
+        if remote:  # dataset_info.json last: until it is there, the prefix is no dataset to any reader
+            upload_tree(built, out_dir, last=("dataset_info.json",))
+        else:
+            built.rename(out_dir)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
     return out_dir
