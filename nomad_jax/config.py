@@ -114,6 +114,9 @@ class ModelConfig:
             raise ValueError(f"model position_scale={self.position_scale!r}: must be a finite number >= 0")
         if not (isinstance(self.distance_negative_slope, (int, float)) and 0 <= self.distance_negative_slope < 1):
             raise ValueError(f"model distance_negative_slope={self.distance_negative_slope!r}: must be in [0, 1)")
+        check_positive(self, "model ", integers=("batch_shards",))
+        if not (len(self.image_size) == 2 and all(isinstance(v, int) and v >= 1 for v in self.image_size)):
+            raise ValueError(f"model image_size={self.image_size!r}: must be (height, width), two integers >= 1")
 
     def for_platform(self, platform: str, batch_shards: int = 1) -> "ModelConfig":
         """This config with its "auto" implementation choices made for the devices a program is compiled

@@ -333,6 +333,7 @@ def test_refuses_non_empty_workdir(tmp_path, capsys):
     (["lrr=1e-3"], "unknown override key 'lrr' (did you mean 'lr'?)"),
     (["lr=fast"], "override lr='fast': expected float"),
     (["model.image_size=64"], "override model.image_size=64: expected tuple"),
+    (["model.image_size=(64,)"], "model image_size=(64,): must be (height, width)"),
     (["--steps", "0"], "steps=0 (must be an integer >= 1)"),
     (["batch_size=0"], "batch_size=0"),
     (["--data", "/no/such/dataset"], "unknown dataset '/no/such/dataset'"),
@@ -716,3 +717,18 @@ def test_a_stage_stopped_early_ends_the_recipe_there(minisim_tiny, tmp_path, mon
     assert calls == [(tmp_path / "run" / "base").absolute()]
     assert [s.name for s in recipe.stages(cfg, tmp_path / "run")] == ["base", "dagger1", "dagger2"]
     assert recipe.stages(cfg, tmp_path / "run")[2].cfg.data.weights == (0.5, 0.25, 0.25)
+
+
+def test_a_tuple_override_takes_any_length():
+    """`model.convnet_widths=(8,16,32)` is a three-stage backbone, with the parameters to match."""
+    import jax
+
+    from nomad_jax.cli import parse_overrides
+    from nomad_jax.models.nomad import param_shapes
+    from nomad_jax.training.config import get_train_config
+
+    cfg = get_train_config("tiny", **parse_overrides(["model.convnet_widths=(8,16,32)"]))
+    assert cfg.model.convnet_widths == (8, 16, 32)
+    convs = {k for k in param_shapes(cfg.model)["params"]["vision_encoder"]["obs_encoder"]}
+    assert {"conv_0", "conv_1", "conv_2"} <= convs and "conv_3" not in convs, convs
+    assert jax.tree.leaves(param_shapes(cfg.model))

@@ -223,8 +223,7 @@ def _coerce(key: str, current: Any, value: Any) -> Any:
         ok = isinstance(value, (int, float)) and not isinstance(value, bool)
         value = float(value) if ok else value
     elif isinstance(current, tuple):
-        ok = isinstance(value, (tuple, list)) and (not current or len(value) == len(current) or key.endswith(
-            ("datasets", "weights", "down_dims", "kinds", "benchmarks")))
+        ok = isinstance(value, (tuple, list))  # of any length: a config whose tuple has a fixed length checks it
         value = tuple(value) if ok else value
     else:
         ok = isinstance(value, type(current))
