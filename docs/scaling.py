@@ -1,6 +1,7 @@
 """docs/scaling.md's table and docs/scaling.png from compile-only reports of the `nomad` preset.
 
-    python docs/scaling.py run      # compile what docs/scaling/ lacks (one `--compile-only` at a time, ~5 min each)
+    python docs/scaling.py run [--reverse]  # compile what docs/scaling/ lacks (~5 min each; two runs, one
+                                            # --reverse, share a 2-core host)
     python docs/scaling.py render   # the markdown table on stdout, the plot to docs/scaling.png
 
 Each report is `python -m nomad_jax.train --config nomad --compile-only --topology T batch_size=B`, kept as
@@ -36,15 +37,25 @@ def path(topology: str, batch: int) -> Path:
     return REPORTS / f"{topology.replace(':', '_')}_{batch}.json"
 
 
-def run() -> None:
+def run(reverse: bool = False) -> None:
+    """Compiles what docs/scaling/ lacks; a second `run --reverse` works the list from the other end (a
+    `.running` claim keeps the two off each other's compiles)."""
     REPORTS.mkdir(exist_ok=True)
-    for topology, batch in COMPILES:
+    for topology, batch in COMPILES[::-1] if reverse else COMPILES:
         out = path(topology, batch)
+        claim = out.with_suffix(".running")
         if out.exists():
             continue
+        try:
+            claim.touch(exist_ok=False)
+        except FileExistsError:
+            continue
         print(f"compiling nomad for {topology} at batch_size={batch}", file=sys.stderr, flush=True)
-        res = subprocess.run([sys.executable, "-m", "nomad_jax.train", "--config", "nomad", "--compile-only",
-                              "--topology", topology, f"batch_size={batch}"], capture_output=True, text=True)
+        try:
+            res = subprocess.run([sys.executable, "-m", "nomad_jax.train", "--config", "nomad", "--compile-only",
+                                  "--topology", topology, f"batch_size={batch}"], capture_output=True, text=True)
+        finally:
+            claim.unlink()
         if res.returncode != 0 and not res.stdout.strip():
             print(res.stderr[-2000:], file=sys.stderr)
             continue
@@ -60,8 +71,8 @@ def reports() -> dict:
 
 
 def row(name: str, topology: str, chips: int, per_chip: int, known: dict, hosts: dict) -> str:
-    kind = next(r["device_kind"] for r in known.values() if r["topology"].split(":")[0] == topology.split(":")[0])
-    r = known.get((kind, per_chip))
+    kinds = {r["topology"].split(":")[0]: r["device_kind"] for r in known.values()}
+    r = known.get((kinds.get(topology.split(":")[0]), per_chip))
     if r is None:
         return f"| {name} | {per_chip} | {per_chip * chips} | (not compiled) |||||||"
     est, step = r["estimate"], r["per_step_per_chip"]
@@ -73,7 +84,7 @@ def row(name: str, topology: str, chips: int, per_chip: int, known: dict, hosts:
     mib = r["hbm_in_use_bytes"] / 2**20
     return (f"| {name} | {per_chip} | {per_chip * chips} | {mib:,.0f} MiB of {r['hbm_capacity_bytes'] / 2**30:.0f} GiB "
             f"| {est['step_s'] * 1e3:.1f} ms | {sps_chip:,.0f} | {sps_slice:,.0f} | {step['collective_bytes'] / 2**20:.1f} MiB "
-            f"| {host_rate:,.0f} | {est['reference_epoch_samples'] / sps_slice / 3600:.2f} h | {src} |")
+            f"| {host_rate:,.0f} | {est['reference_epoch_samples'] / sps_slice / 60:.1f} min | {src} |")
 
 
 def render() -> None:
@@ -118,4 +129,7 @@ def plot(known: dict) -> None:
 
 
 if __name__ == "__main__":
-    {"run": run, "render": render}[sys.argv[1] if len(sys.argv) > 1 else "render"]()
+    if sys.argv[1:2] == ["run"]:
+        run(reverse="--reverse" in sys.argv)
+    else:
+        render()
