@@ -25,24 +25,27 @@ SLICES = [("v5e-4", "v5e:2x2", 4), ("v5e-16", "v5e:4x4", 16), ("v5e-64", "v5e:8x
           ("v5e-256", "v5e:16x16", 256), ("v4-32", "v4:2x2x4", 16), ("v4-128", "v4:4x4x4", 64),
           ("v5p-64", "v5p:2x4x4", 32), ("v6e-256", "v6e:16x16", 256)]
 REFERENCE_BATCH = 256
+CHUNKED = "model.encoder_chunk=16"  # the encoder as a scan over 16-frame chunks, cut per chip (the plot's second line)
 # Compiled in this order (the table's 32 and 64 per chip on each chip's smallest slice, the reference's
 # global 256 on every slice, then the v5e points of the plot); everything else is derived.
 COMPILES = [("v5e:2x2", 128), ("v5e:16x16", 8192), ("v5e:2x2", 256), ("v4:2x2x4", 512), ("v4:2x2x4", 1024),
             ("v5p:2x4x4", 1024), ("v5p:2x4x4", 2048), ("v6e:2x2", 128), ("v6e:2x2", 256), ("v5e:4x4", 256),
             ("v5e:8x8", 256), ("v5e:16x16", 256), ("v4:2x2x4", 256), ("v4:4x4x4", 256), ("v5p:2x4x4", 256),
-            ("v6e:16x16", 256), ("v5e:4x4", 512), ("v5e:8x8", 2048)]
+            ("v6e:16x16", 256), ("v5e:4x4", 512), ("v5e:8x8", 2048),
+            ("v5e:2x2", 128, CHUNKED), ("v5e:16x16", 8192, CHUNKED)]
 
 
-def path(topology: str, batch: int) -> Path:
-    return REPORTS / f"{topology.replace(':', '_')}_{batch}.json"
+def path(topology: str, batch: int, override: str = "") -> Path:
+    tag = f"_{override.replace('model.', '').replace('=', '')}" if override else ""
+    return REPORTS / f"{topology.replace(':', '_')}_{batch}{tag}.json"
 
 
 def run(reverse: bool = False) -> None:
     """Compiles what docs/scaling/ lacks; a second `run --reverse` works the list from the other end (a
     `.running` claim keeps the two off each other's compiles)."""
     REPORTS.mkdir(exist_ok=True)
-    for topology, batch in COMPILES[::-1] if reverse else COMPILES:
-        out = path(topology, batch)
+    for topology, batch, *override in COMPILES[::-1] if reverse else COMPILES:
+        out = path(topology, batch, *override)
         claim = out.with_suffix(".running")
         if out.exists():
             continue
@@ -53,7 +56,8 @@ def run(reverse: bool = False) -> None:
         print(f"compiling nomad for {topology} at batch_size={batch}", file=sys.stderr, flush=True)
         try:
             res = subprocess.run([sys.executable, "-m", "nomad_jax.train", "--config", "nomad", "--compile-only",
-                                  "--topology", topology, f"batch_size={batch}"], capture_output=True, text=True)
+                                  "--topology", topology, f"batch_size={batch}", *override], capture_output=True,
+                                 text=True)
         finally:
             claim.unlink()
         if res.returncode != 0 and not res.stdout.strip():
@@ -66,15 +70,25 @@ def run(reverse: bool = False) -> None:
 
 
 def reports() -> dict:
-    return {(r["device_kind"], r["batch"]["per_chip"]): r | {"_file": f.name}
-            for f in sorted(REPORTS.glob("*.json")) for r in [json.loads(f.read_text())]}
+    """The default configuration's reports by (chip, per-chip batch), each a list."""
+    out = {}
+    for f in sorted(REPORTS.glob("*.json")):
+        r = json.loads(f.read_text())
+        if r["forms"]["encoder_chunk"] == 0:
+            out.setdefault((r["device_kind"], r["batch"]["per_chip"]), []).append(r)
+    return out
+
+
+def duration(seconds: float) -> str:
+    return f"{seconds:.0f} s" if seconds < 120 else f"{seconds / 60:.1f} min" if seconds < 7200 else f"{seconds / 3600:.1f} h"
 
 
 def row(name: str, topology: str, chips: int, per_chip: int, known: dict, hosts: dict) -> str:
-    kinds = {r["topology"].split(":")[0]: r["device_kind"] for r in known.values()}
-    r = known.get((kinds.get(topology.split(":")[0]), per_chip))
-    if r is None:
+    kinds = {r["topology"].split(":")[0]: r["device_kind"] for rs in known.values() for r in rs}
+    same = known.get((kinds.get(topology.split(":")[0]), per_chip), [])
+    if not same:
         return f"| {name} | {per_chip} | {per_chip * chips} | (not compiled) |||||||"
+    r = next((r for r in same if r["topology"] == topology), same[0])
     est, step = r["estimate"], r["per_step_per_chip"]
     sps_chip = est["samples_per_s_per_chip"]
     sps_slice = sps_chip * chips
@@ -84,15 +98,15 @@ def row(name: str, topology: str, chips: int, per_chip: int, known: dict, hosts:
     mib = r["hbm_in_use_bytes"] / 2**20
     return (f"| {name} | {per_chip} | {per_chip * chips} | {mib:,.0f} MiB of {r['hbm_capacity_bytes'] / 2**30:.0f} GiB "
             f"| {est['step_s'] * 1e3:.1f} ms | {sps_chip:,.0f} | {sps_slice:,.0f} | {step['collective_bytes'] / 2**20:.1f} MiB "
-            f"| {host_rate:,.0f} | {est['reference_epoch_samples'] / sps_slice / 60:.1f} min | {src} |")
+            f"| {host_rate:,.0f} | {duration(est['reference_epoch_samples'] / sps_slice)} | {src} |")
 
 
 def render() -> None:
-    known = reports()
     from nomad_jax.training.topology import target
 
     hosts = {t: target(t).hosts for _, t, _ in SLICES}
-    print("| slice | per chip | global batch | HBM per chip (est. use of capacity) | step (est.) | samples/s per chip "
+    known = reports()
+    print("| slice | per chip | global batch | HBM in use per chip (compiler) of capacity | step (est.) | samples/s per chip "
           "(est.) | samples/s per slice (est.) | collective bytes per step per chip | input samples/s per host "
           "(est.) | reference epoch (est.) | figures |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")
@@ -100,29 +114,33 @@ def render() -> None:
         per_chips = sorted({32, 64, REFERENCE_BATCH // chips} - {0})
         for per_chip in per_chips:
             print(row(name, topology, chips, per_chip, known, hosts))
-    plot(known)
+    plot()
 
 
-def plot(known: dict) -> None:
+def plot() -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    pts = sorted((r["chips"], r) for f in REPORTS.glob("v5e_*.json") for r in [json.loads(f.read_text())]
-                 if r["batch"]["per_chip"] == 32)
+    v5e = [json.loads(f.read_text()) for f in REPORTS.glob("v5e_*.json")]
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
-    for ax, key, label in ((axes[0], "temporaries_bytes", "temporaries per chip (MiB)"),
-                           (axes[1], "collective_bytes", "collective bytes per step per chip (MiB)")):
-        xs = [c for c, _ in pts]
-        ys = [(r[key] if key in r else r["per_step_per_chip"][key]) / 2**20 for _, r in pts]
-        ax.plot(xs, ys, "o-", label="nomad, 32 samples per chip (compiled)")
+    lines = ((0, "o-", "nomad, 32 per chip, encoder unchunked (the default)"),
+             (16, "s--", "nomad, 32 per chip, encoder in 16-frame chunks per chip"))
+    top = {"temporaries_bytes": 0, "collective_bytes": 0}
+    for chunk, style, label in lines:
+        pts = sorted((r["chips"], r) for r in v5e if r["batch"]["per_chip"] == 32 and r["forms"]["encoder_chunk"] == chunk)
+        for ax, key in zip(axes, top):
+            ys = [(r[key] if key in r else r["per_step_per_chip"][key]) / 2**20 for _, r in pts]
+            ax.plot([c for c, _ in pts], ys, style, label=label)
+            top[key] = max([top[key], *ys])
+    for ax, key, name in zip(axes, top, ("temporaries per chip (MiB)", "collective bytes per step per chip (MiB)")):
         ax.set_xscale("log", base=2)
-        ax.set_ylim(0, max(ys) * 1.3)
+        ax.set_ylim(0, top[key] * 1.35)
         ax.set_xlabel("v5e chips in the slice")
-        ax.set_ylabel(label)
+        ax.set_ylabel(name)
         ax.grid(alpha=0.3)
-        ax.legend(loc="lower right")
+        ax.legend(loc="lower right", fontsize=7)
     fig.suptitle("The train step per chip as the slice grows (XLA's compiled TPU programs, no TPU run)")
     fig.tight_layout()
     fig.savefig(HERE / "scaling.png", dpi=110)

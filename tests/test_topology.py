@@ -61,6 +61,9 @@ def test_forms_follow_the_platform_compiled_for(v5e_4):
     assert report["forms"] == {"depthwise_impl": "conv", "conv_impl": "conv", "encoder_chunk": 8, "batch_shards": 4}
     convs = re.findall(r"= [^\n]* convolution\(", hlo)
     assert len(convs) > 20 and "feature_group_count=" in hlo  # the depthwise convolutions are native ones
+    # the chunked encoder is a loop: its trip count is read off the program, and the cost says it is low
+    cost = report["per_step_per_chip"]
+    assert cost["cost_counts_loop_bodies_once"] and cost["loop_trip_counts"] and min(cost["loop_trip_counts"]) > 1
     # What the CPU forms choose, for contrast; explicit choices are kept on every platform.
     cfg = get_model_config("tiny")
     assert (cfg.for_platform("cpu").conv_impl, cfg.for_platform("cpu").depthwise_impl) == ("matmul", "shift")

@@ -29,6 +29,7 @@ _ARRAY = re.compile(r"\b(pred|[su](?:8|16|32|64)|bf16|f16|f32|f64|c64|c128)\[([\
 # `%name = SHAPE opcode(operands), attributes`, the shape a single array or a tuple of them
 _INSTRUCTION = re.compile(r"^\s*(?:ROOT\s+)?%([\w.\-]+)\s*=\s*(.+?)\s+([a-z][a-z0-9\-]*)\((.*)$")
 _TRIP_COUNT = re.compile(r'"known_trip_count":\{"n":"(\d+)"')
+_COMPUTATION = re.compile(r"^(?:ENTRY\s+)?%?([\w.\-]+)\s.*\{\s*$")
 # The public figure the estimated speed uses per sample and epoch: the reference's five datasets
 # (GNM, Shah et al. 2023, table 1; SACSoN, Hirose et al. 2023), hours of driving at the 4 Hz they train on.
 REFERENCE_DATASET_HOURS = {"recon": 25.0, "go_stanford": 14.0, "cory_hall": 1.2, "tartan_drive": 5.0, "sacson": 75.0}
@@ -49,7 +50,7 @@ def array_bytes(shape: str) -> int:
 @dataclasses.dataclass
 class HloSummary:
     collectives: dict  # kind -> {"count", "bytes": result bytes per chip, "largest": its largest result array}
-    loop_trip_counts: list  # of every while loop XLA knows the trip count of
+    loop_trip_counts: list  # of every while loop (-1 where it cannot be read off the program)
     fusions: list  # (bytes of operands + result, name, kind), largest first: where the bytes go
 
 
@@ -57,13 +58,25 @@ def summarize_hlo(text: str, top: int = 10) -> HloSummary:
     """Collectives, loops and the largest fusions of a compiled program's HLO text (`compiled.as_text()`).
     An asynchronous collective counts once, by its `-done` (whose shape is the result)."""
     sizes, collectives, fusions, trips = {}, {}, [], []
-    rows = [m for m in map(_INSTRUCTION.match, text.splitlines()) if m]
+    lines = text.splitlines()
+    rows = [m for m in map(_INSTRUCTION.match, lines) if m]
+    bodies, current = {}, None  # computation name -> its lines (for the loop conditions' bounds)
+    for line in lines:
+        head = None if line.startswith(" ") else _COMPUTATION.match(line)
+        if head:
+            current = bodies.setdefault(head.group(1), [])
+        elif current is not None:
+            current.append(line)
     for m in rows:
         sizes[m.group(1)] = array_bytes(m.group(2))
     for m in rows:
         name, shape, op, rest = m.groups()
         if op == "while":
-            trips += [int(n) for n in _TRIP_COUNT.findall(rest)]
+            known = _TRIP_COUNT.findall(rest)
+            cond = re.search(r"condition=%([\w.\-]+)", rest)
+            # TPU executables carry no trip count: a scan's condition compares its counter with one constant
+            bound = re.findall(r"s32\[\]\S* constant\((\d+)\)", "\n".join(bodies.get(cond.group(1), []))) if cond else []
+            trips += [int(n) for n in known] if known else [int(bound[0])] if len(bound) == 1 else [-1]
         base = op.removesuffix("-done").removesuffix("-start")
         if base in COLLECTIVES and not op.endswith("-start"):
             c = collectives.setdefault(base, {"count": 0, "bytes": 0, "largest": ""})
@@ -174,7 +187,7 @@ def compile_check(cfg: TrainConfig, topology: str) -> dict:
     programs = {"gradients": analyse(step.grads), "update": analyse(step.update)}
     objective = Objective.of(cfg, mesh)
     in_use = max(p["hbm_bytes"]["in_use"] for p in programs.values())
-    loops = [n for p in programs.values() for n in p["loop_trip_counts"] if n > 1]
+    loops = [n for p in programs.values() for n in p["loop_trip_counts"] if n != 1]  # -1: a loop of unknown count
     report = {
         "topology": topology, "platform": tgt.platform, "device_kind": tgt.devices[0].device_kind,
         "chips": chips, "hosts": tgt.hosts, "mesh": {DATA: mesh.shape[DATA], FSDP: mesh.shape[FSDP]},
