@@ -68,7 +68,9 @@ def gnm_tiny_rlds(reference_dir, tmp_path_factory) -> Path:
 SHARED_FIXTURES = {"tiny_run": "tiny_run", "uninterrupted_run": "tiny_run", "tiny_dir": "tiny_export",
                    "tiny_onnx": "tiny_export", "tiny_policy": "tiny_policy", "one_process": "one_process",
                    # the full reference model's programs (`parity.programs`), compiled once per worker
-                   "reference_model": "reference_model", "model_cases": "reference_model", "ours": "reference_model"}
+                   "reference_model": "reference_model", "model_cases": "reference_model", "ours": "reference_model",
+                   # the chunked tiny step compiled for a v5e-4 (tests/test_topology.py)
+                   "v5e_4": "v5e_4"}
 
 
 def pytest_collection_modifyitems(config, items):

@@ -167,10 +167,7 @@ def compile_check(cfg: TrainConfig, topology: str) -> dict:
     state, shardings = abstract_train_state(cfg, mesh)
     per_chip = cfg.batch_size // chips
     t0 = time.perf_counter()
-    cache_s = jax.config.jax_persistent_cache_min_compile_time_secs
-    try:  # a compile-only executable cannot be loaded back from JAX's persistent cache: never write one there
-        if tgt.platform != jax.default_backend():
-            jax.config.update("jax_persistent_cache_min_compile_time_secs", float("inf"))
+    try:
         step = compile_train_step(cfg, mesh, shardings, state, batch_spec(cfg, batch_sharding(mesh)))
     except Exception as e:  # the TPU compiler refuses a program that cannot fit: say so with its numbers
         text = str(e)
@@ -181,8 +178,6 @@ def compile_check(cfg: TrainConfig, topology: str) -> dict:
                    if need else text.strip().splitlines()[0][:200])
         raise ValueError(f"--topology {topology}: the train step does not fit at {per_chip} samples per chip: "
                          f"{numbers}; {LEVERS}") from None
-    finally:
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", cache_s)
     compile_s = time.perf_counter() - t0
     programs = {"gradients": analyse(step.grads), "update": analyse(step.update)}
     objective = Objective.of(cfg, mesh)

@@ -184,10 +184,18 @@ class CompiledTrainStep:
         return None if any(m is None for m in mems) else max(m.temp_size_in_bytes for m in mems)
 
 
-def _compile(fn, *args):
+def _compile(fn, *args, cache: bool = True):
+    """`fn` lowered and compiled; `cache=False` keeps the executable out of JAX's persistent cache (a
+    program compiled for devices this process does not have cannot be loaded back from it)."""
     lowered = fn.lower(*args)
     release_freed_memory()  # the tracer's garbage (~90 MB for `nomad`), else resident under the compile's peak
-    compiled = lowered.compile()
+    min_s = jax.config.jax_persistent_cache_min_compile_time_secs
+    try:
+        if not cache:
+            jax.config.update("jax_persistent_cache_min_compile_time_secs", float("inf"))
+        compiled = lowered.compile()
+    finally:
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", min_s)
     release_freed_memory()  # the compiler's freed heap, else resident under the step's buffers
     return compiled
 
@@ -212,6 +220,7 @@ def compile_train_step(cfg: TrainConfig, mesh, shardings: TrainState, state: Tra
         update = jax.jit(lambda st, g, lr: apply_gradients(st, g, lr, tx, cfg.ema_power, cfg.ema_max_decay),
                          donate_argnums=0, in_shardings=(shardings, shardings.params, rep),
                          out_shardings=(shardings, rep))
-        _COMPILED[key] = CompiledTrainStep(_compile(grads, state, batch),
-                                           _compile(update, state, avals[0].params, jnp.float32(0)))
+        here = mesh_platform(mesh) == jax.default_backend()
+        _COMPILED[key] = CompiledTrainStep(_compile(grads, state, batch, cache=here),
+                                           _compile(update, state, avals[0].params, jnp.float32(0), cache=here))
     return _COMPILED[key]

@@ -9,6 +9,7 @@ v5e-256, 64 hosts) and `cpu:N` (N CPU devices of this process).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import re
 
 GiB = 2**30
@@ -68,8 +69,10 @@ def parse(name: str) -> tuple[str, tuple[int, ...]]:
     return kind, dims
 
 
+@functools.lru_cache(maxsize=None)
 def target(name: str) -> Target:
-    """The devices `name` names (compile-only devices for a TPU slice; real ones for `cpu:N`)."""
+    """The devices `name` names (compile-only devices for a TPU slice; real ones for `cpu:N`); the same
+    objects on every call, so meshes over them are equal and compiled steps are reused."""
     import jax
 
     kind, dims = parse(name)
