@@ -83,8 +83,7 @@ def duration(seconds: float) -> str:
     return f"{seconds:.0f} s" if seconds < 120 else f"{seconds / 60:.1f} min" if seconds < 7200 else f"{seconds / 3600:.1f} h"
 
 
-def row(name: str, topology: str, chips: int, per_chip: int, known: dict, hosts: dict) -> str:
-    kinds = {r["topology"].split(":")[0]: r["device_kind"] for rs in known.values() for r in rs}
+def row(name: str, topology: str, chips: int, per_chip: int, known: dict, kinds: dict, hosts: dict) -> str:
     same = known.get((kinds.get(topology.split(":")[0]), per_chip), [])
     if not same:
         return f"| {name} | {per_chip} | {per_chip * chips} | (not compiled) |||||||"
@@ -106,6 +105,7 @@ def render() -> None:
 
     hosts = {t: target(t).hosts for _, t, _ in SLICES}
     known = reports()
+    kinds = {r["topology"].split(":")[0]: r["device_kind"] for rs in known.values() for r in rs}
     print("| slice | per chip | global batch | HBM in use per chip (compiler) of capacity | step (est.) | samples/s per chip "
           "(est.) | samples/s per slice (est.) | collective bytes per step per chip | input samples/s per host "
           "(est.) | reference epoch (est.) | figures |")
@@ -113,7 +113,7 @@ def render() -> None:
     for name, topology, chips in SLICES:
         per_chips = sorted({32, 64, REFERENCE_BATCH // chips} - {0})
         for per_chip in per_chips:
-            print(row(name, topology, chips, per_chip, known, hosts))
+            print(row(name, topology, chips, per_chip, known, kinds, hosts))
     plot()
 
 

@@ -58,12 +58,13 @@ def read_object(url: str, name: str) -> str | None:
 
 
 def run(env, *args, timeout=600) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", *args], cwd=REPO, env=env, capture_output=True, text=True,
+    """`python ARGS...` in the repository with `env` (`-m MODULE ...` or `-c CODE ...`), output captured."""
+    return subprocess.run([sys.executable, *args], cwd=REPO, env=env, capture_output=True, text=True,
                           timeout=timeout)
 
 
-def train_cmd(data, workdir) -> list[str]:
-    return [sys.executable, "-m", "nomad_jax.train", "--config", "tiny", "--workdir", workdir, "--data", str(data),
+def train_args(data, workdir) -> list[str]:
+    return ["-m", "nomad_jax.train", "--config", "tiny", "--workdir", workdir, "--data", str(data),
             "--steps", "8", "checkpoint_every=2", "log_every=1", "eval_every=1000"]
 
 
@@ -71,8 +72,7 @@ def train_cmd(data, workdir) -> list[str]:
 def test_a_run_on_object_storage_trains_resumes_evaluates_and_exports(emulator, minisim_tiny, tmp_path):
     url, env = emulator
     whole, killed = f"gs://{BUCKET}/whole", f"gs://{BUCKET}/killed"
-    done = subprocess.run(train_cmd(minisim_tiny, whole), cwd=REPO, env=env, capture_output=True, text=True,
-                          timeout=600)
+    done = run(env, *train_args(minisim_tiny, whole))
     assert done.returncode == 0, done.stderr[-3000:]
     for name in ("config.json", "metrics.jsonl", "checkpoints/8/meta/metadata"):
         assert read_object(url, f"whole/{name}") is not None, name
@@ -82,30 +82,28 @@ def test_a_run_on_object_storage_trains_resumes_evaluates_and_exports(emulator, 
 
     # killed with SIGKILL once step 4 is logged, then resumed from what the bucket holds
     with open(tmp_path / "killed.log", "w") as log:
-        p = subprocess.Popen(train_cmd(minisim_tiny, killed), cwd=REPO, env=env, stdout=subprocess.DEVNULL,
-                             stderr=log)
+        p = subprocess.Popen([sys.executable, *train_args(minisim_tiny, killed)], cwd=REPO, env=env,
+                             stdout=subprocess.DEVNULL, stderr=log)
         deadline = time.time() + 500
         while time.time() < deadline and p.poll() is None and len((read_object(url, "killed/metrics.jsonl") or
                                                                     "").splitlines()) < 4:
             time.sleep(0.5)
         p.send_signal(signal.SIGKILL)
         assert p.wait(timeout=60) == -signal.SIGKILL
-    resumed = subprocess.run(train_cmd(minisim_tiny, killed) + ["--resume"], cwd=REPO, env=env,
-                             capture_output=True, text=True, timeout=600)
+    resumed = run(env, *train_args(minisim_tiny, killed), "--resume")
     assert resumed.returncode == 0, resumed.stderr[-3000:]
     compare = ("import sys, numpy as np, jax; from nomad_jax.artifacts import restore_numpy\n"
                "a, _ = restore_numpy(sys.argv[1]); b, _ = restore_numpy(sys.argv[2])\n"
                "la, lb = jax.tree.leaves(a), jax.tree.leaves(b)\n"
                "print(len(la) == len(lb) and all(np.array_equal(x, y) for x, y in zip(la, lb)), int(a['step']))")
-    same = subprocess.run([sys.executable, "-c", compare, whole, killed], cwd=REPO, env=env, capture_output=True,
-                          text=True, timeout=300)
+    same = run(env, "-c", compare, whole, killed, timeout=300)
     assert same.stdout.split() == ["True", "8"], same.stderr[-3000:]
 
-    out = run(env, "nomad_jax.eval", "--checkpoint", whole, "--num-batches", "1", "--batch-size", "4",
+    out = run(env, "-m", "nomad_jax.eval", "--checkpoint", whole, "--num-batches", "1", "--batch-size", "4",
               "--pictures", "0", "--out", str(tmp_path / "eval"))
     assert out.returncode == 0, out.stderr[-3000:]
     assert json.loads((tmp_path / "eval" / "report.json").read_text())["checkpoint"] == whole
-    out = run(env, "nomad_jax.export", whole, "--format", "stablehlo", "--out", str(tmp_path / "export"))
+    out = run(env, "-m", "nomad_jax.export", whole, "--format", "stablehlo", "--out", str(tmp_path / "export"))
     assert out.returncode == 0, out.stderr[-3000:]
     assert json.loads((tmp_path / "export" / "export.json").read_text())["source"] == whole
 
@@ -117,7 +115,7 @@ def test_a_dataset_written_to_the_bucket_resolves_up_to_tensorflows_reader(emula
     which honours no emulator setting: on a pod it reads the real bucket."""
     _, env = emulator
     out = f"gs://{BUCKET}/data/minisim"
-    made = run(env, "nomad_jax.sim.collect", out, "--episodes", "2", "--test-episodes", "1", "--frames", "20",
+    made = run(env, "-m", "nomad_jax.sim.collect", out, "--episodes", "2", "--test-episodes", "1", "--frames", "20",
                "--image-size", "24", "32", timeout=300)
     assert made.returncode == 0, made.stderr[-3000:]
     code = ("import sys; import nomad_jax; import tensorflow_datasets as tfds\n"
@@ -125,8 +123,7 @@ def test_a_dataset_written_to_the_bucket_resolves_up_to_tensorflows_reader(emula
             "spec = resolve(sys.argv[1]); b = tfds.builder_from_directory(spec.path)\n"
             "print(spec.name, spec.metric_waypoint_spacing > 0, b.info.splits['train'].num_examples, "
             "sorted(b.info.splits))")
-    out = subprocess.run([sys.executable, "-c", code, out], cwd=REPO, env=env, capture_output=True, text=True,
-                         timeout=300)
+    out = run(env, "-c", code, out, timeout=300)
     assert out.returncode == 0, out.stderr[-3000:]
     name, spaced, episodes, splits = out.stdout.split(maxsplit=3)
     assert (name, spaced, episodes, splits.strip()) == ("minisim", "True", "2", "['test', 'train']"), out.stdout

@@ -6,6 +6,7 @@ that cannot fit is refused with its numbers. The tiny model; the full `nomad` co
 from __future__ import annotations
 
 import json
+import math
 import re
 import subprocess
 import sys
@@ -24,9 +25,7 @@ def check(topology: str, per_chip: int = 8, **overrides) -> dict:
     from nomad_jax.training.config import get_train_config
     from nomad_jax.training.topology import parse
 
-    chips = 1
-    for d in parse(topology)[1]:
-        chips *= d
+    chips = math.prod(parse(topology)[1])
     return compile_check(get_train_config("tiny", batch_size=per_chip * chips, **overrides), topology)
 
 

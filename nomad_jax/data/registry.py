@@ -65,12 +65,12 @@ def resolve(name_or_path: str) -> DatasetSpec:
     reg = load_registry()
     if name_or_path in reg:
         entry = reg[name_or_path]
-        path = None
+        in_data_dir = None
         if os.environ.get("NOMAD_DATA_DIR"):
-            path = str(as_path(os.environ["NOMAD_DATA_DIR"], "$NOMAD_DATA_DIR") / name_or_path)
-        path = path if path and _is_tfds_dir(path) else entry.get("path")
+            in_data_dir = str(as_path(os.environ["NOMAD_DATA_DIR"], "$NOMAD_DATA_DIR") / name_or_path)
+        path = in_data_dir if in_data_dir and _is_tfds_dir(in_data_dir) else entry.get("path")
         if not path or not _is_tfds_dir(path):
-            looked = [path] if os.environ.get("NOMAD_DATA_DIR") else []
+            looked = [in_data_dir] if in_data_dir else []
             looked += [entry["path"]] if entry.get("path") else []
             raise FileNotFoundError(
                 f"dataset {name_or_path!r} is registered but not found (looked in {' and '.join(looked) or 'no place: '

@@ -103,7 +103,7 @@ def mesh_platform(mesh=None) -> str:
 def compute_dtype(cfg: TrainConfig, platform: str | None = None) -> str:
     """The activations' dtype `cfg.compute_dtype` names for `platform` (default: the default backend's);
     "auto" is bfloat16 on the accelerators only."""
-    cpu = (platform or jax.default_backend()) == "cpu"
+    cpu = (platform or mesh_platform()) == "cpu"
     if cfg.compute_dtype == "bfloat16" and cpu:
         warnings.warn(  # shown once per calling line, however many objectives a run builds
             "compute_dtype=bfloat16 on CPU: XLA:CPU runs it no faster than float32, and its LLVM backend can "
