@@ -1,16 +1,19 @@
 """Every directory nomad_jax writes, its layout and its readers, in one place.
 
 Model directory (`python -m nomad_jax.convert`, fine-tuning input, evaluation, runtime, export):
-    DIR/model.json    {"format": "nomad_jax.model/1", "model": ModelConfig, "normalization": {...}, "source": ...}
+    DIR/model.json    {"format": "nomad_jax.model/1", "model": ModelConfig, "normalization": {...},
+                       "deployment": DeploymentConfig, "source": ...}
     DIR/params/       orbax StandardCheckpointer tree {"params": ...}
 Run directory (`python -m nomad_jax.train --workdir`):
     WORKDIR/config.json         the TrainConfig, written once the run's state exists
     WORKDIR/metrics.jsonl       one object per logged step; WORKDIR/tensorboard/
     WORKDIR/checkpoints/<step>/state   TrainState (params, EMA params, optimizer state, step, RNG)
-    WORKDIR/checkpoints/<step>/meta    JSON: format, train config, model config, normalisation, datasets
+    WORKDIR/checkpoints/<step>/meta    JSON: format, train config, model config, normalisation, deployment,
+                                       datasets
 Export directory (`python -m nomad_jax.export`, ONNX or StableHLO):
-    DIR/export.json   {"format": "nomad_jax.export/1", "model": ..., "normalization": ..., "graphs": {...},
-                       "check": {"passed": ...}}, next to the graph files it names.
+    DIR/export.json   {"format": "nomad_jax.export/1", "model": ..., "normalization": ..., "deployment": ...,
+                       "graphs": {...}, "check": {"passed": ...}}, next to the graph files it names.
+A file written without a "deployment" is driven with the reference's (`DEPLOYMENTS["reference"]`).
 
 Imports neither JAX nor orbax at module level: the ONNX runtime path reads export directories with
 NumPy alone.
@@ -29,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from nomad_jax.config import ModelConfig, Normalization
+from nomad_jax.deployment import DEPLOYMENTS, DeploymentConfig
 from nomad_jax.paths import absolute, as_path, is_remote
 
 MODEL_FORMAT = "nomad_jax.model/1"
@@ -102,14 +106,14 @@ def is_model_dir(directory: str | Path) -> bool:
 
 def save_model(directory: str | Path, config: ModelConfig, variables: dict, *,
                normalization: Normalization = Normalization(), source: str = "",
-               overwrite: bool = False) -> Path:
+               deployment: DeploymentConfig = DEPLOYMENTS["reference"], overwrite: bool = False) -> Path:
     """Writes `variables` ({'params': ...}) and the config. Refuses a non-empty target unless `overwrite`."""
     import jax
     import orbax.checkpoint as ocp
 
     directory = check_output(directory, flag="--out", overwrite=overwrite)
     meta = _json({"format": MODEL_FORMAT, "model": config.to_dict(), "normalization": normalization.to_dict(),
-                  "source": source})
+                  "deployment": deployment.to_dict(), "source": source})
     directory.mkdir(parents=True, exist_ok=True)
     tree = {"params": jax.tree.map(np.asarray, variables["params"])}
     ckptr = ocp.StandardCheckpointer()
@@ -141,6 +145,22 @@ def load_model(directory: str | Path, use_ema: bool = True) -> tuple[ModelConfig
         params = jax.tree.map(np.asarray, ocp.StandardCheckpointer().restore(directory / "params")["params"])
     check_params(config, params, directory)
     return config, {"params": params}, norm
+
+
+def read_deployment(directory: str | Path) -> DeploymentConfig:
+    """The deployment a model directory, run directory (its latest checkpoint) or export records."""
+    if is_export(directory):
+        meta, where = read_export(directory, allow_failed_check=True), EXPORT_JSON
+    elif not is_model_dir(directory) and is_run_dir(directory):
+        meta, where = restore_numpy(directory, state=False)[1], "the checkpoint's meta"
+    else:
+        meta, where = read_model_json(directory)[2], MODEL_JSON
+    if "deployment" not in meta:
+        return DEPLOYMENTS["reference"]
+    try:
+        return DeploymentConfig.from_dict(meta["deployment"])
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{directory}: {where}: {e}") from None
 
 
 def check_params(config: ModelConfig, params: dict, where: str | Path) -> None:

@@ -8,18 +8,20 @@ import numpy as np
 import pytest
 
 from nomad_jax.artifacts import save_model
+from nomad_jax.deployment import DEPLOYMENTS, resolve
 from nomad_jax.export import export_model
 from nomad_jax.runtime.graphs import JaxGraphs
 from nomad_jax.runtime.onnx_graphs import OnnxGraphs
 from nomad_jax.runtime.policy import Policy
 
-TOL = 1e-4  # the bound on every output (measured ~1e-6)
+TOL = 1e-4  # the bound on every output (measured ~1e-6)
+DEPLOYMENT = resolve(DEPLOYMENTS["sim"], radius=3, goal_hold=2)  # recorded with the model, carried by its exports
 
 
 @pytest.fixture(scope="module")
 def tiny_dir(tiny_model, tmp_path_factory):
     cfg, v = tiny_model
-    return save_model(tmp_path_factory.mktemp("tiny") / "model", cfg, v)
+    return save_model(tmp_path_factory.mktemp("tiny") / "model", cfg, v, deployment=DEPLOYMENT)
 
 
 @pytest.fixture(scope="module")
@@ -40,6 +42,7 @@ def test_onnx_graphs_match_jax_on_fresh_inputs(tiny_model, tiny_onnx):
     cfg, v = tiny_model
     meta = json.loads((tiny_onnx / "export.json").read_text())
     assert meta["opset"] >= 18 and meta["check"]["passed"] and meta["normalization"]["context_spacing_s"] == 0.25
+    assert meta["deployment"] == DEPLOYMENT.to_dict() and Policy.from_checkpoint(tiny_onnx).deployment == DEPLOYMENT
     onnx, jx = OnnxGraphs(tiny_onnx), JaxGraphs(cfg, v, num_inference_steps=3)
     rng, (h, w) = np.random.default_rng(5), cfg.image_size
     obs = rng.integers(0, 256, (1, cfg.num_frames, h, w, 3), np.uint8)

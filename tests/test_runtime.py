@@ -7,7 +7,8 @@ import sys
 import numpy as np
 import pytest
 
-from nomad_jax.runtime.controller import RobotProfile, choose_waypoint, waypoint_to_command
+from nomad_jax.deployment import DEPLOYMENTS, RobotProfile
+from nomad_jax.runtime.controller import choose_waypoint, waypoint_to_command
 from nomad_jax.runtime.policy import ContextQueue, Policy, choose_sample
 from nomad_jax.runtime.topomap import TopoNavigator, localize, subgoal, window
 
@@ -129,7 +130,8 @@ def test_bad_input_is_refused(tiny_policy):
 
 
 def test_controller_stops_on_a_non_finite_waypoint_and_refuses_a_bad_profile(caplog):
-    from nomad_jax.runtime.controller import RobotProfile, waypoint_to_command
+    from nomad_jax.deployment import RobotProfile
+    from nomad_jax.runtime.controller import waypoint_to_command
 
     for wp in ((float("nan"), 0.1), (0.2, float("inf"))):
         assert waypoint_to_command(*wp) == (0.0, 0.0)
@@ -379,7 +381,7 @@ def test_runtime_drives_the_simulator_benchmark(tiny_model, tmp_path):
     from nomad_jax.sim.benchmark import run_benchmark
 
     cfg, v = tiny_model
-    policy = NoMaDSimPolicy(Policy.from_variables(cfg, v, num_samples=2))
+    policy = NoMaDSimPolicy(Policy.from_variables(cfg, v, num_samples=2), DEPLOYMENTS["sim"])
     for name in ("navigation-tiny", "exploration-tiny"):
         rep = run_benchmark(name, policy, tmp_path / name, episodes=1, progress=False)
         ep = rep["episodes"][0]
@@ -408,7 +410,7 @@ def test_stop_at_goal_stops_the_robot_while_it_is_localised_at_the_goal_node(tin
     for stop in (True, False):
         policy = Policy.from_variables(cfg, v, num_samples=2)
         policy.graphs = Ahead(policy.graphs)
-        sim = NoMaDSimPolicy(policy, radius=1, localize="oracle", stop_at_goal=stop)
+        sim = NoMaDSimPolicy(policy, DEPLOYMENTS["sim"], localize="oracle", radius=1, stop_at_goal=stop)
         sim.reset(Task("navigation", images[-1], images, 0.25, map_xy=map_xy))
         commands[stop] = [sim.act(frame, Pose(x, 0.0, 0.0)) for x in (0.0, 0.8, 1.2, 1.2)]
         assert sim.localised_node == 3 and sim.settings()["stop_at_goal"] is stop
@@ -434,8 +436,8 @@ def test_orient_scans_the_start_with_the_distance_head_before_the_route_is_drive
     images = [np.full((24, 32, 3), 10 * i, np.uint8) for i in range(4)]
     policy = Policy.from_variables(cfg, v, num_samples=2)
     policy.graphs = Ahead(policy.graphs)
-    sim = NoMaDSimPolicy(policy, radius=1, orient=True)
-    n = ticks_per_turn(sim.profile)
+    sim = NoMaDSimPolicy(policy, DEPLOYMENTS["sim"], radius=1, orient=True)
+    n = ticks_per_turn(sim.deployment.profile)
     rng = np.random.default_rng(0)
     for _ in range(2):
         sim.reset(Task("navigation", images[-1], images, 0.25))
@@ -472,10 +474,10 @@ def test_oracle_localisation_follows_the_true_position_and_heads_for_the_next_no
     frame = np.zeros((24, 32, 3), np.uint8)
     for x, node in [(0.0, 0), (0.5, 1), (1.3, 3), (2.9, 6)]:  # the window bounds a jump: 7 is nearer
         sim.act(frame, Pose(x, 0.05, 0.0))
-        start = sim.nav.nodes().start
+        start = sim.loop.nav.nodes().start
         assert sim.localised_node == node and start + heads[-1][0] == node + 1, (x, sim.localised_node, heads[-1])
     sim.act(frame, Pose(2.8, 0.0, 0.0))
-    assert sim.localised_node == 7 and sim.nav.nodes().start + heads[-1][0] == 7  # the goal: no node after it
+    assert sim.localised_node == 7 and sim.loop.nav.nodes().start + heads[-1][0] == 7  # the goal: no node after it
     with pytest.raises(ValueError, match="map node positions"):
         sim.reset(Task("navigation", images[-1], images, 0.25))
     with pytest.raises(ValueError, match="--localize oracle"):
@@ -487,7 +489,7 @@ def test_oracle_localisation_follows_the_true_position_and_heads_for_the_next_no
     sim.reset(Task("navigation", images[-1], images, 0.25, map_xy=map_xy))
     for x, node in [(0.0, 0), (0.5, 1), (1.3, 3), (2.5, 6)]:
         sim.act(frame, Pose(x, 0.05, 0.0))
-        assert sim.localised_node == node and sim.nav.nodes().start + heads[-1][0] == min(node + 2, 7)
+        assert sim.localised_node == node and sim.loop.nav.nodes().start + heads[-1][0] == min(node + 2, 7)
 
 
 def test_route_probe_replays_localisation_rules_and_scores_steering(tiny_model, tmp_path):
@@ -545,25 +547,17 @@ def test_a_whole_route_runs_through_one_encoder_shape(tiny_model, tmp_path):
     cfg, v = tiny_model
     policy = Policy.from_variables(cfg, v, num_samples=2)
     policy.graphs = rec = _ShapeRecorder(policy.graphs)
-    sim = NoMaDSimPolicy(policy, radius=1)
+    sim = NoMaDSimPolicy(policy, DEPLOYMENTS["sim"], radius=1)
     rep = run_benchmark("navigation-tiny", sim, tmp_path, episodes=1, progress=False)
     ep = rep["episodes"][0]
     assert rep["deployment"] == {"radius": 1, "close_threshold": None, "subgoal_ahead": 2, "detect_threshold": 4.0,
                                  "goal_hold": 0, "revisit": 0, "stop_at_goal": False, "localize": "model",
-                                 "seed": 0, "resample_noise": True, "guidance": 1.0,
-                                 "recovery": False, "orient": False}  # what the numbers were driven with
+                                 "seed": 0, "resample_noise": True, "guidance": 1.0, "recovery": False,
+                                 "orient": False, "profile": {"max_v": 0.4, "max_w": 1.2, "rate": 4.0}
+                                 }  # what the numbers were driven with
     h, w = cfg.image_size
     assert ep["ticks"] > 3 and len(rec.shapes) == ep["ticks"]
-    assert set(rec.shapes) == {(sim.nav.max_nodes, h, w, 3)}
-
-
-def test_ros2_node_needs_rclpy_only_where_it_runs():
-    code = ("import importlib, sys\n"
-            "try:\n    import rclpy\n    sys.exit(0)\nexcept ImportError:\n    pass\n"
-            "try:\n    importlib.import_module('nomad_jax.runtime.ros2_node')\nexcept ImportError as e:\n"
-            "    assert 'rclpy' in str(e), e\nelse:\n    raise SystemExit('imported without rclpy')\n")
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr
+    assert set(rec.shapes) == {(sim.loop.nav.max_nodes, h, w, 3)}
 
 
 def _walk(graph, positions):

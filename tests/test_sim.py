@@ -415,7 +415,7 @@ def test_compare_counts_each_policys_successes_per_benchmark_and_block(tmp_path,
 
 
 def test_a_robot_driving_into_a_wall_turns_out_of_it_with_the_stuck_recovery():
-    from nomad_jax.runtime.controller import PROFILES
+    from nomad_jax.deployment import PROFILES
     from nomad_jax.runtime.recovery import StuckRecovery
     from nomad_jax.sim.layout import make_layout
     from nomad_jax.sim.world import Pose, World
@@ -453,7 +453,7 @@ def test_a_robot_driving_into_a_wall_turns_out_of_it_with_the_stuck_recovery():
 def test_the_heading_scan_turns_once_and_back_to_the_heading_with_the_smallest_distance(target_deg):
     """`runtime.orient`: a full turn in place in equal steps, recording a distance per view, then the
     shorter way back to the best view's heading; the simulator's pose follows the commands."""
-    from nomad_jax.runtime.controller import PROFILES
+    from nomad_jax.deployment import PROFILES
     from nomad_jax.runtime.orient import HeadingScan, ticks_per_turn
     from nomad_jax.sim.layout import make_layout
     from nomad_jax.sim.world import Pose, World
@@ -483,7 +483,7 @@ def test_the_heading_scan_turns_once_and_back_to_the_heading_with_the_smallest_d
 
 
 def test_the_stuck_recovery_leaves_driving_and_turning_in_place_alone_and_follows_the_policys_lean():
-    from nomad_jax.runtime.controller import PROFILES
+    from nomad_jax.deployment import PROFILES
     from nomad_jax.runtime.recovery import StuckRecovery
 
     profile, rec = PROFILES["sim"], StuckRecovery(window=4, turn_ticks=2)

@@ -1,23 +1,24 @@
 """Closed-loop evaluation of weights in training: a few episodes of the simulator benchmarks, driven by
-the robot runtime (`runtime.sim_policy`), on a block of unseen worlds of their own."""
+the robot runtime (`runtime.sim_policy`) with the run's deployment, on a block of unseen worlds of their own."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
 from nomad_jax.config import ModelConfig, Normalization
+from nomad_jax.deployment import DeploymentConfig
 
 
 class ClosedLoop:
     """`ev(params, out_dir)` -> {"sim <benchmark> success_rate": ..., "... spl", "... collisions"}."""
 
     def __init__(self, model: ModelConfig, normalization: Normalization, benchmarks: tuple[str, ...],
-                 episodes: int, worlds: int):
+                 episodes: int, worlds: int, deployment: DeploymentConfig):
         from nomad_jax.sim.benchmark import benchmark_spec
 
         for name in benchmarks:
             benchmark_spec(name, worlds)  # an unknown benchmark or block is refused before training starts
-        self.model, self.norm = model, normalization
+        self.model, self.norm, self.deployment = model, normalization, deployment
         self.benchmarks, self.episodes, self.worlds = tuple(benchmarks), episodes, worlds
         self.policy = None
 
@@ -28,7 +29,8 @@ class ClosedLoop:
 
         variables = {"params": params["params"]}
         if self.policy is None:
-            self.policy = NoMaDSimPolicy(Policy.from_variables(self.model, variables, self.norm))
+            self.policy = NoMaDSimPolicy(Policy.from_variables(self.model, variables, self.norm,
+                                                                deployment=self.deployment))
         else:  # the same compiled graphs, new weights
             self.policy.policy.graphs.update(variables)
         policy = self.policy

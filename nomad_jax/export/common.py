@@ -13,7 +13,7 @@ import jax
 import numpy as np
 
 from nomad_jax import __version__
-from nomad_jax.artifacts import EXPORT_FORMAT, check_output, load_model, write_export_json
+from nomad_jax.artifacts import EXPORT_FORMAT, check_output, load_model, read_deployment, write_export_json
 from nomad_jax.config import ModelConfig
 from nomad_jax.paths import absolute
 from nomad_jax.runtime.controller import NUM_SAMPLES
@@ -113,7 +113,7 @@ def export_model(checkpoint: str | Path, out: str | Path, fmt: str = "onnx", *, 
     files, got, extra = writer.write(stage, config, variables, specs, num_inference_steps, inputs, log)
     errors = max_errors(got, want)
     meta = {"format": EXPORT_FORMAT, "model": config.to_dict(), "normalization": norm.to_dict(),
-            "num_steps": specs.num_steps, "num_inference_steps": num_inference_steps,
+            "deployment": read_deployment(checkpoint).to_dict(), "num_steps": specs.num_steps, "num_inference_steps": num_inference_steps,
             "num_samples": num_samples, "graphs": {fmt: files}, "source": str(absolute(checkpoint)),
             "check": {"max_abs_error": errors, "tolerance": tolerance, "passed": max(errors.values()) <= tolerance},
             "export_s": round(time.perf_counter() - t, 1), "nomad_jax": __version__, "jax": jax.__version__, **extra}

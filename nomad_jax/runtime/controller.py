@@ -3,34 +3,18 @@ which waypoint of a sampled trajectory it drives to."""
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import math
 
 import numpy as np
 
-from nomad_jax.config import check_positive
+from nomad_jax.deployment import RobotProfile
 
 log = logging.getLogger(__name__)
 
 WAYPOINT_INDEX = 2  # the reference deployment's `--waypoint`: the third predicted waypoint
 NUM_SAMPLES = 8  # the reference deployment's `num_samples`: trajectories sampled per tick
 MIN_WAYPOINT_M = 0.05  # a waypoint nearer than this says "turn in place", not "stop" (choose_waypoint)
-
-
-@dataclasses.dataclass(frozen=True)
-class RobotProfile:
-    """Limits and rates of a robot. `locobot` is the reference deployment (robot.yaml)."""
-
-    max_v: float = 0.2  # m/s
-    max_w: float = 0.4  # rad/s
-    rate: float = 4.0  # policy ticks per second (the reference's DT = 1 / rate)
-
-    def __post_init__(self):
-        check_positive(self, "RobotProfile.", numbers=("max_v", "max_w", "rate"))
-
-
-PROFILES = {"locobot": RobotProfile(), "sim": RobotProfile(max_v=0.4, max_w=1.2, rate=4.0)}
 
 
 def waypoint_to_command(dx: float, dy: float, profile: RobotProfile = RobotProfile()) -> tuple[float, float]:
@@ -46,7 +30,7 @@ def waypoint_to_command(dx: float, dy: float, profile: RobotProfile = RobotProfi
     if not (math.isfinite(dx) and math.isfinite(dy)):
         log.warning("non-finite waypoint (%s, %s): sending the stop command", dx, dy)
         return 0.0, 0.0
-    dt = 1.0 / profile.rate
+    dt = profile.dt
     if abs(dx) < 1e-8 and abs(dy) < 1e-8:
         v, w = 0.0, 0.0
     else:

@@ -22,7 +22,7 @@ import math
 
 import numpy as np
 
-from nomad_jax.runtime.controller import RobotProfile
+from nomad_jax.deployment import RobotProfile
 from nomad_jax.runtime.topomap import TopoNavigator, window_distances
 
 

@@ -20,6 +20,7 @@ import numpy as np
 from nomad_jax.actions import normalized_to_positions, to_metres
 from nomad_jax.config import ModelConfig, Normalization
 from nomad_jax.data.preprocess import crop_and_resize
+from nomad_jax.deployment import DEPLOYMENTS, DeploymentConfig
 from nomad_jax.runtime.controller import MIN_WAYPOINT_M, NUM_SAMPLES, WAYPOINT_INDEX, choose_waypoint
 
 
@@ -102,12 +103,17 @@ class Policy:
     `graphs` runs the model: `runtime.graphs.JaxGraphs` (a checkpoint, compiled with JAX) or
     `runtime.onnx_graphs.OnnxGraphs` (an ONNX export, on ONNX Runtime, no JAX needed); everything around
     them (context queue, noise, units, sample choice) is the same NumPy code for both.
+
+    `deployment`: the settings it is driven with (`runtime.RobotLoop` reads them); its `guidance` and
+    `resample_noise` are the sampler's unless given here, and `self.deployment` holds those in force.
     """
 
     def __init__(self, graphs, normalization: Normalization = Normalization(), *, num_samples: int | None = None,
                  waypoint_index: int = WAYPOINT_INDEX, min_waypoint_m: float = MIN_WAYPOINT_M,
-                 context_spacing_s: float | None = None, seed: int = 0, resample_noise: bool = True,
-                 guidance: float = 1.0):
+                 context_spacing_s: float | None = None, seed: int = 0, resample_noise: bool | None = None,
+                 guidance: float | None = None, deployment: DeploymentConfig = DEPLOYMENTS["reference"]):
+        guidance = deployment.guidance if guidance is None else guidance
+        resample_noise = deployment.resample_noise if resample_noise is None else resample_noise
         self.graphs, self.config, self.norm = graphs, graphs.config, normalization
         fixed = graphs.num_samples  # an ONNX export's K, or None: any
         num_samples = (fixed or NUM_SAMPLES) if num_samples is None else num_samples
@@ -140,6 +146,7 @@ class Policy:
         # from tick to tick the samples change only with what the robot sees and the chosen one does not
         # jump between modes (turn left / turn right) on the draw alone.
         self.resample_noise, self._held_noise = bool(resample_noise), None
+        self.deployment = dataclasses.replace(deployment, guidance=self.guidance, resample_noise=self.resample_noise)
         # Observation tokens of the context's frames by capture time, when the graphs can run from them:
         # each camera frame is encoded once, not once per tick it stays in the context.
         self._tokens: dict[float, np.ndarray] = {}
@@ -161,8 +168,11 @@ class Policy:
                         **kw) -> "Policy":
         """A model directory (e.g. converted from nomad.pth), a training workdir (EMA weights), or an
         export (`python -m nomad_jax.export`): ONNX runs on ONNX Runtime with `providers`, StableHLO on JAX.
-        An export whose check against JAX failed is refused unless `allow_failed_check`."""
-        from nomad_jax.artifacts import is_export, read_export
+        An export whose check against JAX failed is refused unless `allow_failed_check`. The deployment
+        is the one the checkpoint records unless `deployment=` is given."""
+        from nomad_jax.artifacts import is_export, read_deployment, read_export
+
+        kw.setdefault("deployment", read_deployment(path))
 
         if is_export(path):
             from nomad_jax.runtime.onnx_graphs import OnnxGraphs
@@ -192,6 +202,11 @@ class Policy:
         self._t = 0.0
         self._held_noise = None
         self._tokens.clear()
+
+    @property
+    def time(self) -> float:
+        """Capture time (s) of the latest frame observed."""
+        return self._t
 
     def observe(self, frame: np.ndarray, t: float | None = None) -> None:
         """Adds a camera frame taken at time t (s); without t, frames are taken to come one context

@@ -20,7 +20,7 @@ import dataclasses
 import numpy as np
 
 from nomad_jax.config import check_positive
-from nomad_jax.runtime.controller import RobotProfile
+from nomad_jax.deployment import RobotProfile
 
 
 @dataclasses.dataclass

@@ -26,7 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-from nomad_jax.cli import non_negative_float, non_negative_int, positive_float, positive_int
+from nomad_jax.cli import non_negative_int, positive_int
+from nomad_jax.deployment import add_flags, overrides
 from nomad_jax.runtime.sim_policy import LOCALIZERS, NoMaDSimPolicy  # the robot runtime's policy
 from nomad_jax.sim import TEST_SEEDS
 from nomad_jax.sim.layout import make_layout
@@ -227,26 +228,20 @@ def run_benchmark(name: str, policy, out_dir: str | Path | None = None, episodes
 
 
 def load_policy(name: str, seed: int = 0, localize: str = "model", **deployment):
-    """A built-in policy, or a checkpoint's through the robot runtime; `deployment`: `NoMaDSimPolicy`'s
-    navigation and exploration settings (radius, close_threshold, subgoal_ahead, detect_threshold,
-    goal_hold, revisit, stop_at_goal, resample_noise, guidance, recovery, orient), for a checkpoint only."""
+    """A built-in policy, or a checkpoint's through the robot runtime; `deployment`: overrides of the
+    checkpoint's recorded deployment (`nomad_jax.deployment.overrides`), for a checkpoint only."""
     try:
         policy = builtin_policy(name, seed)
     except KeyError:
         pass
     else:
-        flags = [f"--localize {localize}"] * (localize != "model") + [
-            "--episode-noise" if k == "resample_noise" else "--" + k.replace("_", "-") for k in deployment]
+        flags = [f"--localize {localize}"] * (localize != "model") + ["--" + k.replace("_", "-") for k in deployment]
         if flags:
             raise ValueError(f"{', '.join(flags)}: for a checkpoint's policy, not the built-in {name!r}")
         return policy
     if not Path(name).exists():
         raise FileNotFoundError(f"--policy {name!r} is neither 'expert', 'oracle', 'random' nor a checkpoint directory")
     return NoMaDSimPolicy.from_checkpoint(name, localize=localize, seed=seed, **deployment)
-
-
-def threshold_or_off(text: str) -> float | None:
-    return None if text == "off" else positive_float(text)
 
 
 def main(argv=None) -> int:
@@ -264,43 +259,9 @@ def main(argv=None) -> int:
     ap.add_argument("--localize", choices=LOCALIZERS, default="model",
                     help="a checkpoint's navigation: 'oracle' localises from the true position (a diagnostic: "
                          "only the action head is the model's)")
-    nav = ap.add_argument_group("a checkpoint's navigator and goal detector (defaults: the simulator runtime's)")
-    nav.add_argument("--radius", type=positive_int, help="localisation window: nodes either side of the last (4)")
-    nav.add_argument("--close-threshold", type=threshold_or_off,
-                     help="predicted steps within which the closest node counts as reached and the robot heads "
-                          "past it ('off', the default: always past it; the reference: 3)")
-    nav.add_argument("--subgoal-ahead", type=positive_int,
-                     help="nodes past the reached one to head for (2; the reference: 1, the next node)")
-    nav.add_argument("--detect-threshold", type=positive_float,
-                     help="exploration: predicted steps to the goal image under which the robot heads for it (4)")
-    nav.add_argument("--goal-hold", type=int, metavar="TICKS",
-                     help="exploration: ticks the robot keeps heading for the goal after a detection (0)")
-    nav.add_argument("--revisit", type=int, metavar="NODES",
-                     help="exploration: older graph nodes outside the neighbourhood compared each tick, in "
-                          "turn, so loops close (0)")
-    nav.add_argument("--stop-at-goal", choices=("on", "off"),
-                     help="navigation: stop while localised at the goal node, as the reference and the ROS 2 node do (off)")
-    nav.add_argument("--recovery", choices=("on", "off"),
-                     help="turn in place when driving on does not move the robot (runtime.recovery; off)")
-    nav.add_argument("--orient", choices=("on", "off"),
-                     help="navigation: turn once in place at the start, then face the heading that sees the "
-                          "subgoal closest (runtime.orient; off)")
-    nav.add_argument("--guidance", type=non_negative_float, metavar="W",
-                     help="classifier-free guidance of goal-conditioned samples: eps_hidden + W (eps_shown - "
-                          "eps_hidden) (1, the default: none, as the reference)")
-    nav.add_argument("--episode-noise", action="store_true",
-                     help="draw the diffusion noise once per episode, not every tick (Policy.resample_noise)")
+    add_flags(ap)
     args = ap.parse_args(argv)
-    # unset flags keep NoMaDSimPolicy's defaults ('off' is the close threshold's)
-    deployment = {k: v for k, v in (("radius", args.radius), ("close_threshold", args.close_threshold),
-                                    ("subgoal_ahead", args.subgoal_ahead), ("detect_threshold", args.detect_threshold),
-                                    ("goal_hold", args.goal_hold), ("revisit", args.revisit),
-                                    ("stop_at_goal", None if args.stop_at_goal is None else args.stop_at_goal == "on"),
-                                    ("resample_noise", False if args.episode_noise else None),
-                                    ("guidance", args.guidance),
-                                    ("recovery", None if args.recovery is None else args.recovery == "on"),
-                                    ("orient", None if args.orient is None else args.orient == "on"))
-                  if v is not None}
+    deployment = overrides(args)
     try:
         policy = load_policy(args.policy, seed=args.seed, localize=args.localize, **deployment)
         if Path(args.policy).exists():

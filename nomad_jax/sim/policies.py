@@ -15,7 +15,8 @@ import numpy as np
 
 from nomad_jax.actions import to_robot_frame
 from nomad_jax.config import ModelConfig
-from nomad_jax.runtime.controller import MIN_WAYPOINT_M, PROFILES, WAYPOINT_INDEX, choose_waypoint, waypoint_to_command
+from nomad_jax.deployment import PROFILES
+from nomad_jax.runtime.controller import MIN_WAYPOINT_M, WAYPOINT_INDEX, choose_waypoint, waypoint_to_command
 from nomad_jax.sim.layout import Layout
 from nomad_jax.sim.planner import PathFollower, Planner
 from nomad_jax.sim.world import Pose

@@ -9,6 +9,7 @@ from typing import Any
 
 from nomad_jax.config import INIT_SCHEMES, ActionStats, ModelConfig, from_dict, get_model_config
 from nomad_jax.data.pipeline import DataConfig
+from nomad_jax.deployment import DEPLOYMENTS, DeploymentConfig
 
 COMPUTE_DTYPES = ("auto", "float32", "bfloat16")
 
@@ -93,6 +94,8 @@ class TrainConfig:
     keep_checkpoints: int = 3
     init_from: str | None = None  # a model directory (e.g. converted from nomad.pth): fine-tune from it
     dagger: DaggerConfig = DaggerConfig()  # rounds of corrections after the schedule (0: none)
+    # How the trained policy is driven (recorded in its checkpoints and exports; nomad_jax.deployment)
+    deployment: DeploymentConfig = DEPLOYMENTS["reference"]
 
     def __post_init__(self):
         positive = ("batch_size", "steps", "log_every", "eval_every", "eval_batches", "checkpoint_every",
@@ -152,7 +155,7 @@ SIM_ACTION_STATS = ActionStats(min=(-0.5, -1.25), max=(1.5, 1.25))
 _SIM_MODEL = dict(readout="goal", position_scale=0.1, action_stats=SIM_ACTION_STATS)
 _SIM_CPU_MODEL = {**_SIM_MODEL, "position_scale": 0.0, "num_layers": 0, "backbone": "convnet",
                   "convnet_pool": "flatten"}
-_SIM_TRAIN = dict(lr=3e-4, alpha=0.1, distance_bias_init=True, init_scheme="flax")
+_SIM_TRAIN = dict(lr=3e-4, alpha=0.1, distance_bias_init=True, init_scheme="flax", deployment=DEPLOYMENTS["sim"])
 # Where runs 15-17 took the recipe (docs/results.md, sessions 13-14): 1000 generated episodes, the context
 # mean in the goal-shown c_t (`goal_plus_mean`, run 16: the goal-conditioned action loss below the
 # undirected one) and the distance loss weighted down to 1e-3 (with 0.1 its gradient was ~95 % of what
@@ -199,7 +202,7 @@ PRESETS: dict[str, TrainConfig] = {
                                                convnet_pool="flatten"),
                         data=DataConfig(datasets=("minisim",), shuffle_buffer=64, negative_buffer=32),
                         batch_size=8, steps=6, lr=1e-3, warmup_steps=2, log_every=1, eval_every=3,
-                        eval_batches=1, eval_sampling=False, checkpoint_every=2),
+                        eval_batches=1, eval_sampling=False, checkpoint_every=2, deployment=DEPLOYMENTS["sim"]),
 }
 
 
@@ -211,10 +214,11 @@ def get_train_config(name: str, **overrides: Any) -> TrainConfig:
     return apply_overrides(PRESETS[name], overrides)
 
 
-def _coerce(key: str, current: Any, value: Any) -> Any:
-    """`value` as the type of the field it replaces, or a one-line error naming the key."""
-    if current is None or (isinstance(current, str) and value is None):
-        return value  # optional fields (init_from, clip_norm) take what they are given
+def _coerce(key: str, current: Any, value: Any, optional: bool = False) -> Any:
+    """`value` as the type of the field it replaces, or a one-line error naming the key; None where the
+    field is `optional` (declared `... | None`)."""
+    if current is None or (optional and value is None):
+        return value
     if isinstance(current, bool):
         ok = isinstance(value, bool)
     elif isinstance(current, int):
@@ -250,7 +254,8 @@ def apply_overrides(cfg, overrides: dict[str, Any], prefix: str = ""):
         if tail:
             nested.setdefault(head, {})[tail] = v
         else:
-            flat[head] = _coerce(prefix + k, sub, v)
+            optional = "None" in str(next(f.type for f in dataclasses.fields(cfg) if f.name == head))
+            flat[head] = _coerce(prefix + k, sub, v, optional)
     for head, sub in nested.items():
         flat[head] = apply_overrides(flat.get(head, getattr(cfg, head)), sub, f"{prefix}{head}.")
     return dataclasses.replace(cfg, **flat)

@@ -42,6 +42,7 @@ def run_meta(cfg: TrainConfig) -> dict:
     norm = Normalization(metric_waypoint_spacing=spec.metric_waypoint_spacing,
                          waypoint_spacing=cfg.data.waypoint_spacing)
     return {"format": RUN_FORMAT, "model": cfg.model.to_dict(), "normalization": norm.to_dict(),
+            "deployment": cfg.deployment.to_dict(),
             "train_config": json.loads(json.dumps(cfg.to_dict(), default=list)),
             "datasets": list(cfg.data.datasets)}
 
@@ -119,7 +120,7 @@ def closed_loop_evaluator(cfg: TrainConfig, meta: dict, workdir):
         log.warning("sim_eval_every is ignored in multi-process runs (the benchmark runs in one process)")
         return lambda state: {}
     ev = ClosedLoop(cfg.model, Normalization.from_dict(meta["normalization"]), cfg.sim_eval_benchmarks,
-                    cfg.sim_eval_episodes, cfg.sim_eval_worlds)
+                    cfg.sim_eval_episodes, cfg.sim_eval_worlds, cfg.deployment)
     return lambda state: ev(jax.device_get(state.ema_params), workdir / "sim_eval" / str(int(state.step)))
 
 
