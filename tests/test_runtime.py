@@ -492,34 +492,6 @@ def test_oracle_localisation_follows_the_true_position_and_heads_for_the_next_no
         assert sim.localised_node == node and sim.loop.nav.nodes().start + heads[-1][0] == min(node + 2, 7)
 
 
-def test_route_probe_replays_localisation_rules_and_scores_steering(tiny_model, tmp_path):
-    """`sim.route_probe`: a head whose distances grow with the node gap localises on the true node
-    (and a window keeps a far false minimum out); steering scores a mirrored prediction as turning the
-    wrong way; a recorded episode scores and draws (tiny weights: plumbing)."""
-    from nomad_jax.sim.route_probe import replay, run, score, steering
-
-    true = np.repeat(np.arange(6), 3)  # 18 ticks along 6 nodes
-    good = 4.0 * np.abs(np.arange(6)[None] - true[:, None]) + 1.0
-    assert np.array_equal(replay(good), true) and score(replay(good), true)["on_node"] == 1.0
-    fooled = good.copy()
-    fooled[:, 5] = 0.5  # the goal node always looks nearest
-    assert replay(fooled, radius=1)[:10].tolist() == true[:10].tolist()  # out of the window until node 3
-    assert score(replay(fooled, radius=8), true)["ahead_by_more_than_2"] > 0.4
-    expert = np.zeros((4, 8, 2))
-    expert[:, -1, 1] = [0.5, -0.5, 0.1, -0.4]
-    good, mirrored = steering(0.8 * expert, expert), steering(-expert, expert)
-    assert good["lateral_corr"] > 0.99 and good["turns_same_way"] == 1.0 and good["turn_ticks"] == 3
-    assert mirrored["lateral_corr"] < -0.99 and mirrored["turns_same_way"] == 0.0
-
-    cfg, v = tiny_model
-    rep = run(Policy.from_variables(cfg, v, num_samples=1), tmp_path, benchmark="navigation-tiny", episodes=1,
-              progress=False)
-    loc = rep["localization"]["reference"]
-    assert rep["ticks"] > 0 and 0 <= loc["on_node"] <= loc["within_1"] <= 1
-    assert rep["steering"]["mean_abs_lateral_m"]["expert"] > 0
-    assert (tmp_path / "distances_000.png").is_file() and (tmp_path / "report.json").is_file()
-
-
 class _ShapeRecorder:
     """A graphs backend around another one that records the goal-candidate shape of every encode."""
 

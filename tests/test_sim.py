@@ -235,16 +235,16 @@ def test_benchmark_on_a_second_block_of_worlds(tmp_path):
 def test_collected_dataset_loads_with_correct_labels(tmp_path):
     import tensorflow_datasets as tfds
 
+    from nomad_jax.camera import CAMERA
     from nomad_jax.config import get_model_config
     from nomad_jax.data.labels import compute_labels
     from nomad_jax.data.pipeline import DataConfig, iterate
     from nomad_jax.sim.collect import collect
-    from nomad_jax.sim.world import camera
 
     rep = collect(tmp_path / "sim", episodes=2, test_episodes=1, frames=30, image_size=(48, 64), progress=False)
     meta = json.loads((tmp_path / "sim" / "nomad_conversion.json").read_text())
     assert meta["metric_waypoint_spacing"] == rep["metric_waypoint_spacing"] > 0
-    assert meta["camera"] == camera() == {"height_m": 0.5, "fov_y_deg": 100.0}
+    assert meta["camera"] == CAMERA.record() == {"height_m": 0.5, "fov_y_deg": 100.0}
     builder = tfds.builder_from_directory(str(tmp_path / "sim"))
     poses = {}
     for ep in tfds.as_numpy(builder.as_dataset(split="train")):
@@ -341,7 +341,7 @@ def test_a_generated_dataset_from_another_camera_is_refused_by_name(tmp_path, mo
     one-line error naming the dataset and its path; it is neither used nor regenerated over. One from this
     camera is used as it is."""
     import nomad_jax.data.registry as registry
-    from nomad_jax.sim.world import camera
+    from nomad_jax.camera import CAMERA
     from nomad_jax.training.batches import ensure_default_data
     from nomad_jax.training.config import get_train_config
 
@@ -351,13 +351,13 @@ def test_a_generated_dataset_from_another_camera_is_refused_by_name(tmp_path, mo
     monkeypatch.setattr(registry, "load_registry", lambda: {"minisim": {"format": "sim", "path": str(d)}})
     cfg = get_train_config("tiny")
     meta = {"dataset_name": "minisim", "metric_waypoint_spacing": 0.1}
-    for old in (None, {**camera(), "fov_y_deg": 60.0}):
+    for old in (None, {**CAMERA.record(), "fov_y_deg": 60.0}):
         (d / "nomad_conversion.json").write_text(json.dumps(meta if old is None else {**meta, "camera": old}))
         for read in (lambda: ensure_default_data(cfg), lambda: registry.resolve("minisim"),
                      lambda: registry.resolve(str(d))):
             with pytest.raises(ValueError, match=f"dataset 'minisim' at {d} was rendered with camera {old}"):
                 read()
-    (d / "nomad_conversion.json").write_text(json.dumps({**meta, "camera": camera()}))
+    (d / "nomad_conversion.json").write_text(json.dumps({**meta, "camera": CAMERA.record()}))
     ensure_default_data(cfg)
     assert registry.resolve(str(d)).metric_waypoint_spacing == 0.1
     assert sorted(p.name for p in d.iterdir()) == ["dataset_info.json", "nomad_conversion.json"]
@@ -385,33 +385,6 @@ def test_sim_action_stats_cover_the_expert_and_spread_its_deltas():
     ours, reference = np.array(ours), np.array(reference)
     assert np.mean(np.abs(ours) <= 1.0) >= 0.99 and np.abs(ours[..., 1]).max() <= 1.0
     assert np.all(ours.std(axis=(0, 1)) >= 3 * reference.std(axis=(0, 1))), (ours.std((0, 1)), reference.std((0, 1)))
-
-
-def _fake_report(path, successes, episodes=4):
-    path.mkdir(parents=True)
-    eps = [{"success": i < successes, "collisions": 1} for i in range(episodes)]
-    path.joinpath("report.json").write_text(json.dumps(
-        {"episodes": eps, "summary": {"spl": 0.5 * successes / episodes, "collisions_per_episode": 1.0}}))
-
-
-def test_compare_counts_each_policys_successes_per_benchmark_and_block(tmp_path, capsys):
-    from nomad_jax.sim.compare import main
-
-    _fake_report(tmp_path / "a" / "bench0" / "navigation", 1)
-    _fake_report(tmp_path / "a" / "bench1" / "exploration", 3)
-    _fake_report(tmp_path / "b_bench0" / "navigation", 2)
-    _fake_report(tmp_path / "e1" / "sim" / "exploration" / "checkpoint", 4)  # `eval --sim --worlds 1 --out e1`
-    _fake_report(tmp_path / "e1" / "sim" / "exploration" / "expert", 1)
-    out = tmp_path / "c.png"
-    assert main([str(out), f"a={tmp_path / 'a'}", f"b={tmp_path / 'b_bench{block}'}", f"e={tmp_path / 'e{block}'}"]) == 0
-    rows = json.loads(capsys.readouterr().out)
-    assert rows["e"] == {"exploration, block 1": rows["e"]["exploration, block 1"]}
-    assert rows["e"]["exploration, block 1"]["successes"] == 4  # the checkpoint's, not the expert's
-    assert rows["a"]["navigation, block 0"]["successes"] == 1 and rows["a"]["exploration, block 1"]["successes"] == 3
-    assert set(rows["b"]) == {"navigation, block 0"} and rows["b"]["navigation, block 0"]["spl"] == 0.25
-    assert out.stat().st_size > 10_000
-    assert main([str(tmp_path / "d.png"), f"none={tmp_path / 'missing'}"]) == 2
-    assert "no benchmark report" in capsys.readouterr().err and not (tmp_path / "d.png").exists()
 
 
 def test_a_robot_driving_into_a_wall_turns_out_of_it_with_the_stuck_recovery():

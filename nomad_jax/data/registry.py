@@ -7,6 +7,7 @@ import json
 import os
 from pathlib import Path
 
+from nomad_jax.camera import CAMERA
 from nomad_jax.paths import as_path
 
 REGISTRY_FILE = Path(os.environ.get("NOMAD_DATA_REGISTRY",
@@ -95,15 +96,14 @@ def check_camera(name: str, path: str | Path) -> None:
     """Refuse a simulator dataset (`"format": "sim"`) that another camera rendered, or one from before
     cameras were recorded: its views would not be the ones the simulator's benchmarks show a policy.
 
-    `sim.collect` records `sim.world.camera()` in the dataset's `nomad_conversion.json`.
+    `sim.collect` records `CAMERA.record()` in the dataset's `nomad_conversion.json`.
     """
-    from nomad_jax.sim.world import camera  # numpy only: the simulator's one definition of its camera
-
+    camera = CAMERA.record()
     meta = as_path(path) / CONVERSION_FILE
     rendered = json.loads(meta.read_text()).get("camera") if meta.is_file() else None
-    if rendered != camera():
+    if rendered != camera:
         raise ValueError(f"dataset {name!r} at {path} was rendered with camera {rendered} (None: before cameras "
-                         f"were recorded), the simulator's is now {camera()}: move it away, and it is generated "
+                         f"were recorded), the simulator's is now {camera}: move it away, and it is generated "
                          "again on first use")
 
 

@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from nomad_jax.camera import CAMERA
 from nomad_jax.cli import non_negative_int, positive_int
 from nomad_jax.deployment import add_flags, overrides
 from nomad_jax.runtime.sim_policy import LOCALIZERS, NoMaDSimPolicy  # the robot runtime's policy
@@ -48,7 +49,7 @@ class BenchmarkSpec:
     budget_ticks: int = 400  # exploration
     success_radius: float = 0.5
     node_every: int = 4  # ticks between map nodes (1 s)
-    image_size: tuple[int, int] = (120, 160)
+    image_size: tuple[int, int] = CAMERA.image_size
     seed_offset: int = 0
 
 

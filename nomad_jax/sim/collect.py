@@ -15,6 +15,7 @@ import time
 
 import numpy as np
 
+from nomad_jax.camera import CAMERA
 from nomad_jax.cli import non_negative_int, positive_int
 from nomad_jax.sim import TEST_SEEDS, TRAIN_SEEDS
 
@@ -29,12 +30,11 @@ def held_out_episodes(episodes: int, test_episodes: int | None = None) -> int:
 
 
 def collect(out_dir, *, episodes: int, seed: int = 0, test_episodes: int | None = None, frames: int = 100,
-            image_size=(120, 160), turn_speed: float = 0.0, overwrite: bool = False, progress: bool = True) -> dict:
+            image_size=CAMERA.image_size, turn_speed: float = 0.0, overwrite: bool = False, progress: bool = True) -> dict:
     from tqdm import tqdm
 
     from nomad_jax.data.rlds import encode_jpeg, make_episode, write_rlds
     from nomad_jax.sim.expert import check_turn_speed, expert_episode
-    from nomad_jax.sim.world import camera
 
     check_turn_speed(turn_speed)
     test_episodes = held_out_episodes(episodes, test_episodes)
@@ -43,7 +43,7 @@ def collect(out_dir, *, episodes: int, seed: int = 0, test_episodes: int | None 
     report = {"dataset_name": DATASET_NAME, "seed": seed, "frames_per_episode": frames, "end_slack": 0,
               "image_size": list(image_size), "expert_turn_speed": turn_speed, "world_seeds": plan,
               "collisions": 0, "num_steps": {},
-              "metric_waypoint_spacing": None, "render_s": 0.0, "camera": camera()}
+              "metric_waypoint_spacing": None, "render_s": 0.0, "camera": CAMERA.record()}
     steps = []
     bar = tqdm(total=episodes + test_episodes, desc="collecting minisim", unit="ep", disable=not progress)
     nominal = 0.1  # m per frame at the mean commanded speed (0.4 m/s at 4 Hz); per-episode actual below
@@ -87,7 +87,7 @@ def main(argv=None) -> int:
     ap.add_argument("--test-episodes", type=positive_int, help="test episodes (default: episodes / 5)")
     ap.add_argument("--seed", type=non_negative_int, default=0)
     ap.add_argument("--frames", type=positive_int, default=100, help="frames per episode (4 Hz)")
-    ap.add_argument("--image-size", type=positive_int, nargs=2, default=(120, 160), metavar=("H", "W"))
+    ap.add_argument("--image-size", type=positive_int, nargs=2, default=CAMERA.image_size, metavar=("H", "W"))
     ap.add_argument("--turn-speed", type=float, default=0.0, metavar="M_PER_S",
                     help="the expert's forward speed in sharp turns (0: it turns in place)")
     ap.add_argument("--overwrite", action="store_true")

@@ -22,6 +22,7 @@ import time
 
 import numpy as np
 
+from nomad_jax.camera import CAMERA
 from nomad_jax.cli import non_negative_int, positive_int
 from nomad_jax.sim import TEST_SEEDS, TRAIN_SEEDS
 from nomad_jax.sim.collect import DATASET_NAME, TEST_DATA_SEED_OFFSET
@@ -94,7 +95,7 @@ def drive_and_fork(spec, ws: int, rng, policy, *, fork_every: int, fork_ticks: i
 def collect_corrections(out_dir, policy, *, tasks: int, seed: int = 0, test_tasks: int | None = None,
                         kinds: tuple[str, ...] = KINDS, fork_every: int = 4, fork_ticks: int = 24,
                         context_frames: int = 3, turn_speed: float = 0.0, max_ticks: int | None = 160,
-                        metric_waypoint_spacing: float | None = None, image_size=(120, 160),
+                        metric_waypoint_spacing: float | None = None, image_size=CAMERA.image_size,
                         overwrite: bool = False, inputs: tuple = (), progress: bool = True) -> dict:
     """Writes the branches of `tasks` training-world tasks (and `test_tasks` in the dataset's unseen test
     worlds, disjoint from the benchmarks') as an RLDS dataset at `out_dir`; returns its report.
@@ -109,7 +110,6 @@ def collect_corrections(out_dir, policy, *, tasks: int, seed: int = 0, test_task
     from nomad_jax.data.rlds import encode_jpeg, make_episode, write_rlds
     from nomad_jax.sim.benchmark import BENCHMARKS
     from nomad_jax.sim.expert import check_turn_speed
-    from nomad_jax.sim.world import camera
 
     bad = [k for k in kinds if k not in BENCHMARKS]
     if bad or not kinds:
@@ -121,7 +121,7 @@ def collect_corrections(out_dir, policy, *, tasks: int, seed: int = 0, test_task
     test_tasks = max(1, tasks // 10) if test_tasks is None else test_tasks
     image_size = tuple(image_size)
     specs = [BENCHMARKS[k] for k in kinds]
-    report = {"dataset_name": DATASET_NAME, "seed": seed, "image_size": list(image_size), "camera": camera(),
+    report = {"dataset_name": DATASET_NAME, "seed": seed, "image_size": list(image_size), "camera": CAMERA.record(),
               "policy_frames_per_episode": context_frames, "fork_every": fork_every, "fork_ticks": fork_ticks,
               "expert_turn_speed": turn_speed, "end_slack": 0, "drives": {"train": [], "test": []},
               "num_steps": {}, "metric_waypoint_spacing": None, "measured_step_m": None}

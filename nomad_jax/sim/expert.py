@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 
+from nomad_jax.camera import CAMERA
 from nomad_jax.sim.layout import make_layout
 from nomad_jax.sim.planner import PathFollower, Planner
 from nomad_jax.sim.world import Pose, World
@@ -27,7 +28,7 @@ def check_turn_speed(turn_speed: float) -> None:
                          "slowest cruising speed)")
 
 
-def expert_episode(world_seed: int, episode_seed: int, num_frames: int, image_size=(120, 160),
+def expert_episode(world_seed: int, episode_seed: int, num_frames: int, image_size=CAMERA.image_size,
                    rows: int = 2, cols: int = 3, turn_speed: float = 0.0) -> dict:
     """Drives `num_frames` control ticks (4 Hz) through a tour of random goals in world `world_seed`;
     `turn_speed` (m/s) is the forward speed kept in sharp turns (`PathFollower.min_v`; 0: in place).

@@ -1,9 +1,7 @@
 """A MiniWorld world built from a `Layout`, and the differential-drive robot that lives in it.
 
-Robot: radius 0.2 m; forward camera 0.5 m above the floor, 100 deg vertical field of view (about 115 deg
-horizontal at 4:3: the wide-angle view of the robots NoMaD's data comes from, so a subgoal a turn away is
-still in view), 160 x 120 RGB by default; unicycle (v, omega) control held for one control period
-(`dt`, 0.25 s = 4 Hz) and integrated in 5 sub-steps; a sub-step that would intersect a wall or an object is
+Robot: radius 0.2 m; a forward camera (`nomad_jax.camera.CAMERA`); unicycle (v, omega) control held for
+one control period (`dt`, the `sim` robot profile's) and integrated in 5 sub-steps; a sub-step that would intersect a wall or an object is
 rejected (the robot stops there) and each new contact counts as one collision. Odometry is exact.
 """
 
@@ -16,18 +14,12 @@ import os
 
 import numpy as np
 
+from nomad_jax.camera import CAMERA
+from nomad_jax.deployment import PROFILES
 from nomad_jax.sim.layout import Layout
 
 ROBOT_RADIUS = 0.2
-CAMERA_HEIGHT = 0.5
-CAMERA_FOV_Y = 100.0
 SUBSTEPS = 5
-
-
-def camera() -> dict:
-    """The robot camera's description, recorded with every generated dataset (`sim.collect`), so data
-    rendered by another camera is recognised (`training.batches.ensure_default_data`)."""
-    return {"height_m": CAMERA_HEIGHT, "fov_y_deg": CAMERA_FOV_Y}
 
 
 def _headless():
@@ -154,13 +146,14 @@ def advance(pose: Pose, v: float, omega: float, h: float) -> Pose:
 class World:
     """One simulated floor with a robot. Frames are uint8 (H, W, 3); poses in the world frame."""
 
-    def __init__(self, layout: Layout, image_size: tuple[int, int] = (120, 160), dt: float = 0.25):
+    def __init__(self, layout: Layout, image_size: tuple[int, int] = CAMERA.image_size,
+                 dt: float = PROFILES["sim"].dt):
         env_cls, pyglet = _env_class()
         with _fast_texture_loading(pyglet):
             self.env = env_cls(layout, width=image_size[1], height=image_size[0])
             self.env.reset(seed=layout.seed)
         a = self.env.agent
-        a.radius, a.cam_height, a.cam_fov_y = ROBOT_RADIUS, CAMERA_HEIGHT, CAMERA_FOV_Y
+        a.radius, a.cam_height, a.cam_fov_y = ROBOT_RADIUS, CAMERA.height_m, CAMERA.fov_y_deg
         self.layout, self.dt = layout, dt
         self.collisions, self._in_contact = 0, False
         self.path_length = 0.0

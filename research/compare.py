@@ -1,4 +1,4 @@
-"""python -m nomad_jax.sim.compare OUT.png LABEL=DIR [LABEL=DIR ...]
+"""python -m research.compare OUT.png LABEL=DIR [LABEL=DIR ...]
 
 Closed-loop results of several policies side by side: for each LABEL=DIR, the benchmark reports
 DIR/bench{block}/{navigation,exploration}/report.json (the layout `launch/sim_dagger.sh` writes), or,
@@ -69,7 +69,7 @@ def draw(path: str | Path, rows: dict) -> None:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m nomad_jax.sim.compare", description=__doc__,
+    ap = argparse.ArgumentParser(prog="python -m research.compare", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("out", help="the PNG to write")
     ap.add_argument("runs", nargs="+", metavar="LABEL=DIR")

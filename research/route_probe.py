@@ -1,4 +1,4 @@
-"""python -m nomad_jax.sim.route_probe --policy CHECKPOINT --out DIR [--worlds B] [--episodes N]
+"""python -m research.route_probe --policy CHECKPOINT --out DIR [--worlds B] [--episodes N]
                                       [--benchmark navigation|navigation-tiny]
 
 A checkpoint along the navigation benchmark's routes, apart from the closed loop: the expert drives each
@@ -132,7 +132,7 @@ def run(policy, out_dir, *, benchmark: str = "navigation", worlds: int = 0, epis
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m nomad_jax.sim.route_probe", description=__doc__,
+    ap = argparse.ArgumentParser(prog="python -m research.route_probe", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--policy", required=True, help="a checkpoint: training workdir, model directory or export")
     ap.add_argument("--out", required=True)

@@ -1,4 +1,4 @@
-"""python -m nomad_jax.evaluation.distance_probe --path {full,goal_encoder,convnet} [--steps N] [KEY=VALUE ...]
+"""python -m research.distance_probe --path {full,goal_encoder,convnet} [--steps N] [KEY=VALUE ...]
 
 A learning-speed experiment for the distance head alone (docs/results.md, "Which part learns distance"):
 trains only the temporal-distance objective (goal always shown, MSE, the mean label added to the head's
@@ -101,7 +101,7 @@ def active_units(prediction, state) -> tuple[jax.Array, list[jax.Array]]:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m nomad_jax.evaluation.distance_probe", description=__doc__,
+    ap = argparse.ArgumentParser(prog="python -m research.distance_probe", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--path", required=True, choices=("full", "goal_encoder", "convnet"))
     ap.add_argument("--steps", type=positive_int, default=300)

@@ -8,7 +8,7 @@
 # Rerunning skips what is already there (each step's output is written only when complete). Round r
 # collects with seed (earlier rounds in BASE_RUN's data) + r, so a recipe's own round 1 is not repeated.
 # Ends with ${BASE_RUN}_dagger_rounds.png / .json: the base run (where its benchmarks are in
-# ${BASE_RUN}_bench0/1 or ${BASE_RUN}/bench0/1) and every round side by side (`python -m nomad_jax.sim.compare`).
+# ${BASE_RUN}_bench0/1 or ${BASE_RUN}/bench0/1) and every round side by side (`python -m research.compare`).
 # On 2 CPU cores one round (66 drives, 2000 steps, both blocks) takes about 50 minutes.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -47,4 +47,4 @@ done
 LABELS=("base=$BASE"); [ -d "${BASE}_bench0" ] && LABELS=("base=${BASE}_bench{block}")
 for R in $(seq 1 "$ROUNDS"); do LABELS+=("round $R=${BASE}_dagger$R"); done
 [ -d "${BASE}_bench0" ] || [ -d "$BASE/bench0" ] || LABELS=("${LABELS[@]:1}")
-python3 -m nomad_jax.sim.compare "${BASE}_dagger_rounds.png" "${LABELS[@]}" > "${BASE}_dagger_rounds.json"
+python3 -m research.compare "${BASE}_dagger_rounds.png" "${LABELS[@]}" > "${BASE}_dagger_rounds.json"

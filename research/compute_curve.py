@@ -1,6 +1,6 @@
-"""Draws docs/results_compute_curve.png: closed-loop successes of the `sim` recipe against the samples it
+"""Draws research/figures/compute_curve.png: closed-loop successes of the `sim` recipe against the samples it
 trained on, from the seeded scores recorded in docs/results.md (the rows named below; their `runs/` were on
-other sessions' machines). Run from the project root: `python docs/results_compute_curve.py`.
+other sessions' machines). Run from the project root: `python -m research.compute_curve`.
 
 Each score is (navigation block 0, navigation block 1, exploration block 0, exploration block 1), successes
 of 20, one `sim.benchmark --seed S` draw each. Samples: the base's 5000 steps x 32, then 2000 x 32 for each
@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 from nomad_jax.evaluation.pictures import pyplot
-from nomad_jax.sim.compare import GOALS  # issue 14's success goals
+from research.compare import GOALS  # issue 14's success goals
 
 BASE, ROUND = 5000 * 32, 2000 * 32
 # (label, DAgger rounds, {seed: scores}, drawn this many thousand samples aside so points of one x do not
@@ -28,7 +28,7 @@ RUNS = [
 ]
 
 
-def main(out: str = "docs/results_compute_curve.png") -> None:
+def main(out: str = "research/figures/compute_curve.png") -> None:
     plt = pyplot()
     fig, (ax, bx) = plt.subplots(1, 2, figsize=(12, 4.5))
     markers = iter("osD^vPX")

@@ -1,4 +1,4 @@
-"""python -m nomad_jax.evaluation.probe RUN [--step N] [--split test] [--weights params|ema_params]
+"""python -m research.probe RUN [--step N] [--split test] [--weights params|ema_params]
 
 Representation health of a run's checkpoint on one batch of its own data, as one JSON object: how much
 the encoders' outputs vary across images (a collapsed encoder gives every image the same features, and
@@ -56,7 +56,7 @@ def _outputs_fn(model_cfg):
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m nomad_jax.evaluation.probe", description=__doc__,
+    ap = argparse.ArgumentParser(prog="python -m research.probe", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("run", help="a training workdir")
     ap.add_argument("--step", type=positive_int, help="checkpoint step (default: the newest readable)")
