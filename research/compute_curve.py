@@ -1,6 +1,6 @@
-"""Draws research/figures/compute_curve.png: closed-loop successes of the `sim` recipe against the samples it
-trained on, from the seeded scores recorded in docs/results.md (the rows named below; their `runs/` were on
-other sessions' machines). Run from the project root: `python -m research.compute_curve`.
+"""Draws docs/results_compute_curve.png: closed-loop successes of the `sim` recipe against the samples it
+trained on, from the seeded scores recorded in research/results-log.md (the rows named below; their
+`runs/` were on other machines). Run from the project root: `python -m research.compute_curve`.
 
 Each score is (navigation block 0, navigation block 1, exploration block 0, exploration block 1), successes
 of 20, one `sim.benchmark --seed S` draw each. Samples: the base's 5000 steps x 32, then 2000 x 32 for each
@@ -18,9 +18,9 @@ BASE, ROUND = 5000 * 32, 2000 * 32
 # (label, DAgger rounds, {seed: scores}, drawn this many thousand samples aside so points of one x do not
 # overlap); rows of docs/results.md's table.
 RUNS = [
-    ("run 46's base (session 28)", 0, {0: (4, 8, 3, 4), 1: (6, 6, 5, 3)}, 0),
-    ("run 46: the one command (session 28)", 1, {0: (7, 7, 5, 8), 1: (8, 9, 8, 9)}, -5),
-    ("run 40: the one command (session 25)", 1, {0: (9, 7, 7, 8), 1: (10, 9, 9, 8)}, 0),
+    ("run 46's base", 0, {0: (4, 8, 3, 4), 1: (6, 6, 5, 3)}, 0),
+    ("run 46: the one command", 1, {0: (7, 7, 5, 8), 1: (8, 9, 8, 9)}, -5),
+    ("run 40: the one command", 1, {0: (9, 7, 7, 8), 1: (10, 9, 9, 8)}, 0),
     ("run 41: round 2", 2, {0: (5, 8, 11, 12), 1: (10, 11, 11, 11), 2: (11, 8, 9, 10)}, 0),
     ("run 42: round 3", 3, {0: (8, 10, 7, 9), 1: (10, 11, 6, 13)}, 0),
     ("run 43: round 4", 4, {0: (6, 11, 9, 12), 1: (8, 10, 9, 11)}, 0),
@@ -28,7 +28,7 @@ RUNS = [
 ]
 
 
-def main(out: str = "research/figures/compute_curve.png") -> None:
+def main(out: str = "docs/results_compute_curve.png") -> None:
     plt = pyplot()
     fig, (ax, bx) = plt.subplots(1, 2, figsize=(12, 4.5))
     markers = iter("osD^vPX")
@@ -46,7 +46,7 @@ def main(out: str = "research/figures/compute_curve.png") -> None:
     t = ax.get_yaxis_transform()
     ax.text(0.02, 77, "expert: 80 of 80", fontsize=8, color="gray", transform=t)
     ax.axhline(goal, ls=":", c="gray")
-    ax.text(0.02, goal + 1, f"issue 14's goals: {goal:.0f} of 80", fontsize=8, color="gray", transform=t)
+    ax.text(0.02, goal + 1, f"the navigation and exploration goals: {goal:.0f} of 80", fontsize=8, color="gray", transform=t)
     ax.text(0.02, 2, "random walk: 0 of 80", fontsize=8, color="gray", transform=t)
     ax.set(xlabel="training samples (thousands): the base, then 64 k per DAgger round",
            ylabel="successes of 80 (2 benchmarks x 2 blocks x 20)", ylim=(0, 82))
