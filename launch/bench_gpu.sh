@@ -1,5 +1,5 @@
 #!/bin/bash
-# Speed on one GPU (issue 15; docs/performance.md): the `nomad` train step at batch 256 in float32 and
+# Speed on one GPU (docs/performance.md): the `nomad` train step at batch 256 in float32 and
 # bfloat16 activations (samples/s, step time, compile time, XLA's FLOP rate and its fraction of the card's
 # peak), then the robot's ticks on JAX. One JSON object per line in OUT:
 #   launch/bench_gpu.sh [OUT]          (default runs/bench_gpu.jsonl; appends)

@@ -1,5 +1,5 @@
 #!/bin/bash
-# The closed-loop recipe on one GPU (issue 14; docs/results.md), then the closed-loop report on both
+# The closed-loop recipe on one GPU (docs/results.md), then the closed-loop report on both
 # held-out blocks of worlds:
 #   launch/sim_gpu.sh [WORKDIR] [extra key=value overrides...]
 # Resumable: run it again after an interruption. Needs `pip install -e . "jax[cuda12]"` and the simulator's

@@ -72,7 +72,7 @@ class ModelConfig:
     # Factor on the sinusoidal position table added to the tokens (1: the reference).
     position_scale: float = 1.0
     # Slope of the distance head's hidden activations below zero: 0 is the reference's ReLU (every
-    # preset); > 0 a leaky ReLU, an experiment lever (docs/results.md, "The distance head switches off").
+    # preset); > 0 a leaky ReLU, an experiment lever for a distance head whose units die.
     distance_negative_slope: float = 0.0
     # "shift": depthwise convs as k*k shifted multiply-adds (7x faster on XLA:CPU than a grouped conv);
     # "conv": feature_group_count conv (what accelerators are tuned for); "auto": shift on CPU only.

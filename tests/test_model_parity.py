@@ -134,7 +134,7 @@ def test_goal_plus_mean_readout_adds_the_goal_token_to_the_context_mean():
     np.testing.assert_allclose(c_sum[~mask], c_goal[~mask] + c_ctx[~mask], rtol=1e-5, atol=1e-5)
     assert (np.abs(c_sum[~mask] - c_goal[~mask]).max(axis=1) > 1e-3).all()
     np.testing.assert_array_equal(enc("goal_plus_mean", other, mask)[mask], c_sum[mask])
-    from nomad_jax.training.config import get_train_config  # deviation 29: the CPU closed-loop recipe
+    from nomad_jax.training.config import get_train_config  # deviation "goal-token-readout": the CPU closed-loop recipe
 
     assert [get_train_config(n).model.readout for n in ("sim", "sim_large", "demo", "nomad")] == \
         ["goal_plus_mean", "goal", "goal", "mean"]
@@ -164,7 +164,7 @@ def test_convnet_backbone_replaces_both_efficientnets_behind_the_same_interface(
     assert np.abs(c[1] - c_other[1]).max() > 1e-4
     with pytest.raises(ValueError, match="backbone='resnet'"):
         dataclasses.replace(cfg, backbone="resnet")
-    from nomad_jax.training.config import get_train_config  # deviation 34: the CPU recipe only
+    from nomad_jax.training.config import get_train_config  # deviation "convnet-encoders": the CPU recipe only
 
     assert [get_train_config(n).model.backbone for n in ("sim", "sim_large", "nomad", "demo")] == \
         ["convnet", "efficientnet", "efficientnet", "convnet"]

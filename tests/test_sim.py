@@ -364,7 +364,7 @@ def test_a_generated_dataset_from_another_camera_is_refused_by_name(tmp_path, mo
 
 
 def test_sim_action_stats_cover_the_expert_and_spread_its_deltas():
-    """Deviation 35: the simulator presets' action statistics hold the expert's labels inside [-1, 1]
+    """Deviation "sim-action-stats": the simulator presets' action statistics hold the expert's labels inside [-1, 1]
     (all but the tail of a U-turn's backward steps, which the sampler's clip caps at -0.5 units) and
     spread the normalised deltas at least 3x wider than the reference's GNM ones."""
     from nomad_jax.config import ActionStats

@@ -57,15 +57,15 @@ def test_distance_bias_init_starts_the_head_at_the_mean_label():
 
 
 def test_distance_loss_weight_of_each_recipe():
-    """Deviation 26: the reference's α = 1e-4 in `nomad`; 0.1 in the 300-step `demo`; 1e-3 in `sim` and
-    `sim_large`, where 0.1 let the distance term's gradient crowd out the goal-conditioned actions (runs 16-18)."""
+    """Deviation "sim-distance-weight": the reference's α = 1e-4 in `nomad`; 0.1 in the 300-step `demo`; 1e-3 in `sim` and
+    `sim_large`, where 0.1 let the distance term's gradient crowd out the goal-conditioned actions."""
     assert {n: get_train_config(n).alpha for n in ("nomad", "demo", "sim", "sim_large")} == \
         {"nomad": 1e-4, "demo": 0.1, "sim": 1e-3, "sim_large": 1e-3}
 
 
 def test_the_accelerator_recipe_is_the_cpu_recipe_scaled_up():
     """`sim_large` (launch/sim_gpu.sh) keeps what the CPU recipe showed the closed loop needs: the
-    arcing expert's data and DAgger rounds (two: the second still helped, runs 40-43), with the
+    arcing expert's data and DAgger rounds (two: on the CPU recipe the second still helped), with the
     reference-size model and batch."""
     sim, large = get_train_config("sim"), get_train_config("sim_large")
     assert large.data.datasets == sim.data.datasets == ("minisim_arcs",)

@@ -68,7 +68,7 @@ class DataConfig:
     prefetch: int = 2
     ram_budget_gb: float = 4.0
     # A goal shown d < len_traj_pred steps ahead: its action label stops there instead of running on
-    # (`labels.compute_labels`; docs/deviations.md row 41). False: the reference's labels.
+    # (`labels.compute_labels`; docs/deviations.md, "stop-at-goal-labels"). False: the reference's labels.
     stop_at_goal_labels: bool = False
 
     def __post_init__(self):

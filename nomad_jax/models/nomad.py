@@ -124,7 +124,7 @@ def init_variables(config: ModelConfig, seed: int | jax.Array = 0, scheme: str =
     kernels and their biases U(+-1/sqrt(fan_in)) (kaiming_uniform, a=sqrt(5)); attention in_proj
     xavier_uniform, attention biases 0. `"flax"`: Flax's layer defaults, every kernel LeCun normal
     (truncated at 2 sigma, variance 1/fan_in) and every bias 0 (the closed-loop recipe's, docs/deviations.md
-    row 31). Norm scales 1, biases 0 in both.
+    deviation "flax-init"). Norm scales 1, biases 0 in both.
     """
     if scheme not in INIT_SCHEMES:
         raise ValueError(f"init scheme {scheme!r}: must be one of {INIT_SCHEMES}")

@@ -2,17 +2,16 @@
 from which the distance head saw the subgoal closest.
 
 A robot put down facing away from its route sees none of the map's views, and the goal-conditioned
-samples rarely turn it round (in the simulator's navigation benchmark, 8 of 20 starts face more than 90
-deg off the route; run 34 reached the goal from 4 of 16 such starts over two blocks, from 15 of the
-other 24). The distance head already knows which way the route goes: over a full turn, the heading
-with the smallest predicted distance to the subgoal node lay within 45 deg of the route's for 37 of 40.
+samples rarely turn it round (in the simulator's navigation benchmark 8 of 20 starts face more than 90
+deg off the route). The distance head already knows which way the route goes: over a full turn, the
+heading with the smallest predicted distance to the subgoal node lies within 45 deg of the route's for
+most starts.
 So the scan turns once at the profile's `max_w` in `ticks_per_turn` equal steps, recording that distance
 at each heading, then turns the shorter way back to the best one, counting ticks at the same rate (the
 base's commanded turn rate stands in for odometry; a few degrees off is harmless at a start). The
-reference deployment has none; the simulator runs it only when asked (`--orient on`): on the
-benchmark's two blocks it turned 7 of 16 away-facing starts into successes against 4, but the other
-starts fell from 15 of 24 to 10 (17 against 19 of 40 for run 34; docs/results.md, session 24), so what
-limits navigation is the route itself, not the start.
+reference deployment has none, and neither preset turns it on (`deployment.orient`, `--orient on`): on
+the benchmark it saves some away-facing starts and loses others, without moving the totals
+(docs/results.md, "Where it fails").
 """
 
 from __future__ import annotations

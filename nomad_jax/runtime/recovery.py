@@ -2,8 +2,7 @@
 
 A policy whose samples run past the edge of a doorframe or a pillar can command full speed into it tick
 after tick: the base does not move, the view hardly changes and the next samples ask the same (in the
-simulator, 300 ticks at v = max_v with the heading jittering within 0.1 rad; docs/results.md, session
-20). The view alone does not tell this from slow driving (small turns change a small image as much as
+simulator, 300 ticks at v = max_v with the heading jittering within 0.1 rad). The view alone does not tell this from slow driving (small turns change a small image as much as
 driving does), so the check reads the base's odometry: `window` ticks of commanded forward speed (at
 least `drive_fraction` of the profile's `max_v`) with under `min_motion_m` of displacement. The robot
 then turns in place at the profile's `max_w` for `turn_ticks` ticks (6 at 4 Hz and 1.2 rad/s: ~100 deg,

@@ -16,8 +16,7 @@ COMPUTE_DTYPES = ("auto", "float32", "bfloat16")
 
 @dataclasses.dataclass(frozen=True)
 class DaggerConfig:
-    """Rounds of corrections after the schedule (`training.recipe`; docs/results.md, "Corrections from
-    the policy's own states"). Each round lets the latest policy drive `tasks` tasks of `kinds` in
+    """Rounds of corrections after the schedule (`training.recipe`; docs/deviations.md, "dagger-rounds"). Each round lets the latest policy drive `tasks` tasks of `kinds` in
     training worlds with expert branches (`sim.dagger`), then fine-tunes it from its EMA weights for
     `steps` steps at `lr` on the run's own data (weight `expert_weight`, split evenly) and every round's
     branches so far (the rest, split evenly). 0 rounds: the schedule alone."""
@@ -61,15 +60,15 @@ class TrainConfig:
     goal_mask_prob: float = 0.5
     alpha: float = 1e-4  # loss = alpha * distance + (1 - alpha) * diffusion
     # "per_sample": the distance loss over goal-shown samples only; "reference": the reference's formula,
-    # whose mask is a no-op (docs/deviations.md row 16), for reproducing its training exactly.
+    # whose mask is a no-op (docs/deviations.md, "per-sample-distance-mask"), to reproduce its training.
     distance_reduction: str = "per_sample"
     # Start the distance head's output bias at the mean label (data.max_goal_distance / 2) instead of
     # PyTorch's U(+-1/4): with a weighted-up distance loss, the first steps' error of ~10 frames otherwise
-    # drives every image to one encoding (docs/results.md, docs/deviations.md). Fresh weights only.
+    # drives every image to one encoding (docs/deviations.md, "distance-bias-init"). Fresh weights only.
     distance_bias_init: bool = False
     # Fresh weights: "torch", PyTorch's layer defaults as the reference trains from; "flax", Flax's
     # (LeCun-normal kernels, zero biases), under which the distance head learns from scratch instead of
-    # settling on a constant (docs/deviations.md row 31). Ignored with `init_from`.
+    # settling on a constant (docs/deviations.md, "flax-init"). Ignored with `init_from`.
     init_scheme: str = "torch"
     # The activations' dtype in the train step and the evaluators' objective: "float32", "bfloat16"
     # (parameters, gradients and the optimizer stay float32; the losses are reduced in float32), or
@@ -138,33 +137,26 @@ def _small_model(**kw) -> ModelConfig:
     return get_model_config("nomad", **{**small, **kw})
 
 
-# The closed-loop recipe's deviations from the reference model (docs/deviations.md rows 29-30, 35) and
-# from its training (rows 26, 28, 31), shared by `sim` and `sim_large`. On the CPU budget `sim` (and the
-# README's `demo`, which trains the same model and recipe for 300 steps) also drops
-# the transformer layers and the position table, so c_t is the goal-fusion token itself when the goal is
-# shown (docs/results.md, run 8: distance Spearman 0.39 at the end against 0.20 with them), and replaces
-# both EfficientNets with the plain ConvNet backbone (row 34; run 10: 3x the samples per second, Spearman
-# 0.70 at step 1500), flattened rather than mean-pooled so the features keep where things are in the
-# view (row 36; run 12).
+# The closed-loop recipe (docs/results.md), shared by `sim` and `sim_large`: deviations from the
+# reference model ("goal-token-readout", "position-scale", "sim-action-stats") and from its training
+# ("sim-distance-weight", "distance-bias-init", "flax-init"), all in docs/deviations.md. On a CPU budget
+# `sim` and the README's `demo` also drop the transformer layers and the position table, so c_t is the
+# goal-fusion token itself when the goal is shown, and replace both EfficientNets with the plain ConvNet
+# backbone ("convnet-encoders": 3x the samples per second), flattened rather than mean-pooled so the
+# features keep where things are in the view ("flattened-features").
 #
-# The simulator expert's per-step deltas, in units of each episode's mean step (0.3-0.5 m/s at 4 Hz):
-# forward -0.30 ... 1.38, lateral -1.02 ... 1.02 (0.5 and 99.5 percentiles over 1280 training samples of
-# minisim_nav). The reference's min-max (-2.5, -4) ... (5, 4), set for the GNM datasets, leaves them a
-# normalised std of ~0.08 and the denoiser a lateral signal it hardly sees; these give ~0.3 (row 35).
+# Action statistics of the simulator robot's per-step deltas, in units of each episode's mean step: the
+# reference's min-max (-2.5, -4) ... (5, 4), set for the GNM datasets, would leave them a normalised std
+# of ~0.08 and the denoiser a lateral signal it hardly sees; these give ~0.3 ("sim-action-stats").
 SIM_ACTION_STATS = ActionStats(min=(-0.5, -1.25), max=(1.5, 1.25))
 _SIM_MODEL = dict(readout="goal", position_scale=0.1, action_stats=SIM_ACTION_STATS)
 _SIM_CPU_MODEL = {**_SIM_MODEL, "position_scale": 0.0, "num_layers": 0, "backbone": "convnet",
                   "convnet_pool": "flatten"}
 _SIM_TRAIN = dict(lr=3e-4, alpha=0.1, distance_bias_init=True, init_scheme="flax", deployment=DEPLOYMENTS["sim"])
-# Where runs 15-17 took the recipe (docs/results.md, sessions 13-14): 1000 generated episodes, the context
-# mean in the goal-shown c_t (`goal_plus_mean`, run 16: the goal-conditioned action loss below the
-# undirected one) and the distance loss weighted down to 1e-3 (with 0.1 its gradient was ~95 % of what
-# reached the encoders; 0.01 in run 17 and 1e-3 in run 18 each put the goal-conditioned path further
-# ahead and moved the closed loop). The `demo`, 300 steps on 40 episodes, keeps 0.1 and the goal readout.
+# The full recipe's distance-loss weight: at 0.1 its gradient is ~95 % of what reaches the encoders and
+# the goal-conditioned path lags; 1e-3 puts it ahead of the undirected one. The 300-step `demo` keeps 0.1.
 _SIM_ALPHA = 1e-3
-# Where sessions 16-17 took it: 1000 episodes (`minisim_large`'s worlds) driven by an expert that arcs
-# round instead of turning in place (`minisim_arcs`, run 20), then one DAgger round (run 21: 27 of the 80
-# closed-loop episodes of both benchmarks on both held-out blocks, against 8 without it; deviation 38).
+# 1000 generated episodes driven by an expert that arcs round corners instead of turning in place.
 _SIM_ARCS_DATA = DataConfig(datasets=("minisim_arcs",), shuffle_buffer=20000)
 
 PRESETS: dict[str, TrainConfig] = {
@@ -175,29 +167,26 @@ PRESETS: dict[str, TrainConfig] = {
     "demo": TrainConfig(model=_small_model(**_SIM_CPU_MODEL), data=DataConfig(datasets=("minisim",)),
                         batch_size=32, steps=300, warmup_steps=30, log_every=10, eval_every=150, **_SIM_TRAIN,
                         eval_batches=4, checkpoint_every=100),
-    # The closed-loop recipe (issue 14; docs/results.md): the small model with flattened ConvNet encoders,
-    # trained from scratch on 1000 generated simulator episodes with an arcing expert (made on first use,
-    # 17-21 min here), with the distance loss weighted up from the reference's 1e-4 to 1e-3, c_t the context
-    # mean plus the goal token, no transformer layers or position table, from Flax's initialisation (runs
-    # 8-20; docs/deviations.md), offline evaluation on 512 test samples every 500 steps; then one DAgger
-    # round (`training.recipe`). 32 + 14 + 13 minutes on 2 CPU cores in session 16, 45 + 20 + 18 in session
-    # 21 (the same code at 1.85 steps/s against 2.6; docs/results.md, run 32); `sim_eval_every=1000` adds a
-    # short closed-loop benchmark on held-out worlds every 1000 steps (~2 min each).
+    # The closed-loop recipe (docs/results.md): the small model with flattened ConvNet encoders, trained
+    # from scratch on `minisim_arcs` (made on first use, ~17 min on 2 cores), c_t the context mean plus the
+    # goal token, offline evaluation on 512 test samples every 500 steps; then one DAgger round
+    # (`training.recipe`; deviation "dagger-rounds"). About 55 min on 2 quiet CPU cores. `sim_eval_every=1000`
+    # adds a short closed-loop benchmark on held-out worlds every 1000 steps (~2 min each).
     "sim": TrainConfig(model=_small_model(**{**_SIM_CPU_MODEL, "readout": "goal_plus_mean"}), data=_SIM_ARCS_DATA,
                        batch_size=32, steps=5000, warmup_steps=100, log_every=25, eval_every=500, eval_batches=16,
                        **{**_SIM_TRAIN, "alpha": _SIM_ALPHA}, checkpoint_every=500, sim_eval_every=0,
                        sim_eval_episodes=4, dagger=DaggerConfig(rounds=1)),
     # The same recipe at accelerator scale (launch/sim_gpu.sh): the reference-size model at 96 px, batch 256,
-    # on the CPU recipe's data (the arcing expert), then two DAgger rounds (the second still moved the
-    # closed loop on the CPU recipe, runs 40-43: 33.5 -> 39.5 of 80 over two draws; later ones did not).
+    # on the CPU recipe's data (the arcing expert), then two DAgger rounds (on the CPU recipe the second
+    # round still raised the closed loop, a third did not).
     "sim_large": TrainConfig(model=get_model_config("nomad", **_SIM_MODEL), data=_SIM_ARCS_DATA, batch_size=256,
                              steps=20000, warmup_steps=500, log_every=50, eval_every=1000,
                              **{**_SIM_TRAIN, "alpha": _SIM_ALPHA},
                              eval_batches=8, checkpoint_every=1000, sim_eval_every=2000, sim_eval_episodes=8,
                              dagger=DaggerConfig(rounds=2)),
-    # Seconds: the tests' configuration. The `tiny` model with the CPU recipes' flattened ConvNet encoders:
-    # training through both tiny EfficientNets took twice the compile time (a 4-step run: 81 s -> 36 s cold);
-    # the EfficientNets' inference, export and gradients are tested on the `tiny` model itself.
+    # Seconds: the tests' configuration. The `tiny` model with the CPU recipes' flattened ConvNet encoders
+    # (half the compile time of the tiny EfficientNets, whose inference, export and gradients are tested
+    # on the `tiny` model itself).
     "tiny": TrainConfig(model=get_model_config("tiny", backbone="convnet", convnet_widths=(8, 16),
                                                convnet_pool="flatten"),
                         data=DataConfig(datasets=("minisim",), shuffle_buffer=64, negative_buffer=32),
