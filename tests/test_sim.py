@@ -10,25 +10,27 @@ from nomad_jax.sim import TEST_SEEDS, TRAIN_SEEDS
 
 
 def test_seed_ranges_disjoint():
-    from nomad_jax.sim.collect import TEST_DATA_SEED_OFFSET
+    from nomad_jax.sim import BENCHMARK_WORLDS, DATASET_TEST_WORLDS, dataset_test_world, episode_id
 
     assert not set(TRAIN_SEEDS) & set(TEST_SEEDS)
-    assert TEST_DATA_SEED_OFFSET >= 20_000  # dataset test worlds never overlap benchmark worlds (< 20k)
+    tests = {dataset_test_world(i) for i in range(DATASET_TEST_WORLDS)}
+    assert len(tests) == DATASET_TEST_WORLDS and not tests & set(TEST_SEEDS[:BENCHMARK_WORLDS])
+    assert dataset_test_world(DATASET_TEST_WORLDS) == dataset_test_world(0)  # wraps round within its range
+    assert episode_id("test", 0) > episode_id("train", 10**5)
 
 
 def test_world_blocks_are_disjoint_held_out_sets():
     """`--worlds B`: every (benchmark, block) uses its own unseen worlds, none shared with another block,
     the other benchmark or the dataset's test worlds."""
-    from nomad_jax.sim import TEST_SEEDS, TRAIN_SEEDS
+    from nomad_jax.sim import BENCHMARK_WORLDS, TEST_SEEDS, TRAIN_SEEDS
     from nomad_jax.sim.benchmark import WORLD_BLOCK, WORLD_BLOCKS, benchmark_spec
-    from nomad_jax.sim.collect import TEST_DATA_SEED_OFFSET
 
     seen = {}
     for name in ("navigation", "exploration"):
         for b in range(WORLD_BLOCKS):
             off = benchmark_spec(name, b).seed_offset
             block = {TEST_SEEDS[off + k] for k in range(WORLD_BLOCK)}
-            assert off + WORLD_BLOCK <= TEST_DATA_SEED_OFFSET and not block & set(TRAIN_SEEDS)
+            assert off + WORLD_BLOCK <= BENCHMARK_WORLDS and not block & set(TRAIN_SEEDS)
             for other, seeds in seen.items():
                 assert not block & seeds, (name, b, other)
             seen[(name, b)] = block

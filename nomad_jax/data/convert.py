@@ -21,13 +21,14 @@ from pathlib import Path
 import numpy as np
 
 from nomad_jax.artifacts import check_output
+from nomad_jax.config import ModelConfig
 from nomad_jax.data.gnm import TrajectoryError, list_trajectories, read_trajectory, split_trajectories
 from nomad_jax.data.registry import load_registry
 from nomad_jax.data.rlds import make_episode, write_rlds
 
-# A trajectory shorter than this yields no training sample at the reference settings (context 3,
-# 8 waypoints, end_slack 0); it is kept, since its frames still serve as goals.
-MIN_FRAMES_FOR_A_SAMPLE = 3 + 8 + 1
+# A trajectory shorter than this yields no training sample at the reference model's context and horizon
+# (end_slack 0); it is kept, since its frames still serve as goals.
+MIN_FRAMES_FOR_A_SAMPLE = ModelConfig.context_size + ModelConfig.len_traj_pred + 1
 
 
 def convert_gnm(input_dir: str | Path, output_dir: str | Path, *, dataset_name: str,

@@ -98,7 +98,7 @@ def start_heading_off_deg(planner: Planner, start: Pose, goal) -> float:
 def prior_traversal(world: World, planner: Planner, start: Pose, goal, spec: BenchmarkSpec):
     """Expert drive start -> goal; map nodes every `node_every` ticks plus the goal view."""
     world.set_pose(start)
-    follower = PathFollower(planner.plan(start.xy, goal), max_v=0.4)
+    follower = PathFollower(planner.plan(start.xy, goal))
     images, poses, ticks = [], [], 0
     while not follower.done(world.pose, spec.success_radius / 2) and ticks < 2000:
         if ticks % spec.node_every == 0:
@@ -127,6 +127,28 @@ def make_task(spec: BenchmarkSpec, world: World, planner: Planner, start: Pose, 
     return task, map_poses, budget
 
 
+def drive_episode(world: World, policy, goal, success_radius: float, budget: int, before_act=None,
+                  after_step=None) -> tuple[bool, int]:
+    """The closed loop of one episode, for the benchmarks and DAgger's drives alike: each tick, success once
+    the robot is within `success_radius` of `goal`, else the policy acts on the rendered frame and the
+    world steps. Success counts after the budget's last step too. `before_act(tick, frame, pose)` and
+    `after_step(pose_before, (v, w), collided)` see every tick. Returns (success, ticks driven)."""
+    goal = np.asarray(goal)
+    for tick in range(budget):
+        pose = world.pose
+        if np.linalg.norm(pose.xy - goal) < success_radius:
+            return True, tick
+        frame = world.render()
+        if before_act is not None:
+            before_act(tick, frame, pose)
+        v, w = policy.act(frame, pose)
+        before = world.collisions
+        world.step(float(v), float(w))
+        if after_step is not None:
+            after_step(pose, (float(v), float(w)), world.collisions > before)
+    return bool(np.linalg.norm(world.pose.xy - goal) < success_radius), budget
+
+
 def run_episode(spec: BenchmarkSpec, k: int, policy, out_dir: Path | None = None) -> dict:
     ws, layout, planner, start, goal = episode_setup(spec, k)
     world = World(layout, spec.image_size)
@@ -135,28 +157,21 @@ def run_episode(spec: BenchmarkSpec, k: int, policy, out_dir: Path | None = None
         policy.reset(task)
         world.set_pose(start)
         world.reset_counters()
-        trail, success, ticks, t0 = [start.xy], False, 0, time.perf_counter()
+        trail, t0 = [start.xy], time.perf_counter()
         localised, hits = [], []  # (robot xy, map node it localised to) per tick; where contacts began
-        drive_yaw = None  # the heading at the first tick the robot drives forward (after any turn in place)
-        for _ in range(budget):
-            pose = world.pose
-            if np.linalg.norm(pose.xy - goal) < spec.success_radius:
-                success = True
-                break
-            v, w = policy.act(world.render(), pose)
-            ticks += 1
-            if drive_yaw is None and v > DRIVE_OFF_SPEED:
-                drive_yaw = pose.yaw
+        drive_yaw = []  # the heading at the first tick the robot drives forward (after any turn in place)
+
+        def record(pose, command, collided):
+            if not drive_yaw and command[0] > DRIVE_OFF_SPEED:
+                drive_yaw.append(pose.yaw)
             node = getattr(policy, "localised_node", None)
             if node is not None and map_poses:
                 localised.append((pose.xy, map_poses[node].xy))
-            before = world.collisions
-            world.step(float(v), float(w))
-            if world.collisions > before:
+            if collided:
                 hits.append(world.pose.xy)
             trail.append(world.pose.xy)
-        else:  # the budget's last step counts too
-            success = bool(np.linalg.norm(world.pose.xy - goal) < spec.success_radius)
+
+        success, ticks = drive_episode(world, policy, goal, spec.success_radius, budget, after_step=record)
         shortest = planner.path_length(start.xy, goal)
         driven = world.path_length
         result = {"episode": k, "world_seed": ws, "success": success, "collisions": world.collisions,
@@ -165,8 +180,8 @@ def run_episode(spec: BenchmarkSpec, k: int, policy, out_dir: Path | None = None
                   "spl": round(float(success) * shortest / max(shortest, driven, 1e-9), 4),
                   "nearest_to_goal_m": round(float(np.linalg.norm(np.array(trail) - goal, axis=1).min()), 3),
                   "start_heading_off_deg": start_heading_off_deg(planner, start, goal),
-                  "drive_off_heading_off_deg": None if drive_yaw is None else
-                  start_heading_off_deg(planner, dataclasses.replace(start, yaw=drive_yaw), goal),
+                  "drive_off_heading_off_deg": None if not drive_yaw else
+                  start_heading_off_deg(planner, dataclasses.replace(start, yaw=drive_yaw[0]), goal),
                   **getattr(policy, "episode_stats", dict)(),  # what the runtime did (NoMaDSimPolicy)
                   "wall_s": round(time.perf_counter() - t0, 2)}
         if out_dir is not None:

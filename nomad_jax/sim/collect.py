@@ -17,16 +17,15 @@ import numpy as np
 
 from nomad_jax.camera import CAMERA
 from nomad_jax.cli import non_negative_int, positive_int
-from nomad_jax.sim import TEST_SEEDS, TRAIN_SEEDS
+from nomad_jax.sim import TRAIN_SEEDS, dataset_test_world, episode_id, held_out
 
 DATASET_NAME = "minisim"
-TEST_DATA_SEED_OFFSET = 50_000  # dataset test worlds: TEST_SEEDS[50_000:], benchmarks use TEST_SEEDS[:50_000]
 
 
 def held_out_episodes(episodes: int, test_episodes: int | None = None) -> int:
     """The test split's size: `test_episodes`, or where a collection does not say, a fifth of the training
     episodes."""
-    return max(1, episodes // 5) if test_episodes is None else test_episodes
+    return held_out(episodes, test_episodes, per=5)
 
 
 def collect(out_dir, *, episodes: int, seed: int = 0, test_episodes: int | None = None, frames: int = 100,
@@ -39,7 +38,7 @@ def collect(out_dir, *, episodes: int, seed: int = 0, test_episodes: int | None 
     check_turn_speed(turn_speed)
     test_episodes = held_out_episodes(episodes, test_episodes)
     plan = {"train": [TRAIN_SEEDS[(seed * 7919 + i) % len(TRAIN_SEEDS)] for i in range(episodes)],
-            "test": [TEST_SEEDS[TEST_DATA_SEED_OFFSET + (seed * 7919 + i) % 50_000] for i in range(test_episodes)]}
+            "test": [dataset_test_world(seed * 7919 + i) for i in range(test_episodes)]}
     report = {"dataset_name": DATASET_NAME, "seed": seed, "frames_per_episode": frames, "end_slack": 0,
               "image_size": list(image_size), "expert_turn_speed": turn_speed, "world_seeds": plan,
               "collisions": 0, "num_steps": {},
@@ -52,7 +51,7 @@ def collect(out_dir, *, episodes: int, seed: int = 0, test_episodes: int | None 
         report["num_steps"][split] = 0
         for k, ws in enumerate(plan[split]):
             t = time.perf_counter()
-            ep = expert_episode(ws, seed * 100_003 + k + (0 if split == "train" else 10**6), frames, image_size,
+            ep = expert_episode(ws, seed * 100_003 + episode_id(split, k), frames, image_size,
                                 turn_speed=turn_speed)
             report["render_s"] += time.perf_counter() - t
             d = np.linalg.norm(np.diff(ep["position"], axis=0), axis=1)
@@ -63,7 +62,7 @@ def collect(out_dir, *, episodes: int, seed: int = 0, test_episodes: int | None 
             yield make_episode([encode_jpeg(f) for f in ep["frames"]], ep["position"], ep["yaw"],
                                trajectory=f"{split}_{k:05d}_world{ws}", dataset_name=DATASET_NAME,
                                metric_waypoint_spacing=float(d.mean()) if len(d) else nominal,
-                               episode_id=k + (0 if split == "train" else 10**6))
+                               episode_id=episode_id(split, k))
 
     def finish():  # after the generators ran: the measured mean step is the dataset's spacing
         report["metric_waypoint_spacing"] = float(np.mean(steps))

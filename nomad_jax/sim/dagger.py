@@ -24,39 +24,32 @@ import numpy as np
 
 from nomad_jax.camera import CAMERA
 from nomad_jax.cli import non_negative_int, positive_int
-from nomad_jax.sim import TEST_SEEDS, TRAIN_SEEDS
-from nomad_jax.sim.collect import DATASET_NAME, TEST_DATA_SEED_OFFSET
+from nomad_jax.sim import DATASET_TEST_WORLDS, TRAIN_SEEDS, dataset_test_world, episode_id, held_out
+from nomad_jax.sim.collect import DATASET_NAME
 
 KINDS = ("navigation", "exploration")
 
 
 def expert_branch(world, planner, goal, rng, ticks: int, turn_speed: float) -> tuple[list, list] | None:
-    """The expert from the world's pose to `goal`, then on to random points: `ticks` (frame, pose) pairs
-    after each command, at a speed and steering noise drawn as `collect` draws them; None if unplannable."""
-    from nomad_jax.sim.expert import drive_style
-    from nomad_jax.sim.planner import PathFollower
+    """The expert's tour from the world's pose to `goal`, then on to random points (`expert_tour`, as
+    `collect` drives): `ticks` (frame, pose) pairs after each command; None if `goal` is unplannable."""
+    from nomad_jax.sim.expert import expert_tour
 
-    speed, noise = drive_style(rng)
-    frames, poses, target = [], [], np.asarray(goal)
-    follower = None
-    while len(frames) < ticks:
-        if follower is None or follower.done(world.pose):
-            path = planner.plan(world.pose.xy, target)
-            if path is None:
-                return None
-            follower = PathFollower(path, max_v=speed, noise=noise, rng=rng, min_v=turn_speed)
-            target = planner.random_free_point(rng)
-        world.step(*follower.command(world.pose))
-        frames.append(world.render())
-        poses.append(world.pose)
-    return frames, poses
+    frames, poses = [], []
+    for i, _ in enumerate(expert_tour(world, planner, rng, turn_speed, first_goal=np.asarray(goal))):
+        if i:
+            frames.append(world.render())
+            poses.append(world.pose)
+        if len(frames) == ticks:
+            return frames, poses
+    return None
 
 
 def drive_and_fork(spec, ws: int, rng, policy, *, fork_every: int, fork_ticks: int, context_frames: int,
                    turn_speed: float, image_size, max_ticks: int | None = None):
     """One task of `spec`'s kind in world `ws`, driven by `policy`, with expert branches. Yields one
     dict per branch {frames, position (N, 2), yaw (N,), fork_tick}; returns the drive's summary."""
-    from nomad_jax.sim.benchmark import make_task, setup_in_world
+    from nomad_jax.sim.benchmark import drive_episode, make_task, setup_in_world
     from nomad_jax.sim.world import World
 
     layout, planner, start, goal = setup_in_world(spec, ws, rng)
@@ -66,28 +59,26 @@ def drive_and_fork(spec, ws: int, rng, policy, *, fork_every: int, fork_ticks: i
         policy.reset(task)
         world.set_pose(start)
         world.reset_counters()
-        history, success, branches, tick = [], False, 0, 0
-        for tick in range(budget if max_ticks is None else min(budget, max_ticks)):
-            pose = world.pose
-            if np.linalg.norm(pose.xy - goal) < spec.success_radius:
-                success = True
-                break
-            frame = world.render()
-            history = (history + [(frame, pose)])[-(context_frames + 1):]
+        history, branches = [], []
+
+        def fork(tick, frame, pose):
+            history.append((frame, pose))
+            del history[:-(context_frames + 1)]
             if len(history) == context_frames + 1 and tick % fork_every == 0:
                 saved = world.snapshot()
                 branch = expert_branch(world, planner, goal, rng, fork_ticks, turn_speed)
                 world.restore(saved)
                 if branch is not None:
-                    branches += 1
-                    frames = [f for f, _ in history] + branch[0]
                     poses = [p for _, p in history] + branch[1]
-                    yield {"frames": frames, "position": np.array([p.xy for p in poses]),
-                           "yaw": np.array([p.yaw for p in poses]), "fork_tick": tick}
-            v, w = policy.act(frame, pose)
-            world.step(float(v), float(w))
-        return {"world_seed": ws, "kind": spec.kind, "success": success, "ticks": tick + 1,
-                "collisions": world.collisions, "branches": branches}
+                    branches.append({"frames": [f for f, _ in history] + branch[0],
+                                     "position": np.array([p.xy for p in poses]),
+                                     "yaw": np.array([p.yaw for p in poses]), "fork_tick": tick})
+
+        success, ticks = drive_episode(world, policy, goal, spec.success_radius,
+                                       budget if max_ticks is None else min(budget, max_ticks), before_act=fork)
+        yield from branches
+        return {"world_seed": ws, "kind": spec.kind, "success": success, "ticks": ticks,
+                "collisions": world.collisions, "branches": len(branches)}
     finally:
         world.close()
 
@@ -118,7 +109,7 @@ def collect_corrections(out_dir, policy, *, tasks: int, seed: int = 0, test_task
     if fork_ticks <= ModelConfig.len_traj_pred:  # a sample needs its 8 future positions inside the branch
         raise ValueError(f"--fork-ticks {fork_ticks}: a branch must be longer than the {ModelConfig.len_traj_pred} "
                          "predicted waypoints, or it holds no training sample")
-    test_tasks = max(1, tasks // 10) if test_tasks is None else test_tasks
+    test_tasks = held_out(tasks, test_tasks, per=10)
     image_size = tuple(image_size)
     specs = [BENCHMARKS[k] for k in kinds]
     report = {"dataset_name": DATASET_NAME, "seed": seed, "image_size": list(image_size), "camera": CAMERA.record(),
@@ -134,7 +125,7 @@ def collect_corrections(out_dir, policy, *, tasks: int, seed: int = 0, test_task
         report["num_steps"][split], k = 0, 0
         for i in range(n):
             ws = (TRAIN_SEEDS[int(rng.integers(len(TRAIN_SEEDS)))] if split == "train"
-                  else TEST_SEEDS[TEST_DATA_SEED_OFFSET + int(rng.integers(50_000))])
+                  else dataset_test_world(int(rng.integers(DATASET_TEST_WORLDS))))
             drive = drive_and_fork(specs[i % len(specs)], ws, rng, policy, fork_every=fork_every,
                                    fork_ticks=fork_ticks, context_frames=context_frames, turn_speed=turn_speed,
                                    image_size=image_size, max_ticks=max_ticks)
@@ -147,12 +138,11 @@ def collect_corrections(out_dir, policy, *, tasks: int, seed: int = 0, test_task
                 d = np.linalg.norm(np.diff(b["position"][context_frames:], axis=0), axis=1)
                 steps.extend(d.tolist())
                 report["num_steps"][split] += len(b["frames"])
-                eid = k + (0 if split == "train" else 10**6)
                 yield make_episode([encode_jpeg(f) for f in b["frames"]], b["position"], b["yaw"],
                                    trajectory=f"{split}_{i:05d}_world{ws}_fork{b['fork_tick']:03d}",
                                    dataset_name=DATASET_NAME,
                                    metric_waypoint_spacing=metric_waypoint_spacing or float(d.mean()),
-                                   episode_id=eid)
+                                   episode_id=episode_id(split, k))
                 k += 1
             bar.update(1)
 

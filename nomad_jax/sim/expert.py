@@ -28,6 +28,30 @@ def check_turn_speed(turn_speed: float) -> None:
                          "slowest cruising speed)")
 
 
+def expert_tour(world: World, planner: Planner, rng: np.random.Generator, turn_speed: float = 0.0,
+                first_goal=None):
+    """The expert's tour from the world's pose: to `first_goal` if given (nothing, if it cannot be
+    planned), then on through random free points, at a cruising speed and steering noise drawn once
+    (`drive_style`); `turn_speed` (m/s) is the forward speed kept in sharp turns (`PathFollower.min_v`).
+    Yields before each command (the world's pose is the one it is computed from) and applies it when
+    resumed; it never ends by itself."""
+    speed, noise = drive_style(rng)
+    follower, target = None, first_goal
+    while True:
+        if follower is None or follower.done(world.pose):
+            path = planner.plan(world.pose.xy, planner.random_free_point(rng) if target is None else target)
+            if path is None and target is not None:
+                return
+            target = None
+            follower = None if path is None else PathFollower(path, max_v=speed, noise=noise, rng=rng,
+                                                              min_v=turn_speed)
+            if follower is None:
+                continue
+        pose = world.pose
+        yield
+        world.step(*follower.command(pose))
+
+
 def expert_episode(world_seed: int, episode_seed: int, num_frames: int, image_size=CAMERA.image_size,
                    rows: int = 2, cols: int = 3, turn_speed: float = 0.0) -> dict:
     """Drives `num_frames` control ticks (4 Hz) through a tour of random goals in world `world_seed`;
@@ -42,20 +66,13 @@ def expert_episode(world_seed: int, episode_seed: int, num_frames: int, image_si
     try:
         start = planner.random_free_point(rng)
         world.set_pose(Pose(float(start[0]), float(start[1]), float(rng.uniform(-math.pi, math.pi))))
-        speed, noise = drive_style(rng)
-        frames, pos, yaw, follower = [], [], [], None
-        while len(frames) < num_frames:
-            if follower is None or follower.done(world.pose):
-                path = planner.plan(world.pose.xy, planner.random_free_point(rng))
-                follower = None if path is None else PathFollower(path, max_v=speed, noise=noise, rng=rng,
-                                                                  min_v=turn_speed)
-                if follower is None:
-                    continue
-            p = world.pose
+        frames, pos, yaw = [], [], []
+        for _ in expert_tour(world, planner, rng, turn_speed):
+            if len(frames) == num_frames:
+                break
             frames.append(world.render())
-            pos.append(p.xy)
-            yaw.append(p.yaw)
-            world.step(*follower.command(p))
+            pos.append(world.pose.xy)
+            yaw.append(world.pose.yaw)
         return {"frames": frames, "position": np.array(pos), "yaw": np.array(yaw),
                 "collisions": world.collisions, "world_seed": world_seed}
     finally:

@@ -9,6 +9,7 @@ import math
 import numpy as np
 from scipy import ndimage
 
+from nomad_jax.deployment import PROFILES
 from nomad_jax.sim.layout import Layout, occupancy
 from nomad_jax.sim.world import ROBOT_RADIUS, SUBSTEPS, Pose, advance
 
@@ -88,8 +89,8 @@ class PathFollower:
     """
 
     path: np.ndarray
-    max_v: float = 0.4
-    max_omega: float = 1.2
+    max_v: float = PROFILES["sim"].max_v  # m/s, the simulator robot's limits
+    max_omega: float = PROFILES["sim"].max_w
     min_v: float = 0.0
     lookahead: float = 0.3
     noise: float = 0.0

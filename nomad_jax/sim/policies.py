@@ -52,7 +52,7 @@ class Policy(Protocol):
 class ExpertPolicy:
     """Plans on the known map to the goal and follows the path without noise."""
 
-    def __init__(self, max_v: float = 0.4):
+    def __init__(self, max_v: float = PROFILES["sim"].max_v):
         self.max_v, self.follower = max_v, None
 
     def reset(self, task: Task) -> None:
@@ -75,7 +75,7 @@ class WaypointOraclePolicy(ExpertPolicy):
     frame), driven through the robot runtime's waypoint choice and controller: what a model that
     predicted the expert's future exactly would score, the ceiling the deployment side allows."""
 
-    def __init__(self, max_v: float = 0.4, horizon: int = ModelConfig.len_traj_pred,
+    def __init__(self, max_v: float = PROFILES["sim"].max_v, horizon: int = ModelConfig.len_traj_pred,
                  waypoint_index: int = WAYPOINT_INDEX, min_waypoint_m: float = MIN_WAYPOINT_M):
         super().__init__(max_v)
         self.horizon, self.index, self.min_waypoint = horizon, waypoint_index, min_waypoint_m
@@ -93,7 +93,7 @@ class WaypointOraclePolicy(ExpertPolicy):
 class RandomWalkPolicy:
     """Drives straight at a random speed and turns by a random amount every couple of seconds."""
 
-    def __init__(self, seed: int = 0, max_v: float = 0.4):
+    def __init__(self, seed: int = 0, max_v: float = PROFILES["sim"].max_v):
         self.seed, self.max_v, self.rng = seed, max_v, np.random.default_rng(seed)
 
     def reset(self, task: Task) -> None:

@@ -17,6 +17,7 @@ import json
 import sys
 from pathlib import Path
 
+from nomad_jax.data.registry import CONVERSION_FILE, resolve
 from nomad_jax.paths import absolute
 from nomad_jax.training.config import TrainConfig
 
@@ -58,9 +59,7 @@ def stages(cfg: TrainConfig, workdir: str | Path) -> list[Stage]:
 def simulator_setting(cfg: TrainConfig) -> dict:
     """Camera size and expert turn speed of the run's first dataset (a generated simulator set), so the
     branches look and drive like the data they are mixed with."""
-    from nomad_jax.data.registry import resolve
-
-    meta = Path(resolve(cfg.data.datasets[0]).path) / "nomad_conversion.json"
+    meta = Path(resolve(cfg.data.datasets[0]).path) / CONVERSION_FILE
     if not meta.is_file():
         raise ValueError(f"dagger.rounds={cfg.dagger.rounds}: the first dataset {cfg.data.datasets[0]!r} is not a "
                          f"generated simulator dataset ({meta} is missing); DAgger drives in the simulator")
@@ -70,7 +69,7 @@ def simulator_setting(cfg: TrainConfig) -> dict:
 
 def collect(stage: Stage, round_: int, setting: dict) -> None:
     """The round's branches from the previous stage's policy, unless a finished dataset is there."""
-    if (stage.data / "nomad_conversion.json").is_file():
+    if (stage.data / CONVERSION_FILE).is_file():
         return
     from nomad_jax.sim.benchmark import load_policy
     from nomad_jax.sim.dagger import collect_corrections, policy_spacing
