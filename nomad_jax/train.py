@@ -19,7 +19,7 @@ import jax
 
 from nomad_jax.cli import parse_overrides
 from nomad_jax.paths import absolute
-from nomad_jax.training.batches import ensure_default_data
+from nomad_jax.training.batches import ensure_default_data, with_dataset_action_stats
 from nomad_jax.training.config import PRESETS, TrainConfig, apply_overrides, get_train_config
 from nomad_jax.training.processes import init_distributed
 from nomad_jax.training.recipe import final_steps, run_recipe
@@ -134,6 +134,7 @@ def main(argv=None) -> int:
     init_distributed(args.coordinator_address, args.num_processes, args.process_id)
     try:
         ensure_default_data(cfg)
+        cfg = with_dataset_action_stats(cfg)
         from nomad_jax.data.pipeline import check_datasets
 
         check_datasets(cfg.data, ("train", "test"))  # the test split is needed at the first evaluation

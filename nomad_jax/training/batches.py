@@ -4,6 +4,7 @@ into global arrays over the mesh."""
 from __future__ import annotations
 
 import collections
+import dataclasses
 import itertools
 import sys
 from pathlib import Path
@@ -73,6 +74,20 @@ def synthetic_batch(cfg: TrainConfig, batch_size: int, seed: int = 0) -> dict:
             "normalized_deltas": deltas, "action_mask": mask,
             "distance": rng.integers(1, 21, batch_size).astype(np.int32),
             "goal_normalized_deltas": deltas, "goal_action_mask": mask}
+
+
+def with_dataset_action_stats(cfg: TrainConfig) -> TrainConfig:
+    """`cfg` with the model's action statistics from `cfg.action_stats_from` (`data.stats`: computed by
+    process 0 and cached beside the dataset, read back by the others); `cfg` itself without one."""
+    if cfg.action_stats_from is None:
+        return cfg
+    from nomad_jax.data.stats import action_stats_of
+
+    if jax.process_index() == 0:
+        action_stats_of(cfg.action_stats_from, cfg.data.waypoint_spacing)
+    process_barrier("action_stats_ready")
+    stats = action_stats_of(cfg.action_stats_from, cfg.data.waypoint_spacing)
+    return dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, action_stats=stats))
 
 
 def ensure_default_data(cfg: TrainConfig) -> None:

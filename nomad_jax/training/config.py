@@ -92,6 +92,9 @@ class TrainConfig:
     checkpoint_every: int = 1000
     keep_checkpoints: int = 3
     init_from: str | None = None  # a model directory (e.g. converted from nomad.pth): fine-tune from it
+    # A dataset (registry name or directory) whose action statistics the model takes (`data.stats`,
+    # computed from its poses on first use and cached beside it), instead of `model.action_stats`.
+    action_stats_from: str | None = None
     dagger: DaggerConfig = DaggerConfig()  # rounds of corrections after the schedule (0: none)
     # How the trained policy is driven (recorded in its checkpoints and exports; nomad_jax.deployment)
     deployment: DeploymentConfig = DEPLOYMENTS["reference"]
@@ -145,10 +148,12 @@ def _small_model(**kw) -> ModelConfig:
 # backbone ("convnet-encoders": 3x the samples per second), flattened rather than mean-pooled so the
 # features keep where things are in the view ("flattened-features").
 #
-# Action statistics of the simulator robot's per-step deltas, in units of each episode's mean step: the
-# reference's min-max (-2.5, -4) ... (5, 4), set for the GNM datasets, would leave them a normalised std
-# of ~0.08 and the denoiser a lateral signal it hardly sees; these give ~0.3 ("sim-action-stats").
-SIM_ACTION_STATS = ActionStats(min=(-0.5, -1.25), max=(1.5, 1.25))
+# Action statistics of the data the simulator recipes train on, `python -m nomad_jax.data.stats minisim_arcs`
+# (its 0.5 and 99.5 percentiles, forward -0.29 ... 1.37 and lateral -1.02 ... 1.01 dataset units, widened
+# and rounded out): the reference's min-max (-2.5, -4) ... (5, 4), set for the GNM datasets, would leave
+# these deltas a normalised std of ~0.08 and the denoiser a lateral signal it hardly sees; these give ~0.3
+# ("sim-action-stats").
+SIM_ACTION_STATS = ActionStats(min=(-0.5, -1.25), max=(1.55, 1.25))
 _SIM_MODEL = dict(readout="goal", position_scale=0.1, action_stats=SIM_ACTION_STATS)
 _SIM_CPU_MODEL = {**_SIM_MODEL, "position_scale": 0.0, "num_layers": 0, "backbone": "convnet",
                   "convnet_pool": "flatten"}

@@ -1,0 +1,138 @@
+"""python -m nomad_jax.data.stats DATASET... [--split train] [--waypoint-spacing 1] [--percentiles 0.5 99.5]
+
+Action statistics of a dataset, computed from its poses: the per-step deltas of every training sample's
+action label (the model's `len_traj_pred` next waypoints in the robot frame, in dataset units: metres /
+(the dataset's metric_waypoint_spacing x waypoint_spacing), exactly as the data pipeline labels them),
+per axis (x forward, y left): min, max, mean, std and the chosen percentiles, and `action_stats`, the
+min-max range a model normalises them with (`ModelConfig.action_stats`): the outer percentiles widened by
+`MARGIN` of their span on each side and rounded outward to `ROUND`, so the sampler's [-1, 1] clip cuts
+off only the rare extreme step.
+
+The statistics are cached beside the dataset (`DATASET/nomad_action_stats.json`, keyed by a fingerprint of
+its dataset_info.json and the settings), so a second call reads them back. Prints one JSON object,
+{dataset name: statistics}. A training run takes them with `action_stats_from=DATASET` (docs/data.md).
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import math
+import sys
+
+import numpy as np
+
+from nomad_jax.actions import positions_to_deltas
+from nomad_jax.config import ActionStats, ModelConfig
+from nomad_jax.data.labels import compute_labels, sample_times
+from nomad_jax.data.registry import DatasetSpec, resolve
+from nomad_jax.paths import as_path
+
+CACHE_FILE = "nomad_action_stats.json"
+PERCENTILES = (0.5, 99.5)
+MARGIN = 0.1  # of the outer percentiles' span, added on each side
+ROUND = 0.05  # dataset units: the range is rounded outward to a multiple of this
+
+
+def fingerprint(spec: DatasetSpec, settings: dict) -> str:
+    """A digest of the dataset's dataset_info.json (its splits, shard lengths and sizes) and the settings."""
+    info = (as_path(spec.path) / "dataset_info.json").read_bytes()
+    key = json.dumps({"settings": settings, "spacing": spec.metric_waypoint_spacing}, sort_keys=True).encode()
+    return hashlib.sha256(info + key).hexdigest()[:16]
+
+
+def trajectory_poses(spec: DatasetSpec, split: str):
+    """(position (N, 2) m, yaw (N,) rad) of every episode of `split`, in order (no image is decoded)."""
+    from nomad_jax.data.pipeline import trajectories
+
+    ds = trajectories(spec, split).dataset.map(lambda ep: (ep["position"], ep["yaw"]))
+    yield from ds.as_numpy_iterator()
+
+
+def action_deltas(poses, metric_waypoint_spacing: float, *, waypoint_spacing: int = 1,
+                  context_size: int = ModelConfig.context_size, len_traj_pred: int = ModelConfig.len_traj_pred,
+                  end_slack: int = 0) -> np.ndarray:
+    """(S * len_traj_pred, 2) per-step deltas of the action labels of every sample time of every trajectory."""
+    out = []
+    for position, yaw in poses:
+        for t in sample_times(len(position), context_size=context_size, waypoint_spacing=waypoint_spacing,
+                              len_traj_pred=len_traj_pred, end_slack=end_slack):
+            a = compute_labels(position, yaw, int(t), int(t), False, metric_waypoint_spacing=metric_waypoint_spacing,
+                               waypoint_spacing=waypoint_spacing, len_traj_pred=len_traj_pred)["actions"]
+            out.append(positions_to_deltas(a.astype(np.float64)))
+    return np.concatenate(out) if out else np.zeros((0, 2))
+
+
+def summarize(deltas: np.ndarray, percentiles=PERCENTILES) -> dict:
+    """Per-axis statistics of (M, 2) deltas and the `action_stats` range derived from them."""
+    if len(deltas) == 0:
+        raise ValueError("no training sample: every trajectory is shorter than context + horizon")
+    pct = {f"p{p:g}": np.percentile(deltas, p, axis=0).tolist() for p in percentiles}
+    lo, hi = np.percentile(deltas, min(percentiles), axis=0), np.percentile(deltas, max(percentiles), axis=0)
+    pad = MARGIN * (hi - lo)
+    stats = ActionStats(min=tuple(math.floor(round(x / ROUND, 6)) * ROUND for x in lo - pad),
+                        max=tuple(math.ceil(round(x / ROUND, 6)) * ROUND for x in hi + pad))
+    return {"samples": len(deltas), "min": deltas.min(0).tolist(), "max": deltas.max(0).tolist(),
+            "mean": deltas.mean(0).tolist(), "std": deltas.std(0).tolist(), **pct,
+            "action_stats": {"min": [round(x, 4) for x in stats.min], "max": [round(x, 4) for x in stats.max]}}
+
+
+def dataset_statistics(name_or_path: str, *, split: str = "train", waypoint_spacing: int = 1,
+                       percentiles=PERCENTILES, cache: bool = True, poses=None) -> dict:
+    """The statistics of one dataset (a registry name or a TFDS directory), from the cache when its
+    fingerprint matches. `poses`: the trajectories, where the caller has them already (tests)."""
+    spec = resolve(name_or_path)
+    settings = {"split": split, "waypoint_spacing": waypoint_spacing, "percentiles": list(percentiles),
+                "context_size": ModelConfig.context_size, "len_traj_pred": ModelConfig.len_traj_pred,
+                "end_slack": spec.end_slack, "margin": MARGIN, "round": ROUND}
+    key = fingerprint(spec, settings)
+    path = as_path(spec.path) / CACHE_FILE
+    cached = json.loads(path.read_text()) if path.is_file() else {}
+    if cache and key in cached:
+        return cached[key]
+    deltas = action_deltas(trajectory_poses(spec, split) if poses is None else poses, spec.metric_waypoint_spacing,
+                           waypoint_spacing=waypoint_spacing, end_slack=spec.end_slack)
+    out = {"dataset": spec.name, "fingerprint": key, **settings, "unit_m": spec.metric_waypoint_spacing * waypoint_spacing,
+           **summarize(deltas, percentiles)}
+    if cache:
+        try:
+            path.write_text(json.dumps({**cached, key: out}, indent=2))
+        except OSError as e:  # a read-only dataset: the statistics are still printed
+            print(f"warning: could not cache the statistics in {path}: {e}", file=sys.stderr)
+    return out
+
+
+def action_stats_of(name_or_path: str, waypoint_spacing: int = 1) -> ActionStats:
+    """The `action_stats` range of a dataset's training split (computed once, then cached)."""
+    r = dataset_statistics(name_or_path, waypoint_spacing=waypoint_spacing)["action_stats"]
+    return ActionStats(min=tuple(r["min"]), max=tuple(r["max"]))
+
+
+def main(argv=None) -> int:
+    from nomad_jax.cli import positive_int
+
+    ap = argparse.ArgumentParser(prog="python -m nomad_jax.data.stats", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("datasets", nargs="+", metavar="DATASET", help="registry names or TFDS directories")
+    ap.add_argument("--split", default="train")
+    ap.add_argument("--waypoint-spacing", type=positive_int, default=1, help="the training's data.waypoint_spacing")
+    ap.add_argument("--percentiles", type=float, nargs="+", default=list(PERCENTILES), metavar="P")
+    ap.add_argument("--no-cache", action="store_true", help="compute again and leave the cache as it is")
+    args = ap.parse_args(argv)
+    if not all(0 <= p <= 100 for p in args.percentiles):
+        ap.error(f"--percentiles {args.percentiles}: each must be within 0 ... 100")
+    out = {}
+    try:
+        for name in args.datasets:
+            out[name] = dataset_statistics(name, split=args.split, waypoint_spacing=args.waypoint_spacing,
+                                           percentiles=tuple(args.percentiles), cache=not args.no_cache)
+    except (FileNotFoundError, ValueError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(json.dumps(out, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
