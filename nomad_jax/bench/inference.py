@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from nomad_jax.bench.common import emit, machine, peak_rss_mb
+from nomad_jax.camera import CAMERA
 from nomad_jax.cli import positive_int
 
 
@@ -45,16 +46,16 @@ def _median_ms(fn, runs: int, warmup: int = 3) -> float:
 
 
 def _camera(seed: int = 0):
-    """A new (120, 160, 3) camera frame per call, from a few random ones in turn."""
+    """A new camera frame (`CAMERA.image_size`) per call, from a few random ones in turn."""
     rng = np.random.default_rng(seed)
-    frames = [rng.integers(0, 255, (120, 160, 3), np.uint8) for _ in range(7)]
+    frames = [rng.integers(0, 255, CAMERA.image_size + (3,), np.uint8) for _ in range(7)]
     n = iter(range(10**9))
     return lambda: frames[next(n) % len(frames)]
 
 
 def _ticks(policy, runs: int) -> dict[str, float]:
     rng = np.random.default_rng(0)
-    goals = [rng.integers(0, 255, (120, 160, 3), np.uint8) for _ in range(10)]
+    goals = [rng.integers(0, 255, CAMERA.image_size + (3,), np.uint8) for _ in range(10)]
     camera = _camera()
     policy.reset()
     for _ in range(6):
@@ -74,7 +75,7 @@ def _scaling(policy, model_dir: Path, runs: int) -> dict[str, dict[int, float]]:
     from nomad_jax.runtime.policy import Policy
 
     rng = np.random.default_rng(0)
-    goals = [rng.integers(0, 255, (120, 160, 3), np.uint8) for _ in range(max(SCALING_POINTS))]
+    goals = [rng.integers(0, 255, CAMERA.image_size + (3,), np.uint8) for _ in range(max(SCALING_POINTS))]
     camera = _camera()
 
     def explore_ms(policy):

@@ -11,6 +11,7 @@ import tempfile
 import time
 
 from nomad_jax.bench.common import emit, machine, peak_rss_mb
+from nomad_jax.camera import CAMERA
 
 
 def main(argv=None) -> None:
@@ -24,7 +25,7 @@ def main(argv=None) -> None:
     from nomad_jax.sim.world import World
 
     out = {"benchmark": "sim"}
-    for h, w in ((96, 96), (120, 160)):
+    for h, w in ((96, 96), CAMERA.image_size):
         t = time.perf_counter()
         world = World(make_layout(0), (h, w))
         build = time.perf_counter() - t

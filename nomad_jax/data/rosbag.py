@@ -28,6 +28,8 @@ from typing import Iterator
 
 import numpy as np
 
+from nomad_jax.camera import CAMERA
+
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
 ODOM_TYPE = "nav_msgs/msg/Odometry"
 ROBOTS_FILE = Path(__file__).resolve().parents[2] / "data" / "robots.json"
@@ -50,7 +52,7 @@ class Topics:
     odom_topics: tuple[str, ...]
     angle_offset: float = 0.0
     crop: float | None = None
-    resize: tuple[int, int] | None = (120, 160)
+    resize: tuple[int, int] | None = CAMERA.image_size  # the size the simulator's frames are stored at
 
     def __post_init__(self):
         if not self.image_topics or not self.odom_topics:
