@@ -156,6 +156,8 @@ def read_deployment(directory: str | Path) -> DeploymentConfig:
     else:
         meta, where = read_model_json(directory)[2], MODEL_JSON
     if "deployment" not in meta:
+        log.warning("%s records no deployment (%s): it is driven with the reference's; pass --deployment to "
+                    "choose another", directory, where)
         return DEPLOYMENTS["reference"]
     try:
         return DeploymentConfig.from_dict(meta["deployment"])

@@ -81,7 +81,7 @@ def test_a_recipe_records_its_deployment_and_overrides_reach_single_fields():
         DeploymentConfig.from_dict({"radius": 4, "speed": 1})
 
 
-def test_a_model_without_a_recorded_deployment_is_driven_with_the_references(tiny_model, tmp_path):
+def test_a_model_without_a_recorded_deployment_is_driven_with_the_references(tiny_model, tmp_path, caplog):
     import json
 
     cfg, v = tiny_model
@@ -95,6 +95,7 @@ def test_a_model_without_a_recorded_deployment_is_driven_with_the_references(tin
     del meta["deployment"]
     (d / "model.json").write_text(json.dumps(meta))
     assert read_deployment(d) == DEPLOYMENTS["reference"]
+    assert "records no deployment (model.json): it is driven with the reference's" in caplog.text
 
 
 def test_the_ros2_node_without_rclpy_says_so_in_one_line(checkpoint):
