@@ -111,16 +111,28 @@ def save_model(directory: str | Path, config: ModelConfig, variables: dict, *,
     import jax
     import orbax.checkpoint as ocp
 
+    from nomad_jax import staging
+
     directory = check_output(directory, flag="--out", overwrite=overwrite)
     meta = _json({"format": MODEL_FORMAT, "model": config.to_dict(), "normalization": normalization.to_dict(),
                   "deployment": deployment.to_dict(), "source": source})
-    directory.mkdir(parents=True, exist_ok=True)
     tree = {"params": jax.tree.map(np.asarray, variables["params"])}
     ckptr = ocp.StandardCheckpointer()
-    ckptr.save(directory / "params", tree, force=overwrite)
-    ckptr.wait_until_finished()
-    (directory / MODEL_JSON).write_text(meta)
-    return directory
+    if is_remote(directory):  # model.json last: until it is there, the prefix is no model to any reader
+        ckptr.save(directory / "params", tree, force=overwrite)
+        ckptr.wait_until_finished()
+        (directory / MODEL_JSON).write_text(meta)
+        return directory
+    stage = staging.new(directory)  # the model appears whole or not at all
+    try:
+        ckptr.save(stage / "params", tree)
+        ckptr.wait_until_finished()
+        (stage / MODEL_JSON).write_text(meta)
+        return staging.publish(stage, directory)
+    finally:
+        import shutil
+
+        shutil.rmtree(stage, ignore_errors=True)
 
 
 def read_model_json(directory: str | Path) -> tuple[ModelConfig, Normalization, dict]:

@@ -151,11 +151,12 @@ def test_stablehlo_round_trip_and_failed_check_leaves_no_export(tiny_dir, tmp_pa
     with pytest.raises(RuntimeError, match="disagree"):  # an impossible tolerance makes the check fail
         export_model(tiny_dir, tmp_path / "bad", "stablehlo", num_inference_steps=2, tolerance=-1.0,
                      log=lambda m: None)
-    assert not (tmp_path / "bad").exists() and (tmp_path / "bad.partial" / "export.json").is_file()
+    kept = list(tmp_path.glob(".bad.*"))  # the writer's own staging directory, named in the error
+    assert not (tmp_path / "bad").exists() and len(kept) == 1 and (kept[0] / "export.json").is_file()
 
 
 def test_an_export_that_failed_its_check_is_refused_unless_asked(tiny_onnx, tmp_path):
-    """What a failed export leaves in DIR.partial (check "passed": false) does not load by accident."""
+    """What a failed export leaves in its staging directory (check "passed": false) does not load by accident."""
     import shutil
 
     partial = tmp_path / "export.partial"

@@ -11,12 +11,12 @@ import contextlib
 import io
 import json
 import shutil
-import tempfile
 from pathlib import Path
 from typing import Callable, Iterable, Iterator
 
 import numpy as np
 
+from nomad_jax import staging
 from nomad_jax.artifacts import check_output
 from nomad_jax.data.registry import CONVERSION_FILE
 from nomad_jax.data.tf_setup import import_tf
@@ -85,24 +85,24 @@ def write_rlds(out_dir: str | Path, dataset_name: str, splits: dict[str, Iterabl
     if not remote:
         out_dir.parent.mkdir(parents=True, exist_ok=True)
     # Staged beside OUT (one rename when complete), or for object storage on local disk, then uploaded
-    staging = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=None if remote else out_dir.parent))
+    stage = staging.new(out_dir, local_only=remote)
     try:
         keyed = {split: _keyed(eps) for split, eps in splits.items()}
         with contextlib.redirect_stdout(io.StringIO()):  # TFDS prints "Downloading and preparing ..."
             tfds.dataset_builders.store_as_tfds_dataset(
                 name=_builder_name(dataset_name), version=VERSION, features=episode_features(), split_datasets=keyed,
-                data_dir=str(staging), description=description, disable_shuffling=True)
-        built = staging / _builder_name(dataset_name) / VERSION
+                data_dir=str(stage), description=description, disable_shuffling=True)
+        built = stage / _builder_name(dataset_name) / VERSION
         meta = conversion_meta() if callable(conversion_meta) else conversion_meta
         (built / CONVERSION_FILE).write_text(json.dumps(meta, indent=2))
-        if out_dir.exists():
-            out_dir.rmtree() if remote else shutil.rmtree(out_dir)
         if remote:  # dataset_info.json last: until it is there, the prefix is no dataset to any reader
+            if out_dir.exists():
+                out_dir.rmtree()
             upload_tree(built, out_dir, last=("dataset_info.json",))
         else:
-            built.rename(out_dir)
+            staging.publish(stage, out_dir, built)
     finally:
-        shutil.rmtree(staging, ignore_errors=True)
+        shutil.rmtree(stage, ignore_errors=True)
     return out_dir
 
 

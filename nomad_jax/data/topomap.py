@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import io
+import shutil
 import sys
 from pathlib import Path
 
@@ -39,11 +40,16 @@ def write_map(frames: list[np.ndarray], out: str | Path, every: int = 1) -> Path
 
     if every < 1:
         raise ValueError(f"--every must be >= 1, got {every}")
+    from nomad_jax import staging
+
     out = check_output(out, flag="--out")
-    out.mkdir(parents=True, exist_ok=True)
-    for i, f in enumerate(frames[::every] + ([] if (len(frames) - 1) % every == 0 else [frames[-1]])):
-        Image.fromarray(f).save(out / f"{i}.png")  # the last frame (the goal) is always a node
-    return out
+    stage = staging.new(out)  # the map appears whole or not at all
+    try:
+        for i, f in enumerate(frames[::every] + ([] if (len(frames) - 1) % every == 0 else [frames[-1]])):
+            Image.fromarray(f).save(stage / f"{i}.png")  # the last frame (the goal) is always a node
+        return staging.publish(stage, out)
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
 
 
 def main(argv=None) -> int:

@@ -5,14 +5,13 @@ only once the check passed, so a failed export leaves nothing that looks usable)
 from __future__ import annotations
 
 import dataclasses
-import shutil
 import time
 from pathlib import Path
 
 import jax
 import numpy as np
 
-from nomad_jax import __version__
+from nomad_jax import __version__, staging
 from nomad_jax.artifacts import EXPORT_FORMAT, check_output, load_model, read_deployment, write_export_json
 from nomad_jax.config import ModelConfig
 from nomad_jax.paths import absolute
@@ -100,9 +99,7 @@ def export_model(checkpoint: str | Path, out: str | Path, fmt: str = "onnx", *, 
     specs = Specs(config, num_samples, num_steps(config, num_inference_steps))
     inputs = specs.check_inputs()
     want = reference_outputs(config, variables, num_inference_steps, inputs)
-    stage = out.with_name(out.name + ".partial")
-    shutil.rmtree(stage, ignore_errors=True)
-    stage.mkdir(parents=True)
+    stage = staging.new(out)  # fresh, this writer's own: never a directory a user made
     t = time.perf_counter()
     if fmt == "onnx":
         from nomad_jax.export import to_onnx as writer
@@ -120,9 +117,8 @@ def export_model(checkpoint: str | Path, out: str | Path, fmt: str = "onnx", *, 
     write_export_json(stage, meta)
     if not meta["check"]["passed"]:
         raise RuntimeError(f"exported graphs disagree with JAX beyond {tolerance}: {errors}; "
-                           f"the failed export is kept in {stage} for inspection")
-    if out.exists():
-        shutil.rmtree(out)
-    stage.rename(out)
+                           f"the failed export is kept in {stage} for inspection (the next export to {out} "
+                           "removes it)")
+    staging.publish(stage, out)
     return meta
 
