@@ -105,3 +105,31 @@ def test_the_ros2_node_without_rclpy_says_so_in_one_line(checkpoint):
     if r.returncode == 3:
         pytest.skip("rclpy is installed here")
     assert r.returncode == 1 and r.stderr.strip().splitlines()[-1].startswith("error: the ROS 2 node needs rclpy")
+
+
+def test_a_non_finite_policy_output_never_becomes_a_command(checkpoint, caplog):
+    """A damaged model's NaN reaches neither the base nor the log every tick: the loop stops and warns once
+    an episode, on any backend (the check is on the policy's outputs)."""
+    node = build_loop(parse_args(["--checkpoint", str(checkpoint)]))  # undirected exploration
+    graphs = node.policy.graphs
+
+    class Broken:
+        def __getattr__(self, name):
+            return getattr(graphs, name)
+
+        def explore_tokens(self, *a):
+            return np.full_like(np.asarray(graphs.explore_tokens(*a)), np.nan)
+
+        def explore(self, *a):
+            return np.full_like(np.asarray(graphs.explore(*a)), np.nan)
+
+    node.policy.graphs = Broken()
+    cmds = []
+    for k, frame in enumerate(frames(4, 5), start=1):
+        node.observe(frame, k * 0.25)
+        cmds.append(node.tick())
+    assert [(c.v, c.w, c.mode) for c in cmds] == [(0.0, 0.0, "fault")] * 4
+    assert caplog.text.count("not finite") == 1 and node.stats()["fault_ticks"] == 4
+    node.start(episode=1)
+    node.observe(frames(1, 6)[0], 10.0)
+    assert node.tick().mode == "fault" and caplog.text.count("not finite") == 2  # once more: a new episode

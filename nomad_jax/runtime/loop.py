@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import logging
 from typing import Callable
 
 import numpy as np
@@ -30,6 +31,8 @@ from nomad_jax.runtime.policy import PolicyOutput
 from nomad_jax.runtime.recovery import StuckRecovery
 from nomad_jax.runtime.topomap import TopoNavigator, window_distances
 
+log = logging.getLogger(__name__)
+
 # A localiser other than the model's (a diagnostic): the window's map nodes in, the map node to take as
 # the robot's position out.
 Localizer = Callable[[range], int]
@@ -41,7 +44,7 @@ class Command:
 
     v: float
     w: float
-    mode: str  # navigate | explore | goal | frontier | orient | recovery
+    mode: str  # navigate | explore | goal | frontier | orient | recovery | fault (a non-finite output: stopped)
     output: PolicyOutput | None = None  # the policy's samples (None on a turn the loop commands itself)
     reached: bool = False  # navigation: localised at the goal node
 
@@ -84,6 +87,7 @@ class RobotLoop:
         self.facing = self.scan is None or self.nav is None
         self.frame, self.t = None, None
         self.modes: collections.Counter = collections.Counter()
+        self.faults = 0  # ticks stopped for a non-finite policy output this episode
 
     def observe(self, frame: np.ndarray, t: float | None = None) -> None:
         """A camera frame taken at time t (s; the policy's context spacing apart when None)."""
@@ -102,7 +106,12 @@ class RobotLoop:
             raise RuntimeError("no camera frame observed yet")
         if self.recovery is not None and odometry_xy is None:
             raise ValueError("deployment.recovery needs the base's odometry position at every tick")
-        cmd = self._tick()
+        try:
+            cmd = self._tick()
+        except FloatingPointError as e:
+            cmd = self._fault(str(e))
+        if cmd.output is not None and not _finite(cmd.output):
+            cmd = self._fault("the policy's trajectories or distances are not finite (NaN or inf)", cmd.output)
         self.modes[cmd.mode] += 1
         if self.recovery is not None:
             v, w = self.recovery.command(odometry_xy, cmd.v, cmd.w, self.profile)
@@ -115,7 +124,10 @@ class RobotLoop:
         if self.recovery is not None and self.recovery.active:
             return Command(0.0, 0.0, "recovery")  # the recovery's turn replaces it
         if not self.facing:
-            turn = self.scan.route_command(p, self.nav, self.map)
+            try:
+                turn = self.scan.route_command(p, self.nav, self.map)
+            except ValueError as e:  # the scan's distance was not finite
+                raise FloatingPointError(str(e)) from None
             if turn is not None:
                 return Command(*turn, "orient")
             # facing the route: it starts as from a standstill, this view its only context (not the turn's)
@@ -139,13 +151,24 @@ class RobotLoop:
             return Command(0.0, 0.0, "navigate", out, reached)
         return Command(*self._drive(out), "navigate", out, reached)
 
+    def _fault(self, why: str, output: PolicyOutput | None = None) -> Command:
+        """The stop command, for an output that must not drive the base; warned once per episode."""
+        if not self.faults:
+            log.warning("%s: sending the stop command (warned once per episode; a damaged or diverged model?)", why)
+        self.faults += 1
+        return Command(0.0, 0.0, "fault", output)
+
     def _drive(self, out: PolicyOutput) -> tuple[float, float]:
+        if not _finite(out):
+            raise FloatingPointError("the policy's trajectories or distances are not finite (NaN or inf)")
         return waypoint_to_command(float(out.waypoint[0]), float(out.waypoint[1]), self.profile)
 
     def stats(self) -> dict:
         """What the loop did this episode: stuck recoveries; the heading the orient scan chose; exploration's
         ticks per mode, its graph's nodes and the loops it closed (edges beyond a tree's)."""
         out = {} if self.recovery is None else {"recoveries": self.recovery.recoveries}
+        if self.faults:
+            out["fault_ticks"] = self.faults
         if self.scan is not None and self.nav is not None and self.scan.best_offset_rad is not None:
             out["orient_offset_deg"] = round(float(np.degrees(self.scan.best_offset_rad)), 1)
         if self.explorer is not None:
@@ -154,3 +177,7 @@ class RobotLoop:
             out.update(modes=dict(sorted(self.modes.items())), graph_nodes=len(g),
                        graph_loops=max(edges - len(g) + 1, 0))
         return out
+
+
+def _finite(out: PolicyOutput) -> bool:
+    return bool(np.isfinite(out.trajectories).all() and (out.distances is None or np.isfinite(out.distances).all()))
