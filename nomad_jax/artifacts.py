@@ -1,8 +1,9 @@
 """Every directory nomad_jax writes, its layout and its readers, in one place.
 
 Model directory (`python -m nomad_jax.convert`, fine-tuning input, evaluation, runtime, export):
-    DIR/model.json    {"format": "nomad_jax.model/1", "model": ModelConfig, "normalization": {...},
+    DIR/model.json    {"format": "nomad_jax.model/2", "model": ModelConfig, "normalization": {...},
                        "deployment": DeploymentConfig, "source": ...}
+    DIR/digests.json  SHA-256 of every file, checked on load (`nomad_jax.digests`)
     DIR/params/       orbax StandardCheckpointer tree {"params": ...}
 Run directory (`python -m nomad_jax.train --workdir`):
     WORKDIR/config.json         the TrainConfig, written once the run's state exists
@@ -11,8 +12,10 @@ Run directory (`python -m nomad_jax.train --workdir`):
     WORKDIR/checkpoints/<step>/meta    JSON: format, train config, model config, normalisation, deployment,
                                        datasets
 Export directory (`python -m nomad_jax.export`, ONNX or StableHLO):
-    DIR/export.json   {"format": "nomad_jax.export/1", "model": ..., "normalization": ..., "deployment": ...,
-                       "graphs": {...}, "check": {"passed": ...}}, next to the graph files it names.
+    DIR/export.json   {"format": "nomad_jax.export/2", "model": ..., "normalization": ..., "deployment": ...,
+                       "graphs": {...}, "check": {"passed": ...}}, next to the graph files it names,
+                       and DIR/digests.json as a model directory's.
+Format /1 (written before digests were recorded) is still read, its files unchecked, with a warning.
 A file written without a "deployment" is driven with the reference's (`DEPLOYMENTS["reference"]`).
 
 Imports neither JAX nor orbax at module level: the ONNX runtime path reads export directories with
@@ -33,16 +36,17 @@ import numpy as np
 
 from nomad_jax.config import ModelConfig, Normalization
 from nomad_jax.deployment import DEPLOYMENTS, DeploymentConfig
+from nomad_jax.digests import record, verify
 from nomad_jax.paths import absolute, as_path, is_remote
 
-MODEL_FORMAT = "nomad_jax.model/1"
+MODEL_FORMAT = "nomad_jax.model/2"
 MODEL_JSON = "model.json"
 RUN_FORMAT = "nomad_jax.train/1"
 RUN_CONFIG = "config.json"
 RUN_METRICS = "metrics.jsonl"
 CHECKPOINTS = "checkpoints"
 CHECKPOINT_ITEMS = ("state", "meta")
-EXPORT_FORMAT = "nomad_jax.export/1"
+EXPORT_FORMAT = "nomad_jax.export/2"
 EXPORT_JSON = "export.json"
 
 log = logging.getLogger(__name__)
@@ -80,7 +84,8 @@ def check_output(out, *, flag: str, inputs: tuple = (), overwrite: bool = False)
 
 
 def read_format_json(directory: str | Path, name: str, fmt: str, kind: str) -> dict:
-    """DIR/name parsed, refused unless its "format" is `fmt`."""
+    """DIR/name parsed, refused unless its "format" is `fmt` (whose files are then checked against their
+    digests) or the same format's version 1 (read with a warning: written before digests were recorded)."""
     path = as_path(directory) / name
     if not path.is_file():
         raise FileNotFoundError(f"{directory} is not a nomad_jax {kind}: no {name}")
@@ -88,8 +93,14 @@ def read_format_json(directory: str | Path, name: str, fmt: str, kind: str) -> d
         meta = json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise ValueError(f"{path} is not valid JSON ({e})") from e
-    if not isinstance(meta, dict) or meta.get("format") != fmt:
-        got = meta.get("format") if isinstance(meta, dict) else None
+    got = meta.get("format") if isinstance(meta, dict) else None
+    legacy = fmt.rsplit("/", 1)[0] + "/1"
+    if got == legacy:
+        log.warning("%s was written before digests were recorded (format %s): its files are not checked; "
+                    "write it again to have them checked", directory, legacy)
+    elif got == fmt:
+        verify(directory)
+    else:
         raise ValueError(f"{path}: unsupported format {got!r}, expected {fmt!r}")
     return meta
 
@@ -121,6 +132,7 @@ def save_model(directory: str | Path, config: ModelConfig, variables: dict, *,
     if is_remote(directory):  # model.json last: until it is there, the prefix is no model to any reader
         ckptr.save(directory / "params", tree, force=overwrite)
         ckptr.wait_until_finished()
+        record(directory, pending={MODEL_JSON: meta.encode()})
         (directory / MODEL_JSON).write_text(meta)
         return directory
     stage = staging.new(directory)  # the model appears whole or not at all
@@ -128,6 +140,7 @@ def save_model(directory: str | Path, config: ModelConfig, variables: dict, *,
         ckptr.save(stage / "params", tree)
         ckptr.wait_until_finished()
         (stage / MODEL_JSON).write_text(meta)
+        record(stage)
         return staging.publish(stage, directory)
     finally:
         import shutil

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from nomad_jax import digests
 from nomad_jax.artifacts import read_deployment, save_model
 from nomad_jax.deployment import DEPLOYMENTS, DeploymentConfig, resolve
 from nomad_jax.runtime.ros2_node import build_loop, parse_args
@@ -90,10 +91,12 @@ def test_a_model_without_a_recorded_deployment_is_driven_with_the_references(tin
     meta = json.loads((d / "model.json").read_text())
     meta["deployment"]["radius"] = 0
     (d / "model.json").write_text(json.dumps(meta))
+    digests.record(d)  # a writer's mistake, not a damaged file
     with pytest.raises(ValueError, match="model.json: deployment.radius must be an integer >= 1"):
         read_deployment(d)
     del meta["deployment"]
     (d / "model.json").write_text(json.dumps(meta))
+    digests.record(d)
     assert read_deployment(d) == DEPLOYMENTS["reference"]
     assert "records no deployment (model.json): it is driven with the reference's" in caplog.text
 

@@ -7,6 +7,7 @@ import sys
 import numpy as np
 import pytest
 
+from nomad_jax import digests
 from nomad_jax.artifacts import save_model
 from nomad_jax.deployment import DEPLOYMENTS, resolve
 from nomad_jax.export import export_model
@@ -96,7 +97,9 @@ def test_an_export_without_token_graphs_runs_the_whole_encoder_each_tick(tiny_on
     shutil.copytree(tiny_onnx, old)
     meta = json.loads((old / "export.json").read_text())
     meta["graphs"]["onnx"] = {k: meta["graphs"]["onnx"][k] for k in ("encoder", "sampler")}
+    meta["format"] = "nomad_jax.export/1"  # as written then: no digests
     (old / "export.json").write_text(json.dumps(meta))
+    (old / "digests.json").unlink()
     frames = [np.random.default_rng(i).integers(0, 256, (40, 50, 3), np.uint8) for i in range(6)]
     outs = []
     for path in (tiny_onnx, old):
@@ -164,6 +167,7 @@ def test_an_export_that_failed_its_check_is_refused_unless_asked(tiny_onnx, tmp_
     meta = json.loads((partial / "export.json").read_text())
     meta["check"]["passed"] = False
     (partial / "export.json").write_text(json.dumps(meta))
+    digests.record(partial)  # as the failed export's writer leaves it
     with pytest.raises(ValueError, match="failed its check against JAX"):
         Policy.from_checkpoint(partial)
     assert Policy.from_checkpoint(partial, allow_failed_check=True).config == meta_config(meta)

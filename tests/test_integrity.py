@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 import socket
 
 import numpy as np
@@ -75,3 +76,62 @@ def test_a_sweep_touches_only_marked_directories_of_the_same_out(tmp_path):
     assert staging.owner(fresh)["pid"] == os.getpid() and fresh.parent == tmp_path and fresh.name.startswith(".d.")
     (fresh / "x").write_text("1")
     assert staging.publish(fresh, out) == out and sorted(p.name for p in out.iterdir()) == ["x"]
+
+
+def _flip(path, at: int = 0, n: int = 32):
+    data = bytearray(path.read_bytes())
+    at = min(at, max(len(data) - n, 0))
+    data[at:at + n] = bytes(b ^ 0xFF for b in data[at:at + n])
+    path.write_bytes(bytes(data))
+
+
+def test_a_flipped_byte_in_any_file_of_a_model_or_an_export_is_refused_by_name(tiny_model, tmp_path):
+    """Every file of a model directory and of an export has its SHA-256 recorded when written; 32 bytes
+    flipped (or a file cut short, or missing) in any of them is refused with one line naming it, before
+    any weight is loaded."""
+    import shutil
+
+    from nomad_jax.artifacts import load_model, save_model
+    from nomad_jax.export import export_model
+    from nomad_jax.runtime.policy import Policy
+
+    cfg, v = tiny_model
+    model = save_model(tmp_path / "model", cfg, v)
+    export_model(model, tmp_path / "export", "stablehlo", num_inference_steps=1, log=lambda m: None)
+    for src, load in ((model, load_model), (tmp_path / "export", Policy.from_checkpoint)):
+        files = [p for p in sorted(src.rglob("*")) if p.is_file() and p.name != "digests.json"]
+        assert len(files) >= 2
+        for f in files:
+            bad = tmp_path / "bad"
+            shutil.rmtree(bad, ignore_errors=True)
+            shutil.copytree(src, bad)
+            target = bad / f.relative_to(src)
+            _flip(target, at=len(f.read_bytes()) // 2)
+            with pytest.raises(ValueError, match=re.escape(str(target)) + " is (damaged or changed|not valid JSON)"):
+                load(bad)
+        shutil.rmtree(bad)
+        shutil.copytree(src, bad)
+        cut = bad / files[-1].relative_to(src)
+        cut.write_bytes(cut.read_bytes()[:10])
+        with pytest.raises(ValueError, match=re.escape(str(cut)) + " is damaged"):
+            load(bad)
+        cut.unlink()
+        with pytest.raises(ValueError, match=re.escape(str(cut)) + " is missing"):
+            load(bad)
+        shutil.rmtree(bad)
+    load_model(model)  # the untouched ones load
+
+
+def test_a_directory_written_before_digests_loads_with_a_warning(tiny_model, tmp_path, caplog):
+    from nomad_jax.artifacts import load_model, save_model
+
+    cfg, v = tiny_model
+    d = save_model(tmp_path / "m", cfg, v)
+    meta = json.loads((d / "model.json").read_text())
+    (d / "model.json").write_text(json.dumps({**meta, "format": "nomad_jax.model/1"}))
+    (d / "digests.json").unlink()
+    load_model(d)
+    assert "written before digests were recorded" in caplog.text
+    (d / "model.json").write_text(json.dumps(meta))  # the current format without its digests
+    with pytest.raises(ValueError, match="digests.json is missing"):
+        load_model(d)

@@ -11,7 +11,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from nomad_jax import __version__, staging
+from nomad_jax import __version__, digests, staging
 from nomad_jax.artifacts import EXPORT_FORMAT, check_output, load_model, read_deployment, write_export_json
 from nomad_jax.config import ModelConfig
 from nomad_jax.paths import absolute
@@ -115,6 +115,7 @@ def export_model(checkpoint: str | Path, out: str | Path, fmt: str = "onnx", *, 
             "check": {"max_abs_error": errors, "tolerance": tolerance, "passed": max(errors.values()) <= tolerance},
             "export_s": round(time.perf_counter() - t, 1), "nomad_jax": __version__, "jax": jax.__version__, **extra}
     write_export_json(stage, meta)
+    digests.record(stage)
     if not meta["check"]["passed"]:
         raise RuntimeError(f"exported graphs disagree with JAX beyond {tolerance}: {errors}; "
                            f"the failed export is kept in {stage} for inspection (the next export to {out} "

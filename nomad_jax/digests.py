@@ -1,0 +1,56 @@
+"""SHA-256 digests of every file of a directory nomad_jax writes (a model, an export), recorded when it is
+written (`record`: DIR/digests.json) and checked when it is read (`verify`), so a damaged, truncated or
+changed file is refused by name instead of loading and driving a robot with garbage."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+
+from nomad_jax.paths import as_path
+
+FILE = "digests.json"
+_SKIP = (FILE, ".nomad_staging.json")  # the staging marker is removed before the directory is published
+
+
+def _files(directory):
+    root = as_path(directory)
+    for p in sorted(root.rglob("*"), key=str):
+        if p.is_file() and p.name not in _SKIP:
+            yield str(p)[len(str(root)) + 1:], p
+
+
+def sha256(path) -> str:
+    h = hashlib.sha256()
+    with as_path(path).open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def record(directory, pending: dict[str, bytes] | None = None) -> dict[str, str]:
+    """Writes DIR/digests.json: {relative path: SHA-256} of every file below `directory`, and of the
+    `pending` files the caller writes next (last, as a reader's marker of a complete directory)."""
+    digests = {rel: sha256(p) for rel, p in _files(directory)}
+    digests |= {rel: hashlib.sha256(data).hexdigest() for rel, data in (pending or {}).items()}
+    (as_path(directory) / FILE).write_text(json.dumps({"sha256": digests}, indent=1))
+    return digests
+
+
+def verify(directory) -> None:
+    """Refuses (ValueError, one line naming the file) a directory whose recorded files are missing or differ."""
+    root = as_path(directory)
+    try:
+        listed = json.loads((root / FILE).read_text())["sha256"]
+        assert isinstance(listed, dict)
+    except FileNotFoundError:
+        raise ValueError(f"{directory}: {FILE} is missing, so its files cannot be checked; write it again") from None
+    except (ValueError, KeyError, TypeError, AssertionError):
+        raise ValueError(f"{root / FILE} is damaged (not the digests nomad_jax writes)") from None
+    for rel, want in listed.items():
+        path = root / rel
+        if not path.is_file():
+            raise ValueError(f"{path} is missing (listed in {root / FILE})")
+        if sha256(path) != want:
+            raise ValueError(f"{path} is damaged or changed since it was written (its SHA-256 differs from the "
+                             f"one in {FILE}); write the directory again")
