@@ -25,6 +25,7 @@ NumPy alone.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import gc
 import json
 import logging
@@ -102,7 +103,23 @@ def read_format_json(directory: str | Path, name: str, fmt: str, kind: str) -> d
         verify(directory)
     else:
         raise ValueError(f"{path}: unsupported format {got!r}, expected {fmt!r}")
+    check_configs(meta, path, strict=got == fmt)
     return meta
+
+
+def check_configs(meta: dict, path, strict: bool) -> None:
+    """Refuses a model, normalisation or deployment entry that is absent (`strict`: the current format),
+    has a field missing or of the wrong type, or fails its config's rules, naming the file and the field.
+    A format-1 file may lack fields added since; they are read as their defaults, with a warning."""
+    for key, cls in (("model", ModelConfig), ("normalization", Normalization), ("deployment", DeploymentConfig)):
+        if key not in meta:
+            if strict or key == "model":
+                raise ValueError(f"{path}: no {key!r} entry")
+            continue
+        cls.from_dict(meta[key], f"{path}: {key}", strict)
+        missing = sorted(f.name for f in dataclasses.fields(cls) if f.name not in meta[key])
+        if missing and not strict:
+            log.warning("%s: %s lacks %s (written by an older version): read as the defaults", path, key, missing)
 
 
 def _json(obj: Any) -> str:
@@ -150,6 +167,9 @@ def save_model(directory: str | Path, config: ModelConfig, variables: dict, *,
 
 def read_model_json(directory: str | Path) -> tuple[ModelConfig, Normalization, dict]:
     meta = read_format_json(directory, MODEL_JSON, MODEL_FORMAT, "model directory")
+    if "normalization" not in meta:
+        log.warning("%s: no normalization (written by an older version): read as a converted nomad.pth's, "
+                    "%s", directory, Normalization())
     return ModelConfig.from_dict(meta["model"]), Normalization.from_dict(meta.get("normalization", {})), meta
 
 

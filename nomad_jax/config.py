@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import types
 import typing
 from typing import Any
 
@@ -32,10 +33,19 @@ def check_positive(obj: Any, prefix: str, numbers: tuple[str, ...] = (), integer
 
 @dataclasses.dataclass(frozen=True)
 class ActionStats:
-    """Min-max statistics of the per-step action deltas, in dataset units (metres / waypoint spacing)."""
+    """Min-max statistics of the per-step action deltas, in dataset units (metres / waypoint spacing), per
+    axis (x forward, y left)."""
 
     min: tuple[float, float] = (-2.5, -4.0)
     max: tuple[float, float] = (5.0, 4.0)
+
+    def __post_init__(self):
+        ok = all(isinstance(v, (tuple, list)) and len(v) == 2 and all(
+            isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in v)
+            for v in (self.min, self.max))
+        if not ok or not all(lo < hi for lo, hi in zip(self.min, self.max)):
+            raise ValueError(f"action_stats min={self.min!r} max={self.max!r}: must be two finite numbers each, "
+                             "min < max per axis")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -98,6 +108,8 @@ class ModelConfig:
     convnet_widths: tuple[int, ...] = (32, 64, 128, 128)
     convnet_pool: str = "mean"
     action_stats: ActionStats = ActionStats()
+    # Fields that older checkpoints still carry and nothing reads any more.
+    REMOVED_FIELDS: typing.ClassVar[frozenset] = frozenset({"max_goal_distance"})
 
     def __post_init__(self):
         if self.backbone not in ("efficientnet", "convnet"):
@@ -117,6 +129,27 @@ class ModelConfig:
         check_positive(self, "model ", integers=("batch_shards",))
         if not (len(self.image_size) == 2 and all(isinstance(v, int) and v >= 1 for v in self.image_size)):
             raise ValueError(f"model image_size={self.image_size!r}: must be (height, width), two integers >= 1")
+        check_positive(self, "model ", integers=("encoding_size", "num_heads", "ff_dim_factor", "len_traj_pred",
+                                                 "action_dim", "diffusion_step_embed_dim", "unet_kernel_size",
+                                                 "unet_groups", "num_diffusion_iters"))
+        for name in ("context_size", "num_layers"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and not isinstance(v, bool) and v >= 0):
+                raise ValueError(f"model {name}={v!r}: must be an integer >= 0")
+        if self.num_layers and self.encoding_size % self.num_heads:
+            raise ValueError(f"model num_heads={self.num_heads}: must divide encoding_size={self.encoding_size} "
+                             "(each attention head takes encoding_size / num_heads channels)")
+        for name in ("down_dims", "convnet_widths"):
+            v = getattr(self, name)
+            if not (v and all(isinstance(x, int) and x >= 1 for x in v)):
+                raise ValueError(f"model {name}={v!r}: must be one or more integers >= 1")
+        if any(d % self.unet_groups for d in self.down_dims):
+            raise ValueError(f"model down_dims={self.down_dims}: each must be a multiple of unet_groups="
+                             f"{self.unet_groups} (the U-Net's GroupNorm)")
+        smallest = 32 if self.backbone == "efficientnet" else 2 ** len(self.convnet_widths)
+        if min(self.image_size) < smallest:
+            raise ValueError(f"model image_size={self.image_size!r}: the {self.backbone} backbone takes at least "
+                             f"{smallest} x {smallest} pixels (it downsamples {smallest}x)")
 
     def for_platform(self, platform: str, batch_shards: int = 1) -> "ModelConfig":
         """This config with its "auto" implementation choices made for the devices a program is compiled
@@ -138,9 +171,8 @@ class ModelConfig:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "ModelConfig":
-        d = {k: v for k, v in d.items() if k not in _REMOVED_FIELDS}
-        return from_dict(cls, d)
+    def from_dict(cls, d: dict[str, Any], where: str = "model", strict: bool = False) -> "ModelConfig":
+        return from_dict(cls, d, where, strict)
 
 
 READOUTS = ("mean", "goal", "goal_plus_mean")
@@ -151,9 +183,6 @@ CONV_IMPLS = ("auto", "matmul", "conv")
 
 # How fresh weights are drawn (`models.nomad.init_variables`): PyTorch's layer defaults or Flax's.
 INIT_SCHEMES = ("torch", "flax")
-
-# Fields that older checkpoints still carry and nothing reads any more.
-_REMOVED_FIELDS = frozenset({"max_goal_distance"})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -177,29 +206,63 @@ class Normalization:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "Normalization":
-        return from_dict(cls, d)
+    def from_dict(cls, d: dict[str, Any], where: str = "normalization", strict: bool = False) -> "Normalization":
+        return from_dict(cls, d, where, strict)
 
 
-def from_dict(cls, d: dict[str, Any], where: str = ""):
+def _conforms(v, hint) -> bool:
+    """Whether the JSON value `v` is of the field type `hint` (an int is a float; a list is a tuple)."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if hint is bool:
+        return isinstance(v, bool)
+    if hint is int:
+        return isinstance(v, int) and not isinstance(v, bool)
+    if hint is float:
+        return isinstance(v, (int, float)) and not isinstance(v, bool)
+    if hint is str:
+        return isinstance(v, str)
+    if hint is type(None):
+        return v is None
+    if origin in (typing.Union, types.UnionType):
+        return any(_conforms(v, a) for a in args)
+    if origin is tuple:
+        if not isinstance(v, (list, tuple)):
+            return False
+        if len(args) == 2 and args[1] is Ellipsis:
+            return all(_conforms(x, args[0]) for x in v)
+        return len(v) == len(args) and all(_conforms(x, a) for x, a in zip(v, args))
+    return True
+
+
+def from_dict(cls, d: dict[str, Any], where: str = "", strict: bool = False):
     """A frozen config dataclass from its `dataclasses.asdict` form (JSON lists back to tuples, nested
-    configs rebuilt); unknown fields are refused by name."""
+    configs rebuilt); unknown fields are refused by name. `strict` (a file of the current format): every
+    field must be there and of its type, or it is refused naming the field."""
     where = where or cls.__name__
     if not isinstance(d, dict):
         raise ValueError(f"{where}: expected an object, got {type(d).__name__}")
+    d = {k: v for k, v in d.items() if k not in getattr(cls, "REMOVED_FIELDS", ())}
     hints = typing.get_type_hints(cls)
-    unknown = sorted(set(d) - set(hints))
+    unknown = sorted(set(d) - {f.name for f in dataclasses.fields(cls)})
     if unknown:
         raise ValueError(f"{where}: unknown fields {unknown}")
+    missing = sorted(f.name for f in dataclasses.fields(cls) if f.name not in d)
+    if strict and missing:
+        raise ValueError(f"{where}: missing fields {missing}")
     out = {}
     for k, v in d.items():
         hint = hints[k]
         if dataclasses.is_dataclass(hint):
-            v = hint.from_dict(v) if hasattr(hint, "from_dict") else from_dict(hint, v, f"{where}.{k}")
+            v = from_dict(hint, v, f"{where}.{k}", strict)
+        elif strict and not _conforms(v, hint):
+            raise ValueError(f"{where}.{k}: expected {getattr(hint, '__name__', None) or hint}, got {v!r}")
         elif isinstance(v, list):
             v = tuple(tuple(x) if isinstance(x, list) else x for x in v)
         out[k] = v
-    return cls(**out)
+    try:
+        return cls(**out)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{where}: {e}") from None
 
 
 PRESETS: dict[str, ModelConfig] = {

@@ -77,8 +77,8 @@ class DeploymentConfig:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "DeploymentConfig":
-        return from_dict(cls, d, "deployment")
+    def from_dict(cls, d: dict[str, Any], where: str = "deployment", strict: bool = False) -> "DeploymentConfig":
+        return from_dict(cls, d, where, strict)
 
 
 DEPLOYMENTS: dict[str, DeploymentConfig] = {

@@ -135,3 +135,44 @@ def test_a_directory_written_before_digests_loads_with_a_warning(tiny_model, tmp
     (d / "model.json").write_text(json.dumps(meta))  # the current format without its digests
     with pytest.raises(ValueError, match="digests.json is missing"):
         load_model(d)
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda m: m["model"].pop("num_heads"), r"model: missing fields \['num_heads'\]"),
+    (lambda m: m.pop("normalization"), "no 'normalization' entry"),
+    (lambda m: m.pop("deployment"), "no 'deployment' entry"),
+    (lambda m: m["model"].update(action_stats={"min": [2.0, -1.0], "max": [1.0, 1.0]}), "min < max per axis"),
+    (lambda m: m["model"].update(num_heads="2"), r"model.num_heads: expected int, got '2'"),
+    (lambda m: m["model"].update(num_layers=3.0), r"model.num_layers: expected int, got 3.0"),
+    (lambda m: m["model"].update(readout="abc"), "readout='abc': must be one of"),
+    (lambda m: m.update(model=[1, 2]), "model: expected an object, got list"),
+    (lambda m: m["normalization"].update(metric_waypoint_spacing="fast"), "metric_waypoint_spacing: expected float"),
+    (lambda m: m["deployment"]["profile"].update(max_v=-1), "max_v must be a finite number > 0"),
+])
+def test_model_json_fields_are_strict(tiny_model, tmp_path, edit, message):
+    """Every field a model needs must be in model.json and of its type, or the file is refused naming the
+    field (written with valid digests: a writer's mistake, not damage)."""
+    from nomad_jax import digests
+    from nomad_jax.artifacts import load_model, save_model
+
+    cfg, v = tiny_model
+    d = save_model(tmp_path / "m", cfg, v)
+    meta = json.loads((d / "model.json").read_text())
+    edit(meta)
+    (d / "model.json").write_text(json.dumps(meta))
+    digests.record(d)
+    with pytest.raises(ValueError, match=re.escape(str(d / "model.json")) + ".*" + message):
+        load_model(d)
+
+
+def test_an_older_model_json_reads_absent_fields_as_defaults_with_a_warning(tiny_model, tmp_path, caplog):
+    from nomad_jax.artifacts import load_model, save_model
+
+    cfg, v = tiny_model
+    d = save_model(tmp_path / "m", cfg, v)
+    meta = json.loads((d / "model.json").read_text())
+    meta["format"] = "nomad_jax.model/1"
+    del meta["model"]["readout"], meta["deployment"]
+    (d / "model.json").write_text(json.dumps(meta))
+    assert load_model(d)[0].readout == "mean"
+    assert "model lacks ['readout'] (written by an older version): read as the defaults" in caplog.text
