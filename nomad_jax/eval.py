@@ -160,7 +160,7 @@ def main(argv=None) -> int:
     try:
         from nomad_jax.data.pipeline import check_datasets
 
-        check_datasets(cfg.data, (args.split,))
+        check_datasets(cfg.data, (args.split,), cfg.model)
     except (FileNotFoundError, ValueError) as e:
         print(f"error: --split {args.split} / --data: {e}", file=sys.stderr)
         return 2

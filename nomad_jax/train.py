@@ -23,6 +23,7 @@ from nomad_jax.training.batches import ensure_default_data, with_dataset_action_
 from nomad_jax.training.config import PRESETS, TrainConfig, apply_overrides, get_train_config
 from nomad_jax.training.processes import init_distributed
 from nomad_jax.training.recipe import final_steps, run_recipe
+from nomad_jax.training.run_lock import LOCK_FILE, RunLock
 
 
 def parse_args(argv=None):
@@ -63,7 +64,7 @@ def build_config(args) -> TrainConfig:
 def check_workdir(workdir, resume: bool) -> None:
     if workdir.exists() and not workdir.is_dir():
         raise ValueError(f"--workdir {workdir} is a file, not a directory")
-    if resume or not workdir.exists() or not any(workdir.iterdir()):
+    if resume or not workdir.exists() or not any(p.name != LOCK_FILE for p in workdir.iterdir()):
         return
     raise ValueError(f"--workdir {workdir} is not empty; pass --resume to continue that run or choose another workdir")
 
@@ -132,16 +133,22 @@ def main(argv=None) -> int:
               "train on)", file=sys.stderr)
         return 0
     init_distributed(args.coordinator_address, args.num_processes, args.process_id)
+    lock = RunLock(workdir) if jax.process_index() == 0 else None  # the coordinator's, on a shared workdir
     try:
+        if lock is not None:
+            lock.acquire()
         ensure_default_data(cfg)
         cfg = with_dataset_action_stats(cfg)
         from nomad_jax.data.pipeline import check_datasets
 
-        check_datasets(cfg.data, ("train", "test"))  # the test split is needed at the first evaluation
+        check_datasets(cfg.data, ("train", "test"), cfg.model)  # the test split is needed at the first evaluation
         last = run_recipe(cfg, workdir, args.resume, args.wandb)
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    finally:
+        if lock is not None:
+            lock.release()
     if jax.process_index() == 0:
         print(json.dumps({"workdir": str(workdir), **last}, indent=2))
     return 0

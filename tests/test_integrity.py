@@ -176,3 +176,65 @@ def test_an_older_model_json_reads_absent_fields_as_defaults_with_a_warning(tiny
     (d / "model.json").write_text(json.dumps(meta))
     assert load_model(d)[0].readout == "mean"
     assert "model lacks ['readout'] (written by an older version): read as the defaults" in caplog.text
+
+
+def test_a_dataset_with_nothing_to_train_on_is_refused_within_seconds(tmp_path):
+    """Every trajectory shorter than context + horizon: `train` says so in one line instead of waiting
+    forever on a stream that yields no sample; a mixture member with none likewise."""
+    import subprocess
+    import sys
+    import time
+
+    from nomad_jax.sim.collect import collect
+
+    short = tmp_path / "short"
+    collect(short, episodes=2, test_episodes=1, frames=10, image_size=(48, 64), progress=False)
+    t = time.perf_counter()
+    r = subprocess.run([sys.executable, "-m", "nomad_jax.train", "--config", "tiny", "--workdir", str(tmp_path / "w"),
+                        "--data", str(short)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 2 and time.perf_counter() - t < 120
+    assert r.stderr.strip().splitlines()[-1] == (
+        f"error: dataset 'minisim' at {short} has 0 samples in split 'train' for context 3 + horizon 8 "
+        "(x waypoint_spacing 1, end_slack 0): every trajectory is shorter than 12 frames")
+    assert not (tmp_path / "w" / "checkpoints").exists()
+
+
+def test_a_second_writer_is_refused_naming_the_holder_and_a_stale_lock_is_taken_over(tmp_path, caplog):
+    from nomad_jax.training.run_lock import LOCK_FILE, RunLock, WorkdirInUse
+
+    first = RunLock(tmp_path / "w", beat_s=0.05).acquire()
+    second = RunLock(tmp_path / "w")
+    second.me = {**second.me, "pid": dead_pid()}  # another process of this host
+    with pytest.raises(WorkdirInUse, match=f"in use by pid {os.getpid()} on {socket.gethostname()} .started"):
+        second.acquire()
+    first.release()
+    assert not (tmp_path / "w" / LOCK_FILE).exists()
+    # a holder that was killed on this host: taken over at once, with a warning
+    (tmp_path / "w" / LOCK_FILE).write_text(json.dumps({"host": socket.gethostname(), "pid": dead_pid(),
+                                                       "started": "then", "beat_unix": 0}))
+    RunLock(tmp_path / "w").acquire().release()
+    assert "taking over the stale lock" in caplog.text
+    # on another host: live while its heartbeat is recent, stale after STALE_S
+    (tmp_path / "w" / LOCK_FILE).write_text(json.dumps({"host": "elsewhere", "pid": 1, "started": "then",
+                                                       "beat_unix": __import__("time").time()}))
+    with pytest.raises(WorkdirInUse, match="in use by pid 1 on elsewhere"):
+        RunLock(tmp_path / "w").acquire()
+    RunLock(tmp_path / "w", stale_s=-1).acquire().release()
+
+
+def test_two_train_processes_on_one_workdir_the_second_is_refused_and_the_first_keeps_its_run(tmp_path):
+    import subprocess
+    import sys
+
+    from nomad_jax.training.run_lock import LOCK_FILE, RunLock
+
+    holder = RunLock(tmp_path / "w").acquire()  # a live run in this process
+    try:
+        r = subprocess.run([sys.executable, "-m", "nomad_jax.train", "--config", "tiny", "--workdir",
+                            str(tmp_path / "w"), "--resume"], capture_output=True, text=True, timeout=300)
+    finally:
+        holder.release()
+    assert r.returncode == 2 and r.stderr.strip().splitlines()[-1].startswith(
+        f"error: --workdir {tmp_path / 'w'} is in use by pid {os.getpid()}")
+    assert sorted(p.name for p in (tmp_path / "w").iterdir()) == []  # nothing written by the second
+    assert not (tmp_path / "w" / LOCK_FILE).exists()

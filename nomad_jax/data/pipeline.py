@@ -162,12 +162,28 @@ def _split(spec: DatasetSpec, split: str):
     return builder, expr, n_episodes
 
 
-def check_datasets(cfg: DataConfig, splits: tuple[str, ...]) -> None:
-    """Refuses, before any work, a dataset that cannot be found or lacks one of `splits`."""
+def check_datasets(cfg: DataConfig, splits: tuple[str, ...], model: ModelConfig | None = None) -> None:
+    """Refuses, before any work, a dataset that cannot be found, lacks one of `splits`, or (given the
+    `model`) has no trajectory long enough for one sample of its context and horizon in one of them."""
     for d in cfg.datasets:
         spec = resolve(d)
         for split in splits:
             _split(spec, split)
+            if model is not None:
+                check_has_a_sample(cfg, model, spec, split)
+
+
+def check_has_a_sample(cfg: DataConfig, model: ModelConfig, spec: DatasetSpec, split: str) -> None:
+    """A stream with no sample would never yield a batch: refused with the frames a sample needs. Reads
+    trajectory lengths only until the first long enough one (the first, in any usable dataset)."""
+    w = cfg.waypoint_spacing
+    need = (model.context_size + model.len_traj_pred) * w + spec.end_slack + 1
+    tf, _ = import_tf()
+    lengths = trajectories(spec, split).dataset.map(lambda ep: tf.shape(ep["yaw"])[0])
+    if not any(int(n) >= need for n in lengths.as_numpy_iterator()):
+        raise ValueError(f"dataset {spec.name!r} at {spec.path} has 0 samples in split {split!r} for context "
+                         f"{model.context_size} + horizon {model.len_traj_pred} (x waypoint_spacing {w}, end_slack "
+                         f"{spec.end_slack}): every trajectory is shorter than {need} frames")
 
 
 def trajectories(spec: DatasetSpec, split: str, process_index: int = 0, process_count: int = 1) -> Episodes:

@@ -1,0 +1,110 @@
+"""One writer per run directory: `train` holds WORKDIR/run.lock while it runs (in a multi-host job, the
+coordinator holds it on the shared directory).
+
+The lock file names its holder (host, pid, start time) and a heartbeat the holder renews every
+`BEAT_S` seconds. A second process is refused at once, naming the holder. A lock is stale, and is taken
+over with a warning, when its holder ran on this host and its process is gone, or when its heartbeat is
+older than `STALE_S` (a holder on another host that was preempted or killed).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import socket
+import threading
+import time
+
+from nomad_jax.paths import as_path, is_remote
+from nomad_jax.staging import pid_alive
+
+LOCK_FILE = "run.lock"
+BEAT_S = 60.0
+STALE_S = 600.0
+
+log = logging.getLogger(__name__)
+
+
+class WorkdirInUse(ValueError):
+    """Another live process holds the run directory."""
+
+
+def _describe(h: dict) -> str:
+    return f"pid {h.get('pid')} on {h.get('host')} (started {h.get('started')}, last heartbeat {h.get('beat')})"
+
+
+class RunLock:
+    def __init__(self, workdir, stale_s: float = STALE_S, beat_s: float = BEAT_S):
+        self.workdir, self.path = workdir, as_path(workdir) / LOCK_FILE
+        self.stale_s, self.beat_s = stale_s, beat_s
+        self.me = {"host": socket.gethostname(), "pid": os.getpid(),
+                   "started": time.strftime("%Y-%m-%d %H:%M:%S %Z")}
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def holder(self) -> dict | None:
+        """The lock file's contents, or None where there is none (an unreadable one counts as stale)."""
+        try:
+            h = json.loads(self.path.read_text())
+        except FileNotFoundError:
+            return None
+        except (OSError, ValueError):
+            return {"unreadable": True}
+        return h if isinstance(h, dict) else {"unreadable": True}
+
+    def stale(self, h: dict) -> bool:
+        if h.get("unreadable"):
+            return True
+        if h.get("host") == self.me["host"] and isinstance(h.get("pid"), int):
+            return not pid_alive(h["pid"])
+        return time.time() - float(h.get("beat_unix", 0)) > self.stale_s
+
+    def _write(self) -> None:
+        body = json.dumps({**self.me, "beat": time.strftime("%Y-%m-%d %H:%M:%S %Z"), "beat_unix": time.time()})
+        if is_remote(self.path):
+            self.path.write_text(body)
+            return
+        tmp = self.path.with_name(f".{LOCK_FILE}.{os.getpid()}")
+        tmp.write_text(body)
+        os.replace(tmp, self.path)
+
+    def acquire(self) -> "RunLock":
+        """Takes the lock, or raises `WorkdirInUse` naming the live holder."""
+        as_path(self.workdir).mkdir(parents=True, exist_ok=True)
+        h = self.holder()
+        if h is not None and not (h.get("host"), h.get("pid")) == (self.me["host"], self.me["pid"]):
+            if not self.stale(h):
+                raise WorkdirInUse(f"--workdir {self.workdir} is in use by {_describe(h)}; wait for it to finish or "
+                                   f"stop it (a holder that is gone is taken over {self.stale_s:.0f} s after its "
+                                   "last heartbeat)")
+            log.warning("taking over the stale lock of %s on %s", self.workdir,
+                        "an unreadable lock file" if h.get("unreadable") else _describe(h))
+        self._write()
+        time.sleep(0.05)  # another taker's write lands first or after: whoever the file names holds it
+        if (self.holder() or {}).get("pid") != self.me["pid"] or self.holder().get("host") != self.me["host"]:
+            raise WorkdirInUse(f"--workdir {self.workdir} was just taken by {_describe(self.holder() or {})}")
+        self._thread = threading.Thread(target=self._beat, name="run-lock-heartbeat", daemon=True)
+        self._thread.start()
+        return self
+
+    def _beat(self) -> None:
+        while not self._stop.wait(self.beat_s):
+            try:
+                self._write()
+            except OSError as e:  # a full or unreachable disk: the run goes on, the lock may go stale
+                log.warning("could not renew %s: %s", self.path, e)
+
+    def release(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5)
+        h = self.holder()
+        if h and (h.get("host"), h.get("pid")) == (self.me["host"], self.me["pid"]):
+            self.path.unlink()
+
+    def __enter__(self) -> "RunLock":
+        return self.acquire()
+
+    def __exit__(self, *exc) -> None:
+        self.release()
