@@ -49,6 +49,19 @@ def absolute(path, flag: str = "path"):
     return p if is_remote(p) else p.absolute()
 
 
+def check_writable(path, what: str) -> None:
+    """Refuses a local directory that cannot be written or created (the nearest existing ancestor is not a
+    writable directory), naming `what` (a flag or a dataset), before any work; object storage is left to
+    its own permissions."""
+    if is_remote(path):
+        return
+    p = pathlib.Path(os.path.abspath(path))
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    if not p.is_dir() or not os.access(p, os.W_OK | os.X_OK):
+        raise ValueError(f"{what} {path} cannot be written: {p} is not a writable directory")
+
+
 def use_storage_emulator() -> None:
     """With `STORAGE_EMULATOR_HOST` set (http://host:port of a GCS emulator), the settings that point each
     gs:// client at it: tensorstore (orbax's arrays) takes its own URL variable and a test token, gcsfs

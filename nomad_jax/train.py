@@ -18,7 +18,7 @@ import sys
 import jax
 
 from nomad_jax.cli import parse_overrides
-from nomad_jax.paths import absolute
+from nomad_jax.paths import absolute, check_writable
 from nomad_jax.training.batches import ensure_default_data, with_dataset_action_stats
 from nomad_jax.training.config import PRESETS, TrainConfig, apply_overrides, get_train_config
 from nomad_jax.training.processes import init_distributed
@@ -122,6 +122,7 @@ def main(argv=None) -> int:
         workdir = absolute(args.workdir, "--workdir")
         cfg = build_config(args)
         check_workdir(workdir, args.resume)
+        check_writable(workdir, "--workdir")
         if args.resume:
             check_resume(cfg, workdir)
     except ValueError as e:

@@ -188,10 +188,17 @@ def _broken_copy(reference_dir, tmp_path):
     return dst
 
 
+def _pose(traj, position):
+    with open(traj / "traj_data.pkl", "wb") as f:
+        pickle.dump({"position": position, "yaw": [0.0] * len(position)}, f)
+
+
 @pytest.mark.parametrize("damage,reason", [
     (lambda d: (d / "traj_0_1" / "5.jpg").write_bytes(b"\xff\xd8\xff\xe0 corrupt"), "frame 5.jpg"),
     (lambda d: (d / "traj_0_1" / "7.jpg").unlink(), "missing [7]"),
     (lambda d: _nan_pose(d / "traj_0_1"), "NaN"),
+    (lambda d: _pose(d / "traj_0_1", [[0.0, 0.0], [1.0]] * 15), "not numeric arrays"),  # ragged rows
+    (lambda d: _pose(d / "traj_0_1", [["a", "b"]] * 30), "not numeric arrays"),
 ])
 def test_bad_trajectory_is_skipped_and_named(reference_dir, tmp_path, damage, reason):
     d = _broken_copy(reference_dir, tmp_path)

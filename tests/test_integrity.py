@@ -238,3 +238,83 @@ def test_two_train_processes_on_one_workdir_the_second_is_refused_and_the_first_
         f"error: --workdir {tmp_path / 'w'} is in use by pid {os.getpid()}")
     assert sorted(p.name for p in (tmp_path / "w").iterdir()) == []  # nothing written by the second
     assert not (tmp_path / "w" / LOCK_FILE).exists()
+
+
+def test_a_topological_map_refuses_each_bad_node_by_name(tmp_path):
+    from PIL import Image
+
+    from nomad_jax.runtime.topomap import load_map
+
+    def fresh(name):
+        d = tmp_path / name
+        d.mkdir()
+        for i in range(3):
+            Image.fromarray(np.full((8, 8, 3), i, np.uint8)).save(d / f"{i}.png")
+        return d
+
+    d = fresh("truncated")
+    (d / "1.png").write_bytes((d / "1.png").read_bytes()[:20])
+    with pytest.raises(ValueError, match=re.escape(str(d / "1.png")) + ": not a readable image"):
+        load_map(d)
+    d = fresh("dir")
+    (d / "1.png").unlink()
+    (d / "1.png").mkdir()
+    with pytest.raises(ValueError, match=re.escape(str(d / "1.png")) + r": not an image file \(a directory\)"):
+        load_map(d)
+    d = fresh("dangling")
+    (d / "2.png").unlink()
+    (d / "2.png").symlink_to(d / "gone.png")
+    with pytest.raises(ValueError, match=r"2.png: not an image file \(a broken link\)"):
+        load_map(d)
+    d = fresh("text")
+    (d / "0.txt").write_text("not an image")
+    (d / "0.png").unlink()
+    (d / "0.png").symlink_to(d / "0.txt")
+    with pytest.raises(ValueError, match="0.png: not a readable image"):
+        load_map(d)
+    d, outside = fresh("outside"), fresh("other")
+    (d / "2.png").unlink()
+    (d / "2.png").symlink_to(outside / "2.png")
+    with pytest.raises(ValueError, match="2.png: a link out of the map directory"):
+        load_map(d)
+    d = fresh("inside")
+    (d / "2.png").unlink()
+    (d / "2.png").symlink_to(d / "1.png")  # a link within the map is a node like any other
+    assert len(load_map(d)) == 3
+
+
+def test_the_registry_and_its_entries_are_refused_naming_the_file_and_field(tmp_path, monkeypatch):
+    from nomad_jax.data import registry
+
+    bad = tmp_path / "datasets.json"
+    bad.write_text("{not json")
+    with pytest.raises(ValueError, match=f"the dataset registry {bad} is not a JSON object"):
+        registry.load_registry(bad)
+    bad.write_text(json.dumps({"x": ["a list"]}))
+    with pytest.raises(ValueError, match="entry 'x' must be an object"):
+        registry.load_registry(bad)
+    with pytest.raises(ValueError, match="metric_waypoint_spacing must be a finite number of metres > 0, got 'fast'"):
+        registry.DatasetSpec("x", str(tmp_path), metric_waypoint_spacing="fast")
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root writes anywhere")
+def test_a_read_only_workdir_is_refused_before_work(tmp_path):
+    import subprocess
+    import sys
+
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o500)
+    r = subprocess.run([sys.executable, "-m", "nomad_jax.train", "--config", "tiny", "--workdir", str(ro / "run")],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and f"--workdir {ro / 'run'} cannot be written: {ro} is not a writable directory" in r.stderr
+
+
+def test_check_writable_names_what_cannot_be_written(tmp_path):
+    from nomad_jax.paths import check_writable
+
+    f = tmp_path / "file"
+    f.write_text("x")
+    with pytest.raises(ValueError, match=f"--workdir {f / 'run'} cannot be written: {f} is not a writable directory"):
+        check_writable(f / "run", "--workdir")
+    check_writable(tmp_path / "new" / "deeper", "--workdir")  # created later: its ancestor is writable

@@ -65,7 +65,10 @@ def read_trajectory(traj_dir: str | Path, verify_frames: bool = True) -> dict:
         raise TrajectoryError(f"unreadable traj_data.pkl ({type(e).__name__}: {e})") from e
     if not isinstance(data, dict) or "position" not in data or "yaw" not in data:
         raise TrajectoryError("traj_data.pkl lacks 'position' or 'yaw'")
-    pos, yaw = np.asarray(data["position"], np.float64), np.asarray(data["yaw"], np.float64)
+    try:
+        pos, yaw = np.asarray(data["position"], np.float64), np.asarray(data["yaw"], np.float64)
+    except (TypeError, ValueError) as e:  # ragged rows, strings
+        raise TrajectoryError(f"position / yaw are not numeric arrays ({e})") from None
     if yaw.ndim == 2 and yaw.shape[1] == 1:
         yaw = yaw[:, 0]
     if pos.ndim != 2 or pos.shape[1] < 2 or yaw.ndim != 1 or len(yaw) != len(pos):

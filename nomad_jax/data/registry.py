@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 from pathlib import Path
 
@@ -27,6 +28,14 @@ class DatasetSpec:
     yaw_key: str = "observation/yaw"
     splits: tuple[tuple[str, str], ...] = (("train", "train"), ("test", "test"))
 
+    def __post_init__(self):
+        v = self.metric_waypoint_spacing
+        if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0):
+            raise ValueError(f"dataset {self.name!r}: metric_waypoint_spacing must be a finite number of metres > 0, "
+                             f"got {v!r} (its registry entry in {REGISTRY_FILE} or its {CONVERSION_FILE})")
+        if not (isinstance(self.end_slack, int) and not isinstance(self.end_slack, bool) and self.end_slack >= 0):
+            raise ValueError(f"dataset {self.name!r}: end_slack must be an integer >= 0, got {self.end_slack!r}")
+
     def split(self, name: str) -> str:
         """The TFDS split expression for 'train' / 'test' (or any expression passed through)."""
         return dict(self.splits).get(name, name)
@@ -35,9 +44,16 @@ class DatasetSpec:
 def load_registry(path: Path = REGISTRY_FILE) -> dict[str, dict]:
     """Entries by name; a relative `path` is relative to the registry file, not to the current directory."""
     out = {}
-    for k, v in json.loads(Path(path).read_text()).items():
+    try:
+        entries = json.loads(Path(path).read_text())
+        assert isinstance(entries, dict)
+    except (ValueError, AssertionError) as e:
+        raise ValueError(f"the dataset registry {path} is not a JSON object of entries ({e or 'not an object'})") from None
+    for k, v in entries.items():
         if k.startswith("_"):
             continue
+        if not isinstance(v, dict) or not isinstance(v.get("path", ""), str):
+            raise ValueError(f"the dataset registry {path}: entry {k!r} must be an object with a string path")
         p = v.get("path")
         if p and "://" not in p and not Path(p).is_absolute():
             v = {**v, "path": str((Path(path).resolve().parent / p).resolve())}

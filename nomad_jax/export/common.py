@@ -5,6 +5,7 @@ only once the check passed, so a failed export leaves nothing that looks usable)
 from __future__ import annotations
 
 import dataclasses
+import shutil
 import time
 from pathlib import Path
 
@@ -107,10 +108,16 @@ def export_model(checkpoint: str | Path, out: str | Path, fmt: str = "onnx", *, 
         from nomad_jax.export import to_stablehlo as writer
     else:
         raise ValueError(f"unknown export format {fmt!r}; choose onnx or stablehlo")
-    files, got, extra = writer.write(stage, config, variables, specs, num_inference_steps, inputs, log)
+    try:
+        files, got, extra = writer.write(stage, config, variables, specs, num_inference_steps, inputs, log)
+    except OSError as e:  # a full or failing disk: nothing half-written is left, nothing at OUT is touched
+        shutil.rmtree(stage, ignore_errors=True)
+        raise ValueError(f"--out {out}: writing the export failed ({e.strerror or e}: {e.filename or stage}); "
+                         f"nothing was written to {out}") from None
     errors = max_errors(got, want)
     meta = {"format": EXPORT_FORMAT, "model": config.to_dict(), "normalization": norm.to_dict(),
-            "deployment": read_deployment(checkpoint).to_dict(), "num_steps": specs.num_steps, "num_inference_steps": num_inference_steps,
+            "deployment": read_deployment(checkpoint).to_dict(), "num_steps": specs.num_steps,
+            "num_inference_steps": num_inference_steps,
             "num_samples": num_samples, "graphs": {fmt: files}, "source": str(absolute(checkpoint)),
             "check": {"max_abs_error": errors, "tolerance": tolerance, "passed": max(errors.values()) <= tolerance},
             "export_s": round(time.perf_counter() - t, 1), "nomad_jax": __version__, "jax": jax.__version__, **extra}

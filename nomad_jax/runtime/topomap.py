@@ -20,16 +20,36 @@ import numpy as np
 
 def load_map(directory: str | Path) -> list[np.ndarray]:
     """A topological map directory: 0.png ... N-1.png (or .jpg), node order by the number, goal last.
-    Written by `python -m nomad_jax.data.topomap` from a recorded episode, or by hand from images."""
-    from PIL import Image
+    Written by `python -m nomad_jax.data.topomap` from a recorded episode, or by hand from images.
 
-    files = [p for p in Path(directory).iterdir() if p.suffix.lower() in (".png", ".jpg", ".jpeg")]
+    Every node must be a readable image file inside the directory: a symbolic link is followed only to a
+    file within it (a map is copied to a robot as one directory), and a broken, truncated or non-image
+    node is refused naming it."""
+    from PIL import Image, UnidentifiedImageError
+
+    root = Path(directory)
+    if not root.is_dir():
+        raise ValueError(f"{directory}: a topological map is a directory of images 0.png ... N-1.png")
+    files = [p for p in root.iterdir() if p.suffix.lower() in (".png", ".jpg", ".jpeg")]
     if not files or not all(p.stem.isdigit() for p in files):
         raise ValueError(f"{directory}: a topological map is images named 0.png ... N-1.png")
     files.sort(key=lambda p: int(p.stem))
     if [int(p.stem) for p in files] != list(range(len(files))):
         raise ValueError(f"{directory}: node numbers must run 0 ... {len(files) - 1} without gaps")
-    return [np.asarray(Image.open(p).convert("RGB")) for p in files]
+    inside = root.resolve()
+    images = []
+    for p in files:
+        target = p.resolve()
+        if p.is_symlink() and inside not in target.parents:
+            raise ValueError(f"{p}: a link out of the map directory (to {target}); copy the image in instead")
+        if not target.is_file():
+            raise ValueError(f"{p}: not an image file ({'a broken link' if p.is_symlink() else 'a directory'})")
+        try:
+            with Image.open(p) as im:
+                images.append(np.asarray(im.convert("RGB")))
+        except (UnidentifiedImageError, OSError, SyntaxError) as e:
+            raise ValueError(f"{p}: not a readable image ({type(e).__name__}: {e})") from None
+    return images
 
 
 def window(closest: int, radius: int, goal: int) -> tuple[int, int]:

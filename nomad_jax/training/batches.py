@@ -13,6 +13,7 @@ from typing import Iterable, Iterator
 import jax
 import numpy as np
 
+from nomad_jax.paths import check_writable
 from nomad_jax.training.config import TrainConfig
 from nomad_jax.training.processes import process_barrier
 
@@ -104,6 +105,7 @@ def ensure_default_data(cfg: TrainConfig) -> None:
         if (path / "dataset_info.json").is_file():
             check_camera(name, path)
             continue
+        check_writable(path, f"the simulator dataset {name!r}, generated on first use at")
         if jax.process_index() == 0:
             from nomad_jax.sim.collect import collect, held_out_episodes
 
