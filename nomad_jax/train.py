@@ -136,13 +136,13 @@ def main(argv=None) -> int:
     init_distributed(args.coordinator_address, args.num_processes, args.process_id)
     lock = RunLock(workdir) if jax.process_index() == 0 else None  # the coordinator's, on a shared workdir
     try:
-        if lock is not None:
-            lock.acquire()
         ensure_default_data(cfg)
         cfg = with_dataset_action_stats(cfg)
         from nomad_jax.data.pipeline import check_datasets
 
         check_datasets(cfg.data, ("train", "test"), cfg.model)  # the test split is needed at the first evaluation
+        if lock is not None:  # after the read-only checks: a start refused there leaves no workdir behind
+            lock.acquire()
         last = run_recipe(cfg, workdir, args.resume, args.wandb)
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)

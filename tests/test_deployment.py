@@ -92,11 +92,12 @@ def test_a_model_without_a_recorded_deployment_is_driven_with_the_references(tin
     meta["deployment"]["radius"] = 0
     (d / "model.json").write_text(json.dumps(meta))
     digests.record(d)  # a writer's mistake, not a damaged file
-    with pytest.raises(ValueError, match="model.json: deployment.radius must be an integer >= 1"):
+    with pytest.raises(ValueError, match="model.json: deployment: deployment.radius must be an integer >= 1"):
         read_deployment(d)
-    del meta["deployment"]
+    del meta["deployment"]  # as a model directory written before deployments were recorded
+    meta["format"] = "nomad_jax.model/1"
     (d / "model.json").write_text(json.dumps(meta))
-    digests.record(d)
+    (d / "digests.json").unlink()
     assert read_deployment(d) == DEPLOYMENTS["reference"]
     assert "records no deployment (model.json): it is driven with the reference's" in caplog.text
 

@@ -138,8 +138,8 @@ def test_converted_reference_checkpoint_exports(reference_model, tmp_path):
 def test_stablehlo_round_trip_and_failed_check_leaves_no_export(tiny_dir, tmp_path):
     meta = export_model(tiny_dir, tmp_path / "shlo", "stablehlo", num_inference_steps=2, log=lambda m: None)
     assert max(meta["check"]["max_abs_error"].values()) <= TOL
-    assert sorted(p.name for p in (tmp_path / "shlo").iterdir()) == ["encoder.stablehlo", "export.json",
-                                                                      "sampler.stablehlo"]
+    assert sorted(p.name for p in (tmp_path / "shlo").iterdir()) == ["digests.json", "encoder.stablehlo",
+                                                                      "export.json", "sampler.stablehlo"]
     frames = [np.random.default_rng(i).integers(0, 256, (40, 50, 3), np.uint8) for i in range(4)]
     outs = []
     for p in (Policy.from_checkpoint(tmp_path / "shlo", num_samples=3),

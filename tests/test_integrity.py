@@ -202,6 +202,7 @@ def test_a_dataset_with_nothing_to_train_on_is_refused_within_seconds(tmp_path):
 def test_a_second_writer_is_refused_naming_the_holder_and_a_stale_lock_is_taken_over(tmp_path, caplog):
     from nomad_jax.training.run_lock import LOCK_FILE, RunLock, WorkdirInUse
 
+    (tmp_path / "w").mkdir()
     first = RunLock(tmp_path / "w", beat_s=0.05).acquire()
     second = RunLock(tmp_path / "w")
     second.me = {**second.me, "pid": dead_pid()}  # another process of this host
@@ -236,7 +237,8 @@ def test_two_train_processes_on_one_workdir_the_second_is_refused_and_the_first_
         holder.release()
     assert r.returncode == 2 and r.stderr.strip().splitlines()[-1].startswith(
         f"error: --workdir {tmp_path / 'w'} is in use by pid {os.getpid()}")
-    assert sorted(p.name for p in (tmp_path / "w").iterdir()) == []  # nothing written by the second
+    assert not (tmp_path / "w").exists()  # the second wrote nothing; the holder removed the workdir it made
+    RunLock(tmp_path / "w").acquire().release()
     assert not (tmp_path / "w" / LOCK_FILE).exists()
 
 

@@ -71,7 +71,9 @@ class RunLock:
 
     def acquire(self) -> "RunLock":
         """Takes the lock, or raises `WorkdirInUse` naming the live holder."""
-        as_path(self.workdir).mkdir(parents=True, exist_ok=True)
+        root = as_path(self.workdir)
+        self.created = not root.exists()  # a start that fails leaves no workdir it made
+        root.mkdir(parents=True, exist_ok=True)
         h = self.holder()
         if h is not None and not (h.get("host"), h.get("pid")) == (self.me["host"], self.me["pid"]):
             if not self.stale(h):
@@ -102,6 +104,9 @@ class RunLock:
         h = self.holder()
         if h and (h.get("host"), h.get("pid")) == (self.me["host"], self.me["pid"]):
             self.path.unlink()
+            root = as_path(self.workdir)
+            if getattr(self, "created", False) and not is_remote(root) and not any(root.iterdir()):
+                root.rmdir()
 
     def __enter__(self) -> "RunLock":
         return self.acquire()
