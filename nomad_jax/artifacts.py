@@ -37,7 +37,7 @@ import numpy as np
 
 from nomad_jax.config import ModelConfig, Normalization
 from nomad_jax.deployment import DEPLOYMENTS, DeploymentConfig
-from nomad_jax.digests import record, verify
+from nomad_jax.digests import record, unseal, verify
 from nomad_jax.paths import absolute, as_path, is_remote
 
 MODEL_FORMAT = "nomad_jax.model/2"
@@ -295,7 +295,8 @@ def restore_numpy(workdir: str | Path, step: int | None = None, state: bool = Tr
     mgr = ocp.CheckpointManager(where, item_names=CHECKPOINT_ITEMS)
 
     def restore(s):
-        meta = mgr.restore(s, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+        meta = unseal(mgr.restore(s, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"],
+                      f"step {s} in {where}")
         if not state:
             return None, meta
         items = mgr.item_metadata(s)["state"]

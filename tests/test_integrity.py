@@ -320,3 +320,23 @@ def test_check_writable_names_what_cannot_be_written(tmp_path):
     with pytest.raises(ValueError, match=f"--workdir {f / 'run'} cannot be written: {f} is not a writable directory"):
         check_writable(f / "run", "--workdir")
     check_writable(tmp_path / "new" / "deeper", "--workdir")  # created later: its ancestor is writable
+
+
+def test_a_checkpoint_meta_changed_after_it_was_written_is_refused_and_an_earlier_step_used(tiny_run, tmp_path, caplog):
+    """A run's JSON meta carries the SHA-256 of its own content: a changed value that still parses (the
+    units of the outputs, say) makes that step unreadable, named in a warning, and the previous one loads."""
+    import shutil
+
+    from nomad_jax.artifacts import restore_numpy, saved_steps
+
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run, run)
+    newest = saved_steps(run)[-1]
+    meta_file = next((run / "checkpoints" / str(newest) / "meta").glob("*"))
+    meta = json.loads(meta_file.read_text())
+    assert "sha256" in meta
+    meta["normalization"]["metric_waypoint_spacing"] *= 2
+    meta_file.write_text(json.dumps(meta))
+    _, got = restore_numpy(run, state=False)
+    assert f"step {newest}" in caplog.text and "damaged or changed since it was written" in caplog.text
+    assert got["normalization"]["metric_waypoint_spacing"] != meta["normalization"]["metric_waypoint_spacing"]

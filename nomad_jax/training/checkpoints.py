@@ -8,6 +8,7 @@ from pathlib import Path
 import orbax.checkpoint as ocp
 
 from nomad_jax.artifacts import CHECKPOINT_ITEMS, checkpoint_dir, restore_readable
+from nomad_jax.digests import seal, unseal
 
 
 class Checkpointer:
@@ -25,7 +26,7 @@ class Checkpointer:
 
     def save(self, step: int, state, meta: dict, force: bool = False) -> bool:
         return self.manager.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state),
-                                                               meta=ocp.args.JsonSave(meta)), force=force)
+                                                               meta=ocp.args.JsonSave(seal(meta))), force=force)
 
     def restore(self, abstract_state, step: int | None = None):
         """(step, state, meta): the newest readable checkpoint (or `step`) on the shardings of
@@ -33,7 +34,7 @@ class Checkpointer:
         def restore(s):
             out = self.manager.restore(s, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract_state),
                                                                   meta=ocp.args.JsonRestore()))
-            return out["state"], out["meta"]
+            return out["state"], unseal(out["meta"], f"step {s} in {self.dir}")
 
         s, (state, meta) = restore_readable(self.manager, restore, self.dir, step)
         return s, state, meta
