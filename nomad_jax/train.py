@@ -20,7 +20,7 @@ import jax
 from nomad_jax.cli import parse_overrides
 from nomad_jax.paths import absolute, check_writable
 from nomad_jax.training.batches import ensure_default_data, with_dataset_action_stats
-from nomad_jax.training.config import PRESETS, TrainConfig, apply_overrides, get_train_config
+from nomad_jax.training.config import PRESET_FLAGS, PRESETS, TrainConfig, apply_overrides, get_train_config
 from nomad_jax.training.processes import init_distributed
 from nomad_jax.training.recipe import final_steps, run_recipe
 from nomad_jax.training.run_lock import LOCK_FILE, RunLock
@@ -49,6 +49,9 @@ def parse_args(argv=None):
 
 
 def build_config(args) -> TrainConfig:
+    missing = [f for f in PRESET_FLAGS.get(args.config, ()) if not getattr(args, f[2:].replace("-", "_"))]
+    if missing:
+        raise ValueError(f"--config {args.config} needs {' and '.join(missing)} (docs/data.md, your robot)")
     over = parse_overrides(args.overrides)
     if args.steps is not None:
         over["steps"] = args.steps
@@ -121,6 +124,7 @@ def main(argv=None) -> int:
     try:  # everything a user can get wrong is refused here, in one line, before anything is written
         workdir = absolute(args.workdir, "--workdir")
         cfg = build_config(args)
+        cfg.check_schedule()
         check_workdir(workdir, args.resume)
         check_writable(workdir, "--workdir")
         if args.resume:

@@ -32,9 +32,32 @@ def test_ema_schedule_matches_reference():
 
 
 def test_lr_schedule_per_step():
+    """Update k = step + 1 of 100: warmup to the peak at update 10, cosine after; no update at a rate of 0."""
     cfg = get_train_config("tiny", steps=100, warmup_steps=10, lr=1e-3)
     s = lr_schedule(cfg)
-    assert float(s(0)) == 0 and abs(float(s(10)) - 1e-3) < 1e-9 and float(s(100)) < 1e-9
+    rates = [s(step) for step in range(100)]
+    assert rates[0] == pytest.approx(1e-4) and rates[9] == pytest.approx(1e-3) and 0 < rates[-1] < 1e-6
+    assert all(r > 0 for r in rates) and max(rates) == pytest.approx(1e-3)
+    none = lr_schedule(get_train_config("tiny", steps=4, warmup_steps=0, lr=1e-3))
+    assert none(0) == pytest.approx(1e-3) and all(none(k) > 0 for k in range(4))  # no warmup: the peak at once
+
+
+def test_a_schedule_that_never_reaches_its_rate_is_refused_and_the_finetune_preset_scales_its_warmup():
+    with pytest.raises(ValueError, match=r"warmup_steps=1000 is not below steps=4: the learning rate would never "
+                                         r"reach lr=0.0001 \(at most 4e-07\)"):
+        get_train_config("nomad", steps=4).check_schedule()
+    ft = get_train_config("finetune", steps=4)
+    ft.check_schedule()
+    assert ft.warmup == 0 and ft.lr == 1e-5 and get_train_config("finetune").warmup == 100
+    assert all(lr_schedule(ft)(k) > 0 for k in range(4)) and ft.model == get_train_config("nomad").model
+
+
+def test_the_finetune_preset_needs_its_weights_and_data(capsys):
+    from nomad_jax.train import main
+
+    assert main(["--config", "finetune", "--workdir", "/tmp/never-written"]) == 2
+    assert capsys.readouterr().err.strip() == ("error: --config finetune needs --init-from and --data "
+                                               "(docs/data.md, your robot)")
 
 
 def test_distance_bias_init_starts_the_head_at_the_mean_label():

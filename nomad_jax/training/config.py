@@ -53,6 +53,8 @@ class TrainConfig:
     steps: int = 100_000
     lr: float = 1e-4
     warmup_steps: int = 1000
+    # The warmup as a fraction of `steps` instead (None: `warmup_steps`), so it scales with the run.
+    warmup_fraction: float | None = None
     weight_decay: float = 0.01
     clip_norm: float | None = None  # global-norm clipping; the reference clips nothing
     ema_power: float = 0.75
@@ -110,6 +112,8 @@ class TrainConfig:
             bad.append(f"goal_mask_prob={self.goal_mask_prob!r} (must be in [0, 1])")
         if not 0 <= self.alpha <= 1:
             bad.append(f"alpha={self.alpha!r} (must be in [0, 1])")
+        if self.warmup_fraction is not None and not 0 <= self.warmup_fraction < 1:
+            bad.append(f"warmup_fraction={self.warmup_fraction!r} (must be in [0, 1))")
         if self.warmup_steps < 0 or self.seed < 0:
             bad.append(f"warmup_steps={self.warmup_steps}, seed={self.seed} (must be >= 0)")
         if self.distance_reduction not in ("per_sample", "reference"):
@@ -124,6 +128,19 @@ class TrainConfig:
             bad.append("data.datasets is empty")
         if bad:
             raise ValueError("invalid training config: " + "; ".join(bad))
+
+    @property
+    def warmup(self) -> int:
+        """Warmup updates of the schedule: `warmup_fraction` of the steps, else `warmup_steps`."""
+        return self.warmup_steps if self.warmup_fraction is None else int(self.warmup_fraction * self.steps)
+
+    def check_schedule(self) -> None:
+        """Refuses a schedule whose warmup is not below its steps: its rate would never reach `lr` (a
+        short fine-tune of a preset with a long warmup trains at nearly 0 otherwise)."""
+        if self.warmup >= self.steps:
+            raise ValueError(f"warmup_steps={self.warmup} is not below steps={self.steps}: the learning rate would "
+                             f"never reach lr={self.lr:g} (at most {self.lr * self.steps / self.warmup:.2g}); pass "
+                             "warmup_steps=N below the steps, or use --config finetune (docs/training.md)")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -164,9 +181,19 @@ _SIM_ALPHA = 1e-3
 # 1000 generated episodes driven by an expert that arcs round corners instead of turning in place.
 _SIM_ARCS_DATA = DataConfig(datasets=("minisim_arcs",), shuffle_buffer=20000)
 
+REQUIRED = "<--data DATASET>"  # a preset field the command line must give
+PRESET_FLAGS = {"finetune": ("--init-from", "--data")}  # what a preset cannot run without
+
 PRESETS: dict[str, TrainConfig] = {
     # The reference recipe at batch 256 (per-step warmup + cosine; see docs/training.md).
     "nomad": TrainConfig(data=DataConfig(datasets=("recon", "go_stanford", "cory_hall", "tartan_drive", "sacson"))),
+    # Fine-tuning released or trained weights on your robot's data (docs/data.md): `--init-from` the weights
+    # and `--data` the dataset are required. A tenth of the reference's rate keeps the pretrained features;
+    # the warmup is 5 % of whatever the steps are, so a short run trains at its rate too. The model (and
+    # with it the action statistics) is the initial weights'; the labels are in the new data's units
+    # (metres per unit measured from its poses), which the checkpoint records.
+    "finetune": TrainConfig(data=DataConfig(datasets=(REQUIRED,)), batch_size=64, steps=2000, lr=1e-5,
+                            warmup_fraction=0.05, log_every=25, eval_every=500, checkpoint_every=500),
     # The README's main job: the `sim` recipe's model and training on the bundled simulator data, for a few
     # minutes on a laptop CPU.
     "demo": TrainConfig(model=_small_model(**_SIM_CPU_MODEL), data=DataConfig(datasets=("minisim",)),

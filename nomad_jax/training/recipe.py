@@ -50,7 +50,7 @@ def stages(cfg: TrainConfig, workdir: str | Path) -> list[Stage]:
         weights = tuple(d.expert_weight * w / sum(own) for w in own) + ((1 - d.expert_weight) / r,) * r
         run = workdir if r == d.rounds else workdir / f"dagger{r}" / "run"
         out.append(Stage(f"dagger{r}", dataclasses.replace(
-            base, init_from=str(prev), steps=d.steps, lr=d.lr, warmup_steps=d.warmup_steps, sim_eval_every=0,
+            base, init_from=str(prev), steps=d.steps, lr=d.lr, warmup_steps=d.warmup_steps, warmup_fraction=None, sim_eval_every=0,
             data=dataclasses.replace(cfg.data, datasets=expert + tuple(branches), weights=weights)), run, data))
         prev = run
     return out

@@ -7,6 +7,7 @@ constant inside it: runs that differ only in `steps`, `warmup_steps` or `lr` sha
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Any
 
 import flax.struct
@@ -29,14 +30,24 @@ class TrainState:
     rng: jax.Array  # uint32 key data (a raw array, so orbax stores it like any other leaf)
 
 
-def lr_schedule(cfg: TrainConfig) -> optax.Schedule:
-    """Linear warmup from 0 over `warmup_steps`, then cosine decay to 0 at `steps`, per optimizer step.
+def lr_schedule(cfg: TrainConfig):
+    """step (0-based) -> the learning rate of that optimizer update, k = step + 1 of `steps`: a linear
+    warmup to `lr` over the first `cfg.warmup` updates (lr * k / warmup), then a cosine decay from `lr`
+    that would reach 0 one update after the last. No update runs at a rate of 0, the first and the last
+    included.
 
     (The reference steps a per-epoch schedule twice per epoch: one full cosine down-and-up in 100
     epochs. We run the schedule it intended; docs/training.md.)
     """
-    warmup = max(cfg.warmup_steps, 1)
-    return optax.warmup_cosine_decay_schedule(0.0, cfg.lr, warmup, max(cfg.steps, warmup + 1), 0.0)
+    warmup, total, peak = cfg.warmup, cfg.steps, cfg.lr
+
+    def rate(step):
+        k = step + 1
+        if k <= warmup:
+            return peak * k / warmup
+        return peak * 0.5 * (1.0 + math.cos(math.pi * min((k - warmup - 1) / max(total - warmup, 1), 1.0)))
+
+    return rate
 
 
 def make_optimizer(cfg: TrainConfig) -> optax.GradientTransformation:
