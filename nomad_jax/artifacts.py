@@ -30,6 +30,7 @@ import gc
 import json
 import logging
 import os
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -210,6 +211,15 @@ def read_deployment(directory: str | Path) -> DeploymentConfig:
         raise ValueError(f"{directory}: {where}: {e}") from None
 
 
+def load_normalization(directory: str | Path) -> Normalization:
+    """The normalisation a model directory, run directory (latest checkpoint) or export records."""
+    if is_export(directory):
+        return Normalization.from_dict(read_export(directory, allow_failed_check=True)["normalization"])
+    if not is_model_dir(directory) and is_run_dir(directory):
+        return Normalization.from_dict(restore_numpy(directory, state=False)[1]["normalization"])
+    return read_model_json(directory)[1]
+
+
 def check_params(config: ModelConfig, params: dict, where: str | Path) -> None:
     """Refuses parameters whose names or shapes differ from what `config` builds, or that are not finite."""
     import jax
@@ -286,24 +296,34 @@ def restore_readable(manager, restore, where: Path, step: int | None = None):
     raise ValueError(f"no readable checkpoint in {where}: " + "; ".join(errors))
 
 
+def checkpoint_handlers() -> dict:
+    """The handler of each item of a run's checkpoints (`CHECKPOINT_ITEMS`), given to every orbax manager so
+    it reads what it is asked for without warning about the item it is not."""
+    import orbax.checkpoint as ocp
+
+    return {"state": ocp.PyTreeCheckpointHandler(), "meta": ocp.JsonCheckpointHandler()}
+
+
 def restore_numpy(workdir: str | Path, step: int | None = None, state: bool = True) -> tuple[dict | None, dict]:
     """(state tree as NumPy, meta) of a run's checkpoint (the newest readable one unless `step`)."""
     import jax
     import orbax.checkpoint as ocp
 
     where = checkpoint_dir(workdir)
-    mgr = ocp.CheckpointManager(where, item_names=CHECKPOINT_ITEMS)
+    mgr = ocp.CheckpointManager(where, item_handlers=checkpoint_handlers())  # handlers known: no orbax warning
 
     def restore(s):
-        meta = unseal(mgr.restore(s, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"],
-                      f"step {s} in {where}")
         if not state:
-            return None, meta
+            meta = mgr.restore(s, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+            return None, unseal(meta, f"step {s} in {where}")
         items = mgr.item_metadata(s)["state"]
         target = jax.tree.map(lambda m: ocp.ArrayRestoreArgs(restore_type=np.ndarray) if hasattr(m, "shape")
                               else None, items)
-        tree = mgr.restore(s, args=ocp.args.Composite(state=ocp.args.PyTreeRestore(restore_args=target)))
-        return tree["state"], meta
+        with warnings.catch_warnings():  # host NumPy arrays have no sharding to restore onto: nothing to say
+            warnings.filterwarnings("ignore", message="Sharding info not provided when restoring")
+            tree = mgr.restore(s, args=ocp.args.Composite(state=ocp.args.PyTreeRestore(restore_args=target),
+                                                          meta=ocp.args.JsonRestore()))  # both items: one read
+        return tree["state"], unseal(tree["meta"], f"step {s} in {where}")
 
     try:
         return restore_readable(mgr, restore, where, step)[1]

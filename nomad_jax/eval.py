@@ -162,7 +162,9 @@ def main(argv=None) -> int:
 
         check_datasets(cfg.data, (args.split,), cfg.model)
     except (FileNotFoundError, ValueError) as e:
-        print(f"error: --split {args.split} / --data: {e}", file=sys.stderr)
+        where = "--data" if args.data else f"the datasets {list(cfg.data.datasets)} of {source}"
+        hint = "" if args.data else "; pass --data with the dataset's absolute path (or registry name)"
+        print(f"error: --split {args.split} of {where}: {e}{hint}", file=sys.stderr)
         return 2
     try:  # results may be rewritten in place, but never into what is evaluated
         from nomad_jax.artifacts import check_output

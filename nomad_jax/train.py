@@ -12,6 +12,7 @@ WORKDIR/dagger<r>/, the finished policy in WORKDIR). This module only parses, ch
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 
@@ -61,7 +62,20 @@ def build_config(args) -> TrainConfig:
         over["init_from"] = args.init_from
     if args.fsdp is not None:
         over["fsdp"] = args.fsdp
-    return apply_overrides(get_train_config(args.config), over)
+    cfg = apply_overrides(get_train_config(args.config), over)
+    # recorded as registry names or absolute paths, so the run reads the same from any directory
+    data = tuple(portable(d, "--data") for d in cfg.data.datasets)
+    init = None if cfg.init_from is None else str(absolute(cfg.init_from, "--init-from"))
+    stats = None if cfg.action_stats_from is None else portable(cfg.action_stats_from, "action_stats_from")
+    return dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, datasets=data), init_from=init,
+                               action_stats_from=stats)
+
+
+def portable(dataset: str, flag: str) -> str:
+    """A dataset as a run records it: a registry name as it is, a directory as its absolute path."""
+    from nomad_jax.data.registry import load_registry
+
+    return dataset if dataset in load_registry() or "://" in dataset else str(absolute(dataset, flag))
 
 
 def check_workdir(workdir, resume: bool) -> None:

@@ -142,7 +142,20 @@ def convert_bags(bags: list[str | Path], output_dir: str | Path, *, dataset_name
     if not spacing > 0:
         raise ValueError(f"the robot did not move in {', '.join(str(b) for b in plans)}: no spacing to measure")
     report["metric_waypoint_spacing"] = spacing
+    report.update(frame_spacing(names, report["warnings"]))
     splits = split_trajectories(sorted(names), split_seed, train_fraction)
+    if len(names) == 1 and train_fraction < 1:  # one drive: its end becomes the test split
+        (name, (bag, seg)), = names.items()
+        k = int(round(train_fraction * len(seg.stamps)))
+        if len(seg.stamps) - k >= MIN_FRAMES_FOR_A_SAMPLE and k >= MIN_FRAMES_FOR_A_SAMPLE:
+            names = {name: (bag, seg.part(0, k)), f"{name}_end": (bag, seg.part(k, len(seg.stamps)))}
+            splits = {"train": [name], "test": [f"{name}_end"]}
+            report["warnings"]["split"] = (f"one trajectory ({len(seg.stamps)} frames): split by time, its first "
+                                           f"{k} frames the train split, the last {len(seg.stamps) - k} the test split")
+    for s in ("train", "test"):
+        if not splits.get(s):
+            report["warnings"][f"split:{s}"] = (f"no trajectory in the {s} split (--train-fraction {train_fraction}, "
+                                                f"{len(names)} trajectories): training needs both")
     splits = {s: m for s, m in splits.items() if m}
     report["splits"], ids = splits, {n: i for i, n in enumerate(sorted(names))}
     bar = tqdm(total=len(names), desc=f"writing {dataset_name}", unit="traj", disable=not progress)
@@ -168,6 +181,24 @@ def convert_bags(bags: list[str | Path], output_dir: str | Path, *, dataset_name
     return report
 
 
+def frame_spacing(names: dict, warnings: dict) -> dict:
+    """The kept frames' spacing in time over every trajectory (mean, spread) and the rates; a warning where
+    it is uneven by more than 10 % (a rate that does not divide the camera's)."""
+    gaps = np.concatenate([np.diff(seg.stamps) / 1e9 for _, seg in names.values()])
+    cams = sorted({round(seg.camera_hz, 2) for _, seg in names.values()})
+    rates = sorted({round(seg.rate_hz, 3) for _, seg in names.values()})
+    out = {"frame_period_s": float(np.mean(gaps)), "frame_period_spread_s": [float(gaps.min()), float(gaps.max())],
+           "camera_hz": cams, "rate_hz": rates}
+    if gaps.max() > 1.1 * gaps.mean() or gaps.min() < 0.9 * gaps.mean():
+        from nomad_jax.data.rosbag import auto_rate
+
+        warnings["frame_spacing"] = (f"kept frames are {gaps.min():.3f} ... {gaps.max():.3f} s apart (mean "
+                                     f"{gaps.mean():.3f} s) at {rates} Hz from a {cams} Hz camera; a rate that "
+                                     f"divides the camera's spaces them evenly (the default: "
+                                     f"{', '.join(f'{auto_rate(c):.3f}' for c in cams)} Hz)")
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m nomad_jax.data.convert", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -188,7 +219,8 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--image-topic", action="append", help="instead of --robot (repeat for alternatives)")
     r.add_argument("--odom-topic", action="append", help="instead of --robot (repeat for alternatives)")
     r.add_argument("--angle-offset", type=float, default=0.0, help="radians added to the odometry yaw")
-    r.add_argument("--rate", type=float, default=4.0, help="frames per second kept (default 4)")
+    r.add_argument("--rate", type=float, help="frames per second kept (default: the camera's rate divided by the "
+                   "whole number nearest to 4 Hz, so the kept frames are evenly spaced)")
     r.add_argument("--max-gap", type=float, default=1.0, help="s between frames that cuts a trajectory")
     r.add_argument("--split-seed", type=int, default=0)
     r.add_argument("--train-fraction", type=float, default=0.8)

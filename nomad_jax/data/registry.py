@@ -22,6 +22,7 @@ class DatasetSpec:
     path: str
     metric_waypoint_spacing: float
     end_slack: int = 0
+    frame_period_s: float = 0.25  # seconds between consecutive frames (4 Hz data; a converter measures it)
     format: str = "rlds"
     image_key: str = "observation/image"
     position_key: str = "observation/position"
@@ -33,6 +34,9 @@ class DatasetSpec:
         if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0):
             raise ValueError(f"dataset {self.name!r}: metric_waypoint_spacing must be a finite number of metres > 0, "
                              f"got {v!r} (its registry entry in {REGISTRY_FILE} or its {CONVERSION_FILE})")
+        p = self.frame_period_s
+        if not (isinstance(p, (int, float)) and not isinstance(p, bool) and math.isfinite(p) and p > 0):
+            raise ValueError(f"dataset {self.name!r}: frame_period_s must be a finite number of seconds > 0, got {p!r}")
         if not (isinstance(self.end_slack, int) and not isinstance(self.end_slack, bool) and self.end_slack >= 0):
             raise ValueError(f"dataset {self.name!r}: end_slack must be an integer >= 0, got {self.end_slack!r}")
 
@@ -132,4 +136,5 @@ def _with_conversion_meta(path: str, entry: dict, name: str) -> dict:
         return entry
     meta = json.loads(conv.read_text())
     return {**entry, "metric_waypoint_spacing": meta["metric_waypoint_spacing"],
-            "end_slack": meta.get("end_slack", entry.get("end_slack", 0))}
+            "end_slack": meta.get("end_slack", entry.get("end_slack", 0)),
+            **({"frame_period_s": meta["frame_period_s"]} if "frame_period_s" in meta else {})}

@@ -5,8 +5,11 @@ messages, picks one image per 1/rate s (by the bag's receive time), pairs it wit
 message and cuts the result into trajectories (`Segment`s). `segment_frames` then reads the chosen images
 and decodes them. What is kept (docs/data.md):
 
-- frame times: the first image at or after each tick of a 1/rate grid (a gap in the image stream skips
-  ticks rather than repeating a frame);
+- rate: by default the camera's rate divided by the whole number that brings it nearest to 4 Hz (a 10 Hz
+  camera: every 3rd frame, 3.33 Hz; 15 Hz: every 4th, 3.75 Hz; 20 Hz: every 5th), so the kept frames are
+  evenly spaced; `--rate R` asks for R instead;
+- frame times: the image nearest to each tick of a 1/rate grid, within half a tick (a gap in the image
+  stream skips ticks rather than repeating a frame);
 - pose: the odometry message nearest in time; a frame with no odometry within `max_odom_gap_s` is dropped;
 - yaw: from the odometry quaternion, plus the robot's `angle_offset` (radians), wrapped to [-pi, pi);
 - cuts: wherever consecutive kept frames are more than `max_gap_s` apart, and wherever the robot did not
@@ -61,16 +64,26 @@ class Topics:
             raise ValueError(f"angle_offset must be a finite number of radians, got {self.angle_offset}")
 
 
+TARGET_RATE_HZ = 4.0  # the rate of the data NoMaD was trained on
+
+
+def auto_rate(camera_hz: float, target: float = TARGET_RATE_HZ) -> float:
+    """The camera's rate divided by the whole number that brings it nearest to `target` (never above the
+    camera's own): every kept frame is then the same number of camera frames after the last."""
+    n = min(range(1, max(2, math.ceil(camera_hz / target) + 2)), key=lambda k: abs(camera_hz / k - target))
+    return camera_hz / n
+
+
 @dataclasses.dataclass(frozen=True)
 class Sampling:
-    rate_hz: float = 4.0
+    rate_hz: float | None = None  # None: `auto_rate` of the camera
     max_gap_s: float = 1.0
     max_odom_gap_s: float = 0.25
     min_forward_m: float = 1e-5
     min_frames: int = 2
 
     def __post_init__(self):
-        if not (math.isfinite(self.rate_hz) and self.rate_hz > 0):
+        if self.rate_hz is not None and not (math.isfinite(self.rate_hz) and self.rate_hz > 0):
             raise ValueError(f"--rate must be a finite number of Hz > 0, got {self.rate_hz}")
 
 
@@ -108,6 +121,11 @@ class Segment:
     stamps: np.ndarray  # int64 (N,)
     position: np.ndarray  # float64 (N, 2), metres in the odometry frame
     yaw: np.ndarray  # float64 (N,), radians
+    camera_hz: float = 0.0  # the bag's image rate (median)
+    rate_hz: float = 0.0  # the rate frames were kept at
+
+    def part(self, a: int, b: int) -> "Segment":
+        return dataclasses.replace(self, stamps=self.stamps[a:b], position=self.position[a:b], yaw=self.yaw[a:b])
 
 
 def _bag_path(path: Path) -> Path:
@@ -196,13 +214,17 @@ def plan_bag(path: str | Path, topics: Topics, sampling: Sampling = Sampling()) 
 
 
 def _segments(image_t, odom_t, poses, topics: Topics, s: Sampling) -> list[Segment]:
-    period = int(round(1e9 / s.rate_hz))
-    chosen, next_t = [], image_t[0]
-    for t in image_t:  # the first image at or after each grid tick
-        if t >= next_t:
-            chosen.append(t)
-            next_t = next_t + period * max(1, int((t - next_t) // period) + 1)
-    chosen = np.asarray(chosen, np.int64)
+    image_t = np.sort(image_t)
+    gaps = np.diff(image_t)
+    camera_hz = 1e9 / float(np.median(gaps)) if len(gaps) and np.median(gaps) > 0 else TARGET_RATE_HZ
+    rate = auto_rate(camera_hz) if s.rate_hz is None else s.rate_hz
+    period = 1e9 / rate
+    ticks = image_t[0] + np.round(np.arange(0, (image_t[-1] - image_t[0]) / period + 1) * period).astype(np.int64)
+    near = np.clip(np.searchsorted(image_t, ticks), 1, len(image_t) - 1) if len(image_t) > 1 else np.zeros_like(ticks)
+    near = np.where(np.abs(image_t[near - 1] - ticks) <= np.abs(image_t[near] - ticks), near - 1, near) \
+        if len(image_t) > 1 else near
+    ok = np.abs(image_t[near] - ticks) <= period / 2  # the image nearest each tick, within half a tick
+    chosen = np.unique(image_t[near[ok]])  # a frame is never kept twice
     order = np.argsort(odom_t, kind="stable")
     odom_t, poses = odom_t[order], poses[order]
     after = np.searchsorted(odom_t, chosen)  # nearest odometry: the message before or the one after
@@ -221,7 +243,7 @@ def _segments(image_t, odom_t, poses, topics: Topics, s: Sampling) -> list[Segme
     out = []
     for a, b in zip(cuts[:-1], cuts[1:]):
         if b - a >= s.min_frames:
-            out.append(Segment(t[a:b], pose[a:b, :2].copy(), yaw[a:b].copy()))
+            out.append(Segment(t[a:b], pose[a:b, :2].copy(), yaw[a:b].copy(), camera_hz, rate))
     return out
 
 

@@ -204,6 +204,11 @@ class Policy:
         self._tokens.clear()
 
     @property
+    def metres_per_unit(self) -> float:
+        """The scale its trajectories are deployed at: metres per dataset unit (the training data's)."""
+        return self.norm.metric_waypoint_spacing * self.norm.waypoint_spacing
+
+    @property
     def time(self) -> float:
         """Capture time (s) of the latest frame observed."""
         return self._t

@@ -40,11 +40,25 @@ def run_meta(cfg: TrainConfig) -> dict:
 
     spec = resolve(cfg.data.datasets[0])
     norm = Normalization(metric_waypoint_spacing=spec.metric_waypoint_spacing,
-                         waypoint_spacing=cfg.data.waypoint_spacing)
+                         waypoint_spacing=cfg.data.waypoint_spacing,
+                         context_spacing_s=spec.frame_period_s * cfg.data.waypoint_spacing)
     return {"format": RUN_FORMAT, "model": cfg.model.to_dict(), "normalization": norm.to_dict(),
             "deployment": cfg.deployment.to_dict(),
             "train_config": json.loads(json.dumps(cfg.to_dict(), default=list)),
             "datasets": list(cfg.data.datasets)}
+
+
+def say_units(init_from, norm: Normalization) -> None:
+    """A fine-tune whose data has another metres-per-unit than its initial weights changes the scale of
+    every trajectory the model outputs: said once, with both values, when the run starts."""
+    from nomad_jax.artifacts import load_normalization
+
+    old, new = load_normalization(init_from), norm
+    a, b = old.metric_waypoint_spacing * old.waypoint_spacing, new.metric_waypoint_spacing * new.waypoint_spacing
+    if abs(a - b) > 1e-6 * max(a, b):
+        print(f"units: {init_from} outputs {a:.4g} m per unit; this run's data has {b:.4g} m per unit (measured "
+              f"from its poses), so the fine-tuned model's trajectories are in those ({b / a:.2f}x the initial "
+              "weights' scale); its checkpoints record them for deployment", file=sys.stderr, flush=True)
 
 
 class Logger:
@@ -240,6 +254,8 @@ def train(cfg: TrainConfig, workdir, resume: bool, use_wandb: bool = False,
         logger = Logger(workdir, cfg, use_wandb)
         bar = tqdm(total=cfg.steps, initial=start, desc="train", unit="step", disable=jax.process_index() != 0)
         meta = run_meta(cfg)
+        if cfg.init_from and start == 0 and jax.process_index() == 0:
+            say_units(cfg.init_from, Normalization.from_dict(meta["normalization"]))
         evaluators = [(cfg.eval_every, lambda s: evaluate(cfg, s.ema_params, sharding))]
         if cfg.sim_eval_every:
             evaluators.append((cfg.sim_eval_every, closed_loop_evaluator(cfg, meta, workdir)))
