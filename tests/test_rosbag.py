@@ -192,3 +192,46 @@ def test_robot_table_and_topomap_from_a_bag(tmp_path):
     assert main(["--bag", str(bag), "--image-topic", "/camera", "--every-s", "1.0", "--out", str(tmp_path / "map")]) == 0
     nodes = sorted((tmp_path / "map").glob("*.png"))
     assert len(nodes) == 5
+
+
+@pytest.mark.parametrize("camera_hz, rate", [(10.0, 10 / 3), (15.0, 3.75)])
+def test_kept_frames_are_evenly_spaced_at_the_default_rate(tmp_path, camera_hz, rate):
+    """By default the rate divides the camera's (every 3rd frame of 10 Hz, every 4th of 15 Hz): the kept
+    frames are within 10 % of their mean spacing, which the conversion records; a rate that does not
+    divide it (4 Hz from 10 Hz) gives 0.2 / 0.3 s gaps and says so with the numbers."""
+    from bags import drive_bag
+
+    from nomad_jax.data.convert import convert_bags
+    from nomad_jax.data.registry import resolve
+    from nomad_jax.data.rosbag import Sampling, Topics
+
+    bag = tmp_path / "drive"
+    drive_bag(bag, seconds=12, camera_hz=camera_hz, odom_hz=50)
+    topics = Topics(("/camera",), ("/odom",))
+    rep = convert_bags([bag], tmp_path / "even", dataset_name="mine", topics=topics, train_fraction=1.0,
+                       progress=False)
+    lo, hi = rep["frame_period_spread_s"]
+    assert rep["rate_hz"] == [round(rate, 3)] and rep["camera_hz"] == [camera_hz]
+    assert rep["frame_period_s"] == pytest.approx(1 / rate, rel=0.01)
+    assert 0.9 * rep["frame_period_s"] <= lo <= hi <= 1.1 * rep["frame_period_s"] and "frame_spacing" not in rep["warnings"]
+    assert resolve(str(tmp_path / "even")).frame_period_s == pytest.approx(1 / rate, rel=0.01)
+    if camera_hz == 10.0:
+        rep = convert_bags([bag], tmp_path / "uneven", dataset_name="mine", topics=topics, train_fraction=1.0,
+                           sampling=Sampling(rate_hz=4.0), progress=False)
+        assert rep["frame_period_spread_s"] == pytest.approx([0.2, 0.3], abs=1e-6)
+        assert "kept frames are 0.200 ... 0.300 s apart" in rep["warnings"]["frame_spacing"]
+
+
+def test_one_drive_is_split_by_time_and_says_so(tmp_path):
+    from bags import drive_bag
+
+    from nomad_jax.data.convert import convert_bags
+    from nomad_jax.data.rosbag import Topics
+
+    bag = tmp_path / "drive"
+    drive_bag(bag, seconds=30, camera_hz=10, odom_hz=50)
+    rep = convert_bags([bag], tmp_path / "one", dataset_name="mine", topics=Topics(("/camera",), ("/odom",)),
+                       progress=False)
+    assert rep["splits"] == {"train": ["drive_0"], "test": ["drive_0_end"]}
+    n = rep["num_steps"]["train"] + rep["num_steps"]["test"]
+    assert rep["num_steps"]["train"] == round(0.8 * n) and rep["warnings"]["split"].startswith("one trajectory")

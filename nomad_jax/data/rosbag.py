@@ -8,8 +8,8 @@ and decodes them. What is kept (docs/data.md):
 - rate: by default the camera's rate divided by the whole number that brings it nearest to 4 Hz (a 10 Hz
   camera: every 3rd frame, 3.33 Hz; 15 Hz: every 4th, 3.75 Hz; 20 Hz: every 5th), so the kept frames are
   evenly spaced; `--rate R` asks for R instead;
-- frame times: the image nearest to each tick of a 1/rate grid, within half a tick (a gap in the image
-  stream skips ticks rather than repeating a frame);
+- frame times: the image nearest to each tick of a 1/rate grid, within half a camera period (a gap in
+  the image stream skips ticks rather than repeating a frame);
 - pose: the odometry message nearest in time; a frame with no odometry within `max_odom_gap_s` is dropped;
 - yaw: from the odometry quaternion, plus the robot's `angle_offset` (radians), wrapped to [-pi, pi);
 - cuts: wherever consecutive kept frames are more than `max_gap_s` apart, and wherever the robot did not
@@ -219,11 +219,12 @@ def _segments(image_t, odom_t, poses, topics: Topics, s: Sampling) -> list[Segme
     camera_hz = 1e9 / float(np.median(gaps)) if len(gaps) and np.median(gaps) > 0 else TARGET_RATE_HZ
     rate = auto_rate(camera_hz) if s.rate_hz is None else s.rate_hz
     period = 1e9 / rate
-    ticks = image_t[0] + np.round(np.arange(0, (image_t[-1] - image_t[0]) / period + 1) * period).astype(np.int64)
+    ticks = image_t[0] + np.round(np.arange(int((image_t[-1] - image_t[0]) // period) + 1) * period).astype(np.int64)
     near = np.clip(np.searchsorted(image_t, ticks), 1, len(image_t) - 1) if len(image_t) > 1 else np.zeros_like(ticks)
     near = np.where(np.abs(image_t[near - 1] - ticks) <= np.abs(image_t[near] - ticks), near - 1, near) \
         if len(image_t) > 1 else near
-    ok = np.abs(image_t[near] - ticks) <= period / 2  # the image nearest each tick, within half a tick
+    # the image nearest each tick, within half a camera period (a tick in a gap of the stream keeps none)
+    ok = np.abs(image_t[near] - ticks) <= 0.5e9 / camera_hz + 1e6
     chosen = np.unique(image_t[near[ok]])  # a frame is never kept twice
     order = np.argsort(odom_t, kind="stable")
     odom_t, poses = odom_t[order], poses[order]

@@ -97,7 +97,10 @@ def learning_curve(path: Path, records: list[dict], batch_size: int) -> bool:
     for a in ax:
         a.set_xlabel("samples trained")
         a.grid(alpha=0.3)
-        a.legend(fontsize=7)
+        if a.get_legend_handles_labels()[0]:  # a panel with nothing logged (no closed loop) has no legend
+            a.legend(fontsize=7)
+        else:
+            a.text(0.5, 0.5, "not logged in this run", ha="center", va="center", transform=a.transAxes, color="gray")
     fig.tight_layout()
     fig.savefig(path, dpi=80)
     plt.close(fig)
