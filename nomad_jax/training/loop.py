@@ -252,10 +252,10 @@ def train(cfg: TrainConfig, workdir, resume: bool, use_wandb: bool = False,
 
         stop = Preemption()
         logger = Logger(workdir, cfg, use_wandb)
-        bar = tqdm(total=cfg.steps, initial=start, desc="train", unit="step", disable=jax.process_index() != 0)
         meta = run_meta(cfg)
         if cfg.init_from and start == 0 and jax.process_index() == 0:
             say_units(cfg.init_from, Normalization.from_dict(meta["normalization"]))
+        bar = tqdm(total=cfg.steps, initial=start, desc="train", unit="step", disable=jax.process_index() != 0)
         evaluators = [(cfg.eval_every, lambda s: evaluate(cfg, s.ema_params, sharding))]
         if cfg.sim_eval_every:
             evaluators.append((cfg.sim_eval_every, closed_loop_evaluator(cfg, meta, workdir)))
