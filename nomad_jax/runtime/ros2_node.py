@@ -79,6 +79,8 @@ def main(argv=None) -> None:
     loop = build_loop(args)
     rclpy.init()
     node = rclpy.create_node("nomad_jax")
+    node.get_logger().info(f"{args.checkpoint}: {loop.policy.metres_per_unit:.4g} m per unit, deployment "
+                           f"{loop.deployment}")
     odom = {"xy": None}
 
     def on_image(msg) -> None:
