@@ -138,11 +138,11 @@ def main(argv=None) -> int:
     try:  # everything a user can get wrong is refused here, in one line, before anything is written
         workdir = absolute(args.workdir, "--workdir")
         cfg = build_config(args)
-        cfg.check_schedule()
         check_workdir(workdir, args.resume)
         check_writable(workdir, "--workdir")
         if args.resume:
             check_resume(cfg, workdir)
+        cfg.check_schedule()
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
