@@ -193,14 +193,19 @@ def load_model(directory: str | Path, use_ema: bool = True) -> tuple[ModelConfig
     return config, {"params": params}, norm
 
 
-def read_deployment(directory: str | Path) -> DeploymentConfig:
-    """The deployment a model directory, run directory (its latest checkpoint) or export records."""
+def read_meta(directory: str | Path) -> tuple[dict, str]:
+    """(the recorded meta, the file it came from) of a model directory, run directory (its latest
+    checkpoint) or export: the configs, normalisation and deployment it carries."""
     if is_export(directory):
-        meta, where = read_export(directory, allow_failed_check=True), EXPORT_JSON
-    elif not is_model_dir(directory) and is_run_dir(directory):
-        meta, where = restore_numpy(directory, state=False)[1], "the checkpoint's meta"
-    else:
-        meta, where = read_model_json(directory)[2], MODEL_JSON
+        return read_export(directory, allow_failed_check=True), EXPORT_JSON
+    if not is_model_dir(directory) and is_run_dir(directory):
+        return restore_numpy(directory, state=False)[1], "the checkpoint's meta"
+    return read_model_json(directory)[2], MODEL_JSON
+
+
+def read_deployment(directory: str | Path, meta: tuple[dict, str] | None = None) -> DeploymentConfig:
+    """The deployment `directory` records (`meta`: its `read_meta`, where the caller has it already)."""
+    meta, where = read_meta(directory) if meta is None else meta
     if "deployment" not in meta:
         log.warning("%s records no deployment (%s): it is driven with the reference's; pass --deployment to "
                     "choose another", directory, where)
@@ -213,11 +218,7 @@ def read_deployment(directory: str | Path) -> DeploymentConfig:
 
 def load_normalization(directory: str | Path) -> Normalization:
     """The normalisation a model directory, run directory (latest checkpoint) or export records."""
-    if is_export(directory):
-        return Normalization.from_dict(read_export(directory, allow_failed_check=True)["normalization"])
-    if not is_model_dir(directory) and is_run_dir(directory):
-        return Normalization.from_dict(restore_numpy(directory, state=False)[1]["normalization"])
-    return read_model_json(directory)[1]
+    return Normalization.from_dict(read_meta(directory)[0].get("normalization", {}))
 
 
 def check_params(config: ModelConfig, params: dict, where: str | Path) -> None:

@@ -56,20 +56,22 @@ def verify(directory) -> None:
                              f"one in {FILE}); write the directory again")
 
 
-def _content_digest(obj: dict) -> str:
-    return hashlib.sha256(json.dumps(obj, sort_keys=True, allow_nan=False).encode()).hexdigest()
+def _content_digest(meta: dict) -> str:
+    """The SHA-256 of `meta`'s content, its own "sha256" entry left out."""
+    body = {k: v for k, v in meta.items() if k != "sha256"}
+    return hashlib.sha256(json.dumps(body, sort_keys=True, allow_nan=False).encode()).hexdigest()
 
 
 def seal(meta: dict) -> dict:
     """`meta` with the SHA-256 of its own content (a checkpoint's JSON meta, which orbax writes), so a
     changed value that still parses is caught when it is read (`unseal`)."""
-    return {**meta, "sha256": _content_digest({k: v for k, v in meta.items() if k != "sha256"})}
+    return {**meta, "sha256": _content_digest(meta)}
 
 
 def unseal(meta: dict, where) -> dict:
     """`meta` as `seal` wrote it, refused (ValueError naming `where`) if its content changed since; a meta
     written before checkpoints were sealed has no digest and is read as it is."""
-    if "sha256" in meta and _content_digest({k: v for k, v in meta.items() if k != "sha256"}) != meta["sha256"]:
+    if "sha256" in meta and _content_digest(meta) != meta["sha256"]:
         raise ValueError(f"the checkpoint meta of {where} is damaged or changed since it was written (its "
                          "SHA-256 differs from the one it records)")
     return meta

@@ -213,6 +213,13 @@ def plan_bag(path: str | Path, topics: Topics, sampling: Sampling = Sampling()) 
     return _segments(np.asarray(image_t, np.int64), np.asarray(odom_t, np.int64), poses, topics, sampling)
 
 
+def _nearest(sorted_t: np.ndarray, queries: np.ndarray) -> np.ndarray:
+    """Index into `sorted_t` of the time nearest each query (the one before on a tie)."""
+    after = np.searchsorted(sorted_t, queries)
+    lo, hi = np.clip(after - 1, 0, len(sorted_t) - 1), np.clip(after, 0, len(sorted_t) - 1)
+    return np.where(np.abs(sorted_t[lo] - queries) <= np.abs(sorted_t[hi] - queries), lo, hi)
+
+
 def _segments(image_t, odom_t, poses, topics: Topics, s: Sampling) -> list[Segment]:
     image_t = np.sort(image_t)
     gaps = np.diff(image_t)
@@ -220,17 +227,13 @@ def _segments(image_t, odom_t, poses, topics: Topics, s: Sampling) -> list[Segme
     rate = auto_rate(camera_hz) if s.rate_hz is None else s.rate_hz
     period = 1e9 / rate
     ticks = image_t[0] + np.round(np.arange(int((image_t[-1] - image_t[0]) // period) + 1) * period).astype(np.int64)
-    near = np.clip(np.searchsorted(image_t, ticks), 1, len(image_t) - 1) if len(image_t) > 1 else np.zeros_like(ticks)
-    near = np.where(np.abs(image_t[near - 1] - ticks) <= np.abs(image_t[near] - ticks), near - 1, near) \
-        if len(image_t) > 1 else near
+    near = _nearest(image_t, ticks)
     # the image nearest each tick, within half a camera period (a tick in a gap of the stream keeps none)
     ok = np.abs(image_t[near] - ticks) <= 0.5e9 / camera_hz + 1e6
     chosen = np.unique(image_t[near[ok]])  # a frame is never kept twice
     order = np.argsort(odom_t, kind="stable")
     odom_t, poses = odom_t[order], poses[order]
-    after = np.searchsorted(odom_t, chosen)  # nearest odometry: the message before or the one after
-    lo, hi = np.clip(after - 1, 0, len(odom_t) - 1), np.clip(after, 0, len(odom_t) - 1)
-    j = np.where(np.abs(odom_t[lo] - chosen) <= np.abs(odom_t[hi] - chosen), lo, hi)
+    j = _nearest(odom_t, chosen)
     keep = np.abs(odom_t[j] - chosen) <= s.max_odom_gap_s * 1e9
     t, pose = chosen[keep], poses[j[keep]]
     yaw = _wrap(pose[:, 2] + topics.angle_offset)

@@ -108,10 +108,8 @@ class RobotLoop:
             raise ValueError("deployment.recovery needs the base's odometry position at every tick")
         try:
             cmd = self._tick()
-        except FloatingPointError as e:
+        except FloatingPointError as e:  # a non-finite output or scan distance (`_command`, the scan)
             cmd = self._fault(str(e))
-        if cmd.output is not None and not _finite(cmd.output):
-            cmd = self._fault("the policy's trajectories or distances are not finite (NaN or inf)", cmd.output)
         self.modes[cmd.mode] += 1
         if self.recovery is not None:
             v, w = self.recovery.command(odometry_xy, cmd.v, cmd.w, self.profile)
@@ -139,29 +137,31 @@ class RobotLoop:
                 out, mode = p.explore(), "explore"
             else:
                 out, mode = self.explorer.tick(self.frame, self.goal)
-            return Command(*self._drive(out), mode, out)
+            return self._command(out, mode)
         if self.localizer is not None:
             self.nav.closest = self.localizer(self.nav.nodes())
             c, _, d = window_distances(p, self.nav, self.map)
             out = p.toward(c, d, self.nav.ahead_of_closest)
         else:
             out, _ = p.navigate_map(self.nav, self.map)
-        reached = self.nav.at_goal
-        if reached and self.deployment.stop_at_goal:
-            return Command(0.0, 0.0, "navigate", out, reached)
-        return Command(*self._drive(out), "navigate", out, reached)
+        return self._command(out, "navigate", self.nav.at_goal)
 
-    def _fault(self, why: str, output: PolicyOutput | None = None) -> Command:
+    def _fault(self, why: str) -> Command:
         """The stop command, for an output that must not drive the base; warned once per episode."""
         if not self.faults:
             log.warning("%s: sending the stop command (warned once per episode; a damaged or diverged model?)", why)
         self.faults += 1
-        return Command(0.0, 0.0, "fault", output)
+        return Command(0.0, 0.0, "fault")
 
-    def _drive(self, out: PolicyOutput) -> tuple[float, float]:
-        if not _finite(out):
+    def _command(self, out: PolicyOutput, mode: str, reached: bool = False) -> Command:
+        """What the policy's output commands: a non-finite one never drives (FloatingPointError, a fault);
+        localised at the goal with `stop_at_goal`, the stop; else the controller's (v, w) to its waypoint."""
+        if not (np.isfinite(out.trajectories).all() and (out.distances is None or np.isfinite(out.distances).all())):
             raise FloatingPointError("the policy's trajectories or distances are not finite (NaN or inf)")
-        return waypoint_to_command(float(out.waypoint[0]), float(out.waypoint[1]), self.profile)
+        if reached and self.deployment.stop_at_goal:
+            return Command(0.0, 0.0, mode, out, reached)
+        v, w = waypoint_to_command(float(out.waypoint[0]), float(out.waypoint[1]), self.profile)
+        return Command(v, w, mode, out, reached)
 
     def stats(self) -> dict:
         """What the loop did this episode: stuck recoveries; the heading the orient scan chose; exploration's
@@ -177,7 +177,3 @@ class RobotLoop:
             out.update(modes=dict(sorted(self.modes.items())), graph_nodes=len(g),
                        graph_loops=max(edges - len(g) + 1, 0))
         return out
-
-
-def _finite(out: PolicyOutput) -> bool:
-    return bool(np.isfinite(out.trajectories).all() and (out.distances is None or np.isfinite(out.distances).all()))

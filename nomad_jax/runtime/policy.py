@@ -170,9 +170,7 @@ class Policy:
         export (`python -m nomad_jax.export`): ONNX runs on ONNX Runtime with `providers`, StableHLO on JAX.
         An export whose check against JAX failed is refused unless `allow_failed_check`. The deployment
         is the one the checkpoint records unless `deployment=` is given."""
-        from nomad_jax.artifacts import is_export, read_deployment, read_export
-
-        kw.setdefault("deployment", read_deployment(path))
+        from nomad_jax.artifacts import EXPORT_JSON, is_export, read_deployment, read_export
 
         if is_export(path):
             from nomad_jax.runtime.onnx_graphs import OnnxGraphs
@@ -180,6 +178,8 @@ class Policy:
             if num_inference_steps is not None:
                 raise ValueError("an export has its number of denoising steps built in; re-export to change it")
             meta = read_export(path, allow_failed_check)
+            if "deployment" not in kw:  # from the export.json just read and checked
+                kw["deployment"] = read_deployment(path, (meta, EXPORT_JSON))
             if "stablehlo" in meta["graphs"]:
                 from nomad_jax.runtime.graphs import StableHLOGraphs
 
@@ -189,6 +189,8 @@ class Policy:
             return cls(graphs, Normalization.from_dict(meta["normalization"]), **kw)
         from nomad_jax.artifacts import load_model
 
+        if "deployment" not in kw:
+            kw["deployment"] = read_deployment(path)
         config, variables, norm = load_model(path)
         return cls.from_variables(config, variables, norm, num_inference_steps=num_inference_steps, **kw)
 
