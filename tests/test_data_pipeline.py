@@ -143,6 +143,80 @@ def test_decoding_each_episode_once_gives_the_same_batches_with_fewer_decodes(gn
         DataConfig(decode="frame")
 
 
+def _readers() -> set:
+    import threading
+
+    return {t for t in threading.enumerate() if t.name == "nomad-batches"}
+
+
+def _wait_for(cond, seconds: float = 40.0) -> bool:
+    import time
+
+    deadline = time.monotonic() + seconds
+    while not cond() and time.monotonic() < deadline:
+        time.sleep(0.05)
+    return cond()
+
+
+def test_batches_are_read_ahead_on_the_host_not_in_tf_data_buffers(gnm_tiny_rlds):
+    """The read-ahead is a thread's, so a consumer that stops for a compile or an evaluation leaves no
+    element in a tf.data prefetch buffer (which logs "SEVERE STARVATION" after 10 s): the graph, tfds'
+    reading included, has no prefetch and none is injected. The batches are the ones read without
+    read-ahead; a reader stops when its `Batches` closes, or is dropped unclosed."""
+    import tensorflow as tf
+
+    from nomad_jax.data.pipeline import make_dataset
+
+    cfg = DataConfig(datasets=(str(gnm_tiny_rlds),), **SMALL)
+    ds = make_dataset(cfg, MODEL, "train", 4)
+    graph = tf.compat.v1.GraphDef.FromString(tf.raw_ops.DatasetToGraphV2(input_dataset=ds._variant_tensor).numpy())
+    ops = [n.op for n in graph.node] + [n.op for f in graph.library.function for n in f.node_def]
+    assert "BatchDatasetV2" in ops and not [op for op in ops if "Prefetch" in op]
+    assert ds.options().experimental_optimization.inject_prefetch is False
+
+    before = _readers()
+    with iterate(cfg, MODEL, "train", 4, seed=0) as ahead:
+        (reader,) = _readers() - before
+        got = [next(ahead) for _ in range(4)]
+    assert not reader.is_alive()  # joined by close()
+    before = _readers()
+    plain = iterate(DataConfig(datasets=(str(gnm_tiny_rlds),), prefetch=0, **SMALL), MODEL, "train", 4, seed=0)
+    assert not _readers() - before  # prefetch=0: read in the caller's thread
+    for a, b in zip(got, [next(plain) for _ in range(4)]):
+        for k in a:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    plain.close()
+
+    before = _readers()
+    dropped = iterate(cfg, MODEL, "train", 4, seed=0)
+    next(dropped)
+    (reader,) = _readers() - before
+    del dropped
+    assert _wait_for(lambda: not reader.is_alive())
+    test = iterate(cfg, MODEL, "test", 5, train=False, drop_remainder=False)
+    assert sum(len(b["time"]) for b in test) == 34 and next(test, None) is None  # the end, then stays ended
+    test.close()
+
+
+def test_an_error_in_the_pipeline_reaches_the_consumer():
+    import tensorflow as tf
+
+    from nomad_jax.data.pipeline import Batches
+
+    def boom(x):
+        if x == 3:
+            raise ValueError("frame 3 is damaged")
+        return x
+
+    ds = tf.data.Dataset.range(10).map(lambda x: tf.numpy_function(boom, [x], tf.int64))
+    batches = Batches(ds, ahead=2)
+    assert [int(next(batches)) for _ in range(3)] == [0, 1, 2]
+    with pytest.raises(Exception, match="frame 3 is damaged"):
+        next(batches)
+    assert next(batches, None) is None
+    batches.close()
+
+
 def test_processes_get_disjoint_shards(gnm_tiny_rlds):
     cfg = DataConfig(datasets=(str(gnm_tiny_rlds),), **SMALL)
     seen = []

@@ -22,13 +22,8 @@ def run(cwd, *args, timeout=900):
     return r
 
 
-# Documented as harmless (docs/training.md, "Observability"): tf.data saying a prefetched batch waited
-# while the step or an evaluation compiled; not yet silenced at its source.
-KNOWN = ("SEVERE STARVATION",)
-
-
 def warnings_in(r) -> list[str]:
-    return [line for line in r.stderr.splitlines() if WARNING.match(line) and not any(k in line for k in KNOWN)]
+    return [line for line in r.stderr.splitlines() if WARNING.match(line)]
 
 
 @pytest.mark.slow

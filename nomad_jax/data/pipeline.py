@@ -10,7 +10,7 @@ Named stages, as in Octo's data layer:
      the same function the robot uses): with `decode="episode"` (the default) each episode's frames once
      per visit, in parallel, before the shuffle, so the ~5 samples that share a frame decode it once;
      with `decode="sample"` the 5 frames of each sample after the shuffle (JPEGs in the buffer);
-  4. `make_dataset`: mix datasets, decode in parallel, batch, prefetch.
+  4. `make_dataset`: mix datasets, decode in parallel, batch; `iterate` reads `prefetch` batches ahead.
 What the model sees (image size, context, horizon, action statistics) comes from its `ModelConfig`.
 
 Determinism: for a given seed and process count every process sees the same batches on every run
@@ -34,8 +34,10 @@ from __future__ import annotations
 
 import dataclasses
 import gc
+import queue
 import threading
 import time
+import weakref
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -195,7 +197,9 @@ def trajectories(spec: DatasetSpec, split: str, process_index: int = 0, process_
     sub = expr if by_sample else tfds.even_splits(expr, n=process_count)[process_index]
     ds = builder.as_dataset(split=sub, shuffle_files=False,
                             decoders={"steps": _nested(spec.image_key, tfds.decode.SkipDecoding())},
-                            read_config=tfds.ReadConfig(add_tfds_id=True, shuffle_seed=0, try_autocache=False))
+                            # no tfds prefetch: the read-ahead is `Batches`' (see `make_dataset`)
+                            read_config=tfds.ReadConfig(add_tfds_id=True, shuffle_seed=0, try_autocache=False,
+                                                        skip_prefetch=True))
     has_id = "episode_metadata" in builder.info.features and \
         "episode_id" in builder.info.features["episode_metadata"]
 
@@ -321,9 +325,12 @@ def make_dataset(cfg: DataConfig, model: ModelConfig, split: str, batch_size: in
     if skip_batches:
         ds = ds.skip(skip_batches * batch_size)
     ds = ds.map(frame_transform(model), num_parallel_calls=_parallel_calls(cfg), deterministic=True)
-    ds = ds.batch(batch_size, drop_remainder=drop_remainder).prefetch(cfg.prefetch)
+    ds = ds.batch(batch_size, drop_remainder=drop_remainder)
     opts = tf.data.Options()
     opts.deterministic = True
+    # The read-ahead is `Batches`' (host side): a batch that waits in a tf.data prefetch buffer for over
+    # 10 s (a compile, an evaluation) makes TF log "SEVERE STARVATION" although nothing is wrong.
+    opts.experimental_optimization.inject_prefetch = False
     opts.autotune.ram_budget = int(cfg.ram_budget_gb * 2**30)
     return ds.with_options(opts)
 
@@ -356,32 +363,52 @@ _ACTIVITY = _Activity()
 
 
 class Batches:
-    """NumPy batches (dicts of np.ndarray) of a pipeline, closable on any exit path.
+    """NumPy batches (dicts of np.ndarray) of a pipeline, `ahead` of them read ahead by a thread (the
+    pipeline's prefetch, kept on the host side: see `make_dataset`), closable on any exit path.
 
     Destroying a tf.data iterator waits for its in-flight map calls while holding the GIL, and those
     calls (`tf.numpy_function`) need the GIL to finish: dropping an iterator mid-stream (an error, an
-    early stop) can hang the process forever. `close()` first waits, with the GIL released, until no
-    pipeline's NumPy work is running (its buffers are full), then drops the iterator."""
+    early stop) can hang the process forever. So the iterator is dropped only after `_wait_quiet`: no
+    pipeline's NumPy work is running (its buffers are full).
+    A `Batches` dropped without `close()` stops its reader the same way."""
 
-    def __init__(self, dataset):
-        self._it = dataset.as_numpy_iterator()
+    def __init__(self, dataset, ahead: int = 0):
+        it = dataset.as_numpy_iterator()
+        self._it, self._queue, self._reader = it, None, None
+        if ahead > 0:
+            self._it, self._queue, self._stop = None, queue.Queue(ahead), threading.Event()
+            self._reader = threading.Thread(target=_read_ahead, args=(it, self._queue, self._stop), daemon=True,
+                                            name="nomad-batches")
+            self._reader.start()
+            weakref.finalize(self, self._stop.set).atexit = False  # at exit the daemon reader just halts
+        self._open = True
 
     def __iter__(self):
         return self
 
     def __next__(self) -> dict:
-        if self._it is None:
+        if not self._open:
             raise StopIteration
-        return next(self._it)
+        if self._queue is None:
+            return next(self._it)
+        batch, error = self._queue.get()
+        if error is not None:
+            self._open = False
+            raise error
+        return batch
 
     def close(self, timeout_s: float = 30.0) -> None:
-        if self._it is None:
+        if not self._open and self._it is None and self._reader is None:
             return
-        deadline = time.monotonic() + timeout_s
-        while not _ACTIVITY.quiet_for(0.2) and time.monotonic() < deadline:
-            time.sleep(0.02)
-        self._it = None
-        gc.collect()
+        self._open = False
+        if self._reader is not None:
+            self._stop.set()
+            self._reader.join(timeout_s + 5.0)
+            self._reader = None
+        elif self._it is not None:
+            _wait_quiet(timeout_s)
+            self._it = None
+            gc.collect()
 
     def __enter__(self) -> "Batches":
         return self
@@ -390,6 +417,42 @@ class Batches:
         self.close()
 
 
+def _read_ahead(it, out: queue.Queue, stop: threading.Event) -> None:
+    """The reader thread of a `Batches`: batches (then StopIteration, or the pipeline's error) into `out`
+    until `stop`; then the iterator is released (see `Batches`)."""
+    batch = None
+    try:
+        for batch in it:
+            if not _put(out, (batch, None), stop):
+                break
+        else:
+            _put(out, (None, StopIteration()), stop)
+    except BaseException as e:  # handed to the consumer, which raises it
+        _put(out, (None, e), stop)
+    finally:
+        batch = None
+        _wait_quiet()
+        del it
+        gc.collect()
+
+
+def _put(out: queue.Queue, item, stop: threading.Event) -> bool:
+    while not stop.is_set():
+        try:
+            out.put(item, timeout=0.1)
+            return True
+        except queue.Full:
+            continue
+    return False
+
+
+def _wait_quiet(timeout_s: float = 30.0) -> None:
+    """Waits, with the GIL released, until no pipeline's NumPy work is running (or `timeout_s`)."""
+    deadline = time.monotonic() + timeout_s
+    while not _ACTIVITY.quiet_for(0.2) and time.monotonic() < deadline:
+        time.sleep(0.02)
+
+
 def iterate(cfg: DataConfig, model: ModelConfig, split: str, batch_size: int, **kw) -> Batches:
     """NumPy batches (dicts of np.ndarray); close them (or use `with`) when done before the end."""
-    return Batches(make_dataset(cfg, model, split, batch_size, **kw))
+    return Batches(make_dataset(cfg, model, split, batch_size, **kw), ahead=cfg.prefetch)
