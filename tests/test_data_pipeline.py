@@ -169,7 +169,8 @@ def test_batches_are_read_ahead_on_the_host_not_in_tf_data_buffers(gnm_tiny_rlds
 
     cfg = DataConfig(datasets=(str(gnm_tiny_rlds),), **SMALL)
     ds = make_dataset(cfg, MODEL, "train", 4)
-    graph = tf.compat.v1.GraphDef.FromString(tf.raw_ops.DatasetToGraphV2(input_dataset=ds._variant_tensor).numpy())
+    graph = tf.compat.v1.GraphDef.FromString(tf.raw_ops.DatasetToGraphV2(
+        input_dataset=tf.data.experimental.to_variant(ds)).numpy())
     ops = [n.op for n in graph.node] + [n.op for f in graph.library.function for n in f.node_def]
     assert "BatchDatasetV2" in ops and not [op for op in ops if "Prefetch" in op]
     assert ds.options().experimental_optimization.inject_prefetch is False
