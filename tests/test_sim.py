@@ -341,7 +341,7 @@ def test_a_generated_dataset_from_another_camera_is_refused_by_name(tmp_path, mo
     """A registry simulator dataset rendered by another camera (or before cameras were recorded) stops
     training, and any other reader that resolves it by name or by directory (eval, bench data), with a
     one-line error naming the dataset and its path; it is neither used nor regenerated over. One from this
-    camera is used as it is."""
+    camera is used as it is, from $NOMAD_DATA_DIR too."""
     import nomad_jax.data.registry as registry
     from nomad_jax.camera import CAMERA
     from nomad_jax.training.batches import ensure_default_data
@@ -363,6 +363,11 @@ def test_a_generated_dataset_from_another_camera_is_refused_by_name(tmp_path, mo
     ensure_default_data(cfg)
     assert registry.resolve(str(d)).metric_waypoint_spacing == 0.1
     assert sorted(p.name for p in d.iterdir()) == ["dataset_info.json", "nomad_conversion.json"]
+    # in $NOMAD_DATA_DIR: used from there, and nothing is generated at the registered path
+    monkeypatch.setattr(registry, "load_registry", lambda: {"minisim": {"format": "sim", "path": str(tmp_path / "no")}})
+    monkeypatch.setenv("NOMAD_DATA_DIR", str(tmp_path))
+    ensure_default_data(cfg)
+    assert registry.resolve("minisim").path == str(d) and not (tmp_path / "no").exists()
 
 
 def test_sim_action_stats_cover_the_expert_and_spread_its_deltas():

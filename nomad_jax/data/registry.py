@@ -77,6 +77,17 @@ def _spec(name: str, path: str, entry: dict) -> DatasetSpec:
     return DatasetSpec(name=name, path=path, **kw)
 
 
+def locate(name: str, entry: dict) -> tuple[str | None, list[str]]:
+    """(where the registry entry `name` is found, or None; the places looked in): $NOMAD_DATA_DIR/<name>
+    when it is set and holds the dataset, else the entry's `path`."""
+    looked = []
+    if os.environ.get("NOMAD_DATA_DIR"):
+        looked.append(str(as_path(os.environ["NOMAD_DATA_DIR"], "$NOMAD_DATA_DIR") / name))
+    if entry.get("path"):
+        looked.append(entry["path"])
+    return next((p for p in looked if _is_tfds_dir(p)), None), looked
+
+
 def resolve(name_or_path: str) -> DatasetSpec:
     """A registry name (located at $NOMAD_DATA_DIR/<name>, else its registered path) or a TFDS directory.
 
@@ -86,13 +97,8 @@ def resolve(name_or_path: str) -> DatasetSpec:
     reg = load_registry()
     if name_or_path in reg:
         entry = reg[name_or_path]
-        in_data_dir = None
-        if os.environ.get("NOMAD_DATA_DIR"):
-            in_data_dir = str(as_path(os.environ["NOMAD_DATA_DIR"], "$NOMAD_DATA_DIR") / name_or_path)
-        path = in_data_dir if in_data_dir and _is_tfds_dir(in_data_dir) else entry.get("path")
-        if not path or not _is_tfds_dir(path):
-            looked = [in_data_dir] if in_data_dir else []
-            looked += [entry["path"]] if entry.get("path") else []
+        path, looked = locate(name_or_path, entry)
+        if path is None:
             raise FileNotFoundError(
                 f"dataset {name_or_path!r} is registered but not found (looked in {' and '.join(looked) or 'no place: '
                 'set $NOMAD_DATA_DIR or give the entry a path'}); convert it with `python -m nomad_jax.data.convert` "
