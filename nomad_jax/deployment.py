@@ -114,6 +114,9 @@ def add_flags(ap: argparse.ArgumentParser) -> None:
     g = ap.add_argument_group("deployment (defaults: the checkpoint's recorded settings; docs/runtime.md)")
     g.add_argument("--deployment", choices=sorted(DEPLOYMENTS), help="start from this preset instead")
     g.add_argument("--profile", choices=sorted(PROFILES), help="robot limits and rate")
+    g.add_argument("--max-v", type=positive_float, metavar="M/S", help="the robot's top speed (over --profile)")
+    g.add_argument("--max-w", type=positive_float, metavar="RAD/S", help="the robot's top turn rate (over --profile)")
+    g.add_argument("--rate", type=positive_float, metavar="HZ", help="policy ticks per second (over --profile)")
     g.add_argument("--radius", type=positive_int, help="localisation window: nodes either side of the last")
     g.add_argument("--close-threshold", type=_threshold, help="predicted steps within which the closest node "
                    "counts as reached and the robot heads past it ('off': always past it)")
@@ -137,11 +140,12 @@ def add_flags(ap: argparse.ArgumentParser) -> None:
 
 
 FIELDS = tuple(f.name for f in dataclasses.fields(DeploymentConfig) if f.name != "profile")
+PROFILE_FIELDS = tuple(f.name for f in dataclasses.fields(RobotProfile))
 
 
 def overrides(args: argparse.Namespace) -> dict[str, Any]:
     """The fields `add_flags`'s flags set, as keyword overrides of `resolve` (the preset under "deployment")."""
-    out = {k: getattr(args, k) for k in FIELDS if getattr(args, k, None) is not None}
+    out = {k: getattr(args, k) for k in FIELDS + PROFILE_FIELDS if getattr(args, k, None) is not None}
     if out.get("close_threshold") == "off":
         out["close_threshold"] = None
     if getattr(args, "profile", None) is not None:
@@ -152,9 +156,13 @@ def overrides(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def resolve(recorded: DeploymentConfig, deployment: str | None = None, **fields) -> DeploymentConfig:
-    """`recorded` (or the preset `deployment`) with single fields replaced."""
+    """`recorded` (or the preset `deployment`) with single fields replaced: the deployment's, `profile`
+    (a `RobotProfile`), and the profile's own (`max_v`, `max_w`, `rate`) over that profile."""
     base = recorded if deployment is None else get_deployment(deployment)
-    unknown = sorted(set(fields) - set(FIELDS) - {"profile"})
+    known = FIELDS + ("profile",) + PROFILE_FIELDS
+    unknown = sorted(set(fields) - set(known))
     if unknown:
-        raise ValueError(f"unknown deployment settings {unknown}; known: {', '.join(FIELDS + ('profile',))}")
-    return dataclasses.replace(base, **fields)
+        raise ValueError(f"unknown deployment settings {unknown}; known: {', '.join(known)}")
+    limits = {k: fields.pop(k) for k in PROFILE_FIELDS if k in fields}
+    d = dataclasses.replace(base, **fields)
+    return dataclasses.replace(d, profile=dataclasses.replace(d.profile, **limits)) if limits else d

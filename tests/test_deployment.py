@@ -1,6 +1,7 @@
 """One deployment: the settings a checkpoint records are the ones the ROS 2 node and the simulator drive
 it with, through one loop (`runtime.RobotLoop`)."""
 
+import dataclasses
 import subprocess
 import sys
 
@@ -56,7 +57,7 @@ def test_the_ros2_nodes_loop_and_the_simulator_adapter_give_the_same_commands(ch
     assert all(abs(v) <= RECORDED.profile.max_v and abs(w) <= RECORDED.profile.max_w for v, w in sent["sim"])
 
 
-def test_deployment_flags_override_single_recorded_fields(checkpoint):
+def test_deployment_flags_override_single_recorded_fields(checkpoint, capsys):
     args = ["--checkpoint", str(checkpoint), "--subgoal-ahead", "1", "--close-threshold", "3", "--profile", "locobot"]
     d = build_loop(parse_args(args)).deployment
     assert (d.subgoal_ahead, d.close_threshold, d.profile) == (1, 3.0, DEPLOYMENTS["reference"].profile)
@@ -64,6 +65,18 @@ def test_deployment_flags_override_single_recorded_fields(checkpoint):
     d = build_loop(parse_args(["--checkpoint", str(checkpoint), "--deployment", "reference"])).deployment
     assert d == DEPLOYMENTS["reference"]
     assert build_loop(parse_args(["--checkpoint", str(checkpoint), "--close-threshold", "off"])).deployment == RECORDED
+    # a robot of one's own: its limits and rate over the recorded profile, or over a named one
+    loop = build_loop(parse_args(["--checkpoint", str(checkpoint), "--max-v", "0.8", "--rate", "3.3"]))
+    assert loop.deployment.profile == dataclasses.replace(RECORDED.profile, max_v=0.8, rate=3.3)
+    assert loop.profile.dt == pytest.approx(1 / 3.3)  # the node's timer period
+    d = build_loop(parse_args(["--checkpoint", str(checkpoint), "--profile", "locobot", "--max-w", "1.0"])).deployment
+    assert d.profile == dataclasses.replace(DEPLOYMENTS["reference"].profile, max_w=1.0)
+    with pytest.raises(SystemExit):
+        parse_args(["--checkpoint", str(checkpoint), "--max-v", "-1"])
+    from nomad_jax.sim.benchmark import main as benchmark
+
+    assert benchmark(["navigation-tiny", "--policy", str(checkpoint), "--out", "unused", "--rate", "5"]) == 2
+    assert "--rate 5.0: the simulator steps at 4.0 Hz" in capsys.readouterr().err
     with pytest.raises(ValueError, match="--recovery on needs --odom-topic"):
         build_loop(parse_args(["--checkpoint", str(checkpoint), "--recovery", "on"]))
     with pytest.raises(SystemExit):

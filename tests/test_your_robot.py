@@ -77,6 +77,16 @@ def test_your_robot_from_bags_to_a_command(reference_dir, tmp_path, drives):
         loop.observe(frame, 0.3 * k)
         cmd = loop.tick()
     assert cmd.mode == "navigate" and np.isfinite([cmd.v, cmd.w]).all() and cmd.waypoint.shape == (2,)
+    # the ROS 2 node's loop, from the command line docs/data.md gives (without rclpy)
+    from nomad_jax.runtime.ros2_node import build_loop, parse_args
+
+    node = build_loop(parse_args(["--checkpoint", str(tmp_path / "exports" / "myrobot"), "--mode", "navigate",
+                                  "--topomap", str(tmp_path / "maps" / "route"), "--max-v", "0.5", "--max-w", "1.0"]))
+    assert (node.profile.max_v, node.profile.max_w) == (0.5, 1.0)
+    for k, frame in enumerate(route[:3]):
+        node.observe(frame, 0.3 * k)
+        cmd = node.tick()
+    assert 0 <= cmd.v <= 0.5 and abs(cmd.w) <= 1.0
 
 
 def report_spacing(root) -> float:

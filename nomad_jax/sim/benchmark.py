@@ -28,7 +28,7 @@ import numpy as np
 
 from nomad_jax.camera import CAMERA
 from nomad_jax.cli import non_negative_int, positive_int
-from nomad_jax.deployment import add_flags, overrides
+from nomad_jax.deployment import PROFILES, add_flags, overrides
 from nomad_jax.runtime.sim_policy import LOCALIZERS, NoMaDSimPolicy  # the robot runtime's policy
 from nomad_jax.sim import TEST_SEEDS
 from nomad_jax.sim.layout import make_layout
@@ -257,6 +257,8 @@ def load_policy(name: str, seed: int = 0, localize: str = "model", **deployment)
         return policy
     if not Path(name).exists():
         raise FileNotFoundError(f"--policy {name!r} is neither 'expert', 'oracle', 'random' nor a checkpoint directory")
+    if deployment.get("rate", PROFILES["sim"].rate) != PROFILES["sim"].rate:
+        raise ValueError(f"--rate {deployment['rate']}: the simulator steps at {PROFILES['sim'].rate} Hz")
     return NoMaDSimPolicy.from_checkpoint(name, localize=localize, seed=seed, **deployment)
 
 
