@@ -177,6 +177,17 @@ def read_model_json(directory: str | Path) -> tuple[ModelConfig, Normalization, 
 def load_model(directory: str | Path, use_ema: bool = True) -> tuple[ModelConfig, dict, Normalization]:
     """(config, {'params': numpy tree}, normalization) of a model directory or of a run directory (its
     latest checkpoint; the EMA weights unless `use_ema=False`)."""
+    return _load(directory, use_ema)[:3]
+
+
+def load_deployable(directory: str | Path, use_ema: bool = True
+                    ) -> tuple[ModelConfig, dict, Normalization, DeploymentConfig]:
+    """`load_model`'s three and the deployment recorded with them, from one read (its files checked once)."""
+    config, variables, norm, meta, where = _load(directory, use_ema)
+    return config, variables, norm, read_deployment(directory, (meta, where))
+
+
+def _load(directory, use_ema: bool):
     import jax
     import orbax.checkpoint as ocp
 
@@ -186,11 +197,13 @@ def load_model(directory: str | Path, use_ema: bool = True) -> tuple[ModelConfig
         config = ModelConfig.from_dict(meta["model"])
         params = state["ema_params" if use_ema else "params"]["params"]
         norm = Normalization.from_dict(meta["normalization"])
+        where = "the checkpoint's meta"
     else:
-        config, norm, _ = read_model_json(directory)
+        config, norm, meta = read_model_json(directory)
         params = jax.tree.map(np.asarray, ocp.StandardCheckpointer().restore(directory / "params")["params"])
+        where = MODEL_JSON
     check_params(config, params, directory)
-    return config, {"params": params}, norm
+    return config, {"params": params}, norm, meta, where
 
 
 def read_meta(directory: str | Path) -> tuple[dict, str]:

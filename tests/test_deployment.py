@@ -83,6 +83,17 @@ def test_deployment_flags_override_single_recorded_fields(checkpoint, capsys):
         parse_args(["--checkpoint", str(checkpoint), "--mode", "navigate"])  # no --topomap
 
 
+def test_the_node_checks_a_models_files_once(checkpoint, monkeypatch):
+    """The recorded deployment comes from the same read as the weights: a robot's start verifies the
+    model's digests once, and the flags still replace single fields of what it records."""
+    import nomad_jax.artifacts as artifacts
+
+    checked = []
+    monkeypatch.setattr(artifacts, "verify", lambda d: checked.append(d) or digests.verify(d))
+    loop = build_loop(parse_args(["--checkpoint", str(checkpoint), "--radius", "3"]))
+    assert len(checked) == 1 and loop.deployment == resolve(RECORDED, radius=3)
+
+
 def test_a_recipe_records_its_deployment_and_overrides_reach_single_fields():
     assert get_train_config("sim").deployment == DEPLOYMENTS["sim"]
     assert get_train_config("nomad").deployment == DEPLOYMENTS["reference"]

@@ -13,7 +13,7 @@ import jax
 import numpy as np
 
 from nomad_jax import __version__, digests, staging
-from nomad_jax.artifacts import EXPORT_FORMAT, check_output, load_model, read_deployment, write_export_json
+from nomad_jax.artifacts import EXPORT_FORMAT, check_output, load_deployable, write_export_json
 from nomad_jax.config import ModelConfig
 from nomad_jax.paths import absolute
 from nomad_jax.runtime.controller import NUM_SAMPLES
@@ -96,7 +96,7 @@ def export_model(checkpoint: str | Path, out: str | Path, fmt: str = "onnx", *, 
     """Exports CHECKPOINT (ours, a training workdir, or one converted from nomad.pth) to OUT; returns the
     `export.json` contents, whose "check" holds the max abs error of every output against JAX."""
     out = check_output(out, flag="--out", inputs=(checkpoint,), overwrite=overwrite)
-    config, variables, norm = load_model(checkpoint)
+    config, variables, norm, deployment = load_deployable(checkpoint)
     specs = Specs(config, num_samples, num_steps(config, num_inference_steps))
     inputs = specs.check_inputs()
     want = reference_outputs(config, variables, num_inference_steps, inputs)
@@ -116,7 +116,7 @@ def export_model(checkpoint: str | Path, out: str | Path, fmt: str = "onnx", *, 
                          f"nothing was written to {out}") from None
     errors = max_errors(got, want)
     meta = {"format": EXPORT_FORMAT, "model": config.to_dict(), "normalization": norm.to_dict(),
-            "deployment": read_deployment(checkpoint).to_dict(), "num_steps": specs.num_steps,
+            "deployment": deployment.to_dict(), "num_steps": specs.num_steps,
             "num_inference_steps": num_inference_steps,
             "num_samples": num_samples, "graphs": {fmt: files}, "source": str(absolute(checkpoint)),
             "check": {"max_abs_error": errors, "tolerance": tolerance, "passed": max(errors.values()) <= tolerance},

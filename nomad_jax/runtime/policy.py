@@ -20,7 +20,7 @@ import numpy as np
 from nomad_jax.actions import normalized_to_positions, to_metres
 from nomad_jax.config import ModelConfig, Normalization
 from nomad_jax.data.preprocess import crop_and_resize
-from nomad_jax.deployment import DEPLOYMENTS, DeploymentConfig
+from nomad_jax.deployment import DEPLOYMENTS, DeploymentConfig, resolve
 from nomad_jax.runtime.controller import MIN_WAYPOINT_M, NUM_SAMPLES, WAYPOINT_INDEX, choose_waypoint
 
 
@@ -165,12 +165,20 @@ class Policy:
     @classmethod
     def from_checkpoint(cls, path: str | Path, *, num_inference_steps: int | None = None,
                         providers: list[str] | None = None, allow_failed_check: bool = False,
-                        **kw) -> "Policy":
+                        overrides: dict | None = None, **kw) -> "Policy":
         """A model directory (e.g. converted from nomad.pth), a training workdir (EMA weights), or an
         export (`python -m nomad_jax.export`): ONNX runs on ONNX Runtime with `providers`, StableHLO on JAX.
         An export whose check against JAX failed is refused unless `allow_failed_check`. The deployment
-        is the one the checkpoint records unless `deployment=` is given."""
-        from nomad_jax.artifacts import EXPORT_JSON, is_export, read_deployment, read_export
+        is the one the checkpoint records unless `deployment=` is given, with the fields in `overrides`
+        replaced (`deployment.resolve`'s keywords, e.g. `deployment.overrides(args)`)."""
+        from nomad_jax.artifacts import (
+            EXPORT_JSON,
+            is_export,
+            load_deployable,
+            load_model,
+            read_deployment,
+            read_export,
+        )
 
         if is_export(path):
             from nomad_jax.runtime.onnx_graphs import OnnxGraphs
@@ -180,6 +188,7 @@ class Policy:
             meta = read_export(path, allow_failed_check)
             if "deployment" not in kw:  # from the export.json just read and checked
                 kw["deployment"] = read_deployment(path, (meta, EXPORT_JSON))
+            kw["deployment"] = resolve(kw["deployment"], **(overrides or {}))
             if "stablehlo" in meta["graphs"]:
                 from nomad_jax.runtime.graphs import StableHLOGraphs
 
@@ -187,11 +196,11 @@ class Policy:
             else:
                 graphs = OnnxGraphs(path, providers, meta)
             return cls(graphs, Normalization.from_dict(meta["normalization"]), **kw)
-        from nomad_jax.artifacts import load_model
-
-        if "deployment" not in kw:
-            kw["deployment"] = read_deployment(path)
-        config, variables, norm = load_model(path)
+        if "deployment" in kw:
+            config, variables, norm = load_model(path)
+        else:
+            config, variables, norm, kw["deployment"] = load_deployable(path)
+        kw["deployment"] = resolve(kw["deployment"], **(overrides or {}))
         return cls.from_variables(config, variables, norm, num_inference_steps=num_inference_steps, **kw)
 
     # -- context ----------------------------------------------------------------------------------

@@ -18,7 +18,7 @@ import argparse
 
 import numpy as np
 
-from nomad_jax.deployment import add_flags, overrides, resolve
+from nomad_jax.deployment import add_flags, overrides
 from nomad_jax.runtime.loop import RobotLoop
 
 
@@ -50,14 +50,13 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 def build_loop(args: argparse.Namespace) -> RobotLoop:
     """The node's loop from its command line, its episode started (seed `--seed`, episode 0)."""
-    from nomad_jax.artifacts import read_deployment
     from nomad_jax.runtime.policy import Policy
     from nomad_jax.runtime.topomap import load_map
 
-    d = resolve(read_deployment(args.checkpoint), **overrides(args))
-    if d.recovery and not args.odom_topic:
+    policy = Policy.from_checkpoint(args.checkpoint, seed=args.seed, overrides=overrides(args))
+    if policy.deployment.recovery and not args.odom_topic:
         raise ValueError("--recovery on needs --odom-topic (the base's odometry)")
-    loop = RobotLoop(Policy.from_checkpoint(args.checkpoint, seed=args.seed, deployment=d))
+    loop = RobotLoop(policy)
     goal = None
     if args.mode == "explore" and args.goal:
         from PIL import Image as PILImage

@@ -42,10 +42,8 @@ class NoMaDSimPolicy:
     def from_checkpoint(cls, path, *, seed: int = 0, localize: str = "model", deployment: str | None = None,
                         **fields) -> "NoMaDSimPolicy":
         """The checkpoint's recorded deployment, or the preset `deployment`, with single `fields` replaced."""
-        from nomad_jax.artifacts import read_deployment
-
-        d = resolve(read_deployment(path), deployment, **fields)
-        return cls(Policy.from_checkpoint(path, seed=seed, deployment=d), localize=localize)
+        policy = Policy.from_checkpoint(path, seed=seed, overrides={"deployment": deployment, **fields})
+        return cls(policy, localize=localize)
 
     def settings(self) -> dict:
         """The deployment this policy runs with (recorded in benchmark reports)."""
