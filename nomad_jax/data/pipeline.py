@@ -373,15 +373,14 @@ class Batches:
     A `Batches` dropped without `close()` stops its reader the same way."""
 
     def __init__(self, dataset, ahead: int = 0):
-        it = dataset.as_numpy_iterator()
-        self._it, self._queue, self._reader = it, None, None
-        if ahead > 0:
-            self._it, self._queue, self._stop = None, queue.Queue(ahead), threading.Event()
+        self._open, self._it, self._queue, self._reader = True, dataset.as_numpy_iterator(), None, None
+        if ahead > 0:  # the reader thread holds the only reference to the iterator
+            it, self._it = self._it, None
+            self._queue, self._stop = queue.Queue(ahead), threading.Event()
             self._reader = threading.Thread(target=_read_ahead, args=(it, self._queue, self._stop), daemon=True,
                                             name="nomad-batches")
             self._reader.start()
             weakref.finalize(self, self._stop.set).atexit = False  # at exit the daemon reader just halts
-        self._open = True
 
     def __iter__(self):
         return self
@@ -398,8 +397,6 @@ class Batches:
         return batch
 
     def close(self, timeout_s: float = 30.0) -> None:
-        if not self._open and self._it is None and self._reader is None:
-            return
         self._open = False
         if self._reader is not None:
             self._stop.set()
@@ -420,7 +417,6 @@ class Batches:
 def _read_ahead(it, out: queue.Queue, stop: threading.Event) -> None:
     """The reader thread of a `Batches`: batches (then StopIteration, or the pipeline's error) into `out`
     until `stop`; then the iterator is released (see `Batches`)."""
-    batch = None
     try:
         for batch in it:
             if not _put(out, (batch, None), stop):
@@ -430,7 +426,6 @@ def _read_ahead(it, out: queue.Queue, stop: threading.Event) -> None:
     except BaseException as e:  # handed to the consumer, which raises it
         _put(out, (None, e), stop)
     finally:
-        batch = None
         _wait_quiet()
         del it
         gc.collect()
