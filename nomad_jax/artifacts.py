@@ -359,5 +359,20 @@ def read_export(directory: str | Path, allow_failed_check: bool = False) -> dict
     return meta
 
 
+def checkpoint_kind(path: str | Path) -> str:
+    """"export", "model" or "run" for what `Policy.from_checkpoint` and the tools load; anything else is
+    refused in one line naming the path (missing, a file, or a directory of none of the three)."""
+    p = as_path(path)
+    if not p.exists():
+        raise FileNotFoundError(f"{path}: no such directory (a model directory, a training workdir or an export)")
+    if not p.is_dir():
+        raise ValueError(f"{path} is a file, not a model directory, a training workdir or an export")
+    for kind, found in (("export", is_export), ("model", is_model_dir), ("run", is_run_dir)):
+        if found(p):
+            return kind
+    raise ValueError(f"{path} is not a model directory ({MODEL_JSON}), a training workdir ({CHECKPOINTS}/) or an "
+                     f"export ({EXPORT_JSON})")
+
+
 def write_export_json(directory, meta: dict) -> None:
     (as_path(directory) / EXPORT_JSON).write_text(_json(meta))

@@ -31,3 +31,23 @@ def quiet_tpu_compiler_without_tpu() -> None:
         os.environ.setdefault("TPU_ACCELERATOR_TYPE", "v5litepod-1")
         os.environ.setdefault("TPU_WORKER_HOSTNAMES", "localhost")
         os.environ.setdefault("ALLOW_MULTIPLE_LIBTPU_LOAD", "1")
+
+
+TRAINING_PYTHON = (3, 12)  # the floor of the `train` extra; the robot runtime's is 3.10 (pyproject.toml)
+
+
+def require_training_python(what: str) -> None:
+    """Refuses, in one line, to run `what` (JAX, the model, training) on a Python below the train extra's floor."""
+    import sys
+
+    if sys.version_info[:2] < TRAINING_PYTHON:
+        floor = ".".join(map(str, TRAINING_PYTHON))
+        raise ImportError(f"{what} needs Python {floor} or newer (this is {sys.version.split()[0]}); on a robot, "
+                          "run an ONNX export with the robot install (docs/runtime.md)")
+
+
+def has_jax() -> bool:
+    """Whether JAX is installed here (the full install), without importing it: the robot install has none."""
+    import importlib.util
+
+    return importlib.util.find_spec("jax") is not None

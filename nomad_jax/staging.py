@@ -73,12 +73,41 @@ def new(out: Path, local_only: bool = False) -> Path:
     return d
 
 
+def umask() -> int:
+    """The process's file-mode creation mask (read without changing it where Linux says it)."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except OSError:
+        pass
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+def as_umask_says(root: Path) -> None:
+    """Gives `root` and everything in it the modes a plain `mkdir` / `open` would under the umask
+    (`mkdtemp` makes 0700 and some writers 0600 files), so other users (a ROS service account, a
+    container) can read what was published. Links are left alone."""
+    mask = umask()
+    dirs, files = 0o777 & ~mask, 0o666 & ~mask
+    for path in [root, *root.rglob("*")]:
+        if path.is_symlink():
+            continue
+        mode = dirs if path.is_dir() else files | (path.stat().st_mode & 0o111 & ~mask)
+        os.chmod(path, mode)
+
+
 def publish(stage: Path, out: Path, built: Path | None = None) -> Path:
     """Moves `built` (default: the staging directory itself, its marker removed) into place as `out`,
-    replacing what is there (the caller checked it may), and removes what is left of the staging."""
+    with the modes the umask gives (`as_umask_says`), replacing what is there (the caller checked it
+    may), and removes what is left of the staging."""
     stage, out = Path(stage), Path(out)
     built = stage if built is None else Path(built)
     (stage / MARKER).unlink(missing_ok=True)
+    as_umask_says(built)
     if out.is_dir() and not out.is_symlink():
         shutil.rmtree(out)
     elif out.exists() or out.is_symlink():

@@ -25,8 +25,8 @@ def view(x: float, y: float, yaw: float) -> np.ndarray:
 
 
 def drive_bag(path: Path, seconds: float, camera_hz: float, odom_hz: float = 50.0, speed: float = 0.3,
-              t0: float = 0.0) -> None:
-    """A ROS 2 (sqlite3) bag: /camera `CompressedImage` (JPEG) at `camera_hz`, /odom `Odometry` at
+              t0: float = 0.0, image_topic: str = "/camera") -> None:
+    """A ROS 2 (sqlite3) bag: `image_topic` `CompressedImage` (JPEG) at `camera_hz`, /odom `Odometry` at
     `odom_hz`, `seconds` long, the robot driving the arc of `pose_at` from time `t0`."""
     import cv2
     from rosbags.rosbag2 import Writer
@@ -37,7 +37,7 @@ def drive_bag(path: Path, seconds: float, camera_hz: float, odom_hz: float = 50.
     msgs = [(k / camera_hz, "cam") for k in range(int(seconds * camera_hz))] + \
            [(k / odom_hz, "odom") for k in range(int(seconds * odom_hz))]
     with Writer(path, version=9) as writer:
-        cam = writer.add_connection("/camera", "sensor_msgs/msg/CompressedImage", typestore=ts)
+        cam = writer.add_connection(image_topic, "sensor_msgs/msg/CompressedImage", typestore=ts)
         od = writer.add_connection("/odom", "nav_msgs/msg/Odometry", typestore=ts)
         for t, what in sorted(msgs):
             ns = 10**9 + int(round(t * 1e9))

@@ -111,6 +111,42 @@ def minisim_tiny(tmp_path_factory) -> Path:
     return out
 
 
+EXPORT_TOL = 1e-4  # the bound on every exported output (measured ~1e-6)
+TINY_DEPLOYMENT_FIELDS = {"radius": 3, "goal_hold": 2}  # over `sim`: recorded with the model, carried by its exports
+
+
+def tiny_deployment():
+    from nomad_jax.deployment import DEPLOYMENTS, resolve
+
+    return resolve(DEPLOYMENTS["sim"], **TINY_DEPLOYMENT_FIELDS)
+
+
+@pytest.fixture(scope="session")
+def tiny_dir(tiny_model, tmp_path_factory) -> Path:
+    """The `tiny` model saved as a model directory, with a deployment of its own (`tiny_deployment`)."""
+    from nomad_jax.artifacts import save_model
+
+    cfg, v = tiny_model
+    return save_model(tmp_path_factory.mktemp("tiny") / "model", cfg, v, deployment=tiny_deployment())
+
+
+@pytest.fixture(scope="session")
+def tiny_onnx(tiny_dir, tmp_path_factory) -> Path:
+    """Its ONNX export (3 denoising steps, 3 samples), made by the command a user runs."""
+    import json
+    import subprocess
+    import sys
+
+    out = tmp_path_factory.mktemp("onnx") / "export"
+    r = subprocess.run([sys.executable, "-m", "nomad_jax.export", str(tiny_dir), "--format", "onnx",
+                        "--out", str(out), "--num-inference-steps", "3", "--num-samples", "3"],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr[-3000:]
+    report = json.loads(r.stdout)
+    assert "max abs error vs JAX" in r.stderr and report["max_abs_error"] <= EXPORT_TOL
+    return out
+
+
 @pytest.fixture(scope="session")
 def tiny_run(tiny_run_config, tmp_path_factory) -> Path:
     """A tiny training run stopped after step 4 of 6 (checkpoints at 1, 2 and 4: orbax also keeps the first step), with a data setting of its

@@ -32,7 +32,8 @@ def test_bench_train_reports_growth_with_batch_size():
 @pytest.mark.slow
 def test_bench_inference_reports_how_the_ticks_grow():
     out = _bench("inference", "--preset", "tiny", "--onnx", "none", "--runs", "2", "--scaling")
-    grow = out["jax_cpu_scaling"]
+    (grow,) = [v for k, v in out.items() if k.startswith("jax_") and k.endswith("_cpu_scaling")]
+    assert out["checkpoint"] == {"preset": "tiny", "weights": "random"}
     assert list(grow["navigate_tick_ms_by_goals"]) == ["1", "2", "4", "8", "16", "32"]
     assert list(grow["explore_tick_ms_by_samples"]) == ["1", "2", "4", "8", "16", "32"]
     assert list(grow["explore_tick_ms_by_steps"]) == ["1", "2", "5", "10"]

@@ -17,15 +17,26 @@ def python_blocks(doc: str) -> list[str]:
 
 def test_the_readmes_model_example_runs_on_the_released_weights_format(reference_dir, model_cases, tmp_path,
                                                                       monkeypatch):
+    """As written (its own inputs), and with the reference's inputs in place of its first paragraph: the
+    model paragraph then gives the official code's samples."""
     from nomad_jax.parity import image_from_torch, obs_from_torch
 
     (block,) = python_blocks("README.md")
     monkeypatch.chdir(tmp_path)
     (tmp_path / "nomad.pth").symlink_to(reference_dir / "nomad_random.pth")
-    ns = {"obs": obs_from_torch(model_cases["obs_img"]), "goal": image_from_torch(model_cases["goal_img"]),
-          "goal_mask": model_cases["goal_hidden"], "init_noise": model_cases["sampling_init_noise"],
-          "step_noise": model_cases["sampling_step_noise"]}
+    ns = {}
     exec(compile(block, "README.md", "exec"), ns)
+    assert np.asarray(ns["c"]).shape == (2, 256) and np.asarray(ns["d"]).shape == (2,)
+    assert np.asarray(ns["x0"]).shape == (2, 8, 2) and np.isfinite(np.asarray(ns["x0"])).all()
+    with pytest.raises(TypeError, match="ImageNet-normalised floats .* got uint8"):  # raw frames refused
+        ns["model"].apply(ns["variables"], np.zeros((1, 4, 96, 96, 3), np.uint8), np.zeros((1, 96, 96, 3), np.uint8),
+                          np.ones((1,), bool), method=type(ns["model"]).encode)
+    model_part = block.split("\n\n")[-1]
+    ns.update(obs=obs_from_torch(model_cases["obs_img"]), goal=image_from_torch(model_cases["goal_img"]),
+              goal_mask=model_cases["goal_hidden"], init_noise=model_cases["sampling_init_noise"],
+              step_noise=model_cases["sampling_step_noise"])
+    assert "obs =" not in model_part and "model = NoMaD" in model_part
+    exec(compile(model_part, "README.md", "exec"), ns)
     assert np.asarray(ns["d"]).shape == (3,) and np.asarray(ns["x0"]).shape == (3, 8, 2)
     np.testing.assert_allclose(np.asarray(ns["x0"]), model_cases["sampling_out"], atol=1e-4)  # the reference's
 

@@ -6,35 +6,17 @@ import sys
 
 import numpy as np
 import pytest
+from conftest import EXPORT_TOL as TOL
+from conftest import tiny_deployment
 
 from nomad_jax import digests
 from nomad_jax.artifacts import save_model
-from nomad_jax.deployment import DEPLOYMENTS, resolve
 from nomad_jax.export import export_model
 from nomad_jax.runtime.graphs import JaxGraphs
 from nomad_jax.runtime.onnx_graphs import OnnxGraphs
 from nomad_jax.runtime.policy import Policy
 
-TOL = 1e-4  # the bound on every output (measured ~1e-6)
-DEPLOYMENT = resolve(DEPLOYMENTS["sim"], radius=3, goal_hold=2)  # recorded with the model, carried by its exports
-
-
-@pytest.fixture(scope="module")
-def tiny_dir(tiny_model, tmp_path_factory):
-    cfg, v = tiny_model
-    return save_model(tmp_path_factory.mktemp("tiny") / "model", cfg, v, deployment=DEPLOYMENT)
-
-
-@pytest.fixture(scope="module")
-def tiny_onnx(tiny_dir, tmp_path_factory):
-    out = tmp_path_factory.mktemp("onnx") / "export"
-    r = subprocess.run([sys.executable, "-m", "nomad_jax.export", str(tiny_dir), "--format", "onnx",
-                        "--out", str(out), "--num-inference-steps", "3", "--num-samples", "3"],
-                       capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr[-3000:]
-    report = json.loads(r.stdout)
-    assert "max abs error vs JAX" in r.stderr and report["max_abs_error"] <= TOL
-    return out
+DEPLOYMENT = tiny_deployment()
 
 
 def test_onnx_graphs_match_jax_on_fresh_inputs(tiny_model, tiny_onnx):

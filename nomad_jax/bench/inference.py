@@ -10,7 +10,10 @@ runs at its control rate: one new camera frame (crop and resize included), then
   steps for 8 samples toward the chosen subgoal.
 The policy keeps each frame's observation token, so a tick encodes its new frame only (on ONNX Runtime
 through the export's token graphs; an export made before them encodes the whole context every tick).
-Random weights of the preset unless --checkpoint is given (latency does not depend on the values).
+Random weights of the preset unless --checkpoint is given (latency does not depend on the values). A
+--checkpoint that is an ONNX export is measured on ONNX Runtime alone: the robot install (no JAX) runs
+that. Each timing is keyed by what ran it (`jax_<version>_<platform>`, `onnxruntime_<version>_<provider>`),
+and `checkpoint` says what was measured (the preset's random weights, or the path and its kind).
 `--onnx auto` exports the same weights once into runs/bench/ (a few minutes) and reuses that export
 (exporting again when it lacks graphs the exporter now writes).
 `--steps N`: N denoising steps instead of the model's 10 (an auto export of its own: the exported sampler
@@ -117,26 +120,38 @@ def current_export(directory: Path) -> bool:
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(prog="python -m nomad_jax.bench inference", description=__doc__)
-    ap.add_argument("--preset", default="nomad")
-    ap.add_argument("--checkpoint")
+    ap.add_argument("--preset", default="nomad", help="random weights of this preset (without --checkpoint)")
+    ap.add_argument("--checkpoint", help="a model directory, a workdir, or an export (measured on its own runtime)")
     ap.add_argument("--onnx", default="auto", help="an export directory, 'auto' (export once) or 'none'")
-    ap.add_argument("--runs", type=int, default=30)
+    ap.add_argument("--runs", type=positive_int, default=30)
     ap.add_argument("--steps", type=positive_int, default=None,
                     help="denoising steps of the ticks and of the auto export (default: the model's)")
     ap.add_argument("--scaling", action="store_true", help="also tick time against goals, samples and steps")
     args = ap.parse_args(argv)
+    try:
+        emit(measure(args))
+    except (OSError, ValueError, ImportError) as e:
+        raise SystemExit(f"error: {e}") from None
 
-    import jax
 
+def measure(args) -> dict:
+    from nomad_jax.artifacts import checkpoint_kind
     from nomad_jax.runtime.policy import Policy
 
+    kind = checkpoint_kind(args.checkpoint) if args.checkpoint else None
+    what = {"checkpoint": {"path": args.checkpoint, "kind": kind} if kind else {"preset": args.preset,
+                                                                                  "weights": "random"}}
+    if kind == "export":  # what the robot runs: the export on its own runtime, nothing else
+        policy = Policy.from_checkpoint(args.checkpoint)
+        return {"benchmark": "inference", **what, "samples": policy.k, "denoising_steps": policy.n_steps,
+                "runs": args.runs, policy.graphs.backend: _ticks(policy, args.runs),
+                "peak_rss_mb": round(peak_rss_mb(), 1), **machine()}
     model_dir = _model_dir(args)
     policy = Policy.from_checkpoint(model_dir, num_inference_steps=args.steps)
-    result = {"benchmark": "inference", "preset": args.preset, "samples": policy.k,
-              "denoising_steps": policy.n_steps, "runs": args.runs,
-              f"jax_{jax.default_backend()}": _ticks(policy, args.runs)}
+    result = {"benchmark": "inference", **what, "samples": policy.k, "denoising_steps": policy.n_steps,
+              "runs": args.runs, policy.graphs.backend: _ticks(policy, args.runs)}
     if args.scaling:
-        result[f"jax_{jax.default_backend()}_scaling"] = _scaling(policy, model_dir, args.runs)
+        result[f"{policy.graphs.backend}_scaling"] = _scaling(policy, model_dir, args.runs)
     onnx_dir = None if args.onnx == "none" else Path(args.onnx)
     if args.onnx == "auto":
         name = Path(args.checkpoint).name if args.checkpoint else args.preset
@@ -148,7 +163,7 @@ def main(argv=None) -> None:
             export_model(model_dir, onnx_dir, "onnx", num_inference_steps=args.steps, overwrite=True,
                          log=lambda m: print(m, file=sys.stderr))
     if onnx_dir is not None:
-        import onnxruntime
-
-        result[f"onnxruntime_{onnxruntime.__version__}_cpu"] = _ticks(Policy.from_checkpoint(onnx_dir), args.runs)
-    emit({**result, "peak_rss_mb": round(peak_rss_mb(), 1), **machine()})
+        onnx = Policy.from_checkpoint(onnx_dir)
+        result[onnx.graphs.backend] = _ticks(onnx, args.runs)
+        result["onnx_export"] = str(onnx_dir)
+    return {**result, "peak_rss_mb": round(peak_rss_mb(), 1), **machine()}

@@ -215,7 +215,8 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("bags", nargs="+", metavar="BAG")
     r.add_argument("output_dir", metavar="OUT")
     r.add_argument("--dataset-name", required=True)
-    r.add_argument("--robot", help="a row of data/robots.json (topics, angle offset, image processing)")
+    r.add_argument("--robot", help="a row of the robot table (the packaged robots.json, or $NOMAD_ROBOTS: topics, angle offset, image "
+                   "processing)")
     r.add_argument("--image-topic", action="append", help="instead of --robot (repeat for alternatives)")
     r.add_argument("--odom-topic", action="append", help="instead of --robot (repeat for alternatives)")
     r.add_argument("--angle-offset", type=float, default=0.0, help="radians added to the odometry yaw")

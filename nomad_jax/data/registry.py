@@ -1,4 +1,5 @@
-"""The dataset registry (`data/datasets.json` at the repository root) and name / path resolution."""
+"""The dataset registry (the packaged `nomad_jax/data/datasets.json`, or the file `$NOMAD_DATA_REGISTRY`
+names: `data.tables`) and name / path resolution."""
 
 from __future__ import annotations
 
@@ -9,10 +10,9 @@ import os
 from pathlib import Path
 
 from nomad_jax.camera import CAMERA
+from nomad_jax.data.tables import DATA_DIR_ENV, cache_home, data_home, registry_file
 from nomad_jax.paths import as_path
 
-REGISTRY_FILE = Path(os.environ.get("NOMAD_DATA_REGISTRY",
-                                    Path(__file__).resolve().parents[2] / "data" / "datasets.json"))
 CONVERSION_FILE = "nomad_conversion.json"  # written beside dataset_info.json by our converters
 
 
@@ -33,7 +33,7 @@ class DatasetSpec:
         v = self.metric_waypoint_spacing
         if not (isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0):
             raise ValueError(f"dataset {self.name!r}: metric_waypoint_spacing must be a finite number of metres > 0, "
-                             f"got {v!r} (its registry entry in {REGISTRY_FILE} or its {CONVERSION_FILE})")
+                             f"got {v!r} (its registry entry in {registry_file()} or its {CONVERSION_FILE})")
         p = self.frame_period_s
         if not (isinstance(p, (int, float)) and not isinstance(p, bool) and math.isfinite(p) and p > 0):
             raise ValueError(f"dataset {self.name!r}: frame_period_s must be a finite number of seconds > 0, got {p!r}")
@@ -45,12 +45,15 @@ class DatasetSpec:
         return dict(self.splits).get(name, name)
 
 
-def load_registry(path: Path = REGISTRY_FILE) -> dict[str, dict]:
-    """Entries by name; a relative `path` is relative to the registry file, not to the current directory."""
-    out = {}
+def load_registry(path: Path | None = None) -> dict[str, dict]:
+    """Entries by name (of `path`, default `data.tables.registry_file()`); a relative `path` is relative to
+    the registry file, not to the current directory."""
+    path, out = registry_file() if path is None else path, {}
     try:
         entries = json.loads(Path(path).read_text())
         assert isinstance(entries, dict)
+    except OSError as e:
+        raise ValueError(f"the dataset registry {path} cannot be read ({e.strerror or e})") from None
     except (ValueError, AssertionError) as e:
         raise ValueError(f"the dataset registry {path} is not a JSON object of entries ({e or 'not an object'})") from None
     for k, v in entries.items():
@@ -78,14 +81,20 @@ def _spec(name: str, path: str, entry: dict) -> DatasetSpec:
 
 
 def locate(name: str, entry: dict) -> tuple[str | None, list[str]]:
-    """(where the registry entry `name` is found, or None; the places looked in): $NOMAD_DATA_DIR/<name>
-    when it is set and holds the dataset, else the entry's `path`."""
-    looked = []
-    if os.environ.get("NOMAD_DATA_DIR"):
-        looked.append(str(as_path(os.environ["NOMAD_DATA_DIR"], "$NOMAD_DATA_DIR") / name))
-    if entry.get("path"):
-        looked.append(entry["path"])
+    """(where the registry entry `name` is found, or None; the places looked in, in order):
+    `$NOMAD_DATA_DIR/<name>` when it is set, the entry's own `path`, the user cache's `<name>`."""
+    looked = [str(as_path(data_home(), "$" + DATA_DIR_ENV) / name)] if os.environ.get(DATA_DIR_ENV) else []
+    looked += [entry["path"]] if entry.get("path") else []
+    looked += [p for p in (str(Path(cache_home()) / name),) if p not in looked]
     return next((p for p in looked if _is_tfds_dir(p)), None), looked
+
+
+def generation_path(name: str, entry: dict) -> str:
+    """Where a dataset generated on first use (a simulator entry) is written: `$NOMAD_DATA_DIR/<name>`
+    when it is set, else the entry's own `path`, else the user cache (`data.tables.data_home`)."""
+    if os.environ.get(DATA_DIR_ENV) or not entry.get("path"):
+        return str(as_path(data_home(), "$" + DATA_DIR_ENV) / name)
+    return entry["path"]
 
 
 def resolve(name_or_path: str) -> DatasetSpec:
@@ -100,9 +109,8 @@ def resolve(name_or_path: str) -> DatasetSpec:
         path, looked = locate(name_or_path, entry)
         if path is None:
             raise FileNotFoundError(
-                f"dataset {name_or_path!r} is registered but not found (looked in {' and '.join(looked) or 'no place: '
-                'set $NOMAD_DATA_DIR or give the entry a path'}); convert it with `python -m nomad_jax.data.convert` "
-                "or pass --data PATH")
+                f"dataset {name_or_path!r} is registered but not found (looked in {', '.join(looked)}); convert it "
+                "with `python -m nomad_jax.data.convert` into $NOMAD_DATA_DIR/<name>, or pass --data PATH")
         return _spec(name_or_path, path, _with_conversion_meta(path, entry, name_or_path))
     if _is_tfds_dir(name_or_path):
         conv = as_path(name_or_path) / CONVERSION_FILE
@@ -113,7 +121,7 @@ def resolve(name_or_path: str) -> DatasetSpec:
         if info.get("name") in reg:
             return _spec(info["name"], str(name_or_path), reg[info["name"]])
         raise ValueError(f"{name_or_path}: dataset {info.get('name')!r} is not in the registry "
-                         f"({REGISTRY_FILE}); add an entry with its metric_waypoint_spacing")
+                         f"({registry_file()}); add an entry with its metric_waypoint_spacing")
     raise ValueError(f"unknown dataset {name_or_path!r}: not a registry name ({', '.join(sorted(reg))}) "
                      "and not a TFDS dataset directory (no dataset_info.json)")
 

@@ -32,10 +32,10 @@ from typing import Iterator
 import numpy as np
 
 from nomad_jax.camera import CAMERA
+from nomad_jax.data.tables import robots_file
 
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
 ODOM_TYPE = "nav_msgs/msg/Odometry"
-ROBOTS_FILE = Path(__file__).resolve().parents[2] / "data" / "robots.json"
 
 
 class BagError(ValueError):
@@ -87,9 +87,16 @@ class Sampling:
             raise ValueError(f"--rate must be a finite number of Hz > 0, got {self.rate_hz}")
 
 
-def load_robots(path: str | Path = ROBOTS_FILE) -> dict[str, Topics]:
-    """The robot table (data/robots.json): name -> Topics. Users add rows there, no code needed."""
-    table = json.loads(Path(path).read_text())
+def load_robots(path: str | Path | None = None) -> dict[str, Topics]:
+    """The robot table (the packaged `robots.json`, or the file `$NOMAD_ROBOTS` names: `data.tables`):
+    name -> Topics. A robot of one's own is a row in a copy of it, no code needed."""
+    path = robots_file() if path is None else path
+    try:
+        table = json.loads(Path(path).read_text())
+        assert isinstance(table, dict)
+    except (OSError, ValueError, AssertionError) as e:
+        raise ValueError(f"the robot table {path} is not a readable JSON object of rows ({e or 'not an object'})") \
+            from None
     fields = {f.name for f in dataclasses.fields(Topics)}
     out = {}
     for name, row in table.items():
@@ -106,11 +113,12 @@ def load_robots(path: str | Path = ROBOTS_FILE) -> dict[str, Topics]:
     return out
 
 
-def robot_topics(name: str, path: str | Path = ROBOTS_FILE) -> Topics:
+def robot_topics(name: str, path: str | Path | None = None) -> Topics:
+    path = robots_file() if path is None else path
     robots = load_robots(path)
     if name not in robots:
-        raise ValueError(f"--robot {name!r} is not in {path}; choose from {', '.join(sorted(robots))} or pass "
-                         "--image-topic and --odom-topic")
+        raise ValueError(f"--robot {name!r} is not in {path}; choose from {', '.join(sorted(robots))}, pass "
+                         "--image-topic and --odom-topic, or add a row to a copy of that table named by $NOMAD_ROBOTS")
     return robots[name]
 
 

@@ -47,6 +47,7 @@ class NoMaD(nn.Module):
         """obs (B, T, H, W, 3), goal (B, H, W, 3): ImageNet-normalised float; goal_mask (B,) bool,
         True hides the goal (the paper's m = 1). Returns c_t (B, D). `train` enables dropout and
         drop-connect (needs a 'dropout' rng)."""
+        check_model_images(obs, goal)
         return self.vision_encoder(obs, goal, goal_mask, train)
 
     def encode_goals(self, obs: jax.Array, goals: jax.Array, goal_mask: jax.Array | None = None) -> jax.Array:
@@ -55,6 +56,7 @@ class NoMaD(nn.Module):
         obs (1, T, H, W, 3), goals (M, H, W, 3), goal_mask (M,) (default: all shown) -> c (M, D); equals
         `encode` on obs tiled M times.
         """
+        check_model_images(obs, goals)
         return self.goals_from_tokens(self.vision_encoder.obs_tokens(obs), obs[:, -1], goals, goal_mask)
 
     def frame_tokens(self, frames: jax.Array) -> jax.Array:
@@ -74,6 +76,7 @@ class NoMaD(nn.Module):
     def encode_undirected(self, obs: jax.Array) -> jax.Array:
         """obs (B, T, H, W, 3) -> c_t (B, D) with the goal hidden, without running the goal encoder;
         equals `encode` with goal_mask=True for any goal image."""
+        check_model_images(obs)
         return self.undirected_from_tokens(self.vision_encoder.obs_tokens(obs))
 
     def undirected_from_tokens(self, tokens: jax.Array) -> jax.Array:
@@ -100,6 +103,15 @@ class NoMaD(nn.Module):
     def __call__(self, obs, goal, goal_mask, noisy_actions, timesteps, train: bool = False):
         c = self.encode(obs, goal, goal_mask, train)
         return self.predict_noise(noisy_actions, timesteps, c), self.predict_distance(c)
+
+
+def check_model_images(*images) -> None:
+    """The encoders take ImageNet-normalised float images (`data.preprocess.to_model_input` of uint8 RGB
+    frames); raw uint8 frames would run and give a meaningless context, so they are refused."""
+    for x in images:
+        if not jnp.issubdtype(x.dtype, jnp.floating):
+            raise TypeError(f"model images must be ImageNet-normalised floats (nomad_jax.data.preprocess."
+                            f"to_model_input of uint8 RGB frames), got {x.dtype}")
 
 
 def dummy_inputs(config: ModelConfig, batch: int = 1) -> tuple[jax.Array, ...]:

@@ -243,6 +243,11 @@ class JaxGraphs:
         (self._encode, self._sample, self._explore, self._tokens, self._goals_from_tokens,
          self._undirected_from_tokens, self._guided, self._explore_from_tokens) = graphs
 
+    @property
+    def backend(self) -> str:
+        """What runs the graphs, for reports: JAX and its platform."""
+        return f"jax_{jax.__version__}_{jax.default_backend()}"
+
     def update(self, variables: dict) -> None:
         """New weights of the same model (e.g. evaluation during training): the shared programs kept, or
         with the weights compiled in, programs compiled for them on their first calls."""
@@ -289,6 +294,10 @@ class StableHLOGraphs(JaxGraphs):
 
     caches_frames = False  # the export holds the whole encoder only
     guides = False
+
+    @property
+    def backend(self) -> str:
+        return f"jax_{jax.__version__}_{jax.default_backend()}_stablehlo_export"
 
     def __init__(self, directory, meta: dict):
         from pathlib import Path

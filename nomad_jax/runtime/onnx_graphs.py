@@ -43,8 +43,8 @@ class OnnxGraphs:
         try:
             import onnxruntime as ort
         except ImportError as e:  # pragma: no cover - depends on the install
-            raise ImportError("running an ONNX export needs onnxruntime: pip install onnxruntime "
-                              "(or onnxruntime-gpu / the JetPack wheel)") from e
+            raise ImportError("running an ONNX export needs onnxruntime: the robot install "
+                              "(pip install 'nomad_jax[robot]'), or onnxruntime-gpu / the JetPack wheel") from e
         directory = Path(directory)
         meta = meta or read_export(directory)
         if "onnx" not in meta["graphs"]:
@@ -62,6 +62,7 @@ class OnnxGraphs:
             raise ValueError(f"ONNX Runtime providers {missing} are not available in this onnxruntime build "
                              f"(available: {', '.join(ort.get_available_providers())})")
         self._sessions = {}
+        self.backend = f"onnxruntime_{ort.__version__}_{providers[0].removesuffix('ExecutionProvider').lower()}"
         files = meta["graphs"]["onnx"]
         self.caches_frames = all(name in files for name in TOKEN_IO)
         for name, (ins, outs) in GRAPH_IO.items():

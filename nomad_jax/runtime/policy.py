@@ -21,6 +21,7 @@ from nomad_jax.actions import normalized_to_positions, to_metres
 from nomad_jax.config import ModelConfig, Normalization
 from nomad_jax.data.preprocess import crop_and_resize
 from nomad_jax.deployment import DEPLOYMENTS, DeploymentConfig, resolve
+from nomad_jax.hosts import has_jax
 from nomad_jax.runtime.controller import MIN_WAYPOINT_M, NUM_SAMPLES, WAYPOINT_INDEX, choose_waypoint
 
 
@@ -171,21 +172,16 @@ class Policy:
         An export whose check against JAX failed is refused unless `allow_failed_check`. The deployment
         is the one the checkpoint records unless `deployment=` is given, with the fields in `overrides`
         replaced (`deployment.resolve`'s keywords, e.g. `deployment.overrides(args)`)."""
-        from nomad_jax.artifacts import (
-            EXPORT_JSON,
-            is_export,
-            load_deployable,
-            load_model,
-            read_deployment,
-            read_export,
-        )
+        from nomad_jax.artifacts import EXPORT_JSON, checkpoint_kind, read_deployment, read_export
 
-        if is_export(path):
-            from nomad_jax.runtime.onnx_graphs import OnnxGraphs
-
+        kind = checkpoint_kind(path)
+        if kind == "export":
             if num_inference_steps is not None:
                 raise ValueError("an export has its number of denoising steps built in; re-export to change it")
             meta = read_export(path, allow_failed_check)
+            if "stablehlo" in meta["graphs"] and not has_jax():
+                raise ImportError(f"{path} is a StableHLO export, which runs on JAX; this install has no JAX: "
+                                  f"export ONNX instead (python -m nomad_jax.export CHECKPOINT --format onnx --out DIR)")
             if "deployment" not in kw:  # from the export.json just read and checked
                 kw["deployment"] = read_deployment(path, (meta, EXPORT_JSON))
             kw["deployment"] = resolve(kw["deployment"], **(overrides or {}))
@@ -194,8 +190,17 @@ class Policy:
 
                 graphs = StableHLOGraphs(path, meta)
             else:
+                from nomad_jax.runtime.onnx_graphs import OnnxGraphs
+
                 graphs = OnnxGraphs(path, providers, meta)
             return cls(graphs, Normalization.from_dict(meta["normalization"]), **kw)
+        if not has_jax():
+            what = "a model directory" if kind == "model" else "a training workdir"
+            raise ImportError(f"{path} is {what}, which runs on JAX, and this install has none: export it where "
+                              f"JAX is (python -m nomad_jax.export {path} --format onnx --out {path}-onnx) and "
+                              "load the export")
+        from nomad_jax.artifacts import load_deployable, load_model
+
         if "deployment" in kw:
             config, variables, norm = load_model(path)
         else:

@@ -25,8 +25,6 @@ def load_map(directory: str | Path) -> list[np.ndarray]:
     Every node must be a readable image file inside the directory: a symbolic link is followed only to a
     file within it (a map is copied to a robot as one directory), and a broken, truncated or non-image
     node is refused naming it."""
-    from PIL import Image, UnidentifiedImageError
-
     root = Path(directory)
     if not root.is_dir():
         raise ValueError(f"{directory}: a topological map is a directory of images 0.png ... N-1.png")
@@ -42,14 +40,24 @@ def load_map(directory: str | Path) -> list[np.ndarray]:
         target = p.resolve()
         if p.is_symlink() and inside not in target.parents:
             raise ValueError(f"{p}: a link out of the map directory (to {target}); copy the image in instead")
-        if not target.is_file():
-            raise ValueError(f"{p}: not an image file ({'a broken link' if p.is_symlink() else 'a directory'})")
-        try:
-            with Image.open(p) as im:
-                images.append(np.asarray(im.convert("RGB")))
-        except (UnidentifiedImageError, OSError, SyntaxError) as e:
-            raise ValueError(f"{p}: not a readable image ({type(e).__name__}: {e})") from None
+        images.append(read_image(p))
     return images
+
+
+def read_image(path: str | Path, what: str | None = None) -> np.ndarray:
+    """An image file (a map node, a goal image) -> uint8 (H, W, 3) RGB; anything else (missing, a broken
+    link, a directory, not an image) is refused in one line naming it (and the flag `what`)."""
+    from PIL import Image, UnidentifiedImageError
+
+    p, name = Path(path), f"{what} {path}" if what else str(path)
+    if not p.resolve().is_file():
+        kind = "a broken link" if p.is_symlink() else "a directory" if p.is_dir() else "no such file"
+        raise ValueError(f"{name}: not an image file ({kind})")
+    try:
+        with Image.open(p) as im:
+            return np.asarray(im.convert("RGB"))
+    except (UnidentifiedImageError, OSError, SyntaxError, Image.DecompressionBombError) as e:
+        raise ValueError(f"{name}: not a readable image ({type(e).__name__}: {e})") from None
 
 
 def window(closest: int, radius: int, goal: int) -> tuple[int, int]:

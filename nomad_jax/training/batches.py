@@ -7,7 +7,6 @@ import collections
 import dataclasses
 import itertools
 import sys
-from pathlib import Path
 from typing import Iterable, Iterator
 
 import jax
@@ -93,19 +92,20 @@ def with_dataset_action_stats(cfg: TrainConfig) -> TrainConfig:
 
 def ensure_default_data(cfg: TrainConfig) -> None:
     """Simulator datasets of the registry (`"format": "sim"`, with their `collect` settings) are generated
-    on first use at their registered path, unless `$NOMAD_DATA_DIR` holds them, so a fresh machine trains
+    on first use (in `$NOMAD_DATA_DIR`, else the user cache: `data.registry.generation_path`) unless
+    found where `data.registry.locate` looks, so a fresh machine trains
     with no download. One already there that another camera rendered (its `nomad_conversion.json` says
     which) is refused by name rather than trained on or overwritten."""
-    from nomad_jax.data.registry import check_camera, load_registry, locate
+    from nomad_jax.data.registry import check_camera, generation_path, load_registry, locate
 
     for name, entry in load_registry().items():
         if entry.get("format") != "sim" or name not in cfg.data.datasets:
             continue
         found = locate(name, entry)[0]
-        if found is not None:  # in $NOMAD_DATA_DIR or at its registered path
+        if found is not None:
             check_camera(name, found)
             continue
-        path = Path(entry.get("path", ""))
+        path = generation_path(name, entry)
         check_writable(path, f"the simulator dataset {name!r}, generated on first use at")
         if jax.process_index() == 0:
             from nomad_jax.sim.collect import collect, held_out_episodes
