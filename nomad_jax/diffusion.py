@@ -78,6 +78,20 @@ class DDPM:
             rows.append([np.sqrt(a_t), np.sqrt(1 - a_t), c0, ct, sigma])
         return np.asarray(rows, np.float32)
 
+    def reverse_step(self, eps_fn: EpsFn, x: jax.Array, t, coef: jax.Array, z: jax.Array, step_input=None,
+                     method: str = "ddpm") -> jax.Array:
+        """One reverse step from x_t: `coef` is the step's row of `coefficients`, `z` its noise,
+        `step_input` its row of `sample`'s step inputs (passed as `eps_fn(x, t, step_input)`)."""
+        sa, s1a, c0, ct, sigma = coef[0], coef[1], coef[2], coef[3], coef[4]
+        eps = eps_fn(x, t) if step_input is None else eps_fn(x, t, step_input)
+        x0 = (x - s1a * eps) / sa
+        if self.clip_sample:
+            x0 = jnp.clip(x0, -self.clip_range, self.clip_range)
+        if method == "ddim":  # re-derive eps from the clipped x0, as diffusers does
+            eps = (x - sa * x0) / s1a
+            return c0 * x0 + ct * eps + sigma * z
+        return c0 * x0 + ct * x + sigma * z
+
     def sample(self, eps_fn: EpsFn, init_noise: jax.Array, step_noise: jax.Array | None = None, *,
                num_inference_steps: int | None = None, method: str = "ddpm", eta: float = 0.0,
                unroll: bool = False, step_inputs=None) -> jax.Array:
@@ -105,17 +119,7 @@ class DDPM:
 
         def body(x, inp):
             t, c, z, s = inp
-            sa, s1a, c0, ct, sigma = c[0], c[1], c[2], c[3], c[4]
-            eps = eps_fn(x, t) if s is None else eps_fn(x, t, s)
-            x0 = (x - s1a * eps) / sa
-            if self.clip_sample:
-                x0 = jnp.clip(x0, -self.clip_range, self.clip_range)
-            if method == "ddim":  # re-derive eps from the clipped x0, as diffusers does
-                eps = (x - sa * x0) / s1a
-                x = c0 * x0 + ct * eps + sigma * z
-            else:
-                x = c0 * x0 + ct * x + sigma * z
-            return x, None
+            return self.reverse_step(eps_fn, x, t, c, z, s, method), None
 
         if unroll:
             x = init_noise

@@ -59,9 +59,9 @@ def test_bench_inference_exports_once_with_its_progress_off_stdout(tmp_path):
     assert current_export(export.parent)
     meta = json.loads(export.read_text())
     dynamic = json.loads(json.dumps(meta))
-    dynamic["inputs"]["sampler"]["init_noise"][0] = "K"  # as an export with K symbolic records it
+    dynamic["inputs"]["step"]["x"][0] = "K"  # as an export with K symbolic records it
     export.write_text(json.dumps(dynamic))
     assert not current_export(export.parent)
-    meta["graphs"]["onnx"] = {k: meta["graphs"]["onnx"][k] for k in ("encoder", "sampler")}
+    meta["graphs"]["onnx"] = {k: meta["graphs"]["onnx"][k] for k in ("encoder", "films", "step")}
     export.write_text(json.dumps(meta))
     assert not current_export(export.parent)

@@ -42,7 +42,8 @@ def test_onnx_graphs_match_jax_on_fresh_inputs(tiny_model, tiny_onnx):
     with pytest.raises(ValueError, match="draws 3 samples, not 2 .re-export with --num-samples 2"):
         onnx.sample(c, init[:2], z[:, :2])
     # The token graphs: each frame's token, then the encoder and the undirected context from tokens.
-    assert onnx.caches_frames and set(meta["graphs"]["onnx"]) == {"encoder", "sampler", "tokens", "goals", "undirected"}
+    assert onnx.caches_frames and set(meta["graphs"]["onnx"]) == {"encoder", "films", "step", "tokens", "goals",
+                                                                    "undirected"}
     tokens = onnx.frame_tokens(obs[0])
     np.testing.assert_allclose(tokens, jx.frame_tokens(obs[0]), atol=TOL)
     for a, b in zip(onnx.encode_tokens(tokens[None], obs[:, -1], goals, mask), jx.encode(obs, goals, mask)):
@@ -71,14 +72,28 @@ def test_policy_runs_an_onnx_export_like_the_checkpoint(tiny_dir, tiny_onnx):
         Policy.from_checkpoint(tiny_onnx, num_samples=4)
 
 
-def test_an_export_without_token_graphs_runs_the_whole_encoder_each_tick(tiny_onnx, tmp_path):
-    """Exports written before the token graphs still load; their ticks equal the token path's."""
+def test_an_export_without_token_graphs_runs_the_whole_encoder_each_tick(tiny_model, tiny_onnx, tmp_path):
+    """Exports written before the token graphs and the step graphs (the chain unrolled in one
+    `sampler.onnx`) still load; their ticks equal the token and step path's."""
+    import dataclasses
     import shutil
+
+    import jax
+    import jax2onnx
+
+    from nomad_jax.runtime.graphs import sampler_fn
 
     old = tmp_path / "old"
     shutil.copytree(tiny_onnx, old)
     meta = json.loads((old / "export.json").read_text())
-    meta["graphs"]["onnx"] = {k: meta["graphs"]["onnx"][k] for k in ("encoder", "sampler")}
+    cfg, v = tiny_model
+    unrolled = sampler_fn(dataclasses.replace(cfg, conv_impl="matmul", depthwise_impl="conv"), 3, unroll=True)
+    act = jax.ShapeDtypeStruct((3, cfg.len_traj_pred, 2), np.float32)
+    jax2onnx.to_onnx(lambda c, i, z: unrolled(v, c, i, z), [jax.ShapeDtypeStruct((1, cfg.encoding_size), np.float32),
+                     act, jax.ShapeDtypeStruct((3,) + act.shape, np.float32)], opset=18,
+                     input_names=["context", "init_noise", "step_noise"], output_names=["actions"],
+                     return_mode="file", output_path=str(old / "sampler.onnx"))
+    meta["graphs"]["onnx"] = {"encoder": "encoder.onnx", "sampler": "sampler.onnx"}
     meta["format"] = "nomad_jax.export/1"  # as written then: no digests
     (old / "export.json").write_text(json.dumps(meta))
     (old / "digests.json").unlink()
@@ -88,7 +103,7 @@ def test_an_export_without_token_graphs_runs_the_whole_encoder_each_tick(tiny_on
         p = Policy.from_checkpoint(path, num_samples=3, seed=2)
         outs.append((p.graphs.caches_frames, [(p.explore(f).trajectories, p.navigate(frames[:2], f).distances)
                                               for f in frames]))
-    assert outs[0][0] and not outs[1][0]
+    assert outs[0][0] and not outs[1][0] and not Policy.from_checkpoint(old).graphs.steps_on_host
     for (e1, d1), (e2, d2) in zip(outs[0][1], outs[1][1]):
         np.testing.assert_allclose(e1, e2, atol=1e-4)
         np.testing.assert_allclose(d1, d2, atol=1e-4)

@@ -106,16 +106,16 @@ def _model_dir(args) -> Path:
 
 
 def current_export(directory: Path) -> bool:
-    """An ONNX export as the exporter writes it today: every graph (the token graphs came later) and the
-    sampler's K fixed (it came later too)."""
+    """An ONNX export as the exporter writes it today: every graph file (the token and step graphs came
+    later) and the sampler's K fixed (it came later too)."""
     import json
 
-    from nomad_jax.runtime.onnx_graphs import GRAPH_IO
+    from nomad_jax.runtime.onnx_graphs import FILE_IO
 
     path = directory / "export.json"
     meta = json.loads(path.read_text()) if path.is_file() else {}
-    k = meta.get("inputs", {}).get("sampler", {}).get("init_noise", ["K"])[0]  # the recorded shape: "8" or "K"
-    return set(meta.get("graphs", {}).get("onnx", {})) == set(GRAPH_IO) and k.isdigit()
+    k = meta.get("inputs", {}).get("step", {}).get("x", ["K"])[0]  # the recorded shape: "8" or "K"
+    return set(meta.get("graphs", {}).get("onnx", {})) == set(FILE_IO) and k.isdigit()
 
 
 def main(argv=None) -> None:

@@ -1,11 +1,12 @@
 """ONNX graphs with jax2onnx, checked on ONNX Runtime.
 
-The sampler's denoising loop is unrolled into straight-line code: jax2onnx's `Loop` lowering of our
-`lax.scan` fails ONNX shape inference, and TensorRT handles straight-line graphs best anyway (the
-parameters are shared initialisers, so unrolling costs nodes, not weights). Its K samples are fixed at
-export (`--num-samples`): with K symbolic, jax2onnx computes every reshape's shape at run time, 1,261
-`Shape` nodes and their `Gather`/`Concat` chains that ONNX Runtime cannot fold (13,747 nodes after its
-optimisations against 9,190; docs/performance.md). Depthwise convolutions are
+The sampler is two graphs, `films` (every step's FiLM biases from the context) and `step` (one reverse
+step), and the runtime runs the chain's loop on the host (`OnnxGraphs.sample`): jax2onnx's `Loop`
+lowering of our `lax.scan` fails ONNX shape inference, and the chain unrolled into one graph (ten U-Net
+passes, ~13 500 nodes) took jax2onnx minutes to convert, its bookkeeping growing with the square of a
+graph's nodes; one step converts in seconds and runs the same nodes per tick. Its K samples are fixed at
+export (`--num-samples`): with K symbolic, jax2onnx computes every reshape's shape at run time, `Shape`
+nodes and their `Gather`/`Concat` chains that ONNX Runtime cannot fold (docs/performance.md). Depthwise convolutions are
 exported as grouped `Conv` (what ONNX Runtime and TensorRT have kernels for) rather than the CPU-tuned
 shifted multiply-adds; the check against JAX covers that switch. jax2onnx pins an older
 orbax-checkpoint in its metadata but never imports it, so it is installed without its dependencies
@@ -24,8 +25,8 @@ import numpy as np
 
 from nomad_jax.artifacts import EXPORT_FORMAT
 from nomad_jax.export.common import run_graphs
-from nomad_jax.runtime.graphs import encoder_fn, sampler_fn, token_fns
-from nomad_jax.runtime.onnx_graphs import GRAPH_IO, OnnxGraphs
+from nomad_jax.runtime.graphs import encoder_fn, sampler_step_fns, token_fns
+from nomad_jax.runtime.onnx_graphs import FILE_IO, OnnxGraphs
 
 OPSET = 18  # Mish and GroupNorm lower cleanly from 18 on
 
@@ -46,15 +47,19 @@ def write(stage: Path, config, variables, specs, num_inference_steps, inputs, lo
     jax2onnx = _import_jax2onnx()
     cfg = dataclasses.replace(config, depthwise_impl="conv", conv_impl="matmul", encoder_chunk=0)
     params = jax.tree.map(jnp.asarray, variables)
-    enc, samp = encoder_fn(cfg), sampler_fn(cfg, num_inference_steps, unroll=True)
+    enc, (films, step) = encoder_fn(cfg), sampler_step_fns(cfg, num_inference_steps)
     tokens, goals, undirected = token_fns(cfg)
     fns = {"encoder": lambda obs, goal_frames, mask: enc(params, obs, goal_frames, mask),
-           "sampler": lambda ctx, init, z: samp(params, ctx, init, z),
+           "films": lambda ctx: films(params, ctx),
+           "step": lambda x, f, i, z: step(params, x, f, i, z),
            "tokens": lambda frames: tokens(params, frames),
            "goals": lambda tk, current, goal_frames, mask: goals(params, tk, current, goal_frames, mask),
            "undirected": lambda tk: undirected(params, tk)}
     structs = specs.structs(fixed_samples=True)
-    graphs = {name: (fn, GRAPH_IO[name], structs[name]) for name, fn in fns.items()}
+    context, act, _ = structs.pop("sampler")
+    f = jax.eval_shape(fns["films"], context)
+    structs.update(films=[context], step=[act, f, jax.ShapeDtypeStruct((), jnp.int32), act])
+    graphs = {name: (fn, FILE_IO[name], structs[name]) for name, fn in fns.items()}
     files = {}
     for name, (fn, (ins, outs), shapes) in graphs.items():
         log(f"converting the {name} graph to ONNX (opset {OPSET}) ...")

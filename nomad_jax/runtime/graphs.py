@@ -78,6 +78,36 @@ def sampler_fn(config: ModelConfig, num_inference_steps: int | None = None, unro
     return sample
 
 
+def sampler_step_fns(config: ModelConfig, num_inference_steps: int | None = None) -> tuple[Callable, Callable]:
+    """The sampler as two graphs, for runtimes that run the reverse chain's loop on the host (ONNX: one
+    step is a graph a tenth the size of the unrolled chain, which converts ~100x faster):
+    films(params, context (1, D)) -> (n, F): every step's FiLM biases (`NoMaD.noise_film`), concatenated;
+    step(params, x (K, L, 2), films (n, F), step () int32, noise (K, L, 2)) -> x one reverse step on.
+    `step` run for 0 ... n-1 from x = init_noise, with step_noise[i], equals `sampler_fn`."""
+    model, ddpm = NoMaD(config), DDPM(config.num_diffusion_iters)
+    ts = ddpm.timesteps(num_inference_steps)
+    coefs = ddpm.coefficients(ts, "ddpm", 0.0)
+
+    def biases(params, context):
+        return model.apply(params, jnp.asarray(ts), jnp.broadcast_to(context, (len(ts), context.shape[-1])),
+                           method=NoMaD.noise_film)
+
+    def films(params, context):
+        return jnp.concatenate(biases(params, context), axis=-1)
+
+    def step(params, x, films_, i, noise):
+        widths = [b.shape[-1] for b in jax.eval_shape(biases, params, jax.ShapeDtypeStruct(
+            (1, config.encoding_size), jnp.float32))]
+        row, parts, at = films_[i], [], 0
+        for w in widths:
+            parts.append(row[None, at:at + w])
+            at += w
+        eps = lambda x, t, f: model.apply(params, x, tuple(f), method=NoMaD.predict_noise_with_film)  # noqa: E731
+        return ddpm.reverse_step(eps, x, None, jnp.asarray(coefs)[i], noise, parts)
+
+    return films, step
+
+
 def guided_sampler_fn(config: ModelConfig, num_inference_steps: int | None = None) -> Callable:
     """(params, shown (1, D), hidden (1, D), guidance (), init_noise (K, L, 2), step_noise) -> x_0 under
     classifier-free guidance: each step's noise estimate is eps_hidden + guidance * (eps_shown - eps_hidden),

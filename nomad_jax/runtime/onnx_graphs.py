@@ -4,15 +4,20 @@ Reads what `python -m nomad_jax.export --format onnx` writes (export.json: `noma
 
     DIR/encoder.onnx   obs uint8 (1, T, H, W, 3), goals uint8 (M, H, W, 3), goal_mask bool (M,)
                        -> context (M, D), distance (M,)
-    DIR/sampler.onnx   context (1, D), init_noise (K, L, 2), step_noise (n, K, L, 2) -> actions (K, L, 2)
-                       [K fixed at export (`--num-samples`), or dynamic in an export made before]
+    DIR/films.onnx     context (1, D) -> films (n, F): every denoising step's FiLM biases
+    DIR/step.onnx      x (K, L, 2), films (n, F), step () int32, noise (K, L, 2) -> x_prev (K, L, 2):
+                       one reverse step; the sampler is `films`, then `step` for 0 ... n-1 from the
+                       initial noise (K fixed at export, `--num-samples`)
     DIR/tokens.onnx    frames uint8 (N, H, W, 3) -> tokens (N, D), one observation token per frame
     DIR/goals.onnx     tokens (1, T, D), current uint8 (1, H, W, 3), goals (M, H, W, 3), goal_mask (M,)
                        -> context (M, D), distance (M,)   [the encoder from the context's tokens]
     DIR/undirected.onnx tokens (1, T, D) -> context (1, D)  [goal hidden, goal encoder skipped]
 
-With the three token graphs the policy encodes each camera frame once, as on JAX; an export written
-before they existed runs the whole encoder every tick. Imports numpy and onnxruntime only.
+An export made before the step graphs holds the chain unrolled in one graph instead,
+    DIR/sampler.onnx   context (1, D), init_noise (K, L, 2), step_noise (n, K, L, 2) -> actions (K, L, 2)
+[K fixed, or dynamic in one older still], and it still runs. With the three token graphs the policy
+encodes each camera frame once, as on JAX; an export written before them runs the whole encoder every
+tick. Imports numpy and onnxruntime only.
 """
 
 from __future__ import annotations
@@ -24,12 +29,17 @@ import numpy as np
 from nomad_jax.artifacts import read_export
 from nomad_jax.config import ModelConfig
 
+# The graphs as the check and the JAX runtime know them (`export.common.run_graphs`): name -> (inputs, outputs).
 ENCODER_IO = (("obs", "goals", "goal_mask"), ("context", "distance"))
 SAMPLER_IO = (("context", "init_noise", "step_noise"), ("actions",))
 TOKEN_IO = {"tokens": (("frames",), ("tokens",)),
             "goals": (("tokens", "current", "goals", "goal_mask"), ("context", "distance")),
             "undirected": (("tokens",), ("context",))}
 GRAPH_IO = {"encoder": ENCODER_IO, "sampler": SAMPLER_IO, **TOKEN_IO}
+# The files an ONNX export holds: the sampler as its two step graphs.
+STEP_IO = {"films": (("context",), ("films",)), "step": (("x", "films", "step", "noise"), ("x_prev",))}
+FILE_IO = {"encoder": ENCODER_IO, **STEP_IO, **TOKEN_IO}
+OLD_FILE_IO = {"sampler": SAMPLER_IO}  # the unrolled chain of exports made before the step graphs
 
 
 class OnnxGraphs:
@@ -65,8 +75,11 @@ class OnnxGraphs:
         self.backend = f"onnxruntime_{ort.__version__}_{providers[0].removesuffix('ExecutionProvider').lower()}"
         files = meta["graphs"]["onnx"]
         self.caches_frames = all(name in files for name in TOKEN_IO)
-        for name, (ins, outs) in GRAPH_IO.items():
-            if name not in files and name in TOKEN_IO:
+        self.steps_on_host = all(name in files for name in STEP_IO)
+        wanted = FILE_IO if self.steps_on_host else {**{k: v for k, v in FILE_IO.items() if k not in STEP_IO},
+                                                      **OLD_FILE_IO}
+        for name, (ins, outs) in wanted.items():
+            if name in TOKEN_IO and not self.caches_frames:
                 continue
             path = directory / files[name]
             if not path.is_file():
@@ -76,8 +89,8 @@ class OnnxGraphs:
             if got != (ins, outs):
                 raise ValueError(f"{path}: graph inputs/outputs {got}, expected {(ins, outs)}")
             self._sessions[name] = sess
-        k = self._sessions["sampler"].get_inputs()[1].shape[0]
-        self.num_samples = k if isinstance(k, int) else None  # the K the sampler draws (None: any)
+        k = self._sessions["step" if self.steps_on_host else "sampler"].get_inputs()[0 if self.steps_on_host else 1]
+        self.num_samples = k.shape[0] if isinstance(k.shape[0], int) else None  # the K it draws (None: any)
 
     def frame_tokens(self, frames: np.ndarray) -> np.ndarray:
         """uint8 (N, H, W, 3) -> observation tokens (N, D)."""
@@ -109,9 +122,16 @@ class OnnxGraphs:
         if self.num_samples is not None and len(init) != self.num_samples:
             raise ValueError(f"this export's sampler draws {self.num_samples} samples, not {len(init)} "
                              f"(re-export with --num-samples {len(init)})")
-        return self._sessions["sampler"].run(None, {"context": np.asarray(context, np.float32),
-                                                    "init_noise": np.asarray(init, np.float32),
-                                                    "step_noise": np.asarray(z, np.float32)})[0]
+        context, init, z = np.asarray(context, np.float32), np.asarray(init, np.float32), np.asarray(z, np.float32)
+        if not self.steps_on_host:
+            return self._sessions["sampler"].run(None, {"context": context, "init_noise": init, "step_noise": z})[0]
+        if len(z) != self.num_steps:
+            raise ValueError(f"step_noise has {len(z)} steps, this export's sampler runs {self.num_steps}")
+        films = self._sessions["films"].run(None, {"context": context})[0]
+        step, x = self._sessions["step"], init
+        for i in range(self.num_steps):
+            x = step.run(None, {"x": x, "films": films, "step": np.asarray(i, np.int32), "noise": z[i]})[0]
+        return x
 
     def explore(self, obs: np.ndarray, init: np.ndarray, z: np.ndarray) -> np.ndarray:
         h, w = self.config.image_size
