@@ -2,9 +2,11 @@
 
     python -m research.onnx_profile EXPORT [--runs 30] [--threads N]
 
-Runs each graph of an exploration tick (tokens of one frame, the undirected context, the sampler) `runs`
-times with ONNX Runtime's profiler on, and prints, per graph, its median call time, node count after
-optimisation, and the op types that took the most time (summed kernel time per call).
+Runs each graph of an exploration tick (tokens of one frame, the undirected context, the sampler: its
+FiLM graph and one reverse step, which a tick runs n times, or the unrolled chain of an older export)
+`runs` times with ONNX Runtime's profiler on, and prints, per graph, its median call time (profiled, so
+slower than a plain run), node count after optimisation, and the op types that took the most time
+(summed kernel time per call).
 """
 
 from __future__ import annotations
@@ -41,11 +43,16 @@ def main(argv=None) -> None:
     h, w = cfg["image_size"]
     k, n, t, d = meta["num_samples"], meta["num_steps"], cfg["context_size"] + 1, cfg["encoding_size"]
     rng = np.random.default_rng(0)
+    act = lambda *lead: rng.standard_normal(lead + (k, cfg["len_traj_pred"], 2)).astype(np.float32)  # noqa: E731
+    context = rng.standard_normal((1, d)).astype(np.float32)
     feeds = {"tokens": {"frames": rng.integers(0, 256, (1, h, w, 3), np.uint8)},
-             "undirected": {"tokens": rng.standard_normal((1, t, d)).astype(np.float32)},
-             "sampler": {"context": rng.standard_normal((1, d)).astype(np.float32),
-                         "init_noise": rng.standard_normal((k, cfg["len_traj_pred"], 2)).astype(np.float32),
-                         "step_noise": rng.standard_normal((n, k, cfg["len_traj_pred"], 2)).astype(np.float32)}}
+             "undirected": {"tokens": rng.standard_normal((1, t, d)).astype(np.float32)}}
+    if "step" in files:
+        films = session(args.export / files["films"], args.threads, False).run(None, {"context": context})[0]
+        feeds.update(films={"context": context},
+                     step={"x": act(), "films": films, "step": np.asarray(n - 1, np.int32), "noise": act()})
+    else:
+        feeds["sampler"] = {"context": context, "init_noise": act(), "step_noise": act(n)}
     report = {}
     for name, feed in feeds.items():
         sess = session(args.export / files[name], args.threads, profile=True)

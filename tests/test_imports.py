@@ -74,3 +74,16 @@ def test_the_library_never_imports_the_lab_torch_or_tensorflow_outside_its_data_
     # TensorFlow: the data layer, and what trains or evaluates from its pipeline
     tf = {u for u, fs in found.items() for n, _ in fs if n.split(".")[0] in ("tensorflow", "tensorflow_datasets")}
     assert tf <= {"data", "training", "bench"}, tf
+
+
+def test_no_tpu_compiler_noise_whichever_is_imported_first():
+    """With the TPU compiler installed (the [tpu] extra, in [dev]) on a host without TPU chips, jax's first
+    backend start logs libtpu errors unless nomad_jax's host settings are in place; importing jax first
+    and nomad_jax second is quiet as well as the other order."""
+    import subprocess
+    import sys
+
+    for code in ("import jax; import nomad_jax; jax.devices()", "import nomad_jax; import jax; jax.devices()",
+                 "import jax.numpy as jnp; from nomad_jax.models import NoMaD; jnp.zeros(1).block_until_ready()"):
+        r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+        assert r.returncode == 0 and r.stderr.strip() == "", (code, r.stderr[-1500:])
