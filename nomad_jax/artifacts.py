@@ -38,12 +38,13 @@ import numpy as np
 
 from nomad_jax.config import ModelConfig, Normalization
 from nomad_jax.deployment import DEPLOYMENTS, DeploymentConfig
+from nomad_jax.digests import FILE as DIGESTS
 from nomad_jax.digests import record, unseal, verify
 from nomad_jax.paths import absolute, as_path, is_remote
 
 MODEL_FORMAT = "nomad_jax.model/2"
 MODEL_JSON = "model.json"
-RUN_FORMAT = "nomad_jax.train/1"
+RUN_FORMAT = "nomad_jax.train/2"  # /2: every checkpoint meta sealed (`digests.seal`); /1 metas may lack a seal
 RUN_CONFIG = "config.json"
 RUN_METRICS = "metrics.jsonl"
 CHECKPOINTS = "checkpoints"
@@ -97,6 +98,9 @@ def read_format_json(directory: str | Path, name: str, fmt: str, kind: str) -> d
         raise ValueError(f"{path} is not valid JSON ({e})") from e
     got = meta.get("format") if isinstance(meta, dict) else None
     legacy = fmt.rsplit("/", 1)[0] + "/1"
+    if got == legacy and (as_path(directory) / DIGESTS).exists():
+        raise ValueError(f"{path}: format {legacy} (written before digests were recorded), but the directory has "
+                         f"{DIGESTS}: its format was changed after writing; write the directory again")
     if got == legacy:
         log.warning("%s was written before digests were recorded (format %s): its files are not checked; "
                     "write it again to have them checked", directory, legacy)

@@ -6,11 +6,13 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 
 from nomad_jax.paths import as_path
 
 FILE = "digests.json"
-_SKIP = (FILE, ".nomad_staging.json")  # the staging marker is removed before the directory is published
+_SKIP = (FILE, ".nomad_staging.json")
+log = logging.getLogger(__name__)  # the staging marker is removed before the directory is published
 
 
 def _files(directory):
@@ -38,7 +40,9 @@ def record(directory, pending: dict[str, bytes] | None = None) -> dict[str, str]
 
 
 def verify(directory) -> None:
-    """Refuses (ValueError, one line naming the file) a directory whose recorded files are missing or differ."""
+    """Refuses (ValueError, one line naming the file) a directory whose recorded files are missing or differ,
+    or that holds a file the listing does not cover (a listing that covers nothing checks nothing).
+    Hidden files (`.DS_Store`, an editor's) are no part of what is loaded and are left out."""
     root = as_path(directory)
     try:
         listed = json.loads((root / FILE).read_text())["sha256"]
@@ -47,6 +51,10 @@ def verify(directory) -> None:
         raise ValueError(f"{directory}: {FILE} is missing, so its files cannot be checked; write it again") from None
     except (ValueError, KeyError, TypeError, AssertionError):
         raise ValueError(f"{root / FILE} is damaged (not the digests nomad_jax writes)") from None
+    for rel, path in _files(directory):
+        if rel not in listed and not any(part.startswith(".") for part in rel.split("/")):
+            raise ValueError(f"{path} is not listed in {root / FILE}: the listing does not cover the directory "
+                             "(changed after it was written); write the directory again")
     for rel, want in listed.items():
         path = root / rel
         if not path.is_file():
@@ -68,10 +76,21 @@ def seal(meta: dict) -> dict:
     return {**meta, "sha256": _content_digest(meta)}
 
 
+UNSEALED_FORMATS = (None, "nomad_jax.train/1")  # run formats from before every checkpoint meta was sealed
+
+
 def unseal(meta: dict, where) -> dict:
-    """`meta` as `seal` wrote it, refused (ValueError naming `where`) if its content changed since; a meta
-    written before checkpoints were sealed has no digest and is read as it is."""
-    if "sha256" in meta and _content_digest(meta) != meta["sha256"]:
+    """`meta` as `seal` wrote it, refused (ValueError naming `where`) if its content changed since, or if it
+    has no digest though its format seals every meta; one of a format from before sealing (`UNSEALED_FORMATS`)
+    without a digest is read as it is."""
+    if "sha256" not in meta:
+        if meta.get("format") not in UNSEALED_FORMATS:
+            raise ValueError(f"the checkpoint meta of {where} has no digest of its own, which its format "
+                             f"({meta.get('format')!r}) always records: it was changed after writing")
+        log.warning("the checkpoint meta of %s has no digest (format %s, from before metas were sealed): its "
+                    "values are not checked", where, meta.get("format"))
+        return meta
+    if _content_digest(meta) != meta["sha256"]:
         raise ValueError(f"the checkpoint meta of {where} is damaged or changed since it was written (its "
                          "SHA-256 differs from the one it records)")
     return meta

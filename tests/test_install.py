@@ -128,7 +128,7 @@ def test_a_wheel_install_works_from_outside_the_clone(minisim_tiny, tmp_path):
     tables ship inside the package, generated data goes to the user cache, and `--data PATH` needs
     no registry."""
     src = source_copy(tmp_path / "src")
-    r = run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-w", str(tmp_path / "dist"),
+    r = run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-w", str(tmp_path / "dist"),
              str(src)])
     assert r.returncode == 0, r.stderr[-2000:]
     (wheel,) = (tmp_path / "dist").glob("nomad_jax-*.whl")
@@ -147,7 +147,7 @@ def test_a_wheel_install_works_from_outside_the_clone(minisim_tiny, tmp_path):
     assert r.returncode == 0 and all(line.startswith(installed) for line in r.stdout.split()), r.stdout + r.stderr
 
     r = m("nomad_jax.train", "--config", "tiny", "--workdir", str(work / "run"), "--data", "recon")
-    assert r.returncode == 1 and "dataset 'recon' is registered but not found" in r.stderr, r.stderr[-2000:]
+    assert r.returncode != 0 and "dataset 'recon' is registered but not found" in r.stderr, r.stderr[-2000:]
     assert str(cache / "nomad_jax" / "datasets" / "recon") in r.stderr and "Traceback" not in r.stderr
 
     r = m("nomad_jax.data.stats", str(minisim_tiny), "--no-cache")

@@ -137,6 +137,34 @@ def test_a_directory_written_before_digests_loads_with_a_warning(tiny_model, tmp
         load_model(d)
 
 
+def test_the_integrity_checks_do_not_switch_off_with_one_edit(tiny_model, tmp_path):
+    """A model.json set back to format 1 while its digests are there, a digests.json whose listing covers
+    nothing (or leaves a file out), a checkpoint meta stripped of its digest: each refused in one line."""
+    from nomad_jax import digests
+    from nomad_jax.artifacts import load_model, save_model
+
+    cfg, v = tiny_model
+    d = save_model(tmp_path / "m", cfg, v)
+    written = (d / "model.json").read_bytes()
+    (d / "model.json").write_text(json.dumps({**json.loads(written), "format": "nomad_jax.model/1"}))
+    with pytest.raises(ValueError, match="format nomad_jax.model/1 .* but the directory has digests.json"):
+        load_model(d)
+    (d / "model.json").write_bytes(written)
+    listed = json.loads((d / "digests.json").read_text())["sha256"]
+    for listing in ({"sha256": {}}, {"sha256": {k: h for k, h in listed.items() if not k.startswith("params")}}):
+        (d / "digests.json").write_text(json.dumps(listing))
+        with pytest.raises(ValueError, match=r"is not listed in .*digests.json: the listing does not cover"):
+            load_model(d)
+    (d / "digests.json").write_text(json.dumps({"sha256": listed}))
+    (d / ".DS_Store").write_bytes(b"x")  # a hidden file is no part of what loads
+    load_model(d)
+    sealed = digests.seal({"format": "nomad_jax.train/2", "spacing": 0.085})
+    with pytest.raises(ValueError, match="step 3 .* has no digest of its own, which its format"):
+        digests.unseal({k: x for k, x in sealed.items() if k != "sha256"}, "step 3 in run")
+    assert digests.unseal({"format": "nomad_jax.train/1", "spacing": 5.0}, "an old run")["spacing"] == 5.0
+    assert digests.unseal(sealed, "run")["spacing"] == 0.085
+
+
 @pytest.mark.parametrize("edit, message", [
     (lambda m: m["model"].pop("num_heads"), r"model: missing fields \['num_heads'\]"),
     (lambda m: m.pop("normalization"), "no 'normalization' entry"),
@@ -174,6 +202,7 @@ def test_an_older_model_json_reads_absent_fields_as_defaults_with_a_warning(tiny
     meta["format"] = "nomad_jax.model/1"
     del meta["model"]["readout"], meta["deployment"]
     (d / "model.json").write_text(json.dumps(meta))
+    (d / "digests.json").unlink()  # as written then
     assert load_model(d)[0].readout == "mean"
     assert "model lacks ['readout'] (written by an older version): read as the defaults" in caplog.text
 

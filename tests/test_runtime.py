@@ -121,12 +121,50 @@ def test_bad_input_is_refused(tiny_policy):
     for t in (float("inf"), float("nan")):  # inf used to lock the queue until reset()
         with pytest.raises(ValueError, match="finite"):
             p.observe(frame, t)
+    for t in ("2.0", np.datetime64("2026-01-01"), [1.0], True):
+        with pytest.raises(ValueError, match="frame time t must be a finite number of seconds"):
+            p.observe(frame, t)
     p.observe(frame)  # still usable
+    p.observe(frame, np.float32(p.time + 1))  # NumPy numbers are numbers
     cfg, graphs = p.config, p.graphs
     for kw, msg in (({"num_samples": 0}, "num_samples"), ({"waypoint_index": cfg.len_traj_pred}, "waypoint_index"),
                     ({"context_spacing_s": 0.0}, "context_spacing_s"), ({"min_waypoint_m": -1.0}, "min_waypoint_m")):
         with pytest.raises(ValueError, match=msg):
             Policy(graphs, **kw)
+
+
+def test_an_empty_or_array_map_and_a_goal_off_the_map(tiny_policy):
+    """`start(map_images=[])` is refused (it used to explore and drive); an (N, H, W, 3) array is a map as a
+    list is; a goal node outside the map is refused where the navigator is made."""
+    from nomad_jax.runtime import RobotLoop
+
+    loop = RobotLoop(tiny_policy)
+    with pytest.raises(ValueError, match="map_images is empty: a topological map needs at least one node"):
+        loop.start(map_images=[])
+    loop.start(map_images=np.zeros((3, 40, 50, 3), np.uint8))
+    assert loop.nav.num_nodes == 3
+    loop.observe(np.zeros((40, 50, 3), np.uint8))
+    assert loop.tick().mode == "navigate"
+    for goal in (10, -1, 1.5):
+        with pytest.raises(ValueError, match="is not a node of this 3-node map"):
+            TopoNavigator(3, goal=goal)
+    assert TopoNavigator(3).goal == 2 and TopoNavigator(3, goal=1).goal == 1
+
+
+def test_nan_odometry_does_not_trigger_the_stuck_recovery(caplog):
+    """NaN odometry is no position: the policy's commands pass through (it used to count as stuck and spin
+    at full turn rate), with one warning an episode."""
+    from nomad_jax.deployment import PROFILES
+    from nomad_jax.runtime.recovery import StuckRecovery
+
+    r, prof = StuckRecovery(), PROFILES["sim"]
+    for _ in range(20):
+        assert r.command((float("nan"), 0.0), prof.max_v, 0.1, prof) == (prof.max_v, 0.1)
+    assert r.recoveries == 0 and caplog.text.count("is not two finite numbers") == 1
+    for _ in range(9):  # pressed against a wall: a real position that does not move
+        v, w = r.command((1.0, 2.0), prof.max_v, 0.1, prof)
+    assert (v, w) == (0.0, prof.max_w) and r.recoveries == 1
+    assert r.command((float("nan"), 0.0), prof.max_v, 0.1, prof) == (0.0, prof.max_w)  # the turn goes on
 
 
 def test_controller_stops_on_a_non_finite_waypoint_and_refuses_a_bad_profile(caplog):

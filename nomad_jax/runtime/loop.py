@@ -73,7 +73,10 @@ class RobotLoop:
         """A new episode: navigate `map_images` (goal last), search for `goal_image`, or explore.
         `episode` seeds the policy's noise (`Policy.reset`)."""
         d = self.deployment
-        self.map = list(map_images) if map_images else None
+        self.map = None if map_images is None else list(map_images)  # a list of frames or an (N, H, W, 3) array
+        if self.map is not None and not self.map:
+            raise ValueError("map_images is empty: a topological map needs at least one node (the goal, last); "
+                             "pass None to explore")
         self.goal = None if goal_image is None or self.map else goal_image
         self.policy.reset(episode=episode)
         if self.recovery is not None:

@@ -232,8 +232,10 @@ class Policy:
     def observe(self, frame: np.ndarray, t: float | None = None) -> None:
         """Adds a camera frame taken at time t (s); without t, frames are taken to come one context
         spacing apart (the checkpoint's, 0.25 s for 4 Hz data)."""
-        if t is not None and not np.isfinite(t):
-            raise ValueError(f"frame time must be a finite number of seconds, got {t}")
+        if t is not None and (isinstance(t, (bool, np.bool_)) or not isinstance(t, (int, float, np.integer, np.floating))
+                              or not np.isfinite(t)):
+            raise ValueError(f"frame time t must be a finite number of seconds (e.g. a header stamp's sec + "
+                             f"nanosec * 1e-9), got {t!r} ({type(t).__name__})")
         t = self._t + self.queue.spacing if t is None else float(t)
         self.queue.push(frame, t)
         self._t = t

@@ -15,11 +15,14 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import logging
 
 import numpy as np
 
 from nomad_jax.config import check_positive
 from nomad_jax.deployment import RobotProfile
+
+log = logging.getLogger(__name__)
 
 
 @dataclasses.dataclass
@@ -36,7 +39,7 @@ class StuckRecovery:
 
     def reset(self) -> None:
         self._history: collections.deque = collections.deque(maxlen=self.window + 1)
-        self._turning, self._sign, self._last_xy = 0, 1.0, None
+        self._turning, self._sign, self._last_xy, self._warned = 0, 1.0, None, False
         self.recoveries = 0  # events this episode (benchmark reports)
 
     @property
@@ -48,6 +51,16 @@ class StuckRecovery:
         """The (v m/s, omega rad/s) to send, given the policy's command (v, w) and the odometry position
         `xy` (m, any fixed frame) at this tick."""
         xy = np.asarray(xy, np.float64)
+        if xy.shape != (2,) or not np.isfinite(xy).all():  # no position this tick: no evidence of being stuck
+            if not self._warned:
+                log.warning("odometry position %s is not two finite numbers: the stuck recovery waits for a "
+                            "valid one (the policy's commands pass through)", xy.tolist())
+                self._warned = True
+            if self._turning:  # a turn under way needs no position
+                self._turning -= 1
+                return 0.0, self._sign * profile.max_w
+            self._history.clear()
+            return v, w
         if self._turning:
             self._turning -= 1
             return 0.0, self._sign * profile.max_w

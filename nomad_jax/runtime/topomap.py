@@ -109,7 +109,11 @@ class TopoNavigator:
         if not 1 <= self.ahead <= self.radius + 1:
             raise ValueError(f"subgoal ahead must be in 1 ... radius + 1 = {self.radius + 1} (the window's "
                              f"last node), got {self.ahead}")
-        self.goal = self.num_nodes - 1 if self.goal is None or self.goal < 0 else self.goal
+        if self.goal is None:
+            self.goal = self.num_nodes - 1
+        elif not (isinstance(self.goal, (int, np.integer)) and 0 <= self.goal < self.num_nodes):
+            raise ValueError(f"goal node {self.goal!r} is not a node of this {self.num_nodes}-node map "
+                             f"(0 ... {self.num_nodes - 1}; None: the last)")
 
     @property
     def max_nodes(self) -> int:
