@@ -273,6 +273,35 @@ def saved_steps(workdir: str | Path) -> list[int]:
     return sorted(int(p.name) for p in d.iterdir() if p.name.isdigit()) if d.is_dir() else []
 
 
+def complete_lines(text: str, where) -> str:
+    """`text` of a JSON-lines file without a last line that a killed writer cut short (no newline at its
+    end), with a warning naming the file: the records before it are whole."""
+    if text and not text.endswith("\n"):
+        log.warning("%s ends in a cut record (%d characters after the last whole line, a writer stopped "
+                    "mid-line): it is left out", where, len(text) - (text.rfind("\n") + 1))
+        return text[:text.rfind("\n") + 1]
+    return text
+
+
+def read_metrics(workdir: str | Path) -> list[dict]:
+    """WORKDIR/metrics.jsonl's records; a cut last line is left out (`complete_lines`), and so is any
+    other line that is not a JSON object, with a warning naming its line number."""
+    path = as_path(workdir) / RUN_METRICS
+    if not path.is_file():
+        return []
+    records = []
+    for i, line in enumerate(complete_lines(path.read_text(), path).splitlines(), 1):
+        try:
+            record = json.loads(line) if line.strip() else None
+        except ValueError:
+            record = "bad"
+        if isinstance(record, dict):
+            records.append(record)
+        elif record is not None:
+            log.warning("%s line %d is not a JSON record: left out", path, i)
+    return records
+
+
 def read_run_config(workdir: str | Path) -> dict:
     """The TrainConfig (as a dict) that trained the latest checkpoint of a run."""
     _, meta = restore_numpy(workdir, state=False)
@@ -293,10 +322,35 @@ def _quiet_asyncio():
         logger.setLevel(level)
 
 
+def nonfinite(tree) -> list[str]:
+    """The key paths of the floating leaves of `tree` (NumPy or JAX arrays, sharded ones included) that
+    hold a NaN or an infinity."""
+    import jax
+    import jax.numpy as jnp
+
+    bad = []
+    for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]:
+        if not (hasattr(leaf, "dtype") and jnp.issubdtype(leaf.dtype, jnp.inexact)):
+            continue
+        finite = np.isfinite(leaf).all() if isinstance(leaf, np.ndarray) else jnp.isfinite(leaf).all()
+        if not bool(finite):
+            bad.append(jax.tree_util.keystr(path))
+    return bad
+
+
+def check_finite(tree, what: str) -> None:
+    """Refuses (ValueError naming up to three leaves) a state with a NaN or an infinity in it."""
+    bad = nonfinite(tree)
+    if bad:
+        raise ValueError(f"{what} has non-finite values (NaN or inf) in {len(bad)} arrays: "
+                         f"{', '.join(bad[:3])}{' ...' if len(bad) > 3 else ''}")
+
+
 def restore_readable(manager, restore, where: Path, step: int | None = None):
     """(step, restore(step)) for the newest checkpoint of an orbax `manager` that reads back (or exactly
-    `step`). An unreadable one (a truncated array file, a missing _METADATA) is named in a warning and
-    the previous complete one is used instead; never silently."""
+    `step`). An unreadable one (a truncated array file, a missing _METADATA, a changed meta, non-finite
+    weights: `restore` raises) is named in a warning and the previous complete one is used instead;
+    never silently."""
     steps = [step] if step is not None else sorted(manager.all_steps(), reverse=True)
     if not steps:
         raise FileNotFoundError(f"no checkpoint in {where}")
@@ -341,6 +395,7 @@ def restore_numpy(workdir: str | Path, step: int | None = None, state: bool = Tr
             warnings.filterwarnings("ignore", message="Sharding info not provided when restoring")
             tree = mgr.restore(s, args=ocp.args.Composite(state=ocp.args.PyTreeRestore(restore_args=target),
                                                           meta=ocp.args.JsonRestore()))  # both items: one read
+        check_finite(tree["state"], f"step {s} in {where}")
         return tree["state"], unseal(tree["meta"], f"step {s} in {where}")
 
     try:

@@ -133,12 +133,11 @@ def closed_loop(args, checkpoint: Path, out: Path, report: dict, write) -> None:
 
 def learning_curve(checkpoint: Path, cfg, out: Path) -> None:
     """OUT/learning_curve.png from a training run's metrics.jsonl (nothing for a model directory)."""
-    from nomad_jax.artifacts import RUN_METRICS
+    from nomad_jax.artifacts import read_metrics
     from nomad_jax.evaluation.pictures import learning_curve as draw
 
-    metrics = checkpoint / RUN_METRICS
-    if metrics.is_file():
-        records = [json.loads(line) for line in metrics.read_text().splitlines() if line.strip()]
+    records = read_metrics(checkpoint)
+    if records:
         draw(out / "learning_curve.png", records, cfg.batch_size)
 
 

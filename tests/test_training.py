@@ -632,7 +632,26 @@ def _damage(run: Path, dst: Path, how: str) -> Path:
 
     shutil.copytree(run, dst)
     state = dst / "checkpoints" / "4" / "state"
-    if how == "truncated array file":
+    if how == "non-finite EMA weights":  # a step written before saves were checked for NaN
+        import jax
+        import numpy as np
+        import orbax.checkpoint as ocp
+
+        from nomad_jax.artifacts import CHECKPOINT_ITEMS, restore_numpy
+
+        tree, meta = restore_numpy(dst, step=4)
+        flat, treedef = jax.tree_util.tree_flatten_with_path(tree)
+        i = next(i for i, (path, leaf) in enumerate(flat) if "ema" in jax.tree_util.keystr(path).lower()
+                 and np.asarray(leaf).dtype == np.float32 and np.asarray(leaf).size > 1)
+        leaves = [np.array(leaf) for _, leaf in flat]
+        leaves[i].flat[0] = np.nan
+        shutil.rmtree(state.parent)
+        mgr = ocp.CheckpointManager(dst / "checkpoints", item_names=CHECKPOINT_ITEMS)
+        mgr.save(4, args=ocp.args.Composite(state=ocp.args.StandardSave(jax.tree_util.tree_unflatten(treedef, leaves)),
+                                             meta=ocp.args.JsonSave(meta)), force=True)
+        mgr.wait_until_finished()
+        mgr.close()
+    elif how == "truncated array file":
         files = [p for p in state.rglob("*") if p.is_file() and "_METADATA" not in p.name and p.stat().st_size > 1000]
         biggest = max(files, key=lambda p: p.stat().st_size)
         biggest.write_bytes(biggest.read_bytes()[: biggest.stat().st_size // 3])
@@ -642,7 +661,7 @@ def _damage(run: Path, dst: Path, how: str) -> Path:
 
 
 @pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")  # orbax's abandoned reads
-@pytest.mark.parametrize("how", ["truncated array file", "missing _METADATA"])
+@pytest.mark.parametrize("how", ["truncated array file", "missing _METADATA", "non-finite EMA weights"])
 def test_an_unreadable_newest_checkpoint_falls_back_with_a_warning(tiny_run, tmp_path, how, caplog):
     """Evaluation and export readers (`load_model` on a workdir) name the unreadable step and use the
     previous complete one, never silently."""
@@ -653,14 +672,17 @@ def test_an_unreadable_newest_checkpoint_falls_back_with_a_warning(tiny_run, tmp
         state, _ = restore_numpy(wd)
     assert int(state["step"]) == 2
     assert "checkpoint step 4" in caplog.text and "unreadable" in caplog.text
+    if how == "non-finite EMA weights":
+        assert "has non-finite values (NaN or inf) in 1 arrays" in caplog.text
 
 
 @pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")  # orbax's abandoned reads
-def test_resume_past_an_unreadable_checkpoint(tiny_run, tiny_run_config, tmp_path, caplog):
+@pytest.mark.parametrize("how", ["truncated array file", "non-finite EMA weights"])
+def test_resume_past_an_unreadable_checkpoint(tiny_run, tiny_run_config, tmp_path, caplog, how):
     """--resume restores step 2, moves the damaged step 4 aside (not deleted) and trains to the end."""
     from nomad_jax.training.loop import train
 
-    wd = _damage(tiny_run, tmp_path / "run", "truncated array file")
+    wd = _damage(tiny_run, tmp_path / "run", how)
     with caplog.at_level("WARNING"):
         train(tiny_run_config, wd, resume=True)
     assert "checkpoint step 4" in caplog.text

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import orbax.checkpoint as ocp
 
-from nomad_jax.artifacts import CHECKPOINT_ITEMS, checkpoint_dir, restore_readable
+from nomad_jax.artifacts import CHECKPOINT_ITEMS, check_finite, checkpoint_dir, restore_readable
 from nomad_jax.digests import seal, unseal
 
 
@@ -25,6 +25,13 @@ class Checkpointer:
         return self.manager.should_save(step)
 
     def save(self, step: int, state, meta: dict, force: bool = False) -> bool:
+        """Saves `state` at `step` (if the interval says so, or `force`); a state with a NaN or an infinity
+        anywhere is never saved: the run stops there with an error naming the arrays, its last good
+        checkpoint kept as the newest."""
+        if not (force or self.manager.should_save(step)):
+            return False
+        check_finite(state, f"the training state at step {step} (not saved; the run stops, its newest "
+                            "checkpoint is the last good one)")
         return self.manager.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state),
                                                                meta=ocp.args.JsonSave(seal(meta))), force=force)
 
@@ -34,6 +41,7 @@ class Checkpointer:
         def restore(s):
             out = self.manager.restore(s, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract_state),
                                                                   meta=ocp.args.JsonRestore()))
+            check_finite(out["state"], f"step {s} in {self.dir}")
             return out["state"], unseal(out["meta"], f"step {s} in {self.dir}")
 
         s, (state, meta) = restore_readable(self.manager, restore, self.dir, step)

@@ -20,7 +20,7 @@ from typing import Callable, Iterator
 import jax
 import jax.numpy as jnp
 
-from nomad_jax.artifacts import RUN_CONFIG, RUN_FORMAT, RUN_METRICS, restore_numpy, saved_steps
+from nomad_jax.artifacts import RUN_CONFIG, RUN_FORMAT, RUN_METRICS, complete_lines, restore_numpy, saved_steps
 from nomad_jax.config import ModelConfig, Normalization
 from nomad_jax.paths import absolute, as_path, is_remote
 from nomad_jax.training.batches import batch_spec, make_batches, on_device, to_global
@@ -70,7 +70,13 @@ class Logger:
         # Object storage has no append: there the file is rewritten whole at every log (thousands of lines
         # at most); a local one is appended to.
         self.remote = is_remote(self.path)
-        self.lines = self.path.read_text() if self.on and self.remote and self.path.exists() else ""
+        # A resumed run continues the file; a record a killed writer cut short is dropped first, so the
+        # next one starts on a line of its own.
+        kept = complete_lines(self.path.read_text(), self.path) if self.on and self.path.exists() else ""
+        self.lines = kept if self.remote else ""
+        if self.on and not self.remote and self.path.exists() and len(kept.encode()) != self.path.stat().st_size:
+            with open(self.path, "r+") as f:
+                f.truncate(len(kept.encode()))
         self.file = open(self.path, "a") if self.on and not self.remote else None
         self.tb = self.wandb = None
         if self.on:
