@@ -67,18 +67,37 @@ def _real(path):
     return path if is_remote(path) else Path(os.path.realpath(absolute(path)))
 
 
+def read_places(src) -> list:
+    """Where reading the input `src` goes: its resolved path and, for a local directory, the resolved
+    target of every link inside it (a trajectory or a frame linked in from elsewhere)."""
+    real = _real(as_path(src))
+    places = [real]
+    if not is_remote(real) and real.is_dir():
+        for root, dirs, files in os.walk(real):
+            for name in dirs + files:
+                p = os.path.join(root, name)
+                if os.path.islink(p):
+                    places.append(Path(os.path.realpath(p)))
+    return places
+
+
 def check_output(out, *, flag: str, inputs: tuple = (), overwrite: bool = False):
     """The absolute output directory `out` of a command (local, or gs://), refused (one line naming
-    `flag`) when it is a file, when it is non-empty and `overwrite` is off, or when it is, contains or lies
-    inside one of `inputs` (so no output can delete or overwrite what it reads)."""
+    `flag`) when it is a file or a link, when it is non-empty and `overwrite` is off, or when it is,
+    contains or lies inside anything it reads: one of `inputs`, or what a link inside one leads to
+    (`read_places`), so no output can delete or overwrite what it reads."""
     path = absolute(out, flag)
+    if not is_remote(path) and os.path.islink(path):
+        raise ValueError(f"{flag} {out} is a symbolic link (to {os.path.realpath(path)}); give the directory "
+                         "itself, which is replaced whole")
     real = _real(path)
     for src in inputs:
         if src is None:
             continue
-        s = _real(as_path(src))
-        if _inside(real, s) or _inside(s, real):
-            raise ValueError(f"{flag} {out} overlaps the input {src}; choose an output outside every input")
+        for place in read_places(src):
+            if _inside(real, place) or _inside(place, real):
+                via = "" if place == _real(as_path(src)) else f" (a link inside it leads to {place})"
+                raise ValueError(f"{flag} {out} overlaps the input {src}{via}; choose an output outside every input")
     if path.exists() and not path.is_dir():
         raise ValueError(f"{flag} {out} is a file, not a directory")
     if path.is_dir() and any(path.iterdir()) and not overwrite:

@@ -88,3 +88,41 @@ def upload_tree(local, remote, last: tuple[str, ...] = ()) -> None:
     files = sorted((f for f in local.rglob("*") if f.is_file()), key=lambda f: (f.name in last, str(f)))
     for f in files:
         (remote / f.relative_to(local).as_posix()).write_bytes(f.read_bytes())
+
+
+MAX_FRAME_BYTES = 64 << 20  # a camera frame or a map image file: far above any real one (a 4K PNG is ~25 MB)
+
+
+def not_regular(path) -> str | None:
+    """None for a regular file (links followed), else what `path` is: "no such file", "a broken link",
+    "a link loop", "a directory", "a FIFO", "a device" or "a socket"."""
+    import errno
+    import stat
+
+    try:
+        mode = os.stat(path).st_mode
+    except OSError as e:
+        if e.errno == errno.ELOOP:
+            return "a link loop"
+        return "a broken link" if os.path.islink(path) else "no such file"
+    if stat.S_ISREG(mode):
+        return None
+    return ("a directory" if stat.S_ISDIR(mode) else "a FIFO" if stat.S_ISFIFO(mode) else
+            "a device" if stat.S_ISCHR(mode) or stat.S_ISBLK(mode) else "a socket")
+
+
+def read_regular(path, max_bytes: int = MAX_FRAME_BYTES) -> bytes:
+    """The bytes of the local regular file `path` (links followed), at most `max_bytes` of them. A FIFO, a
+    device (`/dev/zero`), a socket, a directory, a link loop or a larger file is refused (ValueError, one
+    line naming it and what it is) instead of hanging or reading without bound."""
+    kind = not_regular(path)
+    if kind is not None:
+        raise ValueError(f"{path}: {kind}, not a regular file")
+    size = os.stat(path).st_size
+    if size > max_bytes:
+        raise ValueError(f"{path}: {size} bytes, over the {max_bytes} a file of this kind may have")
+    with open(path, "rb") as f:
+        data = f.read(max_bytes + 1)
+    if len(data) > max_bytes:
+        raise ValueError(f"{path}: grew past {max_bytes} bytes while being read")
+    return data

@@ -2,6 +2,7 @@
 that jump, state that is not finite. Each input is crafted here at run time."""
 
 import json
+import re
 
 import pytest
 
@@ -36,3 +37,152 @@ def test_a_state_with_a_nan_is_never_saved(tmp_path):
         ckpt.save(5, state, {"format": "nomad_jax.train/2"}, force=True)
     assert ckpt.latest_step() is None
     ckpt.close()
+
+
+def _gnm_copy(reference_dir, dst):
+    import shutil
+
+    shutil.copytree(reference_dir / "gnm_tiny" / "data", dst)
+    return sorted(p for p in dst.iterdir() if (p / "traj_data.pkl").is_file())
+
+
+def _convert_gnm(*args, timeout=300):
+    import subprocess
+    import sys
+
+    return subprocess.run([sys.executable, "-m", "nomad_jax.data.convert", "gnm", *map(str, args), "--dataset-name",
+                           "recon"], capture_output=True, text=True, timeout=timeout)
+
+
+def test_an_output_over_a_linked_input_member_is_refused_and_the_member_kept(reference_dir, tmp_path):
+    """A trajectory linked into IN from elsewhere is read: OUT on it, or on the folder holding it, overlaps
+    the input and is refused before anything is written; an OUT that is itself a link is refused too."""
+    trajs = _gnm_copy(reference_dir, tmp_path / "in")
+    ext = tmp_path / "ext"
+    ext.mkdir()
+    moved = ext / trajs[0].name
+    trajs[0].rename(moved)
+    trajs[0].symlink_to(moved, target_is_directory=True)
+    before = sorted(p.name for p in moved.iterdir())
+    for out in (moved, ext):
+        r = _convert_gnm(tmp_path / "in", out, "--overwrite")
+        assert r.returncode != 0 and f"overlaps the input {tmp_path / 'in'} (a link inside it leads to {moved})" \
+            in r.stderr, r.stderr[-1500:]
+        assert len(r.stderr.strip().splitlines()) == 1
+    assert sorted(p.name for p in moved.iterdir()) == before
+    (tmp_path / "elsewhere").mkdir()
+    (tmp_path / "out-link").symlink_to(tmp_path / "elsewhere")
+    r = _convert_gnm(tmp_path / "in", tmp_path / "out-link")
+    assert r.returncode != 0 and "out-link is a symbolic link" in r.stderr
+
+
+def test_special_files_and_odd_frame_names_skip_their_trajectory_without_hanging(reference_dir, tmp_path):
+    import os
+    import shutil
+
+    trajs = _gnm_copy(reference_dir, tmp_path / "in")
+    trajs.append(shutil.copytree(trajs[0], tmp_path / "in" / "traj_copy"))
+    shutil.copytree(trajs[0], tmp_path / "in" / "traj_whole")  # one left whole: the rest is converted
+    (trajs[0] / "5.jpg").unlink()
+    os.mkfifo(trajs[0] / "5.jpg")  # reading it would wait forever
+    (trajs[1] / "2.jpg").unlink()
+    (trajs[1] / "2.jpg").symlink_to("/dev/zero")  # reading it would never end
+    (trajs[2] / "0.jpg").rename(trajs[2] / "000.jpg")
+    (trajs[3] / "3.jpg").unlink()
+    (trajs[3] / "3.jpg").mkdir()
+    r = _convert_gnm(tmp_path / "in", tmp_path / "out", timeout=240)
+    assert r.returncode == 0, r.stderr[-2000:]
+    for traj, why in ((trajs[0], "5.jpg: .*a FIFO, not a regular file"), (trajs[1], "2.jpg: .*a device, not a regular"),
+                      (trajs[2], "without zero padding .found 000.jpg"), (trajs[3], "3.jpg: .*a directory, not a regular")):
+        assert re.search(f"skipping {traj.name}: .*{why}", r.stderr), (why, r.stderr[-2000:])
+    meta = json.loads((tmp_path / "out" / "nomad_conversion.json").read_text())
+    assert set(meta["skipped"]) == {t.name for t in trajs[:4]} and meta["splits"]
+
+
+def test_map_node_names_links_and_headers_are_refused_by_name(tmp_path):
+    import os
+
+    import numpy as np
+    from PIL import Image
+
+    from nomad_jax.runtime.topomap import load_map
+
+    def fresh(name):
+        d = tmp_path / name
+        d.mkdir()
+        for i in range(3):
+            Image.fromarray(np.full((6, 8, 3), 50 * i, np.uint8)).save(d / f"{i}.png")
+        return d
+
+    cases = []
+    d = fresh("super")
+    (d / "².png").write_bytes((d / "2.png").read_bytes())
+    cases.append((d, "².png is not such a name"))
+    d = fresh("padded")
+    (d / "01.png").write_bytes((d / "1.png").read_bytes())
+    cases.append((d, "01.png is not such a name"))
+    d = fresh("loop")
+    (d / "1.png").unlink()
+    (d / "1.png").symlink_to(d / "1.png")
+    cases.append((d, "1.png: not an image file .a link loop"))
+    d = fresh("fifo")
+    (d / "2.png").unlink()
+    os.mkfifo(d / "2.png")
+    cases.append((d, "2.png: not an image file .a FIFO"))
+    d = fresh("bomb")  # a PNG whose header claims 30000 x 30000 pixels
+    big = Image.new("L", (30000, 30000))
+    big.save(d / "1.png", optimize=False, compress_level=9)
+    cases.append((d, "1.png: its header says more than 64000000 pixels"))
+    f = tmp_path / "file"
+    f.write_text("x")
+    cases.append((f, "a file, not a directory"))
+    for d, message in cases:
+        with pytest.raises(ValueError, match=message):
+            load_map(d)
+
+
+def test_a_bag_whose_clock_jumps_is_cut_there_in_bounded_memory(tmp_path, caplog):
+    """One frame stamped 5 s after the epoch (a robot without a clock before NTP), the rest in 2001: the
+    conversion warns naming the bag, topic and times, keeps the drive, and converts the good bag beside it."""
+    import resource
+    import sys
+
+    sys.path.insert(0, str(__import__("pathlib").Path(__file__).parent))
+    from bags import drive_bag
+
+    from nomad_jax.data.convert import convert_bags
+    from nomad_jax.data.rosbag import Topics
+
+    y2001 = 978_307_200 * 10**9
+    drive_bag(tmp_path / "early", 12.0, camera_hz=10.0, base_ns=y2001, first_frame_ns=5 * 10**9)
+    drive_bag(tmp_path / "good", 12.0, camera_hz=10.0)
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    report = convert_bags([tmp_path / "early", tmp_path / "good"], tmp_path / "out", dataset_name="mine",
+                          topics=Topics(("/camera",), ("/odom",)), progress=False)
+    assert resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before < 500_000  # kB: no span-sized arrays
+    assert re.search("early: image topic /camera: the stream jumps 97830719. s from 1970-01-01T00:00:05.000.00:00 to "
+                     "2001-01-01", caplog.text), caplog.text
+    assert not report["skipped"] and report["num_steps"]["train"] + report["num_steps"].get("test", 0) > 60
+
+
+def test_a_bag_frame_of_height_zero_leaves_out_its_trajectory_only(tmp_path):
+    import sys
+
+    sys.path.insert(0, str(__import__("pathlib").Path(__file__).parent))
+    from bags import drive_bag
+
+    from nomad_jax.data.convert import convert_bags
+    from nomad_jax.data.rosbag import Topics
+
+    drive_bag(tmp_path / "bad", 8.0, camera_hz=8.0, raw=True, empty_frame=4)  # a kept frame (every 2nd)
+    drive_bag(tmp_path / "good", 8.0, camera_hz=8.0, raw=True)
+    report = convert_bags([tmp_path / "bad", tmp_path / "good"], tmp_path / "out", dataset_name="mine",
+                          topics=Topics(("/camera",), ("/odom",)), progress=False, train_fraction=1.0)
+    (name, why), = [(k, v) for k, v in report["skipped"].items() if k.startswith("bad")]
+    assert "image topic /camera, the frame received at 1970-01-01T00:00:01.500" in why and "80x0 pixels" in why
+    assert "trajectory left out" in why and all(name not in members for members in report["splits"].values())
+    assert any(n.startswith("good") for members in report["splits"].values() for n in members)
+    with pytest.raises(ValueError, match="no readable trajectory left in the train split; nothing was written"):
+        convert_bags([tmp_path / "bad"], tmp_path / "out2", dataset_name="mine", topics=Topics(("/camera",), ("/odom",)),
+                     progress=False, train_fraction=1.0)
+    assert not (tmp_path / "out2").exists()

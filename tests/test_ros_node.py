@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from nomad_jax.ros_images import UnsupportedEncoding, compressed_to_array, image_to_array
 from nomad_jax.runtime import ros2_node
-from nomad_jax.runtime.ros_images import UnsupportedEncoding, compressed_to_array, image_to_array
 
 
 def known_image(h: int = 6, w: int = 8) -> np.ndarray:

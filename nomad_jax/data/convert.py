@@ -25,6 +25,7 @@ from nomad_jax.config import ModelConfig
 from nomad_jax.data.gnm import TrajectoryError, list_trajectories, read_trajectory, split_trajectories
 from nomad_jax.data.registry import load_registry
 from nomad_jax.data.rlds import make_episode, write_rlds
+from nomad_jax.paths import not_regular
 
 # A trajectory shorter than this yields no training sample at the reference model's context and horizon
 # (end_slack 0); it is kept, since its frames still serve as goals.
@@ -117,6 +118,10 @@ def convert_bags(bags: list[str | Path], output_dir: str | Path, *, dataset_name
     bags = [Path(b) for b in bags]
     if not bags:
         raise ValueError("no bags given")
+    for b in bags:  # a ROS 1 file or a ROS 2 bag directory; a FIFO or a device would hang the reader
+        kind = not_regular(b)
+        if kind not in (None, "a directory"):
+            raise ValueError(f"bag {b}: {kind}, not a bag file or directory")
     check_output(output_dir, flag="OUT", inputs=tuple(bags), overwrite=overwrite)
     report = {"dataset_name": dataset_name, "end_slack": 0, "split_seed": split_seed, "train_fraction": train_fraction,
               "topics": dataclasses.asdict(topics), "sampling": dataclasses.asdict(sampling),
@@ -167,15 +172,31 @@ def convert_bags(bags: list[str | Path], output_dir: str | Path, *, dataset_name
             chosen = [(n, seg) for n, (b, seg) in names.items() if b == bag and n in members]
             if not chosen:
                 continue
-            for (name, _), (seg, frames) in zip(chosen, segment_frames(bag, [seg for _, seg in chosen], topics)):
-                report["num_steps"][split] += len(frames)
-                bar.update(1)
-                yield make_episode(frames, seg.position, seg.yaw, trajectory=name,
-                                   dataset_name=dataset_name, metric_waypoint_spacing=spacing, episode_id=ids[name])
+            bad: dict[int, str] = {}
+            try:
+                for k, seg, frames in segment_frames(bag, [seg for _, seg in chosen], topics, bad):
+                    name = chosen[k][0]
+                    report["num_steps"][split] += len(frames)
+                    bar.update(1)
+                    yield make_episode(frames, seg.position, seg.yaw, trajectory=name, dataset_name=dataset_name,
+                                       metric_waypoint_spacing=spacing, episode_id=ids[name])
+            except BagError as e:  # the bag cannot be read again: what it gave so far is kept
+                report["skipped"][str(bag)] = str(e)
+                print(f"skipping the rest of {e}", file=sys.stderr)
+            for k, why in bad.items():
+                report["skipped"][chosen[k][0]] = why
+                report["splits"][split].remove(chosen[k][0])
+                print(f"skipping {chosen[k][0]}: {why}", file=sys.stderr)
 
     try:
         write_rlds(output_dir, dataset_name, {s: episodes(s) for s in splits}, conversion_meta=report,
                    overwrite=overwrite, inputs=tuple(bags), description=f"{dataset_name} converted from ROS bags by nomad_jax")
+    except Exception:
+        empty = [s for s in splits if report["num_steps"].get(s) == 0]
+        if empty:  # every trajectory of a split had a frame that could not be read: nothing was published
+            raise ValueError(f"no readable trajectory left in the {' and '.join(empty)} split; nothing was written "
+                             f"to {output_dir} (skipped: {report['skipped']})") from None
+        raise
     finally:
         bar.close()
     return report

@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import io
 import pickle
 from pathlib import Path
 
 import numpy as np
 
 from nomad_jax.data.preprocess import decode_jpeg
+from nomad_jax.paths import read_regular
+
+MAX_POSES_BYTES = 1 << 30  # a traj_data.pkl: poses of ~10^7 frames
 
 
 class TrajectoryError(ValueError):
@@ -57,8 +61,9 @@ def read_trajectory(traj_dir: str | Path, verify_frames: bool = True) -> dict:
     """
     traj_dir = Path(traj_dir)
     try:
-        with open(traj_dir / "traj_data.pkl", "rb") as f:
-            data = _DataUnpickler(f).load()
+        data = _DataUnpickler(io.BytesIO(read_regular(traj_dir / "traj_data.pkl", MAX_POSES_BYTES))).load()
+    except ValueError as e:  # not a regular file, or too large
+        raise TrajectoryError(f"traj_data.pkl: {e}") from None
     except pickle.UnpicklingError as e:
         raise TrajectoryError(f"traj_data.pkl: {e}") from e
     except Exception as e:
@@ -78,7 +83,12 @@ def read_trajectory(traj_dir: str | Path, verify_frames: bool = True) -> dict:
         raise TrajectoryError("no frames (0 poses)")
     if not (np.isfinite(pos).all() and np.isfinite(yaw).all()):
         raise TrajectoryError("NaN or Inf in position / yaw")
-    frames = sorted((int(p.stem) for p in traj_dir.glob("*.jpg") if p.stem.isdigit()))
+    numbered = [p.stem for p in traj_dir.glob("*.jpg") if p.stem.isascii() and p.stem.isdigit()]
+    padded = sorted(n for n in numbered if n != str(int(n)))
+    if padded:
+        raise TrajectoryError(f"frames must be named 0.jpg ... {len(pos) - 1}.jpg, without zero padding "
+                              f"(found {padded[0]}.jpg)")
+    frames = sorted(int(n) for n in numbered)
     if frames != list(range(len(pos))):
         missing = sorted(set(range(len(pos))) - set(frames))
         extra = sorted(set(frames) - set(range(len(pos))))
@@ -86,8 +96,8 @@ def read_trajectory(traj_dir: str | Path, verify_frames: bool = True) -> dict:
                               f"{'...' if len(missing) > 5 else ''}, extra {extra[:5]}")
     jpegs = []
     for i in range(len(pos)):
-        b = (traj_dir / f"{i}.jpg").read_bytes()
         try:
+            b = read_regular(traj_dir / f"{i}.jpg")
             if verify_frames:
                 decode_jpeg(b)
         except ValueError as e:

@@ -25,6 +25,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
+import logging
 import math
 from pathlib import Path
 from typing import Iterator
@@ -33,6 +34,8 @@ import numpy as np
 
 from nomad_jax.camera import CAMERA
 from nomad_jax.data.tables import robots_file
+
+log = logging.getLogger(__name__)
 
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
 ODOM_TYPE = "nav_msgs/msg/Odometry"
@@ -160,12 +163,12 @@ def _reading(path: Path):
         raise BagError(f"{path}: unreadable bag ({type(e).__name__}: {e})") from None
 
 
-def _image(reader, path: Path, conn, raw: bytes, topics: Topics, jpeg: bool):
+def _image(reader, path: Path, conn, raw: bytes, topics: Topics, jpeg: bool, t: int):
     try:
         msg = reader.deserialize(raw, conn.msgtype)
         return frame_jpeg(msg, conn.msgtype, topics) if jpeg else process_image(decode_image(msg, conn.msgtype), topics)
-    except ValueError as e:
-        raise BagError(f"{path}: image topic {conn.topic}: {e}") from None
+    except (ValueError, AssertionError, KeyError) as e:  # a bad size, encoding or serialisation
+        raise BagError(f"{path}: image topic {conn.topic}, the frame received at {_clock(t)}: {e}") from None
 
 
 def _connection(reader, path: Path, candidates: tuple[str, ...], types: tuple[str, ...], what: str):
@@ -218,7 +221,8 @@ def plan_bag(path: str | Path, topics: Topics, sampling: Sampling = Sampling()) 
     poses = np.asarray(odom_pose, np.float64)
     if not np.isfinite(poses).all():
         raise BagError(f"{path}: odometry topic {odom.topic} has NaN or infinite poses")
-    return _segments(np.asarray(image_t, np.int64), np.asarray(odom_t, np.int64), poses, topics, sampling)
+    return _segments(np.asarray(image_t, np.int64), np.asarray(odom_t, np.int64), poses, topics, sampling,
+                     f"{path}: image topic {image.topic}")
 
 
 def _nearest(sorted_t: np.ndarray, queries: np.ndarray) -> np.ndarray:
@@ -228,17 +232,31 @@ def _nearest(sorted_t: np.ndarray, queries: np.ndarray) -> np.ndarray:
     return np.where(np.abs(sorted_t[lo] - queries) <= np.abs(sorted_t[hi] - queries), lo, hi)
 
 
-def _segments(image_t, odom_t, poses, topics: Topics, s: Sampling) -> list[Segment]:
+CLOCK_JUMP_S = 60.0  # a gap in a camera stream this long is a clock jump (or a paused recording), said by name
+
+
+def _segments(image_t, odom_t, poses, topics: Topics, s: Sampling, where: str = "bag") -> list[Segment]:
     image_t = np.sort(image_t)
     gaps = np.diff(image_t)
     camera_hz = 1e9 / float(np.median(gaps)) if len(gaps) and np.median(gaps) > 0 else TARGET_RATE_HZ
     rate = auto_rate(camera_hz) if s.rate_hz is None else s.rate_hz
     period = 1e9 / rate
-    ticks = image_t[0] + np.round(np.arange(int((image_t[-1] - image_t[0]) // period) + 1) * period).astype(np.int64)
-    near = _nearest(image_t, ticks)
-    # the image nearest each tick, within half a camera period (a tick in a gap of the stream keeps none)
-    ok = np.abs(image_t[near] - ticks) <= 0.5e9 / camera_hz + 1e6
-    chosen = np.unique(image_t[near[ok]])  # a frame is never kept twice
+    # Ticks run within each stretch of the stream, never across a gap: a frame stamped before the clock
+    # was set (seconds after 1970, the rest years later) is a stretch of its own, not a span to tick over.
+    jumps = np.flatnonzero(gaps > max(s.max_gap_s, 0.0) * 1e9) + 1
+    for j in jumps:
+        if gaps[j - 1] > CLOCK_JUMP_S * 1e9:
+            log.warning("%s: the stream jumps %.0f s from %s to %s (a clock set while recording, or a pause): "
+                        "the trajectories are cut there", where, gaps[j - 1] / 1e9, _clock(int(image_t[j - 1])),
+                        _clock(int(image_t[j])))
+    chosen = []
+    for run in np.split(image_t, jumps):
+        ticks = run[0] + np.round(np.arange(int((run[-1] - run[0]) // period) + 1) * period).astype(np.int64)
+        near = _nearest(run, ticks)
+        # the image nearest each tick, within half a camera period (a tick in a gap of the stream keeps none)
+        ok = np.abs(run[near] - ticks) <= 0.5e9 / camera_hz + 1e6
+        chosen.append(np.unique(run[near[ok]]))  # a frame is never kept twice
+    chosen = np.concatenate(chosen)
     order = np.argsort(odom_t, kind="stable")
     odom_t, poses = odom_t[order], poses[order]
     j = _nearest(odom_t, chosen)
@@ -265,20 +283,12 @@ def decode_image(msg, msgtype: str) -> np.ndarray:
 
     if msgtype.endswith("CompressedImage"):
         bgr = cv2.imdecode(np.frombuffer(bytes(msg.data), np.uint8), cv2.IMREAD_COLOR)
-        if bgr is None:
+        if bgr is None or min(bgr.shape[:2]) < 2:
             raise ValueError(f"undecodable compressed image (format {msg.format!r})")
         return bgr[:, :, ::-1]
-    channels = {"rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4, "mono8": 1}
-    enc = msg.encoding.lower()
-    if enc not in channels:
-        raise ValueError(f"image encoding {msg.encoding!r} is not supported ({', '.join(channels)})")
-    c = channels[enc]
-    rows = np.frombuffer(bytes(msg.data), np.uint8).reshape(msg.height, msg.step)
-    img = rows[:, :msg.width * c].reshape(msg.height, msg.width, c)
-    if enc == "mono8":
-        return np.repeat(img, 3, axis=2)
-    img = img[:, :, :3]
-    return img[:, :, ::-1] if enc.startswith("bgr") else img
+    from nomad_jax.ros_images import image_to_array
+
+    return image_to_array(msg)
 
 
 def process_image(rgb: np.ndarray, topics: Topics) -> np.ndarray:
@@ -311,26 +321,48 @@ def frame_jpeg(msg, msgtype: str, topics: Topics) -> bytes:
     return encode_jpeg(process_image(rgb, topics))
 
 
-def segment_frames(path: str | Path, segments: list[Segment], topics: Topics) -> Iterator[tuple[Segment, list[bytes]]]:
-    """Pass 2: the frames of each planned segment, in order, as the JPEG bytes an episode stores
-    (`frame_jpeg`), one segment at a time."""
+def segment_frames(path: str | Path, segments: list[Segment], topics: Topics,
+                   skipped: dict[int, str] | None = None) -> Iterator[tuple[int, Segment, list[bytes]]]:
+    """Pass 2: (index, segment, frames) for each planned segment, in order, its frames as the JPEG bytes an
+    episode stores (`frame_jpeg`), one segment at a time. A segment with a frame that cannot be read (a
+    zero-height image, a corrupt JPEG) is left out, its reason in `skipped[index]` naming the bag, the
+    topic and the frame's time; the other segments are kept."""
     path = Path(path)
+    skipped = {} if skipped is None else skipped
     wanted = {int(t): k for k, seg in enumerate(segments) for t in seg.stamps}
-    frames: list[dict[int, bytes]] = [{} for _ in segments]
+    frames: list[dict[int, bytes] | None] = [{} for _ in segments]
     done = 0
+
+    def ready():
+        nonlocal done
+        while done < len(segments) and (frames[done] is None or len(frames[done]) == len(segments[done].stamps)):
+            if frames[done] is not None:
+                yield done, segments[done], [frames[done][int(s)] for s in segments[done].stamps]
+            frames[done] = None
+            done += 1
+
     with _reading(path) as reader:
         image = _connection(reader, path, topics.image_topics, IMAGE_TYPES, "image")
         for _, t, raw in reader.messages(connections=[image]):
             k = wanted.get(int(t))
-            if k is None or int(t) in frames[k]:
+            if k is None or frames[k] is None or int(t) in frames[k]:
                 continue
-            frames[k][int(t)] = _image(reader, path, image, raw, topics, jpeg=True)
-            while done < len(segments) and len(frames[done]) == len(segments[done].stamps):
-                yield segments[done], [frames[done][int(s)] for s in segments[done].stamps]
-                frames[done] = {}
-                done += 1
+            try:
+                frames[k][int(t)] = _image(reader, path, image, raw, topics, jpeg=True, t=int(t))
+            except BagError as e:
+                skipped[k] = f"{e}: trajectory left out"
+                frames[k] = None
+            yield from ready()
+    yield from ready()
     if done < len(segments):
         raise BagError(f"{path}: image topic {image.topic} changed between the two passes")
+
+
+def _clock(ns: int) -> str:
+    """A receive time (ns since the epoch) as UTC to the millisecond."""
+    import datetime
+
+    return datetime.datetime.fromtimestamp(ns / 1e9, datetime.timezone.utc).isoformat(timespec="milliseconds")
 
 
 def bag_images(path: str | Path, image_topic: str, every_s: float, topics: Topics | None = None) -> list[np.ndarray]:
@@ -344,7 +376,7 @@ def bag_images(path: str | Path, image_topic: str, every_s: float, topics: Topic
         image = _connection(reader, path, (image_topic,), IMAGE_TYPES, "image")
         for _, t, raw in reader.messages(connections=[image]):
             if next_t is None or t >= next_t:
-                out.append(_image(reader, path, image, raw, topics, jpeg=False))
+                out.append(_image(reader, path, image, raw, topics, jpeg=False, t=int(t)))
                 next_t = t + int(round(every_s * 1e9))
     if not out:
         raise BagError(f"{path}: image topic {image_topic} has no messages")

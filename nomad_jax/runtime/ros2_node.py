@@ -21,8 +21,8 @@ import dataclasses
 import sys
 
 from nomad_jax.deployment import add_flags, overrides
+from nomad_jax.ros_images import UnsupportedEncoding, compressed_to_array, image_to_array
 from nomad_jax.runtime.loop import RobotLoop
-from nomad_jax.runtime.ros_images import UnsupportedEncoding, compressed_to_array, image_to_array
 
 
 @dataclasses.dataclass(frozen=True)

@@ -13,9 +13,12 @@ Pure functions over predicted temporal distances, so they are tested on construc
 from __future__ import annotations
 
 import dataclasses
+import io
 from pathlib import Path
 
 import numpy as np
+
+from nomad_jax.paths import not_regular, read_regular
 
 
 def load_map(directory: str | Path) -> list[np.ndarray]:
@@ -27,16 +30,28 @@ def load_map(directory: str | Path) -> list[np.ndarray]:
     node is refused naming it."""
     root = Path(directory)
     if not root.is_dir():
-        raise ValueError(f"{directory}: a topological map is a directory of images 0.png ... N-1.png")
+        what = "no such directory" if not root.exists() else "a file, not a directory"
+        raise ValueError(f"{directory}: {what}; a topological map is a directory of images 0.png ... N-1.png")
     files = [p for p in root.iterdir() if p.suffix.lower() in (".png", ".jpg", ".jpeg")]
-    if not files or not all(p.stem.isdigit() for p in files):
-        raise ValueError(f"{directory}: a topological map is images named 0.png ... N-1.png")
+    odd = sorted(p.name for p in files if not (p.stem.isascii() and p.stem.isdigit()) or p.stem != str(int(p.stem)))
+    if not files or odd:
+        raise ValueError(f"{directory}: a topological map is images named 0.png ... N-1.png (without zero padding)"
+                         + (f"; {odd[0]} is not such a name" if odd else ": it has none"))
+    numbers = sorted(int(p.stem) for p in files)
+    twice = sorted({n for n in numbers if numbers.count(n) > 1})
+    if twice:
+        raise ValueError(f"{directory}: node {twice[0]} is there twice ({', '.join(p.name for p in files if int(p.stem) == twice[0])})")
     files.sort(key=lambda p: int(p.stem))
-    if [int(p.stem) for p in files] != list(range(len(files))):
-        raise ValueError(f"{directory}: node numbers must run 0 ... {len(files) - 1} without gaps")
+    if numbers != list(range(len(files))):
+        gaps = sorted(set(range(numbers[-1] + 1)) - set(numbers))
+        raise ValueError(f"{directory}: node numbers must run 0 ... {len(files) - 1} without gaps (missing "
+                         f"{', '.join(map(str, gaps[:5]))})")
     inside = root.resolve()
     images = []
     for p in files:
+        kind = not_regular(p)
+        if kind is not None:
+            raise ValueError(f"{p}: not an image file ({kind})")
         target = p.resolve()
         if p.is_symlink() and inside not in target.parents:
             raise ValueError(f"{p}: a link out of the map directory (to {target}); copy the image in instead")
@@ -46,18 +61,32 @@ def load_map(directory: str | Path) -> list[np.ndarray]:
 
 def read_image(path: str | Path, what: str | None = None) -> np.ndarray:
     """An image file (a map node, a goal image) -> uint8 (H, W, 3) RGB; anything else (missing, a broken
-    link, a directory, not an image) is refused in one line naming it (and the flag `what`)."""
+    link, a directory, a FIFO or device, not an image, a header claiming more than `MAX_IMAGE_PIXELS`) is
+    refused in one line naming it (and the flag `what`)."""
     from PIL import Image, UnidentifiedImageError
 
-    p, name = Path(path), f"{what} {path}" if what else str(path)
-    if not p.resolve().is_file():
-        kind = "a broken link" if p.is_symlink() else "a directory" if p.is_dir() else "no such file"
+    name = f"{what} {path}" if what else str(path)
+    kind = not_regular(path)
+    if kind is not None:
         raise ValueError(f"{name}: not an image file ({kind})")
     try:
-        with Image.open(p) as im:
+        data = read_regular(path)
+    except ValueError as e:
+        raise ValueError(f"{what + ' ' if what else ''}{e}") from None
+    try:
+        with Image.open(io.BytesIO(data)) as im:
+            if im.width * im.height > MAX_IMAGE_PIXELS:
+                raise ValueError(f"{name}: its header says {im.width}x{im.height} pixels, more than the "
+                                 f"{MAX_IMAGE_PIXELS} an image of a map or goal may have")
             return np.asarray(im.convert("RGB"))
-    except (UnidentifiedImageError, OSError, SyntaxError, Image.DecompressionBombError) as e:
+    except Image.DecompressionBombError:
+        raise ValueError(f"{name}: its header says more than {MAX_IMAGE_PIXELS} pixels, over what an image of a "
+                         "map or goal may have") from None
+    except (UnidentifiedImageError, OSError, SyntaxError) as e:
         raise ValueError(f"{name}: not a readable image ({type(e).__name__}: {e})") from None
+
+
+MAX_IMAGE_PIXELS = 64_000_000  # 8K video is 33 M
 
 
 def window(closest: int, radius: int, goal: int) -> tuple[int, int]:
