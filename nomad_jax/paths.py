@@ -13,6 +13,7 @@ refused: nothing may become a local directory named `gs:` by accident.
 
 from __future__ import annotations
 
+import functools
 import os
 import pathlib
 import re
@@ -35,6 +36,7 @@ def as_path(path, flag: str = "path"):
     if is_remote(text):
         from etils import epath
 
+        check_bucket(text, flag)
         return path if isinstance(path, epath.Path) else epath.Path(text)
     m = _URL.match(text)
     if m and len(m.group(1)) > 1:  # "C:/..." is a Windows drive, not a URL
@@ -44,9 +46,59 @@ def as_path(path, flag: str = "path"):
 
 
 def absolute(path, flag: str = "path"):
-    """The absolute form of a local path; an object-storage URL is absolute already."""
+    """The absolute form of a local path; an object-storage URL is absolute already, and its storage is
+    checked to be reachable (`check_reachable`)."""
     p = as_path(path, flag)
-    return p if is_remote(p) else p.absolute()
+    if is_remote(p):
+        check_reachable(os.fspath(p), flag)
+        return p
+    return p.absolute()
+
+
+_BUCKET = re.compile(r"^[a-z0-9][a-z0-9_.\-]*[a-z0-9]$")
+
+
+def check_bucket(url: str, flag: str = "path") -> None:
+    """Refuses a gs:// URL whose bucket name breaks Cloud Storage's naming rules (3-63 characters, or up to
+    222 in dot-separated parts of at most 63; lowercase letters, digits, '-', '_' and '.'; a letter or
+    digit at both ends; not an IP address; not starting with 'goog'), in one line naming `flag`."""
+    bucket = url.split("://", 1)[1].split("/", 1)[0]
+    parts = bucket.split(".")
+    ok = (bool(_BUCKET.match(bucket)) and 3 <= len(bucket) <= (222 if len(parts) > 1 else 63)
+          and all(0 < len(x) <= 63 for x in parts) and not bucket.startswith("goog") and ".." not in bucket
+          and not re.fullmatch(r"\d+\.\d+\.\d+\.\d+", bucket))
+    if not ok:
+        raise ValueError(f"{flag} {url}: {bucket!r} is not a Cloud Storage bucket name (3-63 lowercase letters, "
+                         "digits, '-', '_' or '.', starting and ending with a letter or digit)")
+
+
+@functools.lru_cache(maxsize=None)
+def _reach(host: str, port: int) -> str | None:
+    import socket
+
+    try:
+        socket.create_connection((host, port), timeout=REACH_TIMEOUT_S).close()
+        return None
+    except OSError as e:
+        return f"storage host {host}:{port} cannot be reached ({e.strerror or type(e).__name__})"
+
+
+REACH_TIMEOUT_S = 5.0
+
+
+def check_reachable(url: str, flag: str = "path") -> None:
+    """Refuses, within seconds, a gs:// URL whose storage (Cloud Storage, or the emulator
+    `STORAGE_EMULATOR_HOST` names) cannot be reached from here, in one line naming the URL, instead of
+    its clients' minute of retries and page of tracebacks. One connection per host and process."""
+    emulator = os.environ.get("STORAGE_EMULATOR_HOST")
+    if emulator:
+        hostport = emulator.split("://", 1)[-1].split("/", 1)[0]
+        host, _, port = hostport.rpartition(":") if ":" in hostport else (hostport, "", "80")
+        why = _reach(host or hostport, int(port or 80))
+    else:
+        why = _reach("storage.googleapis.com", 443)
+    if why:
+        raise ValueError(f"{flag} {url}: the {why}; check the network (or STORAGE_EMULATOR_HOST)")
 
 
 def check_writable(path, what: str) -> None:

@@ -186,3 +186,50 @@ def test_a_bag_frame_of_height_zero_leaves_out_its_trajectory_only(tmp_path):
         convert_bags([tmp_path / "bad"], tmp_path / "out2", dataset_name="mine", topics=Topics(("/camera",), ("/odom",)),
                      progress=False, train_fraction=1.0)
     assert not (tmp_path / "out2").exists()
+
+
+def test_a_cut_tfrecord_shard_is_refused_at_the_start_naming_the_file(gnm_tiny_rlds, tmp_path):
+    import shutil
+    import subprocess
+    import sys
+
+    data = shutil.copytree(gnm_tiny_rlds, tmp_path / "data")
+    (shard,) = data.glob("*-train.tfrecord-*")
+    shard.write_bytes(shard.read_bytes()[: shard.stat().st_size * 2 // 3])  # an interrupted copy
+    for cmd in (["nomad_jax.data.stats", str(data), "--no-cache"],
+                ["nomad_jax.train", "--config", "tiny", "--data", str(data), "--workdir", str(tmp_path / "run")]):
+        r = subprocess.run([sys.executable, "-m", *cmd], capture_output=True, text=True, timeout=300)
+        assert r.returncode != 0 and "Traceback" not in r.stderr, r.stderr[-2000:]
+        assert re.search(f"dataset shard {re.escape(str(shard))} is cut short or damaged: it ends inside record "
+                         r"\d+ at byte \d+, and dataset_info.json says \d+ records", r.stderr), r.stderr[-2000:]
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("url", ["gs://Bad_Bucket!/run", "gs:///run", "gs://ab/run", "gs://google-x/run",
+                                 "gs://192.168.1.1/run", "gs://" + "a" * 64 + "/run"])
+def test_a_bucket_name_cloud_storage_refuses_is_refused_at_parsing(url):
+    from nomad_jax.paths import as_path
+
+    with pytest.raises(ValueError, match="is not a Cloud Storage bucket name"):
+        as_path(url, "--workdir")
+
+
+def test_unreachable_storage_is_one_line_within_seconds(tmp_path, monkeypatch):
+    """Offline (here: an emulator address nothing listens on), a gs:// workdir is refused in seconds in one
+    line naming it, not after a minute of client retries."""
+    import socket
+    import subprocess
+    import sys
+    import time
+
+    with socket.socket() as s:  # a free loopback port, then closed: connections are refused
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = {**__import__("os").environ, "STORAGE_EMULATOR_HOST": f"http://127.0.0.1:{port}"}
+    t = time.perf_counter()
+    r = subprocess.run([sys.executable, "-m", "nomad_jax.train", "--config", "tiny", "--workdir", "gs://my-bucket/run"],
+                       capture_output=True, text=True, env=env, timeout=120, cwd=tmp_path)
+    took = time.perf_counter() - t
+    assert r.returncode != 0 and len(r.stderr.strip().splitlines()) == 1, r.stderr[-2000:]
+    assert f"--workdir gs://my-bucket/run: the storage host 127.0.0.1:{port} cannot be reached" in r.stderr
+    assert took < 30, took

@@ -46,6 +46,7 @@ from nomad_jax.config import ModelConfig
 from nomad_jax.data.labels import compute_labels, context_times, sample_goal_offsets, sample_times
 from nomad_jax.data.preprocess import crop_and_resize, decode_jpeg
 from nomad_jax.data.registry import DatasetSpec, resolve
+from nomad_jax.data.shards import check_shards
 from nomad_jax.data.tf_setup import import_tf
 
 DECODE_MODES = ("episode", "sample")
@@ -153,6 +154,7 @@ def _split(spec: DatasetSpec, split: str):
     """(builder, split expression, episode count), refused with the splits the dataset has."""
     _, tfds = import_tf()
     builder = tfds.builder_from_directory(spec.path)
+    check_shards(builder, spec.path)
     expr = spec.split(split)
     base = expr.split("[")[0]
     if base not in builder.info.splits:

@@ -11,7 +11,7 @@ from pathlib import Path
 
 from nomad_jax.camera import CAMERA
 from nomad_jax.data.tables import DATA_DIR_ENV, cache_home, data_home, registry_file
-from nomad_jax.paths import as_path
+from nomad_jax.paths import as_path, check_reachable, is_remote
 
 CONVERSION_FILE = "nomad_conversion.json"  # written beside dataset_info.json by our converters
 
@@ -69,6 +69,8 @@ def load_registry(path: Path | None = None) -> dict[str, dict]:
 
 
 def _is_tfds_dir(path: str) -> bool:
+    if is_remote(path):
+        check_reachable(path, "dataset")
     return (as_path(path, "--data") / "dataset_info.json").is_file()
 
 
