@@ -81,6 +81,19 @@ def read_places(src) -> list:
     return places
 
 
+def check_apart(out, *, flag: str, inputs: tuple) -> None:
+    """Refuses (one line naming `flag`) a directory `out` that is, contains or lies inside anything read
+    from `inputs`: an input, or what a link inside one leads to (`read_places`)."""
+    real = _real(absolute(out, flag))
+    for src in inputs:
+        if src is None:
+            continue
+        for place in read_places(src):
+            if _inside(real, place) or _inside(place, real):
+                via = "" if place == _real(as_path(src)) else f" (a link inside it leads to {place})"
+                raise ValueError(f"{flag} {out} overlaps the input {src}{via}; choose an output outside every input")
+
+
 def check_output(out, *, flag: str, inputs: tuple = (), overwrite: bool = False):
     """The absolute output directory `out` of a command (local, or gs://), refused (one line naming
     `flag`) when it is a file or a link, when it is non-empty and `overwrite` is off, or when it is,
@@ -90,14 +103,7 @@ def check_output(out, *, flag: str, inputs: tuple = (), overwrite: bool = False)
     if not is_remote(path) and os.path.islink(path):
         raise ValueError(f"{flag} {out} is a symbolic link (to {os.path.realpath(path)}); give the directory "
                          "itself, which is replaced whole")
-    real = _real(path)
-    for src in inputs:
-        if src is None:
-            continue
-        for place in read_places(src):
-            if _inside(real, place) or _inside(place, real):
-                via = "" if place == _real(as_path(src)) else f" (a link inside it leads to {place})"
-                raise ValueError(f"{flag} {out} overlaps the input {src}{via}; choose an output outside every input")
+    check_apart(out, flag=flag, inputs=inputs)
     if path.exists() and not path.is_dir():
         raise ValueError(f"{flag} {out} is a file, not a directory")
     if path.is_dir() and any(path.iterdir()) and not overwrite:

@@ -36,6 +36,28 @@ def non_negative_float(text: str) -> float:
     return v
 
 
+def dataset_name(text: str) -> str:
+    """A dataset's name as TFDS takes it (it becomes the shard files' prefix): a letter, then letters,
+    digits or underscores."""
+    import re
+
+    if not re.fullmatch(r"[A-Za-z][A-Za-z0-9_]*", text):
+        raise argparse.ArgumentTypeError(f"must be a letter followed by letters, digits or '_' (it names the "
+                                         f"dataset's files), got {text!r}")
+    return text
+
+
+def at_least(low: int):
+    """An argparse type: an integer >= `low`."""
+    def parse(text: str) -> int:
+        v = int(text)
+        if v < low:
+            raise argparse.ArgumentTypeError(f"must be an integer >= {low}, got {text}")
+        return v
+
+    return parse
+
+
 def parse_overrides(items: list[str]) -> dict:
     """["lr=3e-4", "data.datasets=('a',)"] -> {"lr": 3e-4, ...}: values as Python literals, else strings."""
     over = {}

@@ -233,3 +233,27 @@ def test_unreachable_storage_is_one_line_within_seconds(tmp_path, monkeypatch):
     assert r.returncode != 0 and len(r.stderr.strip().splitlines()) == 1, r.stderr[-2000:]
     assert f"--workdir gs://my-bucket/run: the storage host 127.0.0.1:{port} cannot be reached" in r.stderr
     assert took < 30, took
+
+
+def test_the_run_lock_goes_stale_on_any_heartbeat_that_is_no_time_and_refuses_a_directory(tmp_path, caplog):
+    import os
+    import socket
+    import time
+
+    from nomad_jax.training.run_lock import LOCK_FILE, RunLock, WorkdirInUse
+
+    wd = tmp_path / "w"
+    wd.mkdir()
+    me = {"host": socket.gethostname(), "pid": os.getppid(), "started": "then"}  # a live process, not a holder
+    for beat in (time.time() - 365 * 86400, time.time() + 365 * 86400, None, "yesterday", float("nan"), True):
+        text = json.dumps({**me, "beat_unix": beat}).replace("NaN", "NaN")
+        (wd / LOCK_FILE).write_text(text)
+        RunLock(wd).acquire().release()  # taken over with a warning, not refused forever
+    assert caplog.text.count("taking over the stale lock") == 6
+    (wd / LOCK_FILE).write_text(json.dumps({**me, "beat_unix": time.time()}))  # live and renewed: refused
+    with pytest.raises(WorkdirInUse):
+        RunLock(wd).acquire()
+    (wd / LOCK_FILE).unlink()
+    (wd / LOCK_FILE).mkdir()
+    with pytest.raises(ValueError, match="run.lock is a directory, not the lock file"):
+        RunLock(wd).acquire()

@@ -711,6 +711,36 @@ def test_resume_with_another_model_config_changes_nothing(tiny_run, tmp_path, ca
     assert (wd / "config.json").read_text() == before and _saved_steps(wd) == saved
 
 
+def test_a_resume_that_changes_what_labels_mean_is_refused_and_other_changes_are_said(tiny_run, tmp_path, capsys,
+                                                                                    caplog):
+    """--resume with data.waypoint_spacing changed (the label units) is refused naming the field, before
+    anything is written; with lr changed it goes on, says so, and keeps the earlier config.json. A
+    workdir inside its own dataset is refused."""
+    import shutil
+
+    from nomad_jax.train import main
+
+    wd = tmp_path / "run"
+    shutil.copytree(tiny_run, wd)
+    before, saved = (wd / "config.json").read_text(), _saved_steps(wd)
+    data = json.loads(before)["data"]["datasets"][0]
+    base = ["--config", "tiny", "--workdir", str(wd), "--data", data, "--resume", "--steps", "5",
+            "data.max_goal_distance=15"]  # the run's own override
+    assert main(base + ["data.waypoint_spacing=2"]) == 2
+    err = capsys.readouterr().err
+    assert "data.waypoint_spacing is 1 there but 2 in this run (they change what the labels mean" in err
+    assert (wd / "config.json").read_text() == before and _saved_steps(wd) == saved
+    assert main(base + ["lr=0.002"]) == 0
+    assert "resuming" in caplog.text and "lr: " in caplog.text and "-> 0.002" in caplog.text
+    assert (wd / "config.before-step-4.json").read_text() == before
+    assert json.loads((wd / "config.json").read_text())["lr"] == 0.002
+    assert main(["--config", "tiny", "--workdir", str(tmp_path / "d" / "run"), "--data", str(tmp_path / "d")]) == 2
+    shutil.copytree(data, tmp_path / "d")
+    assert main(["--config", "tiny", "--workdir", str(tmp_path / "d" / "run"), "--data", str(tmp_path / "d")]) == 2
+    assert f"--workdir {tmp_path / 'd' / 'run'} overlaps the input {tmp_path / 'd'}" in capsys.readouterr().err
+    assert not (tmp_path / "d" / "run").exists()
+
+
 def test_periodic_closed_loop_evaluation_is_logged(uninterrupted_run):
     """sim_eval_every: the simulator benchmark runs on the EMA weights during training (its own block of
     unseen worlds) and its scores land in metrics.jsonl beside the offline metrics, with episode pictures."""

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from nomad_jax import cli
 from nomad_jax.artifacts import check_output
 from nomad_jax.config import ModelConfig
 from nomad_jax.data.gnm import TrajectoryError, list_trajectories, read_trajectory, split_trajectories
@@ -227,7 +228,7 @@ def main(argv: list[str] | None = None) -> int:
     g = sub.add_parser("gnm", help="GNM processed layout")
     g.add_argument("input_dir")
     g.add_argument("output_dir")
-    g.add_argument("--dataset-name", required=True)
+    g.add_argument("--dataset-name", required=True, type=cli.dataset_name)
     g.add_argument("--metric-waypoint-spacing", type=float, help="metres per frame (default: registry)")
     g.add_argument("--split-seed", type=int, default=0)
     g.add_argument("--train-fraction", type=float, default=0.8)
@@ -235,7 +236,7 @@ def main(argv: list[str] | None = None) -> int:
     r = sub.add_parser("rosbag", help="ROS 1 .bag files or ROS 2 bag directories (sqlite3 or MCAP)")
     r.add_argument("bags", nargs="+", metavar="BAG")
     r.add_argument("output_dir", metavar="OUT")
-    r.add_argument("--dataset-name", required=True)
+    r.add_argument("--dataset-name", required=True, type=cli.dataset_name)
     r.add_argument("--robot", help="a row of the robot table (the packaged robots.json, or $NOMAD_ROBOTS: topics, angle offset, image "
                    "processing)")
     r.add_argument("--image-topic", action="append", help="instead of --robot (repeat for alternatives)")

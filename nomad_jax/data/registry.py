@@ -115,9 +115,9 @@ def resolve(name_or_path: str) -> DatasetSpec:
                 "with `python -m nomad_jax.data.convert` into $NOMAD_DATA_DIR/<name>, or pass --data PATH")
         return _spec(name_or_path, path, _with_conversion_meta(path, entry, name_or_path))
     if _is_tfds_dir(name_or_path):
-        conv = as_path(name_or_path) / CONVERSION_FILE
-        if conv.is_file():
-            name = json.loads(conv.read_text())["dataset_name"]
+        conv = read_conversion(name_or_path)
+        if conv is not None:
+            name = conv["dataset_name"]
             return _spec(name, str(name_or_path), _with_conversion_meta(name_or_path, reg.get(name, {}), name))
         info = json.loads((as_path(name_or_path) / "dataset_info.json").read_text())
         if info.get("name") in reg:
@@ -128,6 +128,25 @@ def resolve(name_or_path: str) -> DatasetSpec:
                      "and not a TFDS dataset directory (no dataset_info.json)")
 
 
+def read_conversion(path) -> dict | None:
+    """The `nomad_conversion.json` of the dataset directory `path` (None where there is none), refused in
+    one line naming the file when it is not the JSON object our converters write, with a `dataset_name`
+    and a `metric_waypoint_spacing` (a cut copy, a hand edit)."""
+    conv = as_path(path) / CONVERSION_FILE
+    if not conv.is_file():
+        return None
+    try:
+        meta = json.loads(conv.read_text())
+        assert isinstance(meta, dict)
+    except (ValueError, AssertionError, UnicodeDecodeError):
+        raise ValueError(f"{conv} is damaged (not the JSON object the converters write): convert the dataset "
+                         "again, or remove the file and register the dataset by name") from None
+    missing = [k for k in ("dataset_name", "metric_waypoint_spacing") if k not in meta]
+    if missing:
+        raise ValueError(f"{conv} lacks {', '.join(missing)}: convert the dataset again")
+    return meta
+
+
 def check_camera(name: str, path: str | Path) -> None:
     """Refuse a simulator dataset (`"format": "sim"`) that another camera rendered, or one from before
     cameras were recorded: its views would not be the ones the simulator's benchmarks show a policy.
@@ -135,8 +154,8 @@ def check_camera(name: str, path: str | Path) -> None:
     `sim.collect` records `CAMERA.record()` in the dataset's `nomad_conversion.json`.
     """
     camera = CAMERA.record()
-    meta = as_path(path) / CONVERSION_FILE
-    rendered = json.loads(meta.read_text()).get("camera") if meta.is_file() else None
+    meta = read_conversion(path)
+    rendered = meta.get("camera") if meta is not None else None
     if rendered != camera:
         raise ValueError(f"dataset {name!r} at {path} was rendered with camera {rendered} (None: before cameras "
                          f"were recorded), the simulator's is now {camera}: move it away, and it is generated "
@@ -147,10 +166,9 @@ def _with_conversion_meta(path: str, entry: dict, name: str) -> dict:
     """Our converters measure the spacing and record the end slack: they win over registry defaults."""
     if entry.get("format") == "sim":
         check_camera(name, path)
-    conv = as_path(path) / CONVERSION_FILE
-    if not conv.is_file():
+    meta = read_conversion(path)
+    if meta is None:
         return entry
-    meta = json.loads(conv.read_text())
     return {**entry, "metric_waypoint_spacing": meta["metric_waypoint_spacing"],
             "end_slack": meta.get("end_slack", entry.get("end_slack", 0)),
             **({"frame_period_s": meta["frame_period_s"]} if "frame_period_s" in meta else {})}

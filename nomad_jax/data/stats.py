@@ -88,8 +88,8 @@ def dataset_statistics(name_or_path: str, *, split: str = "train", waypoint_spac
                 "end_slack": spec.end_slack, "margin": MARGIN, "round": ROUND}
     key = fingerprint(spec, settings)
     path = as_path(spec.path) / CACHE_FILE
-    cached = json.loads(path.read_text()) if path.is_file() else {}
-    if cache and key in cached:
+    cached = read_cache(path) if cache else {}
+    if key in cached:
         return cached[key]
     deltas = action_deltas(trajectory_poses(spec, split) if poses is None else poses, spec.metric_waypoint_spacing,
                            waypoint_spacing=waypoint_spacing, end_slack=spec.end_slack)
@@ -97,10 +97,53 @@ def dataset_statistics(name_or_path: str, *, split: str = "train", waypoint_spac
            **summarize(deltas, percentiles)}
     if cache:
         try:
-            path.write_text(json.dumps({**cached, key: out}, indent=2))
+            write_cache(path, key, out)
         except OSError as e:  # a read-only dataset: the statistics are still printed
             print(f"warning: could not cache the statistics in {path}: {e}", file=sys.stderr)
     return out
+
+
+def read_cache(path) -> dict:
+    """The statistics cached in `path` by fingerprint; a damaged cache (cut short, not an object) is
+    ignored with a warning, and rebuilt by the next write."""
+    if not path.is_file():
+        return {}
+    try:
+        cached = json.loads(path.read_text())
+        assert isinstance(cached, dict)
+    except (ValueError, AssertionError, UnicodeDecodeError):
+        print(f"warning: {path} is damaged (not the JSON object this writes): ignored, and written again",
+              file=sys.stderr)
+        return {}
+    return cached
+
+
+def write_cache(path, key: str, entry: dict) -> None:
+    """Adds `entry` under `key` to the cache in `path`, atomically: the file is written beside it and
+    renamed over it, so a reader never sees it half-written, and a writer racing another keeps both
+    entries it can see (the last rename wins; a lost entry is computed again)."""
+    import os
+    import tempfile
+
+    merged = {**read_cache(path), key: entry}
+    if "://" in str(path):
+        path.write_text(json.dumps(merged, indent=2))
+        return
+    fd, tmp = tempfile.mkstemp(prefix=f".{CACHE_FILE}.", dir=str(path.parent))
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(merged, f, indent=2)
+        os.chmod(tmp, 0o666 & ~_umask())
+        os.replace(tmp, path)
+    except BaseException:
+        os.unlink(tmp)
+        raise
+
+
+def _umask() -> int:
+    from nomad_jax.staging import umask
+
+    return umask()
 
 
 def action_stats_of(name_or_path: str, waypoint_spacing: int = 1) -> ActionStats:

@@ -16,7 +16,7 @@ import time
 import numpy as np
 
 from nomad_jax.camera import CAMERA
-from nomad_jax.cli import non_negative_int, positive_int
+from nomad_jax.cli import at_least, non_negative_int, positive_int
 from nomad_jax.sim import TRAIN_SEEDS, dataset_test_world, episode_id, held_out
 
 DATASET_NAME = "minisim"
@@ -36,6 +36,8 @@ def collect(out_dir, *, episodes: int, seed: int = 0, test_episodes: int | None 
     from nomad_jax.sim.expert import check_turn_speed, expert_episode
 
     check_turn_speed(turn_speed)
+    if not (isinstance(frames, int) and frames >= 2):
+        raise ValueError(f"--frames {frames}: an episode needs at least 2 frames (the spacing is measured between them)")
     test_episodes = held_out_episodes(episodes, test_episodes)
     plan = {"train": [TRAIN_SEEDS[(seed * 7919 + i) % len(TRAIN_SEEDS)] for i in range(episodes)],
             "test": [dataset_test_world(seed * 7919 + i) for i in range(test_episodes)]}
@@ -85,7 +87,8 @@ def main(argv=None) -> int:
     ap.add_argument("--episodes", type=positive_int, default=40, help="train episodes")
     ap.add_argument("--test-episodes", type=positive_int, help="test episodes (default: episodes / 5)")
     ap.add_argument("--seed", type=non_negative_int, default=0)
-    ap.add_argument("--frames", type=positive_int, default=100, help="frames per episode (4 Hz)")
+    ap.add_argument("--frames", type=at_least(2), default=100,
+                    help="frames per episode (4 Hz; at least 2: a spacing is measured between frames)")
     ap.add_argument("--image-size", type=positive_int, nargs=2, default=CAMERA.image_size, metavar=("H", "W"))
     ap.add_argument("--turn-speed", type=float, default=0.0, metavar="M_PER_S",
                     help="the expert's forward speed in sharp turns (0: it turns in place)")

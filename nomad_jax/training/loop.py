@@ -20,7 +20,15 @@ from typing import Callable, Iterator
 import jax
 import jax.numpy as jnp
 
-from nomad_jax.artifacts import RUN_CONFIG, RUN_FORMAT, RUN_METRICS, complete_lines, restore_numpy, saved_steps
+from nomad_jax.artifacts import (
+    RUN_CONFIG,
+    RUN_FORMAT,
+    RUN_METRICS,
+    check_apart,
+    complete_lines,
+    restore_numpy,
+    saved_steps,
+)
 from nomad_jax.config import ModelConfig, Normalization
 from nomad_jax.paths import absolute, as_path, is_remote
 from nomad_jax.training.batches import batch_spec, make_batches, on_device, to_global
@@ -28,7 +36,7 @@ from nomad_jax.training.checkpoints import Checkpointer
 from nomad_jax.training.config import TrainConfig
 from nomad_jax.training.mesh import batch_sharding, make_mesh
 from nomad_jax.training.processes import Preemption, all_processes, process_barrier
-from nomad_jax.training.state import abstract_state, check_same_model, create_state, lr_schedule
+from nomad_jax.training.state import abstract_state, check_same_model, create_state, lr_schedule, resume_changes
 from nomad_jax.training.step import Objective, compile_train_step
 
 log = logging.getLogger(__name__)
@@ -227,10 +235,15 @@ def train(cfg: TrainConfig, workdir, resume: bool, use_wandb: bool = False,
     from tqdm import tqdm
 
     workdir = absolute(workdir, "--workdir")
+    from nomad_jax.data.registry import resolve
+
+    check_apart(workdir, flag="--workdir", inputs=tuple(resolve(d).path for d in cfg.data.datasets))
     resume = resume and bool(saved_steps(workdir))
+    changes = []
     if resume:
-        saved = ModelConfig.from_dict(restore_numpy(workdir, state=False)[1]["model"])
-        check_same_model(saved, cfg.model, f"--resume {workdir}")
+        saved_meta = restore_numpy(workdir, state=False)[1]
+        check_same_model(ModelConfig.from_dict(saved_meta["model"]), cfg.model, f"--resume {workdir}")
+        changes = resume_changes(saved_meta.get("train_config", {}), cfg, f"--resume {workdir}")
     mesh = make_mesh(cfg.fsdp)
     state, shardings = create_state(cfg, mesh)
     ckpt = None
@@ -254,6 +267,10 @@ def train(cfg: TrainConfig, workdir, resume: bool, use_wandb: bool = False,
         ckpt = ckpt or Checkpointer(workdir, cfg.keep_checkpoints, cfg.checkpoint_every)
         if jax.process_index() == 0:
             workdir.mkdir(parents=True, exist_ok=True)
+            if changes and (workdir / RUN_CONFIG).exists():  # the config the earlier steps ran with is kept
+                (workdir / f"config.before-step-{start}.json").write_text((workdir / RUN_CONFIG).read_text())
+                log.warning("resuming %s at step %d with %s (config.json is this run's; the earlier one is "
+                            "config.before-step-%d.json)", workdir, start, "; ".join(changes), start)
             (workdir / RUN_CONFIG).write_text(json.dumps(cfg.to_dict(), indent=2, default=list))
 
         stop = Preemption()

@@ -13,11 +13,10 @@ camera and expert turn speed of the run's first (simulator) dataset, labels in t
 from __future__ import annotations
 
 import dataclasses
-import json
 import sys
 from pathlib import Path
 
-from nomad_jax.data.registry import CONVERSION_FILE, resolve
+from nomad_jax.data.registry import CONVERSION_FILE, read_conversion, resolve
 from nomad_jax.paths import absolute
 from nomad_jax.training.config import TrainConfig
 
@@ -59,11 +58,12 @@ def stages(cfg: TrainConfig, workdir: str | Path) -> list[Stage]:
 def simulator_setting(cfg: TrainConfig) -> dict:
     """Camera size and expert turn speed of the run's first dataset (a generated simulator set), so the
     branches look and drive like the data they are mixed with."""
-    meta = Path(resolve(cfg.data.datasets[0]).path) / CONVERSION_FILE
-    if not meta.is_file():
+    path = resolve(cfg.data.datasets[0]).path
+    m = read_conversion(path)
+    if m is None or "image_size" not in m:
         raise ValueError(f"dagger.rounds={cfg.dagger.rounds}: the first dataset {cfg.data.datasets[0]!r} is not a "
-                         f"generated simulator dataset ({meta} is missing); DAgger drives in the simulator")
-    m = json.loads(meta.read_text())
+                         f"generated simulator dataset ({Path(path) / CONVERSION_FILE} records no camera size); "
+                         "DAgger drives in the simulator")
     return {"image_size": tuple(m["image_size"]), "turn_speed": float(m.get("expert_turn_speed", 0.0))}
 
 

@@ -3,14 +3,17 @@ coordinator holds it on the shared directory).
 
 The lock file names its holder (host, pid, start time) and a heartbeat the holder renews every
 `BEAT_S` seconds. A second process is refused at once, naming the holder. A lock is stale, and is taken
-over with a warning, when its holder ran on this host and its process is gone, or when its heartbeat is
-older than `STALE_S` (a holder on another host that was preempted or killed).
+over with a warning, when its heartbeat is older than `STALE_S` (a holder preempted or killed, on any
+host; a live holder renews it, so a pid reused by an unrelated process does not keep it), when its
+holder ran on this host and its process is gone, or when its heartbeat is no time at all (missing, not
+a number, not finite, or further ahead of this clock than `STALE_S`).
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import socket
 import threading
@@ -56,9 +59,15 @@ class RunLock:
     def stale(self, h: dict) -> bool:
         if h.get("unreadable"):
             return True
+        beat = h.get("beat_unix")
+        if isinstance(beat, bool) or not isinstance(beat, (int, float)) or not math.isfinite(beat):
+            return True
+        age = time.time() - beat
+        if age > self.stale_s or age < -self.stale_s:
+            return True
         if h.get("host") == self.me["host"] and isinstance(h.get("pid"), int):
             return not pid_alive(h["pid"])
-        return time.time() - float(h.get("beat_unix", 0)) > self.stale_s
+        return False
 
     def _write(self) -> None:
         body = json.dumps({**self.me, "beat": time.strftime("%Y-%m-%d %H:%M:%S %Z"), "beat_unix": time.time()})
@@ -74,6 +83,9 @@ class RunLock:
         root = as_path(self.workdir)
         self.created = not root.exists()  # a start that fails leaves no workdir it made
         root.mkdir(parents=True, exist_ok=True)
+        if self.path.is_dir():
+            raise ValueError(f"--workdir {self.workdir}: {self.path} is a directory, not the lock file this writes; "
+                             "remove it")
         h = self.holder()
         if h is not None and not (h.get("host"), h.get("pid")) == (self.me["host"], self.me["pid"]):
             if not self.stale(h):

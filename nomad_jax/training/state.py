@@ -7,6 +7,7 @@ constant inside it: runs that differ only in `steps`, `warmup_steps` or `lr` sha
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 from typing import Any
 
@@ -94,6 +95,37 @@ def check_same_model(theirs, ours, what: str) -> None:
             if f.name not in IMPLEMENTATION_FIELDS and getattr(theirs, f.name) != getattr(ours, f.name)]
     if diff:
         raise ValueError(f"{what}: " + "; ".join(diff) + " (override those keys or pick a matching preset)")
+
+
+# Fields whose change on a resume would change what the labels, and so the model, mean (units, the
+# normalisation's source, which goals are labelled as what): refused. Every other difference (lr,
+# batch size, steps, evaluation) is said and taken.
+MEANING_FIELDS = ("data.waypoint_spacing", "data.stop_at_goal_labels", "data.max_goal_distance",
+                  "data.action_distance_range", "action_stats_from", "goal_mask_prob", "alpha",
+                  "distance_reduction")
+
+
+def _flat(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        if isinstance(v, dict) and k != "model":
+            out.update(_flat(v, f"{prefix}{k}."))
+        elif k != "model":
+            out[f"{prefix}{k}"] = list(v) if isinstance(v, tuple) else v
+    return out
+
+
+def resume_changes(saved: dict, cfg: TrainConfig, what: str) -> list[str]:
+    """The run's saved TrainConfig (a dict, as its checkpoints record it) against this one, the model
+    aside (`check_same_model`): refuses, naming them, differences in `MEANING_FIELDS`; returns the
+    others as "key: old -> new"."""
+    old, new = _flat(saved), _flat(json.loads(json.dumps(cfg.to_dict(), default=list)))
+    diff = {k: (old.get(k), new.get(k)) for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)}
+    meaning = [f"{k} is {a!r} there but {b!r} in this run" for k, (a, b) in diff.items() if k in MEANING_FIELDS]
+    if meaning:
+        raise ValueError(f"{what}: " + "; ".join(meaning) + " (they change what the labels mean; start a new run, "
+                         "or fine-tune from this one with --init-from)")
+    return [f"{k}: {a!r} -> {b!r}" for k, (a, b) in diff.items()]
 
 
 def _init_fn(cfg: TrainConfig):
