@@ -257,3 +257,33 @@ def test_the_run_lock_goes_stale_on_any_heartbeat_that_is_no_time_and_refuses_a_
     (wd / LOCK_FILE).mkdir()
     with pytest.raises(ValueError, match="run.lock is a directory, not the lock file"):
         RunLock(wd).acquire()
+
+
+def test_caches_and_conversion_records_that_are_damaged_are_named_or_rebuilt(minisim_tiny, tmp_path, capsys):
+    import argparse
+    import shutil
+
+    from nomad_jax import cli
+    from nomad_jax.data import registry, stats
+    from nomad_jax.sim.collect import collect
+
+    data = shutil.copytree(minisim_tiny, tmp_path / "minisim")
+    first = stats.dataset_statistics(str(data))
+    cache = data / stats.CACHE_FILE
+    cache.write_text(cache.read_text()[:40])  # cut short
+    assert stats.dataset_statistics(str(data)) == first
+    assert f"{cache} is damaged" in capsys.readouterr().err and json.loads(cache.read_text())
+    assert not list(data.glob(f".{stats.CACHE_FILE}.*"))  # no temporary file left beside it
+    conv = data / registry.CONVERSION_FILE
+    meta = json.loads(conv.read_text())
+    conv.write_text(json.dumps({k: v for k, v in meta.items() if k != "metric_waypoint_spacing"}))
+    with pytest.raises(ValueError, match="nomad_conversion.json lacks metric_waypoint_spacing"):
+        registry.resolve(str(data))
+    conv.write_text(json.dumps(meta)[:30])
+    with pytest.raises(ValueError, match="nomad_conversion.json is damaged"):
+        registry.resolve(str(data))
+    for bad in ("", "my data", "1x"):
+        with pytest.raises(argparse.ArgumentTypeError, match="must be a letter followed by"):
+            cli.dataset_name(bad)
+    with pytest.raises(ValueError, match="at least 2 frames"):
+        collect(tmp_path / "c", episodes=1, frames=1, progress=False)
