@@ -16,6 +16,8 @@ import importlib.resources
 import os
 from pathlib import Path
 
+from nomad_jax.paths import not_regular
+
 REGISTRY_ENV = "NOMAD_DATA_REGISTRY"
 ROBOTS_ENV = "NOMAD_ROBOTS"
 DATA_DIR_ENV = "NOMAD_DATA_DIR"
@@ -26,8 +28,8 @@ def table(name: str, env: str) -> Path:
     chosen = os.environ.get(env)
     if chosen:
         path = Path(chosen).expanduser()
-        if not path.is_file():
-            what = "a directory" if path.is_dir() else "no such file"
+        what = not_regular(path)
+        if what is not None:
             raise ValueError(f"${env}={chosen}: {what}; it must name a JSON file like the packaged {name} "
                              f"({packaged(name)})")
         return path
