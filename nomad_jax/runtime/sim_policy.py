@@ -53,7 +53,7 @@ class NoMaDSimPolicy:
         if self.localize == "oracle" and task.map_images and task.map_xy is None:
             raise ValueError("localize='oracle' needs the task's map node positions (Task.map_xy)")
         self.task, self.tick = task, 0
-        self.loop.start(task.map_images, task.goal_image, episode=task.seed)
+        self.loop.start(task.map_images or None, task.goal_image, episode=task.seed)  # exploration: no map
 
     @property
     def localised_node(self) -> int | None:
