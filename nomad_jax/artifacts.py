@@ -81,15 +81,16 @@ def read_places(src) -> list:
     return places
 
 
-def check_apart(out, *, flag: str, inputs: tuple) -> None:
+def check_apart(out, *, flag: str, inputs: tuple, inputs_inside_ok: bool = False) -> None:
     """Refuses (one line naming `flag`) a directory `out` that is, contains or lies inside anything read
-    from `inputs`: an input, or what a link inside one leads to (`read_places`)."""
+    from `inputs`: an input, or what a link inside one leads to (`read_places`). `inputs_inside_ok`: an
+    input inside `out` is allowed (a run's workdir holding data the run made, beside what it writes)."""
     real = _real(absolute(out, flag))
     for src in inputs:
         if src is None:
             continue
         for place in read_places(src):
-            if _inside(real, place) or _inside(place, real):
+            if _inside(real, place) or (_inside(place, real) and not (inputs_inside_ok and place != real)):
                 via = "" if place == _real(as_path(src)) else f" (a link inside it leads to {place})"
                 raise ValueError(f"{flag} {out} overlaps the input {src}{via}; choose an output outside every input")
 

@@ -237,7 +237,9 @@ def train(cfg: TrainConfig, workdir, resume: bool, use_wandb: bool = False,
     workdir = absolute(workdir, "--workdir")
     from nomad_jax.data.registry import resolve
 
-    check_apart(workdir, flag="--workdir", inputs=tuple(resolve(d).path for d in cfg.data.datasets))
+    # A dataset may lie inside the workdir (a recipe's stages write their data there), never around it.
+    check_apart(workdir, flag="--workdir", inputs=tuple(resolve(d).path for d in cfg.data.datasets),
+                inputs_inside_ok=True)
     resume = resume and bool(saved_steps(workdir))
     changes = []
     if resume:
