@@ -174,17 +174,18 @@ def convert_bags(bags: list[str | Path], output_dir: str | Path, *, dataset_name
             if not chosen:
                 continue
             bad: dict[int, str] = {}
+            written = set()
             try:
                 for k, seg, frames in segment_frames(bag, [seg for _, seg in chosen], topics, bad):
                     name = chosen[k][0]
                     report["num_steps"][split] += len(frames)
                     bar.update(1)
+                    written.add(k)
                     yield make_episode(frames, seg.position, seg.yaw, trajectory=name, dataset_name=dataset_name,
                                        metric_waypoint_spacing=spacing, episode_id=ids[name])
             except BagError as e:  # the bag cannot be read again: what it gave so far is kept
-                report["skipped"][str(bag)] = str(e)
-                print(f"skipping the rest of {e}", file=sys.stderr)
-            for k, why in bad.items():
+                bad.update({k: str(e) for k in range(len(chosen)) if k not in written and k not in bad})
+            for k, why in bad.items():  # left out: no longer listed in the split the meta records
                 report["skipped"][chosen[k][0]] = why
                 report["splits"][split].remove(chosen[k][0])
                 print(f"skipping {chosen[k][0]}: {why}", file=sys.stderr)

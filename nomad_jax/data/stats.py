@@ -28,6 +28,7 @@ from nomad_jax.config import ActionStats, ModelConfig
 from nomad_jax.data.labels import compute_labels, sample_times
 from nomad_jax.data.registry import DatasetSpec, resolve
 from nomad_jax.paths import as_path
+from nomad_jax.staging import umask
 
 CACHE_FILE = "nomad_action_stats.json"
 PERCENTILES = (0.5, 99.5)
@@ -133,17 +134,12 @@ def write_cache(path, key: str, entry: dict) -> None:
     try:
         with os.fdopen(fd, "w") as f:
             json.dump(merged, f, indent=2)
-        os.chmod(tmp, 0o666 & ~_umask())
+        os.chmod(tmp, 0o666 & ~umask())
         os.replace(tmp, path)
     except BaseException:
         os.unlink(tmp)
         raise
 
-
-def _umask() -> int:
-    from nomad_jax.staging import umask
-
-    return umask()
 
 
 def action_stats_of(name_or_path: str, waypoint_spacing: int = 1) -> ActionStats:
