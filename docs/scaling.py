@@ -26,9 +26,12 @@ SLICES = [("v5e-4", "v5e:2x2", 4), ("v5e-16", "v5e:4x4", 16), ("v5e-64", "v5e:8x
           ("v5p-64", "v5p:2x4x4", 32), ("v6e-256", "v6e:16x16", 256)]
 REFERENCE_BATCH = 256
 CHUNKED = "model.encoder_chunk=16"  # the encoder as a scan over 16-frame chunks, cut per chip (the plot's second line)
-# Compiled in this order (the table's 32 and 64 per chip on each chip's smallest slice, the reference's
-# global 256 on every slice, then the v5e points of the plot); everything else is derived.
-COMPILES = [("v5e:2x2", 128), ("v5e:16x16", 8192), ("v5e:2x2", 256), ("v4:2x2x4", 512), ("v4:2x2x4", 1024),
+# Compiled in this order (the acceptance pair, the v5e-4's per-chip batches from 16 to 256 for the batch
+# choice, the table's 32 and 64 per chip on each chip's smallest slice, the reference's global 256 on every
+# slice, then the v5e points of the plot); everything else is derived.
+SWEEP = (16, 32, 64, 128, 256)  # per-chip batches compiled on the v5e-4 (the `--per-chip-batches` table)
+COMPILES = [("v5e:2x2", 128), ("v5e:16x16", 8192), ("v5e:2x2", 256), ("v5e:2x2", 512), ("v5e:2x2", 64),
+            ("v5e:2x2", 1024), ("v4:2x2x4", 512), ("v4:2x2x4", 1024),
             ("v5p:2x4x4", 1024), ("v5p:2x4x4", 2048), ("v6e:2x2", 128), ("v6e:2x2", 256), ("v5e:4x4", 256),
             ("v5e:8x8", 256), ("v5e:16x16", 256), ("v4:2x2x4", 256), ("v4:4x4x4", 256), ("v5p:2x4x4", 256),
             ("v6e:16x16", 256), ("v5e:4x4", 512), ("v5e:8x8", 2048),
@@ -114,7 +117,29 @@ def render() -> None:
         per_chips = sorted({32, 64, REFERENCE_BATCH // chips} - {0})
         for per_chip in per_chips:
             print(row(name, topology, chips, per_chip, known, kinds, hosts))
+    print()
+    sweep()
     plot()
+
+
+def sweep() -> None:
+    """The v5e-4 at each per-chip batch of `SWEEP`: what `--per-chip-batches` reports, and the best."""
+    rows = []
+    for per_chip in SWEEP:
+        f = path("v5e:2x2", per_chip * 4)
+        if f.exists():
+            r = json.loads(f.read_text())
+            rows.append((per_chip, r))
+    best = max((r["estimate"]["samples_per_s_per_chip"], n) for n, r in rows if r["fits"])[1] if rows else None
+    print("| per chip | HBM in use per chip (compiler) | bytes accessed per sample (XLA) | update bytes per parameter "
+          "| step (est.) | samples/s per chip (est.) |")
+    print("|---|---|---|---|---|---|")
+    for n, r in rows:
+        per = r["per_step_per_chip"]["bytes_accessed"] / n
+        mark = " **best**" if n == best else ""
+        print(f"| {n}{mark} | {r['hbm_in_use_bytes'] / 2**20:,.0f} MiB | {per / 1e6:.0f} MB "
+              f"| {r['update_bytes_per_parameter']:.1f} | {r['estimate']['step_s'] * 1e3:.1f} ms "
+              f"| {r['estimate']['samples_per_s_per_chip']:,.0f} |")
 
 
 def plot() -> None:

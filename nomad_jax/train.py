@@ -44,9 +44,22 @@ def parse_args(argv=None):
                     help="compile the step for --topology and print its per-chip memory, cost and a roofline "
                          "estimate as JSON; no devices, data or workdir needed (docs/scaling.md)")
     ap.add_argument("--topology", help="with --compile-only: v5e:16x16, v4:4x4x4, v5p:2x4x4, v6e:16x16, cpu:N, ...")
+    ap.add_argument("--per-chip-batches", type=per_chip_batches, metavar="N,N,...",
+                    help="with --compile-only: also compile the step at each of these per-chip batches and report "
+                         "which fits and runs fastest by the estimate (a compile each)")
     ap.add_argument("--fsdp", type=int, help="devices per parameter shard (the fsdp key)")
     ap.add_argument("overrides", nargs="*", help="dotted key=value, e.g. lr=3e-4 data.shuffle_buffer=100")
     return ap.parse_args(argv)
+
+
+def per_chip_batches(text: str) -> tuple[int, ...]:
+    try:
+        values = tuple(int(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if not values or min(values) < 1:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected positive integers separated by commas, e.g. 16,32,64")
+    return values
 
 
 def build_config(args) -> TrainConfig:
@@ -105,7 +118,7 @@ def check_resume(cfg: TrainConfig, workdir) -> None:
 
 def compile_only(args) -> int:
     """--compile-only: the step compiled for --topology, its report on stdout (training.compile_check)."""
-    from nomad_jax.training.compile_check import compile_check, fit_error
+    from nomad_jax.training.compile_check import batch_sweep, compile_check, fit_error
     from nomad_jax.training.topology import parse
 
     try:
@@ -116,7 +129,10 @@ def compile_only(args) -> int:
         kind, dims = parse(args.topology)
         if kind == "cpu":  # before the CPU backend starts: it is made with its device count
             jax.config.update("jax_num_cpu_devices", dims[0])
-        report = compile_check(build_config(args), args.topology)
+        cfg = build_config(args)
+        report = compile_check(cfg, args.topology)
+        if args.per_chip_batches:
+            report["batch_sweep"] = batch_sweep(cfg, args.topology, args.per_chip_batches)
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -132,6 +148,9 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     if args.compile_only:
         return compile_only(args)
+    if args.per_chip_batches:
+        print("error: --per-chip-batches goes with --compile-only (it compiles, it does not train)", file=sys.stderr)
+        return 2
     if not args.workdir:
         print("error: --workdir is required (the run directory)", file=sys.stderr)
         return 2

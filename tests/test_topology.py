@@ -71,6 +71,15 @@ def test_forms_follow_the_platform_compiled_for(v5e_4):
     assert (forced.conv_impl, forced.encoder_chunk, forced.batch_shards) == ("matmul", 16, 8)
 
 
+def test_the_update_is_one_dense_pass_over_the_packed_state(v5e_4):
+    """The update program reads parameters, gradients, two Adam moments and the EMA and writes four of
+    them back, dense: 36 bytes per float32 parameter, at most 45 with the rows' padding and the norm (a
+    leaf-by-leaf update pays the TPU's (8, 128) tiles on every small leaf: ~400 here)."""
+    report, _ = v5e_4
+    assert 32 <= report["update_bytes_per_parameter"] <= 45, report["update_bytes_per_parameter"]
+    assert report["packed_elements"] <= 1.15 * report["parameters"]
+
+
 def test_data_parallel_step_moves_gradients_only_and_its_memory_stays_flat(v5e_4):
     """4 -> 16 chips at 8 samples per chip, the encoder chunked: per-chip temporaries within 10 %, no
     collective but all-reduces (no all-gather of the batch's images), and those all-reduces move about

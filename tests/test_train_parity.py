@@ -31,6 +31,7 @@ def _torch_layout(params: dict) -> dict[str, np.ndarray]:
 @pytest.mark.slow
 def test_twenty_steps_reproduce_the_reference_training_loop(reference_model):
     from nomad_jax.training.config import TrainConfig
+    from nomad_jax.training.packing import Layout
     from nomad_jax.training.state import TrainState, make_optimizer
     from nomad_jax.training.step import Objective, train_step
 
@@ -41,7 +42,7 @@ def test_twenty_steps_reproduce_the_reference_training_loop(reference_model):
                       compute_dtype="float32")  # the reference trains in float32 on any device
     objective, tx = Objective.of(cfg), make_optimizer(cfg)
     batch = {k: jnp.asarray(z[f"input/{k}"]) for k in ("obs", "goal", "normalized_deltas", "distance", "action_mask")}
-    params = jax.tree.map(jnp.asarray, variables)
+    params = Layout.of(variables).pack(jax.tree.map(jnp.asarray, variables))  # as the training programs hold it
     state = TrainState(jnp.zeros((), jnp.int32), params, params, tx.init(params),
                        jax.random.key_data(jax.random.key(0)))
 
@@ -59,7 +60,7 @@ def test_twenty_steps_reproduce_the_reference_training_loop(reference_model):
     for k, ours in losses.items():
         np.testing.assert_allclose(ours, z[k], rtol=1e-5, atol=1e-6, err_msg=k)  # float32 at ~120
 
-    final, ema = _torch_layout(state.params["params"]), _torch_layout(state.ema_params["params"])
+    final, ema = _torch_layout(state.params.tree()["params"]), _torch_layout(state.ema_params.tree()["params"])
     keys = sorted({k.split("/")[1] for k in z.files if k.startswith("param/")})
     compared = [k for k in keys if k in final]
     assert len(compared) == len(final), sorted(set(final) - set(keys))  # every tensor of ours has a golden

@@ -292,13 +292,13 @@ def test_checkpoint_restores_on_another_device_count(tmp_path):
 
     from nomad_jax.training.checkpoints import Checkpointer
     from nomad_jax.training.mesh import make_mesh
-    from nomad_jax.training.state import create_state
+    from nomad_jax.training.state import create_state, unpacked
 
     cfg = get_train_config("tiny")
     state, _ = create_state(cfg, make_mesh())
     state = state.replace(step=state.step + 7, params=jax.tree.map(lambda x: x + 1, state.params))
     ckpt = Checkpointer(tmp_path, keep=1, every=1)
-    ckpt.save(7, state, {"format": "test"})
+    ckpt.save(7, unpacked(state), {"format": "test"})
     ckpt.close()
     code = textwrap.dedent(f"""
         import jax, numpy as np
@@ -307,19 +307,24 @@ def test_checkpoint_restores_on_another_device_count(tmp_path):
         from nomad_jax.training.checkpoints import Checkpointer
         from nomad_jax.training.config import get_train_config
         from nomad_jax.training.mesh import make_mesh
-        from nomad_jax.training.state import abstract_state, create_state
+        from nomad_jax.training.state import create_state, packed, saved_form, unpacked
         cfg = get_train_config("tiny", fsdp=2, fsdp_min_size={TINY_SHARDED})
-        fresh, shardings = create_state(cfg, make_mesh(cfg.fsdp))
+        mesh = make_mesh(cfg.fsdp)
+        fresh, shardings = create_state(cfg, mesh)
         ckpt = Checkpointer("{tmp_path}")
-        _, got, _ = ckpt.restore(abstract_state(fresh, shardings))
+        _, tree, _ = ckpt.restore(saved_form(fresh, mesh, cfg.fsdp_min_size))
         ckpt.close()
+        got = packed(tree, fresh, shardings)
         saved, _ = restore_numpy("{tmp_path}")
         assert int(got.step) == 7 and int(saved["step"]) == 7
-        for a, b in zip(jax.tree.leaves(got.params), jax.tree.leaves(saved["params"])):
+        for a, b in zip(jax.tree.leaves(unpacked(got).params), jax.tree.leaves(saved["params"])):
             np.testing.assert_array_equal(np.asarray(a), b)
         placed = [a.sharding == s for a, s in zip(jax.tree.leaves(got), jax.tree.leaves(shardings))]
-        sharded = sum(not a.sharding.is_fully_replicated for a in jax.tree.leaves(got.params))
-        assert all(placed) and sharded >= 4, (sum(placed), len(placed), sharded)
+        sharded = sum(not a.sharding.is_fully_replicated for a in jax.tree.leaves(tree.params))
+        layout = got.params.layout
+        in_sharded = sum(layout.groups[s.group].sharded for s in layout.slots)
+        assert all(placed) and sharded >= 4 and in_sharded == sharded, (sum(placed), len(placed), sharded, in_sharded)
+        assert any(not a.sharding.is_fully_replicated for a in jax.tree.leaves(got.params))
         print("ok", len(placed), sharded)
     """)
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=REPO, timeout=600)

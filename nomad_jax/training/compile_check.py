@@ -13,11 +13,8 @@ follows from it. Nothing here has run on the chips.
 from __future__ import annotations
 
 import dataclasses
-import math
 import re
 import time
-
-import jax
 
 from nomad_jax.training.config import TrainConfig
 from nomad_jax.training.topology import GiB, Target, target
@@ -52,12 +49,13 @@ class HloSummary:
     collectives: dict  # kind -> {"count", "bytes": result bytes per chip, "largest": its largest result array}
     loop_trip_counts: list  # of every while loop (-1 where it cannot be read off the program)
     fusions: list  # (bytes of operands + result, name, kind), largest first: where the bytes go
+    prefetch_bytes: int = 0  # arrays copied into on-chip memory (memory space S(1)) before their use
 
 
 def summarize_hlo(text: str, top: int = 10) -> HloSummary:
     """Collectives, loops and the largest fusions of a compiled program's HLO text (`compiled.as_text()`).
     An asynchronous collective counts once, by its `-done` (whose shape is the result)."""
-    sizes, collectives, fusions, trips = {}, {}, [], []
+    sizes, collectives, fusions, trips, prefetch = {}, {}, [], [], 0
     lines = text.splitlines()
     rows = [m for m in map(_INSTRUCTION.match, lines) if m]
     bodies, current = {}, None  # computation name -> its lines (for the loop conditions' bounds)
@@ -85,12 +83,16 @@ def summarize_hlo(text: str, top: int = 10) -> HloSummary:
             for dtype, dims in _ARRAY.findall(shape):  # the largest single array the kind moves
                 if array_bytes(f"{dtype}[{dims}]") > array_bytes(c["largest"]):
                     c["largest"] = f"{dtype}[{dims}]"
+        elif op in ("copy-start", "slice-start"):  # ((source), destination, context): a move between memories
+            arrays = re.findall(r"(?:pred|[su](?:8|16|32|64)|bf16|f16|f32|f64)\[[\d,]*\]\{[^}]*\}", shape)
+            if len(arrays) > 1 and "S(1)" in arrays[1]:
+                prefetch += array_bytes(arrays[1])
         elif op == "fusion":
             operands = re.findall(r"%([\w.\-]+)", rest.split("),", 1)[0])
             kind = re.search(r"kind=(\w+)", rest)
             fusions.append((sizes[name] + sum(sizes.get(o, 0) for o in operands), name, kind.group(1) if kind else ""))
     fusions.sort(reverse=True)
-    return HloSummary(collectives, trips, fusions[:top])
+    return HloSummary(collectives, trips, fusions[:top], prefetch)
 
 
 def analyse(program) -> dict:
@@ -107,6 +109,11 @@ def analyse(program) -> dict:
                           "in_use": peak + mem.generated_code_size_in_bytes},
             "flops": float(cost.get("flops", 0.0)), "bytes_accessed": float(cost.get("bytes accessed", 0.0)),
             "collectives": hlo.collectives, "loop_trip_counts": hlo.loop_trip_counts,
+            # XLA counts a prefetched array three times (the copy's read and write, its user's read) where
+            # HBM serves it once: an estimate of HBM traffic takes the other two off
+            "prefetch_bytes": hlo.prefetch_bytes,
+            "hbm_bytes_estimate": max(float(cost.get("bytes accessed", 0.0)) - 2 * hlo.prefetch_bytes, 0.0),
+            "xla_optimal_seconds": cost.get("optimal_seconds"),
             "top_fusions": [{"name": n, "kind": k, "bytes": b} for b, n, k in hlo.fusions]}
 
 
@@ -180,6 +187,7 @@ def compile_check(cfg: TrainConfig, topology: str) -> dict:
                          f"{numbers}; {LEVERS}") from None
     compile_s = time.perf_counter() - t0
     programs = {"gradients": analyse(step.grads), "update": analyse(step.update)}
+    parameters = state.params.layout.parameters
     objective = Objective.of(cfg, mesh)
     in_use = max(p["hbm_bytes"]["in_use"] for p in programs.values())
     loops = [n for p in programs.values() for n in p["loop_trip_counts"] if n != 1]  # -1: a loop of unknown count
@@ -187,7 +195,10 @@ def compile_check(cfg: TrainConfig, topology: str) -> dict:
         "topology": topology, "platform": tgt.platform, "device_kind": tgt.devices[0].device_kind,
         "chips": chips, "hosts": tgt.hosts, "mesh": {DATA: mesh.shape[DATA], FSDP: mesh.shape[FSDP]},
         "batch": {"global": cfg.batch_size, "per_chip": per_chip},
-        "parameters": sum(math.prod(x.shape) for x in jax.tree.leaves(state.params)),
+        "parameters": parameters,
+        "packed_elements": state.params.layout.elements,  # the buffers' elements, each leaf on whole rows
+        # what the update pays per parameter: one dense AdamW + EMA pass reads 5 and writes 4 float32s (36)
+        "update_bytes_per_parameter": programs["update"]["bytes_accessed"] / parameters,
         "compute_dtype": objective.compute_dtype,
         "forms": {k: getattr(objective.model, k) for k in ("depthwise_impl", "conv_impl", "encoder_chunk",
                                                           "batch_shards")},
@@ -206,3 +217,28 @@ def compile_check(cfg: TrainConfig, topology: str) -> dict:
     }
     report["fits"] = fit_error(report) is None
     return report
+
+
+def batch_sweep(cfg: TrainConfig, topology: str, per_chip: tuple[int, ...]) -> dict:
+    """`compile_check` at each per-chip batch of `per_chip` (the global batch that many times the chips),
+    the estimated samples/s per chip of each that fits, and the best of them: the per-chip batch a run
+    on this slice should use (`--per-chip-batches`)."""
+    chips = len(target(topology).devices)
+    rows = []
+    for n in per_chip:
+        try:
+            report = compile_check(dataclasses.replace(cfg, batch_size=n * chips), topology)
+        except ValueError as e:  # the compiler's own refusal: does not fit
+            rows.append({"per_chip": n, "fits": False, "why": str(e)})
+            continue
+        est = report["estimate"] or {}
+        rows.append({"per_chip": n, "fits": report["fits"], "hbm_in_use_bytes": report["hbm_in_use_bytes"],
+                     "bytes_per_sample": report["per_step_per_chip"]["bytes_accessed"] / n,
+                     "step_s": est.get("step_s"), "samples_per_s_per_chip": est.get("samples_per_s_per_chip"),
+                     "is_estimate": True})
+    fitting = [r for r in rows if r["fits"] and r.get("samples_per_s_per_chip")]
+    best = max(fitting, key=lambda r: r["samples_per_s_per_chip"], default=None)
+    return {"topology": topology, "per_chip_batches": rows, "best_per_chip_batch": best and best["per_chip"],
+            "best_global_batch": best and best["per_chip"] * chips,
+            "why": "the highest estimated samples/s per chip of the per-chip batches that fit" if best else
+                   "none of the per-chip batches fits"}

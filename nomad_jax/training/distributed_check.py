@@ -50,7 +50,8 @@ def run_check(cfg, steps: int) -> dict:
     sched = lr_schedule(cfg)
     step = compile_train_step(cfg, mesh, shardings, state, batch)
     process_barrier("distributed_check_compiled")
-    sharded = sum(not s.is_fully_replicated for s in jax.tree.leaves(shardings.params))
+    layout = state.params.layout  # parameter leaves in the buffers split over fsdp
+    sharded = sum(layout.groups[slot.group].sharded for slot in layout.slots)
     out = {"processes": n, "devices": jax.device_count(), "fsdp": cfg.fsdp, "sharded_param_leaves": sharded,
            "loss": [], "grad_norm": []}
     for k in range(steps):

@@ -36,7 +36,15 @@ from nomad_jax.training.checkpoints import Checkpointer
 from nomad_jax.training.config import TrainConfig
 from nomad_jax.training.mesh import batch_sharding, make_mesh
 from nomad_jax.training.processes import Preemption, all_processes, process_barrier
-from nomad_jax.training.state import abstract_state, check_same_model, create_state, lr_schedule, resume_changes
+from nomad_jax.training.state import (
+    check_same_model,
+    create_state,
+    lr_schedule,
+    packed,
+    resume_changes,
+    saved_form,
+    unpacked,
+)
 from nomad_jax.training.step import Objective, compile_train_step
 
 log = logging.getLogger(__name__)
@@ -163,7 +171,7 @@ class Run:
     meta: dict
     logger: Logger
     preemption: Preemption
-    evaluators: tuple = ()  # (every, state -> metrics): run every `every` steps and at the last step
+    evaluators: tuple = ()  # (every, unpacked state -> metrics): run every `every` steps and at the last step
     progress: object = None  # tqdm-like: update(n), set_postfix(**kw)
 
 
@@ -192,14 +200,15 @@ def loop(run: Run, state, start: int, end: int) -> dict:
                     f"loss is {float(metrics['loss'])} at step {done} (non-finite since the last check); stopped "
                     f"without saving. The last good checkpoint is step {run.ckpt.latest_step()} in {run.ckpt.dir}")
             timed_s += time.perf_counter() - t0
+        trees = unpacked(state) if saving or due else None  # the state as checkpoints and evaluators take it
         if saving:  # before the evaluators: a failing evaluation does not cost the step's checkpoint
-            run.ckpt.save(done, state, run.meta, force=done == end or preempted)
+            run.ckpt.save(done, trees, run.meta, force=done == end or preempted)
         if logging_ or evaluating:
             rec = {k: float(v) for k, v in metrics.items()} | {"lr": float(sched(step))}
             rec["samples_per_s"] = cfg.batch_size * timed_steps / max(timed_s, 1e-9)
             timed_s, timed_steps = 0.0, 0
             for fn in due:
-                rec |= fn(state)
+                rec |= fn(trees)
             run.logger.log(done, rec)
             last = rec
             if run.progress is not None:
@@ -252,7 +261,8 @@ def train(cfg: TrainConfig, workdir, resume: bool, use_wandb: bool = False,
     if resume:
         ckpt = Checkpointer(workdir, cfg.keep_checkpoints, cfg.checkpoint_every)
         if ckpt.latest_step() is not None:
-            restored, state, _ = ckpt.restore(abstract_state(state, shardings))
+            restored, tree, _ = ckpt.restore(saved_form(state, mesh, cfg.fsdp_min_size))
+            state = packed(tree, state, shardings)
             _set_aside_unreadable(ckpt, restored)
     start = int(state.step)
     sharding = batch_sharding(mesh)

@@ -7,6 +7,8 @@ import numpy as np
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from nomad_jax.training.packing import Packed
+
 DATA, FSDP = "data", "fsdp"
 
 
@@ -30,6 +32,12 @@ def batch_sharding(mesh) -> NamedSharding:
 
 def replicated(mesh) -> NamedSharding:
     return NamedSharding(mesh, P())
+
+
+def packed_sharding(mesh, layout):
+    """The shardings of a packed tree's buffers (`training.packing`): a sharded group by rows over fsdp."""
+    return Packed(tuple(NamedSharding(mesh, P(FSDP, None)) if g.sharded else replicated(mesh) for g in layout.groups),
+                  layout)
 
 
 def param_sharding(mesh, shapes, min_size: int):

@@ -19,11 +19,15 @@ import optax
 
 from nomad_jax.config import IMPLEMENTATION_FIELDS
 from nomad_jax.training.config import TrainConfig
-from nomad_jax.training.mesh import param_sharding, replicated
+from nomad_jax.training.mesh import FSDP, packed_sharding, param_sharding, replicated
+from nomad_jax.training.packing import Layout, is_packed, pack_state, unpack_state
 
 
 @flax.struct.dataclass
 class TrainState:
+    """A run's state. The step's programs hold `params`, `ema_params` and the optimizer's moments packed
+    (`training.packing`); checkpoints hold them as trees (`saved_form`)."""
+
     step: jax.Array  # int32 scalar: optimizer updates done
     params: Any
     ema_params: Any
@@ -138,33 +142,67 @@ def _init_fn(cfg: TrainConfig):
     return init
 
 
+def param_layout(mesh, params, min_size: int) -> Layout:
+    """The packed layout of `params` on `mesh`: with fsdp, leaves of at least `min_size` elements in the
+    buffers split over the fsdp axis, the rest replicated (as `mesh.param_sharding` places unpacked ones)."""
+    n = mesh.shape[FSDP]
+    return Layout.of(params, lambda x: n > 1 and math.prod(x.shape) >= min_size, n)
+
+
 def create_state(cfg: TrainConfig, mesh) -> tuple[TrainState, TrainState]:
-    """(state, its shardings): parameters drawn on the host and placed shard by shard; the rest (the
-    `make_optimizer(cfg)` state) created sharded by jit(init) from its `eval_shape`."""
+    """(state, its shardings), packed: parameters drawn on the host, packed there and placed shard by
+    shard; the rest (the `make_optimizer(cfg)` state) created sharded by jit(init) from its `eval_shape`."""
     host = initial_params(cfg)
-    p_shard = param_sharding(mesh, host, cfg.fsdp_min_size)
-    params = jax.tree.map(lambda x, s: jax.make_array_from_callback(x.shape, s, lambda i: x[i]), host, p_shard)
+    layout = param_layout(mesh, host, cfg.fsdp_min_size)
+    packed = layout.pack(jax.tree.map(np.asarray, host))
+    params = jax.tree.map(lambda x, s: jax.make_array_from_callback(x.shape, s, lambda i: x[i]), packed,
+                          packed_sharding(mesh, layout))
     init = _init_fn(cfg)
     shardings = state_shardings(jax.eval_shape(init, params), mesh, cfg.fsdp_min_size)
     return jax.jit(init, out_shardings=shardings)(params), shardings
 
 
 def abstract_train_state(cfg: TrainConfig, mesh) -> tuple[TrainState, TrainState]:
-    """(the run's state as ShapeDtypeStructs on its shardings, the shardings), with nothing allocated or
-    read: what the step is compiled for on devices this process does not have (`training.compile_check`)."""
+    """(the run's packed state as ShapeDtypeStructs on its shardings, the shardings), with nothing allocated
+    or read: what the step is compiled for on devices this process does not have (`training.compile_check`)."""
     from nomad_jax.models.nomad import param_shapes
 
-    abstract = jax.eval_shape(_init_fn(cfg), param_shapes(cfg.model))
+    shapes = param_shapes(cfg.model)
+    layout = param_layout(mesh, shapes, cfg.fsdp_min_size)
+    abstract = jax.eval_shape(_init_fn(cfg), jax.eval_shape(layout.pack, shapes))
     shardings = state_shardings(abstract, mesh, cfg.fsdp_min_size)
     return abstract_state(abstract, shardings), shardings
 
 
 def state_shardings(abstract: TrainState, mesh, min_size: int) -> TrainState:
-    p = param_sharding(mesh, abstract.params, min_size)
-    opt = jax.tree.map(lambda x: param_sharding(mesh, x, min_size) if x.ndim else replicated(mesh), abstract.opt_state)
-    return TrainState(replicated(mesh), p, p, opt, replicated(mesh))
+    """The shardings of a state, packed (by its layout's groups) or as trees (`mesh.param_sharding`)."""
+    def of(x):
+        if is_packed(x):
+            return packed_sharding(mesh, x.layout)
+        return param_sharding(mesh, x, min_size) if x.ndim else replicated(mesh)
+
+    return jax.tree.map(of, abstract, is_leaf=is_packed).replace(step=replicated(mesh), rng=replicated(mesh))
 
 
 def abstract_state(like: TrainState, shardings: TrainState) -> TrainState:
     """ShapeDtypeStructs of `like` on `shardings`: what a checkpoint restores onto, whatever saved it."""
     return jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), like, shardings)
+
+
+def saved_form(state: TrainState, mesh, min_size: int) -> TrainState:
+    """What a checkpoint of the packed `state` holds, as ShapeDtypeStructs on their shardings: every packed
+    tree unpacked."""
+    tree = jax.eval_shape(unpack_state, state)
+    return abstract_state(tree, state_shardings(tree, mesh, min_size))
+
+
+@jax.jit
+def unpacked(state: TrainState) -> TrainState:
+    """The packed `state` as checkpoints and evaluators take it (copies: the step donates its buffers)."""
+    return unpack_state(state)
+
+
+def packed(tree_state: TrainState, like: TrainState, shardings: TrainState) -> TrainState:
+    """A state of trees (a restored checkpoint) packed as `like` (the run's packed state), on `shardings`."""
+    layout = like.params.layout
+    return jax.jit(lambda t: pack_state(t, layout), out_shardings=shardings)(tree_state)

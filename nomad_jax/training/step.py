@@ -29,6 +29,7 @@ from nomad_jax.hostmem import release_freed_memory
 from nomad_jax.models.nomad import NoMaD
 from nomad_jax.training.config import TrainConfig
 from nomad_jax.training.mesh import batch_sharding, replicated
+from nomad_jax.training.packing import as_tree
 from nomad_jax.training.state import TrainState, ema_decay, ema_update, make_optimizer
 
 
@@ -120,12 +121,13 @@ def _step_keys(state: TrainState) -> tuple[jax.Array, jax.Array]:
 
 
 def gradients(state: TrainState, batch: dict, objective: Objective, draws: dict | None = None) -> tuple[dict, dict]:
-    """(the loss's gradients w.r.t. `state.params`, the step's losses). `draws` ({goal_mask, noise,
-    timesteps}) replaces the step's own random draws, for replaying another implementation's."""
+    """(the loss's gradients w.r.t. `state.params`, packed where they are, the step's losses). `draws`
+    ({goal_mask, noise, timesteps}) replaces the step's own random draws, for replaying another
+    implementation's."""
     _, step_rng = _step_keys(state)
 
     def loss_fn(params):
-        out = objective(params, batch, step_rng, **(draws or {}))
+        out = objective(as_tree(params), batch, step_rng, **(draws or {}))
         return out["loss"], out
 
     grads, metrics = jax.grad(loss_fn, has_aux=True)(state.params)
