@@ -175,6 +175,28 @@ class ModelConfig:
         return from_dict(cls, d, where, strict)
 
 
+@dataclasses.dataclass(frozen=True)
+class Corrections:
+    """How DAgger's expert corrections are collected (`sim.dagger`): the policy drives `tasks` tasks of
+    `kinds` in training worlds (and `test_tasks` in the dataset's test worlds; None: tasks // 10), at most
+    `max_ticks` ticks each; every `fork_every` ticks the expert branches off for `fork_ticks` ticks. The
+    one home of these settings: the recipe's `dagger` config extends it, the command's flags read it."""
+
+    tasks: int = 60
+    test_tasks: int | None = None
+    kinds: tuple[str, ...] = ("navigation", "exploration")
+    max_ticks: int = 160
+    fork_every: int = 4
+    fork_ticks: int = 24
+
+    def __post_init__(self):
+        bad = [f"dagger.{k}={getattr(self, k)!r} (must be an integer >= 1)"
+               for k in ("tasks", "max_ticks", "fork_every", "fork_ticks")
+               if not (isinstance(getattr(self, k), int) and getattr(self, k) >= 1)]
+        if bad:
+            raise ValueError("invalid training config: " + "; ".join(bad))
+
+
 READOUTS = ("mean", "goal", "goal_plus_mean")
 # How a program computes the model, not what it computes: free to differ between a checkpoint and a run.
 IMPLEMENTATION_FIELDS = ("depthwise_impl", "conv_impl", "encoder_chunk", "batch_shards")

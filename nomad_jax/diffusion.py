@@ -9,6 +9,7 @@ the order the timesteps run (K-1, ..., 0); the last step (t = 0) adds none.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Callable
 
@@ -35,6 +36,12 @@ class DDPM:
     clip_sample: bool = True
     clip_range: float = 1.0
 
+    @classmethod
+    def of(cls, config) -> "DDPM":
+        """The schedule a model config trains and samples with (`num_diffusion_iters` steps): one object
+        per schedule in the process, its timesteps and coefficients computed once."""
+        return _schedule(config.num_diffusion_iters)
+
     @property
     def betas(self) -> np.ndarray:
         return squaredcos_cap_v2_betas(self.num_train_steps)
@@ -50,16 +57,21 @@ class DDPM:
         return jnp.sqrt(abar) * x0 + jnp.sqrt(1.0 - abar) * noise
 
     # ---- sampling ---------------------------------------------------------------------------------
+    @functools.lru_cache(maxsize=None)  # noqa: B019 (a frozen schedule: the cache keeps few, small ones)
     def timesteps(self, num_inference_steps: int | None = None) -> np.ndarray:
         """The reverse timesteps, descending: K-1 ... 0 for full DDPM, else evenly 'leading' spaced."""
         n = num_inference_steps or self.num_train_steps
         if not 1 <= n <= self.num_train_steps:
             raise ValueError(f"num_inference_steps={n} must be in [1, num_train_steps={self.num_train_steps}]: "
                              "the model was trained on that many noise levels only")
-        return (np.arange(n) * (self.num_train_steps // n))[::-1].astype(np.int32)
+        return _read_only((np.arange(n) * (self.num_train_steps // n))[::-1].astype(np.int32))
 
     def coefficients(self, ts: np.ndarray, method: str, eta: float) -> np.ndarray:
         """Per reverse step (n, 5): sqrt(abar_t), sqrt(1-abar_t), coef on x0, coef on x_t|eps, sigma."""
+        return self._coefficients(tuple(int(t) for t in ts), method, float(eta))
+
+    @functools.lru_cache(maxsize=None)  # noqa: B019
+    def _coefficients(self, ts: tuple, method: str, eta: float) -> np.ndarray:
         abar = self.alphas_cumprod.astype(np.float32)
         stride = self.num_train_steps // len(ts)
         rows = []
@@ -76,7 +88,7 @@ class DDPM:
                 sigma = np.float32(eta) * np.sqrt(var)
                 c0, ct = np.sqrt(a_prev), np.sqrt(max(1 - a_prev - sigma ** 2, 0.0))
             rows.append([np.sqrt(a_t), np.sqrt(1 - a_t), c0, ct, sigma])
-        return np.asarray(rows, np.float32)
+        return _read_only(np.asarray(rows, np.float32))
 
     def reverse_step(self, eps_fn: EpsFn, x: jax.Array, t, coef: jax.Array, z: jax.Array, step_input=None,
                      method: str = "ddpm") -> jax.Array:
@@ -128,3 +140,13 @@ class DDPM:
             return x
         x, _ = jax.lax.scan(body, init_noise, (jnp.asarray(ts), coefs, step_noise, step_inputs))
         return x
+
+
+@functools.lru_cache(maxsize=None)
+def _schedule(num_train_steps: int) -> DDPM:
+    return DDPM(num_train_steps)
+
+
+def _read_only(a: np.ndarray) -> np.ndarray:
+    a.setflags(write=False)  # shared by every caller of a cached schedule
+    return a

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from nomad_jax.cli import positive_int
+from nomad_jax.cli import positive_int, run
 from nomad_jax.paths import absolute, as_path, is_remote
 
 REFERENCE_DEFAULTS = "model directory: its model config with the reference's goal_mask_prob 0.5 and alpha 1e-4"
@@ -141,37 +141,28 @@ def learning_curve(checkpoint: Path, cfg, out: Path) -> None:
         draw(out / "learning_curve.png", records, cfg.batch_size)
 
 
+@run
 def main(argv=None) -> int:
     args = parse_args(argv)
-    try:
-        ckpt, out = absolute(args.checkpoint, "--checkpoint"), as_path(args.out, "--out")
-        if is_remote(out):
-            raise ValueError(f"--out {args.out}: the report and its pictures are written to a local directory")
-    except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    ckpt, out = absolute(args.checkpoint, "--checkpoint"), as_path(args.out, "--out")
+    if is_remote(out):
+        raise ValueError(f"--out {args.out}: the report and its pictures are written to a local directory")
     try:
         variants = weights(ckpt)
         cfg, source = eval_config(ckpt, next(iter(variants.values()))[0], args.data)
     except (FileNotFoundError, ValueError) as e:
-        print(f"error: --checkpoint {ckpt}: {e}", file=sys.stderr)
-        return 2
-    try:
-        from nomad_jax.data.pipeline import check_datasets
+        raise ValueError(f"--checkpoint {ckpt}: {e}") from None
+    from nomad_jax.artifacts import check_output
+    from nomad_jax.data.pipeline import check_datasets
 
+    try:
         check_datasets(cfg.data, (args.split,), cfg.model)
     except (FileNotFoundError, ValueError) as e:
         where = "--data" if args.data else f"the datasets {list(cfg.data.datasets)} of {source}"
         hint = "" if args.data else "; pass --data with the dataset's absolute path (or registry name)"
-        print(f"error: --split {args.split} of {where}: {e}{hint}", file=sys.stderr)
-        return 2
-    try:  # results may be rewritten in place, but never into what is evaluated
-        from nomad_jax.artifacts import check_output
-
-        check_output(out, flag="--out", inputs=(ckpt, *cfg.data.datasets), overwrite=True)
-    except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        raise ValueError(f"--split {args.split} of {where}: {e}{hint}") from None
+    # results may be rewritten in place, but never into what is evaluated
+    check_output(out, flag="--out", inputs=(ckpt, *cfg.data.datasets), overwrite=True)
     out.mkdir(parents=True, exist_ok=True)
     report = {"checkpoint": str(ckpt), "split": args.split, "worlds": args.worlds, "datasets": list(cfg.data.datasets),
               "config": source, "goal_mask_prob": cfg.goal_mask_prob, "alpha": cfg.alpha,

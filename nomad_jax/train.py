@@ -18,7 +18,7 @@ import sys
 
 import jax
 
-from nomad_jax.cli import parse_overrides
+from nomad_jax.cli import parse_overrides, positive_ints, run
 from nomad_jax.paths import absolute, check_writable
 from nomad_jax.training.batches import ensure_default_data, with_dataset_action_stats
 from nomad_jax.training.config import PRESET_FLAGS, PRESETS, TrainConfig, apply_overrides, get_train_config
@@ -44,22 +44,12 @@ def parse_args(argv=None):
                     help="compile the step for --topology and print its per-chip memory, cost and a roofline "
                          "estimate as JSON; no devices, data or workdir needed (docs/scaling.md)")
     ap.add_argument("--topology", help="with --compile-only: v5e:16x16, v4:4x4x4, v5p:2x4x4, v6e:16x16, cpu:N, ...")
-    ap.add_argument("--per-chip-batches", type=per_chip_batches, metavar="N,N,...",
+    ap.add_argument("--per-chip-batches", type=positive_ints, metavar="N,N,...",
                     help="with --compile-only: also compile the step at each of these per-chip batches and report "
                          "which fits and runs fastest by the estimate (a compile each)")
     ap.add_argument("--fsdp", type=int, help="devices per parameter shard (the fsdp key)")
     ap.add_argument("overrides", nargs="*", help="dotted key=value, e.g. lr=3e-4 data.shuffle_buffer=100")
     return ap.parse_args(argv)
-
-
-def per_chip_batches(text: str) -> tuple[int, ...]:
-    try:
-        values = tuple(int(v) for v in text.split(","))
-    except ValueError:
-        values = ()
-    if not values or min(values) < 1:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected positive integers separated by commas, e.g. 16,32,64")
-    return values
 
 
 def build_config(args) -> TrainConfig:
@@ -121,21 +111,17 @@ def compile_only(args) -> int:
     from nomad_jax.training.compile_check import batch_sweep, compile_check, fit_error
     from nomad_jax.training.topology import parse
 
-    try:
-        if not args.topology:
-            raise ValueError("--compile-only needs --topology (e.g. v5e:16x16, or cpu:8 for this host's CPU)")
-        if args.workdir or args.resume:
-            raise ValueError("--compile-only writes nothing: drop --workdir / --resume")
-        kind, dims = parse(args.topology)
-        if kind == "cpu":  # before the CPU backend starts: it is made with its device count
-            jax.config.update("jax_num_cpu_devices", dims[0])
-        cfg = build_config(args)
-        report = compile_check(cfg, args.topology)
-        if args.per_chip_batches:
-            report["batch_sweep"] = batch_sweep(cfg, args.topology, args.per_chip_batches)
-    except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    if not args.topology:
+        raise ValueError("--compile-only needs --topology (e.g. v5e:16x16, or cpu:8 for this host's CPU)")
+    if args.workdir or args.resume:
+        raise ValueError("--compile-only writes nothing: drop --workdir / --resume")
+    kind, dims = parse(args.topology)
+    if kind == "cpu":  # before the CPU backend starts: it is made with its device count
+        jax.config.update("jax_num_cpu_devices", dims[0])
+    cfg = build_config(args)
+    report = compile_check(cfg, args.topology)
+    if args.per_chip_batches:
+        report["batch_sweep"] = batch_sweep(cfg, args.topology, args.per_chip_batches)
     print(json.dumps(report, indent=2))
     refusal = fit_error(report)
     if refusal:
@@ -144,27 +130,23 @@ def compile_only(args) -> int:
     return 0
 
 
+@run
 def main(argv=None) -> int:
     args = parse_args(argv)
     if args.compile_only:
         return compile_only(args)
     if args.per_chip_batches:
-        print("error: --per-chip-batches goes with --compile-only (it compiles, it does not train)", file=sys.stderr)
-        return 2
+        raise ValueError("--per-chip-batches goes with --compile-only (it compiles, it does not train)")
     if not args.workdir:
-        print("error: --workdir is required (the run directory)", file=sys.stderr)
-        return 2
-    try:  # everything a user can get wrong is refused here, in one line, before anything is written
-        workdir = absolute(args.workdir, "--workdir")
-        cfg = build_config(args)
-        check_workdir(workdir, args.resume)
-        check_writable(workdir, "--workdir")
-        if args.resume:
-            check_resume(cfg, workdir)
-        cfg.check_schedule()
-    except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        raise ValueError("--workdir is required (the run directory)")
+    # everything a user can get wrong is refused here, in one line, before anything is written
+    workdir = absolute(args.workdir, "--workdir")
+    cfg = build_config(args)
+    check_workdir(workdir, args.resume)
+    check_writable(workdir, "--workdir")
+    if args.resume:
+        check_resume(cfg, workdir)
+    cfg.check_schedule()
     steps = final_steps(cfg)
     if args.resume and saved_step(workdir) == steps:
         print(f"{workdir} is already at step {steps} of {steps}: nothing to train (pass --steps above it to "
@@ -181,9 +163,6 @@ def main(argv=None) -> int:
         if lock is not None:  # after the read-only checks: a start refused there leaves no workdir behind
             lock.acquire()
         last = run_recipe(cfg, workdir, args.resume, args.wandb)
-    except (ValueError, FileNotFoundError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
     finally:
         if lock is not None:
             lock.release()

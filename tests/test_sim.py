@@ -318,13 +318,13 @@ def test_expert_branches_start_from_the_policys_own_states_and_leave_its_drive_a
 def test_correction_dataset_labels_are_the_experts_in_the_policys_units(tmp_path):
     """The written branches load through the pipeline; every sample starts at or after the branch point
     (so its action labels are the expert's), in the label unit given (the policy's data's spacing)."""
-    from nomad_jax.config import get_model_config
+    from nomad_jax.config import Corrections, get_model_config
     from nomad_jax.data.pipeline import DataConfig, iterate
     from nomad_jax.sim.dagger import collect_corrections
 
     out = tmp_path / "dagger"
-    rep = collect_corrections(out, _RecordingWalk(0), tasks=1, test_tasks=1, kinds=("navigation-tiny",),
-                              fork_ticks=16, max_ticks=12, metric_waypoint_spacing=0.09, image_size=(48, 64),
+    settings = Corrections(tasks=1, test_tasks=1, kinds=("navigation-tiny",), fork_ticks=16, max_ticks=12)
+    rep = collect_corrections(out, _RecordingWalk(0), settings, metric_waypoint_spacing=0.09, image_size=(48, 64),
                               progress=False)
     meta = json.loads((out / "nomad_conversion.json").read_text())
     assert meta["metric_waypoint_spacing"] == 0.09 and 0 < meta["measured_step_m"] and meta["policy_frames_per_episode"] == 3
@@ -332,8 +332,8 @@ def test_correction_dataset_labels_are_the_experts_in_the_policys_units(tmp_path
     cfg = DataConfig(datasets=(str(out),), shuffle_buffer=16, negative_buffer=8)
     b = next(iterate(cfg, get_model_config("tiny"), "train", 8, seed=0))
     assert b["obs"].shape[1] == 4 and (b["time"] >= 3).all()
-    with pytest.raises(ValueError, match="--fork-ticks 8: a branch must be longer"):
-        collect_corrections(tmp_path / "short", _RecordingWalk(0), tasks=1, fork_ticks=8, progress=False)
+    with pytest.raises(ValueError, match="--fork-ticks 8: a branch must be longer than the policy's 8 frames"):
+        collect_corrections(tmp_path / "short", _RecordingWalk(0), Corrections(tasks=1, fork_ticks=8), progress=False)
     assert not (tmp_path / "short").exists()
 
 

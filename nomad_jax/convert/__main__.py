@@ -10,7 +10,11 @@ import argparse
 import json
 import sys
 
+from nomad_jax.cli import run
 
+
+@run
+@run
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m nomad_jax.convert", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -29,16 +33,13 @@ def main(argv: list[str] | None = None) -> int:
     from nomad_jax.convert import load_torch_checkpoint
     from nomad_jax.models import count_params
 
-    try:  # everything that can be refused is refused before OUTDIR is touched
-        norm = Normalization(metric_waypoint_spacing=args.metric_waypoint_spacing)
-        check_output(args.outdir, flag="OUTDIR", inputs=(args.checkpoint, args.parity), overwrite=args.overwrite)
-        cases = _parity_cases(args.parity) if args.parity else None
-        config, variables = load_torch_checkpoint(args.checkpoint)
-        out = save_model(args.outdir, config, variables, overwrite=args.overwrite, source=str(args.checkpoint),
-                         normalization=norm)
-    except (FileNotFoundError, FileExistsError, ValueError) as e:  # incl. the checkpoint errors
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    # everything that can be refused is refused before OUTDIR is touched
+    norm = Normalization(metric_waypoint_spacing=args.metric_waypoint_spacing)
+    check_output(args.outdir, flag="OUTDIR", inputs=(args.checkpoint, args.parity), overwrite=args.overwrite)
+    cases = _parity_cases(args.parity) if args.parity else None
+    config, variables = load_torch_checkpoint(args.checkpoint)
+    out = save_model(args.outdir, config, variables, overwrite=args.overwrite, source=str(args.checkpoint),
+                     normalization=norm)
     report = {"output": str(out), "parameters": count_params(variables)}
     if cases is not None:
         from nomad_jax.parity import parity_report

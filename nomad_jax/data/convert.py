@@ -222,6 +222,7 @@ def frame_spacing(names: dict, warnings: dict) -> dict:
     return out
 
 
+@cli.run
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m nomad_jax.data.convert", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -250,18 +251,14 @@ def main(argv: list[str] | None = None) -> int:
     r.add_argument("--train-fraction", type=float, default=0.8)
     r.add_argument("--overwrite", action="store_true")
     args = ap.parse_args(argv)
-    try:
-        if args.fmt == "gnm":
-            rep = convert_gnm(args.input_dir, args.output_dir, dataset_name=args.dataset_name,
-                              metric_waypoint_spacing=args.metric_waypoint_spacing, split_seed=args.split_seed,
-                              train_fraction=args.train_fraction, overwrite=args.overwrite)
-        else:
-            rep = convert_bags(args.bags, args.output_dir, dataset_name=args.dataset_name, topics=_bag_topics(args),
-                               sampling=_sampling(args), split_seed=args.split_seed,
-                               train_fraction=args.train_fraction, overwrite=args.overwrite)
-    except (FileNotFoundError, FileExistsError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    if args.fmt == "gnm":
+        rep = convert_gnm(args.input_dir, args.output_dir, dataset_name=args.dataset_name,
+                          metric_waypoint_spacing=args.metric_waypoint_spacing, split_seed=args.split_seed,
+                          train_fraction=args.train_fraction, overwrite=args.overwrite)
+    else:
+        rep = convert_bags(args.bags, args.output_dir, dataset_name=args.dataset_name, topics=_bag_topics(args),
+                           sampling=_sampling(args), split_seed=args.split_seed,
+                           train_fraction=args.train_fraction, overwrite=args.overwrite)
     print(json.dumps({k: rep[k] for k in ("dataset_name", "num_steps", "skipped", "warnings")}
                      | {"episodes": {s: len(v) for s, v in rep["splits"].items()}, "output": str(args.output_dir)},
                      indent=2))

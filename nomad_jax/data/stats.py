@@ -24,7 +24,8 @@ import sys
 import numpy as np
 
 from nomad_jax.actions import positions_to_deltas
-from nomad_jax.config import ActionStats, ModelConfig
+from nomad_jax.cli import positive_int, run
+from nomad_jax.config import PRESETS, ActionStats, ModelConfig, get_model_config
 from nomad_jax.data.labels import compute_labels, sample_times
 from nomad_jax.data.registry import DatasetSpec, resolve
 from nomad_jax.paths import as_path
@@ -51,9 +52,8 @@ def trajectory_poses(spec: DatasetSpec, split: str):
     yield from ds.as_numpy_iterator()
 
 
-def action_deltas(poses, metric_waypoint_spacing: float, *, waypoint_spacing: int = 1,
-                  context_size: int = ModelConfig.context_size, len_traj_pred: int = ModelConfig.len_traj_pred,
-                  end_slack: int = 0) -> np.ndarray:
+def action_deltas(poses, metric_waypoint_spacing: float, *, waypoint_spacing: int, context_size: int,
+                  len_traj_pred: int, end_slack: int = 0) -> np.ndarray:
     """(S * len_traj_pred, 2) per-step deltas of the action labels of every sample time of every trajectory."""
     out = []
     for position, yaw in poses:
@@ -79,13 +79,14 @@ def summarize(deltas: np.ndarray, percentiles=PERCENTILES) -> dict:
             "action_stats": {"min": [round(x, 4) for x in stats.min], "max": [round(x, 4) for x in stats.max]}}
 
 
-def dataset_statistics(name_or_path: str, *, split: str = "train", waypoint_spacing: int = 1,
+def dataset_statistics(name_or_path: str, model: ModelConfig, *, split: str = "train", waypoint_spacing: int = 1,
                        percentiles=PERCENTILES, cache: bool = True, poses=None) -> dict:
-    """The statistics of one dataset (a registry name or a TFDS directory), from the cache when its
-    fingerprint matches. `poses`: the trajectories, where the caller has them already (tests)."""
+    """The statistics of one dataset (a registry name or a TFDS directory) for `model`'s samples (its
+    context and horizon set which times are samples and how far their labels reach), from the cache when
+    its fingerprint matches. `poses`: the trajectories, where the caller has them already (tests)."""
     spec = resolve(name_or_path)
     settings = {"split": split, "waypoint_spacing": waypoint_spacing, "percentiles": list(percentiles),
-                "context_size": ModelConfig.context_size, "len_traj_pred": ModelConfig.len_traj_pred,
+                "context_size": model.context_size, "len_traj_pred": model.len_traj_pred,
                 "end_slack": spec.end_slack, "margin": MARGIN, "round": ROUND}
     key = fingerprint(spec, settings)
     path = as_path(spec.path) / CACHE_FILE
@@ -93,7 +94,8 @@ def dataset_statistics(name_or_path: str, *, split: str = "train", waypoint_spac
     if key in cached:
         return cached[key]
     deltas = action_deltas(trajectory_poses(spec, split) if poses is None else poses, spec.metric_waypoint_spacing,
-                           waypoint_spacing=waypoint_spacing, end_slack=spec.end_slack)
+                           waypoint_spacing=waypoint_spacing, context_size=model.context_size,
+                           len_traj_pred=model.len_traj_pred, end_slack=spec.end_slack)
     out = {"dataset": spec.name, "fingerprint": key, **settings, "unit_m": spec.metric_waypoint_spacing * waypoint_spacing,
            **summarize(deltas, percentiles)}
     if cache:
@@ -142,33 +144,32 @@ def write_cache(path, key: str, entry: dict) -> None:
 
 
 
-def action_stats_of(name_or_path: str, waypoint_spacing: int = 1) -> ActionStats:
-    """The `action_stats` range of a dataset's training split (computed once, then cached)."""
-    r = dataset_statistics(name_or_path, waypoint_spacing=waypoint_spacing)["action_stats"]
+def action_stats_of(name_or_path: str, model: ModelConfig, waypoint_spacing: int) -> ActionStats:
+    """The `action_stats` range of a dataset's training split for `model` (computed once, then cached)."""
+    r = dataset_statistics(name_or_path, model, waypoint_spacing=waypoint_spacing)["action_stats"]
     return ActionStats(min=tuple(r["min"]), max=tuple(r["max"]))
 
 
+@run
 def main(argv=None) -> int:
-    from nomad_jax.cli import positive_int
 
     ap = argparse.ArgumentParser(prog="python -m nomad_jax.data.stats", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("datasets", nargs="+", metavar="DATASET", help="registry names or TFDS directories")
     ap.add_argument("--split", default="train")
     ap.add_argument("--waypoint-spacing", type=positive_int, default=1, help="the training's data.waypoint_spacing")
+    ap.add_argument("--model", default="nomad", help="the model preset whose samples are counted (its context_size "
+                    "and len_traj_pred): " + ", ".join(PRESETS))
     ap.add_argument("--percentiles", type=float, nargs="+", default=list(PERCENTILES), metavar="P")
     ap.add_argument("--no-cache", action="store_true", help="compute again and leave the cache as it is")
     args = ap.parse_args(argv)
     if not all(0 <= p <= 100 for p in args.percentiles):
         ap.error(f"--percentiles {args.percentiles}: each must be within 0 ... 100")
     out = {}
-    try:
-        for name in args.datasets:
-            out[name] = dataset_statistics(name, split=args.split, waypoint_spacing=args.waypoint_spacing,
-                                           percentiles=tuple(args.percentiles), cache=not args.no_cache)
-    except (FileNotFoundError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    for name in args.datasets:
+        out[name] = dataset_statistics(name, get_model_config(args.model), split=args.split,
+                                       waypoint_spacing=args.waypoint_spacing,
+                                       percentiles=tuple(args.percentiles), cache=not args.no_cache)
     print(json.dumps(out, indent=2))
     return 0
 

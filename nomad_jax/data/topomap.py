@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from nomad_jax.cli import non_negative_int, positive_int
+from nomad_jax.cli import non_negative_int, positive_int, run
 
 
 def episode_frames(dataset: str, split: str = "test", episode: int = 0) -> list[np.ndarray]:
@@ -52,6 +52,7 @@ def write_map(frames: list[np.ndarray], out: str | Path, every: int = 1) -> Path
         shutil.rmtree(stage, ignore_errors=True)
 
 
+@run
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m nomad_jax.data.topomap", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -66,23 +67,19 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     if (a.dataset is None) == (a.bag is None) or (a.bag and not a.image_topic):
         ap.error("give a DATASET, or --bag with --image-topic")
-    try:
-        from nomad_jax.artifacts import check_output
+    from nomad_jax.artifacts import check_output
 
-        if a.bag:
-            from nomad_jax.data.rosbag import bag_images
+    if a.bag:
+        from nomad_jax.data.rosbag import bag_images
 
-            check_output(a.out, flag="--out", inputs=(a.bag,))
-            frames = bag_images(a.bag, a.image_topic, a.every_s)
-        else:
-            from nomad_jax.data.registry import resolve
+        check_output(a.out, flag="--out", inputs=(a.bag,))
+        frames = bag_images(a.bag, a.image_topic, a.every_s)
+    else:
+        from nomad_jax.data.registry import resolve
 
-            check_output(a.out, flag="--out", inputs=(resolve(a.dataset).path,))
-            frames = episode_frames(a.dataset, a.split, a.episode)
-        out = write_map(frames, a.out, a.every if a.dataset else 1)
-    except (FileNotFoundError, FileExistsError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        check_output(a.out, flag="--out", inputs=(resolve(a.dataset).path,))
+        frames = episode_frames(a.dataset, a.split, a.episode)
+    out = write_map(frames, a.out, a.every if a.dataset else 1)
     print(f"{len(list(out.glob('*.png')))} nodes from {len(frames)} frames -> {out}")
     return 0
 

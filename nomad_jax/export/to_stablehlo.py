@@ -14,10 +14,8 @@ from nomad_jax.runtime.graphs import encoder_fn, sampler_fn
 
 
 def write(stage: Path, config, variables, specs, num_inference_steps, inputs, log):
-    platform = jax.default_backend()
-    cpu = platform == "cpu"
-    cfg = dataclasses.replace(config, depthwise_impl="shift" if cpu else "conv", conv_impl="matmul" if cpu else "conv",
-                              encoder_chunk=0)
+    platform = jax.default_backend()  # a StableHLO module runs on the platform it was exported for
+    cfg = dataclasses.replace(config.for_platform(platform), encoder_chunk=0)
     params = jax.tree.map(jnp.asarray, variables)
     enc, samp = encoder_fn(cfg), sampler_fn(cfg, num_inference_steps)
     structs = specs.structs()

@@ -113,12 +113,12 @@ class MBConvBlock(nn.Module):
 def _chunk_size(chunk: int, frames: int, height: int, width: int, channels_scale: float) -> int:
     """`chunk` < 0 (auto): on CPU, chunks of what 16 full-width 96x96 frames hold (~14 MB per activation,
     the measured sweet spot), used only once a device's `frames` fill at least 2 such chunks: smaller
-    batches (the demo at 64 px, the test models) stay in cache anyway and run faster unchunked. Elsewhere
-    off (`ModelConfig.for_platform` makes that explicit for a program compiled for another platform)."""
+    batches (the demo at 64 px, the test models) stay in cache anyway and run faster unchunked. Only a
+    CPU program gets < 0: `ModelConfig.for_platform` turns it off (0) for the accelerators."""
     if chunk >= 0:
         return chunk
     most = max(1, round(16 * 96 * 96 / (height * width * channels_scale)))
-    return most if jax.default_backend() == "cpu" and frames >= 2 * most else 0
+    return most if frames >= 2 * most else 0
 
 
 class EfficientNet(nn.Module):

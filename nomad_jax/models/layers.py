@@ -8,7 +8,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from nomad_jax.config import CONV_IMPLS
+from nomad_jax.config import CONV_IMPLS, DEPTHWISE_IMPLS
 
 
 def swish(x: jax.Array) -> jax.Array:
@@ -51,13 +51,11 @@ class DepthwiseConv2D(nn.Module):
     def __call__(self, x: jax.Array) -> jax.Array:
         k, s, c = self.kernel_size, self.strides, x.shape[-1]
         kernel = self.param("kernel", nn.initializers.lecun_normal(), (k, k, 1, c))
-        impl = backend_form(self.impl, cpu="shift", accelerator="conv")
+        impl = chosen(self.impl, "depthwise_impl", DEPTHWISE_IMPLS)
         if impl == "conv":
             return jax.lax.conv_general_dilated(
                 x, kernel.astype(x.dtype), (s, s), "SAME",
                 dimension_numbers=("NHWC", "HWIO", "NHWC"), feature_group_count=c)
-        if impl != "shift":
-            raise ValueError(f"unknown depthwise_impl {impl!r}")
         return depthwise_shift(x, kernel[:, :, 0, :].astype(x.dtype), s)
 
 
@@ -76,17 +74,20 @@ def _patches(x: jax.Array, k: int, s: int) -> list[jax.Array]:
                           (1, s, s, 1)) for i in range(k) for j in range(k)]
 
 
-def backend_form(impl: str, cpu: str, accelerator: str) -> str:
-    """`impl` as given, or for "auto" the `cpu` form on XLA:CPU and the `accelerator` form elsewhere."""
-    return (cpu if jax.default_backend() == "cpu" else accelerator) if impl == "auto" else impl
+def chosen(impl: str, field: str, allowed: tuple[str, ...]) -> str:
+    """`impl`, one of `allowed` but "auto": a layer computes what the program chose for its platform
+    (`ModelConfig.for_platform`, applied where a program is built), never the process's default backend."""
+    if impl == "auto":
+        raise ValueError(f"{field}='auto' reached a layer: build the model from config.for_platform(platform), "
+                         "which chooses the form for the devices the program runs on")
+    if impl not in allowed:
+        raise ValueError(f"{field}={impl!r}: must be one of {', '.join(a for a in allowed if a != 'auto')}")
+    return impl
 
 
 def conv_impl(impl: str) -> str:
-    """"matmul" or "conv" for ModelConfig.conv_impl: "auto" is the matmul form on XLA:CPU only, the native
-    convolution on the accelerators (whose convolution kernels are what they are tuned for)."""
-    if impl not in CONV_IMPLS:
-        raise ValueError(f"conv_impl={impl!r}: must be one of {', '.join(CONV_IMPLS)}")
-    return backend_form(impl, cpu="matmul", accelerator="conv")
+    """"matmul" or "conv" (ModelConfig.conv_impl, as chosen for the program's platform)."""
+    return chosen(impl, "conv_impl", CONV_IMPLS)
 
 
 class MatmulConv2D(nn.Module):

@@ -114,6 +114,13 @@ def check_model_images(*images) -> None:
                             f"to_model_input of uint8 RGB frames), got {x.dtype}")
 
 
+def on_this_backend(config: ModelConfig) -> ModelConfig:
+    """`config` as a program built in this process for its default backend computes it: the one place the
+    model's forms follow the process's backend (a program for other devices, such as a TPU step compiled
+    on a CPU host, calls `config.for_platform` with their platform)."""
+    return config.for_platform(jax.default_backend())
+
+
 def dummy_inputs(config: ModelConfig, batch: int = 1) -> tuple[jax.Array, ...]:
     """Zero inputs of the right shapes, for `init` and `eval_shape`."""
     h, w = config.image_size
@@ -124,7 +131,8 @@ def dummy_inputs(config: ModelConfig, batch: int = 1) -> tuple[jax.Array, ...]:
 
 def param_shapes(config: ModelConfig) -> dict:
     """{'params': ShapeDtypeStruct tree} without allocating anything."""
-    return jax.eval_shape(lambda: NoMaD(config).init(jax.random.key(0), *dummy_inputs(config)))
+    model = NoMaD(on_this_backend(config))  # the shapes are every form's
+    return jax.eval_shape(lambda: model.init(jax.random.key(0), *dummy_inputs(config)))
 
 
 def init_variables(config: ModelConfig, seed: int | jax.Array = 0, scheme: str = "torch") -> dict:

@@ -16,7 +16,7 @@ import time
 import numpy as np
 
 from nomad_jax.camera import CAMERA
-from nomad_jax.cli import at_least, non_negative_int, positive_int
+from nomad_jax.cli import at_least, non_negative_int, positive_int, run
 from nomad_jax.sim import TRAIN_SEEDS, dataset_test_world, episode_id, held_out
 
 DATASET_NAME = "minisim"
@@ -80,6 +80,7 @@ def collect(out_dir, *, episodes: int, seed: int = 0, test_episodes: int | None 
     return report
 
 
+@run
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m nomad_jax.sim.collect", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -94,13 +95,9 @@ def main(argv=None) -> int:
                     help="the expert's forward speed in sharp turns (0: it turns in place)")
     ap.add_argument("--overwrite", action="store_true")
     args = ap.parse_args(argv)
-    try:
-        rep = collect(args.out_dir, episodes=args.episodes, seed=args.seed, test_episodes=args.test_episodes,
-                      frames=args.frames, image_size=tuple(args.image_size), turn_speed=args.turn_speed,
-                      overwrite=args.overwrite)
-    except (FileExistsError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    rep = collect(args.out_dir, episodes=args.episodes, seed=args.seed, test_episodes=args.test_episodes,
+                  frames=args.frames, image_size=tuple(args.image_size), turn_speed=args.turn_speed,
+                  overwrite=args.overwrite)
     print(json.dumps({k: rep[k] for k in ("num_steps", "metric_waypoint_spacing", "collisions", "total_s")}
                      | {"output": args.out_dir}, indent=2))
     return 0

@@ -23,11 +23,12 @@ import time
 import numpy as np
 
 from nomad_jax.camera import CAMERA
-from nomad_jax.cli import non_negative_int, positive_int
+from nomad_jax.cli import non_negative_int, positive_int, run
+from nomad_jax.config import Corrections, ModelConfig
 from nomad_jax.sim import DATASET_TEST_WORLDS, TRAIN_SEEDS, dataset_test_world, episode_id, held_out
 from nomad_jax.sim.collect import DATASET_NAME
 
-KINDS = ("navigation", "exploration")
+DEFAULTS = Corrections()
 
 
 def expert_branch(world, planner, goal, rng, ticks: int, turn_speed: float) -> tuple[list, list] | None:
@@ -83,32 +84,38 @@ def drive_and_fork(spec, ws: int, rng, policy, *, fork_every: int, fork_ticks: i
         world.close()
 
 
-def collect_corrections(out_dir, policy, *, tasks: int, seed: int = 0, test_tasks: int | None = None,
-                        kinds: tuple[str, ...] = KINDS, fork_every: int = 4, fork_ticks: int = 24,
-                        context_frames: int = 3, turn_speed: float = 0.0, max_ticks: int | None = 160,
-                        metric_waypoint_spacing: float | None = None, image_size=CAMERA.image_size,
-                        overwrite: bool = False, inputs: tuple = (), progress: bool = True) -> dict:
-    """Writes the branches of `tasks` training-world tasks (and `test_tasks` in the dataset's unseen test
-    worlds, disjoint from the benchmarks') as an RLDS dataset at `out_dir`; returns its report.
+def collect_corrections(out_dir, policy, settings: Corrections, *, seed: int = 0, turn_speed: float = 0.0,
+                        context_frames: int | None = None, metric_waypoint_spacing: float | None = None,
+                        image_size=CAMERA.image_size, overwrite: bool = False, inputs: tuple = (),
+                        progress: bool = True) -> dict:
+    """Writes the branches of `settings.tasks` training-world tasks (and `settings.test_tasks` in the
+    dataset's unseen test worlds, disjoint from the benchmarks') as an RLDS dataset at `out_dir`; returns
+    its report.
 
-    `metric_waypoint_spacing` (m): the unit of the labels. Mixed with the data the policy was trained on,
-    it must be that data's (`policy_spacing`); the branches' own mean step is shorter (they start in the
-    policy's awkward states, turning) and is reported as `measured_step_m`. None: the measured mean.
+    `context_frames`: the policy's frames kept before each branch point; None: the policy's model's first
+    sample time, context_size * waypoint_spacing (`policy_frames`). `metric_waypoint_spacing` (m): the
+    unit of the labels. Mixed with the data the policy was trained on, it must be that data's
+    (`policy_spacing`); the branches' own mean step is shorter (they start in the policy's awkward states,
+    turning) and is reported as `measured_step_m`. None: the measured mean.
     """
     from tqdm import tqdm
 
-    from nomad_jax.config import ModelConfig
     from nomad_jax.data.rlds import encode_jpeg, make_episode, write_rlds
     from nomad_jax.sim.benchmark import BENCHMARKS
     from nomad_jax.sim.expert import check_turn_speed
 
+    tasks, kinds, fork_every, fork_ticks = settings.tasks, settings.kinds, settings.fork_every, settings.fork_ticks
+    max_ticks = settings.max_ticks
     bad = [k for k in kinds if k not in BENCHMARKS]
     if bad or not kinds:
         raise ValueError(f"--kinds {bad or list(kinds)}: choose from {sorted(BENCHMARKS)}")
     check_turn_speed(turn_speed)
-    if fork_ticks <= ModelConfig.len_traj_pred:  # a sample needs its 8 future positions inside the branch
-        raise ValueError(f"--fork-ticks {fork_ticks}: a branch must be longer than the {ModelConfig.len_traj_pred} "
-                         "predicted waypoints, or it holds no training sample")
+    first, horizon = policy_frames(policy)
+    context_frames = first if context_frames is None else context_frames
+    if fork_ticks <= horizon:  # a sample needs its predicted future positions inside the branch
+        raise ValueError(f"--fork-ticks {fork_ticks}: a branch must be longer than the policy's {horizon} frames of "
+                         "predicted waypoints (len_traj_pred * waypoint_spacing), or it holds no training sample")
+    test_tasks = settings.test_tasks
     test_tasks = held_out(tasks, test_tasks, per=10)
     image_size = tuple(image_size)
     specs = [BENCHMARKS[k] for k in kinds]
@@ -165,26 +172,38 @@ def collect_corrections(out_dir, policy, *, tasks: int, seed: int = 0, test_task
     return report
 
 
+def policy_frames(policy) -> tuple[int, int]:
+    """(the first sample time, the frames of predicted waypoints) of the policy's model, in frames:
+    context_size and len_traj_pred times its data's waypoint_spacing; a built-in policy (no model) takes
+    the reference model's."""
+    inner = getattr(policy, "policy", None)
+    cfg, spacing = (inner.config, inner.norm.waypoint_spacing) if inner is not None else (ModelConfig(), 1)
+    return cfg.context_size * spacing, cfg.len_traj_pred * spacing
+
+
 def policy_spacing(policy) -> float | None:
     """The label unit (m) of a checkpoint's policy: its training data's `metric_waypoint_spacing`."""
     inner = getattr(policy, "policy", None)
     return None if inner is None else float(inner.norm.metric_waypoint_spacing)
 
 
+@run
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m nomad_jax.sim.dagger", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("out_dir")
     ap.add_argument("--policy", required=True, help="CHECKPOINT_DIR (or a built-in: random, expert, oracle)")
-    ap.add_argument("--tasks", type=positive_int, default=60, help="policy drives in training worlds")
+    ap.add_argument("--tasks", type=positive_int, default=DEFAULTS.tasks, help="policy drives in training worlds")
     ap.add_argument("--test-tasks", type=positive_int, help="drives in the dataset's test worlds (default tasks / 10)")
     ap.add_argument("--seed", type=non_negative_int, default=0)
-    ap.add_argument("--kinds", nargs="+", default=list(KINDS), help="benchmark kinds the drives take in turn")
-    ap.add_argument("--fork-every", type=positive_int, default=4, help="policy ticks between expert branches")
-    ap.add_argument("--fork-ticks", type=positive_int, default=24, help="expert ticks per branch")
-    ap.add_argument("--context-frames", type=non_negative_int, default=3,
-                    help="policy frames before each branch point: the training's context_size * waypoint_spacing")
-    ap.add_argument("--max-ticks", type=positive_int, default=160, help="policy ticks per drive at most")
+    ap.add_argument("--kinds", nargs="+", default=list(DEFAULTS.kinds), help="benchmark kinds the drives take in turn")
+    ap.add_argument("--fork-every", type=positive_int, default=DEFAULTS.fork_every,
+                    help="policy ticks between expert branches")
+    ap.add_argument("--fork-ticks", type=positive_int, default=DEFAULTS.fork_ticks, help="expert ticks per branch")
+    ap.add_argument("--context-frames", type=non_negative_int,
+                    help="policy frames before each branch point (default: the policy's context_size * "
+                         "waypoint_spacing, its first sample time)")
+    ap.add_argument("--max-ticks", type=positive_int, default=DEFAULTS.max_ticks, help="policy ticks per drive at most")
     ap.add_argument("--turn-speed", type=float, default=0.0, metavar="M_PER_S",
                     help="the expert's forward speed in sharp turns (as collect's)")
     ap.add_argument("--overwrite", action="store_true")
@@ -193,17 +212,12 @@ def main(argv=None) -> int:
 
     from nomad_jax.sim.benchmark import load_policy
 
-    try:
-        policy = load_policy(args.policy)
-        rep = collect_corrections(args.out_dir, policy, tasks=args.tasks, seed=args.seed, test_tasks=args.test_tasks,
-                                  kinds=tuple(args.kinds), fork_every=args.fork_every, fork_ticks=args.fork_ticks,
-                                  context_frames=args.context_frames, turn_speed=args.turn_speed,
-                                  max_ticks=args.max_ticks, metric_waypoint_spacing=policy_spacing(policy),
-                                  overwrite=args.overwrite,
-                                  inputs=(args.policy,) if Path(args.policy).exists() else ())
-    except (FileExistsError, FileNotFoundError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    policy = load_policy(args.policy)
+    settings = Corrections(tasks=args.tasks, test_tasks=args.test_tasks, kinds=tuple(args.kinds),
+                           max_ticks=args.max_ticks, fork_every=args.fork_every, fork_ticks=args.fork_ticks)
+    rep = collect_corrections(args.out_dir, policy, settings, seed=args.seed, context_frames=args.context_frames,
+                              turn_speed=args.turn_speed, metric_waypoint_spacing=policy_spacing(policy),
+                              overwrite=args.overwrite, inputs=(args.policy,) if Path(args.policy).exists() else ())
     print(json.dumps({k: rep[k] for k in ("num_steps", "metric_waypoint_spacing", "measured_step_m", "policy_success_train",
                                           "policy_success_test", "total_s")} | {"output": args.out_dir}, indent=2))
     return 0

@@ -113,7 +113,8 @@ def analyse(program) -> dict:
             # HBM serves it once: an estimate of HBM traffic takes the other two off
             "prefetch_bytes": hlo.prefetch_bytes,
             "hbm_bytes_estimate": max(float(cost.get("bytes accessed", 0.0)) - 2 * hlo.prefetch_bytes, 0.0),
-            "xla_optimal_seconds": cost.get("optimal_seconds"),
+            # the TPU compiler's own time estimate, where it gives one (it reports < 0 where it has none)
+            "xla_optimal_seconds": cost["optimal_seconds"] if cost.get("optimal_seconds", -1) > 0 else None,
             "top_fusions": [{"name": n, "kind": k, "bytes": b} for b, n, k in hlo.fusions]}
 
 

@@ -7,7 +7,7 @@ import difflib
 import math
 from typing import Any
 
-from nomad_jax.config import INIT_SCHEMES, ActionStats, ModelConfig, from_dict, get_model_config
+from nomad_jax.config import INIT_SCHEMES, ActionStats, Corrections, ModelConfig, from_dict, get_model_config
 from nomad_jax.data.pipeline import DataConfig
 from nomad_jax.deployment import DEPLOYMENTS, DeploymentConfig
 
@@ -15,26 +15,23 @@ COMPUTE_DTYPES = ("auto", "float32", "bfloat16")
 
 
 @dataclasses.dataclass(frozen=True)
-class DaggerConfig:
-    """Rounds of corrections after the schedule (`training.recipe`; docs/deviations.md, "dagger-rounds"). Each round lets the latest policy drive `tasks` tasks of `kinds` in
-    training worlds with expert branches (`sim.dagger`), then fine-tunes it from its EMA weights for
-    `steps` steps at `lr` on the run's own data (weight `expert_weight`, split evenly) and every round's
-    branches so far (the rest, split evenly). 0 rounds: the schedule alone."""
+class DaggerConfig(Corrections):
+    """Rounds of corrections after the schedule (`training.recipe`; docs/deviations.md, "dagger-rounds").
+    Each round lets the latest policy collect corrections (`Corrections`: tasks with expert branches in
+    training worlds, `sim.dagger`), then fine-tunes it from its EMA weights for `steps` steps at `lr` on
+    the run's own data (weight `expert_weight`, split evenly) and every round's branches so far (the
+    rest, split evenly). 0 rounds: the schedule alone."""
 
     rounds: int = 0
-    tasks: int = 60
-    test_tasks: int | None = None  # drives in the dataset's test worlds; None: tasks // 10
-    kinds: tuple[str, ...] = ("navigation", "exploration")
-    max_ticks: int = 160
-    fork_ticks: int = 24
     steps: int = 2000
     lr: float = 1e-4
     warmup_steps: int = 50
     expert_weight: float = 0.5
 
     def __post_init__(self):
-        bad = [f"dagger.{k}={getattr(self, k)!r} (must be an integer >= 1)" for k in ("tasks", "max_ticks", "steps")
-               if not (isinstance(getattr(self, k), int) and getattr(self, k) >= 1)]
+        super().__post_init__()
+        bad = [] if isinstance(self.steps, int) and self.steps >= 1 else [
+            f"dagger.steps={self.steps!r} (must be an integer >= 1)"]
         if not (isinstance(self.rounds, int) and self.rounds >= 0):
             bad.append(f"dagger.rounds={self.rounds!r} (must be an integer >= 0)")
         if not 0 < self.expert_weight < 1:

@@ -78,8 +78,7 @@ def collect(stage: Stage, round_: int, setting: dict) -> None:
     policy = load_policy(stage.cfg.init_from)
     print(f"{stage.name}: the policy of {stage.cfg.init_from} drives {d.tasks} tasks with expert branches "
           f"into {stage.data} ...", file=sys.stderr, flush=True)
-    collect_corrections(stage.data, policy, tasks=d.tasks, seed=round_, test_tasks=d.test_tasks, kinds=d.kinds,
-                        fork_ticks=d.fork_ticks, max_ticks=d.max_ticks, turn_speed=setting["turn_speed"],
+    collect_corrections(stage.data, policy, d, seed=round_, turn_speed=setting["turn_speed"],
                         image_size=setting["image_size"], metric_waypoint_spacing=policy_spacing(policy),
                         inputs=(stage.cfg.init_from,))
 

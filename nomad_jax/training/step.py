@@ -66,7 +66,7 @@ class Objective:
         action_mask bool (B,), distance int (B,), optionally goal_normalized_deltas (B, L, 2) and
         goal_action_mask (B,), the labels of goal-shown samples. goal_mask (B,), True hides the goal; noise (B, L, 2) and
         timesteps (B,) int of the diffusion loss. Each is drawn from `rng` unless given."""
-        model, ddpm, dt = NoMaD(self.model), DDPM(self.model.num_diffusion_iters), jnp.dtype(self.compute_dtype)
+        model, ddpm, dt = NoMaD(self.model), DDPM.of(self.model), jnp.dtype(self.compute_dtype)
         b = batch["obs"].shape[0]
         k_mask, k_noise, k_t, k_drop = jax.random.split(rng, 4)
         if goal_mask is None:
