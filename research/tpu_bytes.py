@@ -15,13 +15,20 @@ def main(argv):
     out = Path(argv[0])
     out.mkdir(parents=True, exist_ok=True)
     from nomad_jax import train
-    from nomad_jax.training import step
+    from nomad_jax.training.batches import batch_spec
     from nomad_jax.training.compile_check import compile_check, summarize_hlo
+    from nomad_jax.training.mesh import batch_sharding, make_mesh
+    from nomad_jax.training.state import abstract_train_state
+    from nomad_jax.training.step import compile_train_step
+    from nomad_jax.training.topology import target
 
     args = train.parse_args(argv[1:])
-    report = compile_check(train.build_config(args), args.topology)
+    cfg = train.build_config(args)
+    report = compile_check(cfg, args.topology)
     (out / "report.json").write_text(json.dumps(report, indent=2))
-    (compiled,) = step._COMPILED.values()
+    mesh = make_mesh(cfg.fsdp, target(args.topology).devices)
+    state, shardings = abstract_train_state(cfg, mesh)
+    compiled = compile_train_step(cfg, mesh, shardings, state, batch_spec(cfg, batch_sharding(mesh)))  # memoised
     for name, program in (("gradients", compiled.grads), ("update", compiled.update)):
         text = program.as_text()
         (out / f"{name}.hlo.txt").write_text(text)

@@ -1,9 +1,9 @@
-"""python -m nomad_jax.bench {data,inference,train,sim} [args]: one JSON object on stdout."""
+"""python -m nomad_jax.bench {data,inference,train,sim,serve} [args]: one JSON object on stdout."""
 
 import importlib
 import sys
 
-COMMANDS = ("data", "inference", "train", "sim")
+COMMANDS = ("data", "inference", "train", "sim", "serve")
 
 
 def main() -> None:

@@ -29,6 +29,7 @@ from nomad_jax.runtime.exploration import ExplorationGraph, Explorer
 from nomad_jax.runtime.orient import HeadingScan
 from nomad_jax.runtime.policy import PolicyOutput
 from nomad_jax.runtime.recovery import StuckRecovery
+from nomad_jax.runtime.remote import PolicyUnavailable
 from nomad_jax.runtime.topomap import TopoNavigator, window_distances
 
 log = logging.getLogger(__name__)
@@ -45,6 +46,7 @@ class Command:
     v: float
     w: float
     mode: str  # navigate | explore | goal | frontier | orient | recovery | fault (a non-finite output: stopped)
+    #            | unavailable (a policy server gave no answer in the tick: stopped)
     output: PolicyOutput | None = None  # the policy's samples (None on a turn the loop commands itself)
     reached: bool = False  # navigation: localised at the goal node
 
@@ -91,6 +93,7 @@ class RobotLoop:
         self.frame, self.t = None, None
         self.modes: collections.Counter = collections.Counter()
         self.faults = 0  # ticks stopped for a non-finite policy output this episode
+        self.unanswered = 0  # ticks stopped because a policy server did not answer in time
 
     def observe(self, frame: np.ndarray, t: float | None = None) -> None:
         """A camera frame taken at time t (s; the policy's context spacing apart when None)."""
@@ -113,6 +116,8 @@ class RobotLoop:
             cmd = self._tick()
         except FloatingPointError as e:  # a non-finite output or scan distance (`_command`, the scan)
             cmd = self._fault(str(e))
+        except PolicyUnavailable as e:  # a policy server that did not answer in the tick: stop, never a stale action
+            cmd = self._unavailable(str(e))
         self.modes[cmd.mode] += 1
         if self.recovery is not None:
             v, w = self.recovery.command(odometry_xy, cmd.v, cmd.w, self.profile)
@@ -148,6 +153,13 @@ class RobotLoop:
         else:
             out, _ = p.navigate_map(self.nav, self.map)
         return self._command(out, "navigate", self.nav.at_goal)
+
+    def _unavailable(self, why: str) -> Command:
+        """The stop command, for a tick the policy server did not answer; warned when the link is lost."""
+        if not self.unanswered:
+            log.warning("%s: sending the stop command until it answers again", why)
+        self.unanswered += 1
+        return Command(0.0, 0.0, "unavailable")
 
     def _fault(self, why: str) -> Command:
         """The stop command, for an output that must not drive the base; warned once per episode."""

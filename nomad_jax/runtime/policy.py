@@ -167,13 +167,21 @@ class Policy:
     def from_checkpoint(cls, path: str | Path, *, num_inference_steps: int | None = None,
                         providers: list[str] | None = None, allow_failed_check: bool = False,
                         overrides: dict | None = None, **kw) -> "Policy":
-        """A model directory (e.g. converted from nomad.pth), a training workdir (EMA weights), or an
-        export (`python -m nomad_jax.export`): ONNX runs on ONNX Runtime with `providers`, StableHLO on JAX.
+        """A model directory (e.g. converted from nomad.pth), a training workdir (EMA weights), an export
+        (`python -m nomad_jax.export`: ONNX runs on ONNX Runtime with `providers`, StableHLO on JAX), or a
+        policy server's `ws://HOST:PORT` (`nomad_jax.serve`: the graphs run there, `runtime.remote`).
         An export whose check against JAX failed is refused unless `allow_failed_check`. The deployment
         is the one the checkpoint records unless `deployment=` is given, with the fields in `overrides`
         replaced (`deployment.resolve`'s keywords, e.g. `deployment.overrides(args)`)."""
         from nomad_jax.artifacts import EXPORT_JSON, checkpoint_kind, read_deployment, read_export
+        from nomad_jax.runtime.remote import RemoteGraphs, is_server_url
 
+        if is_server_url(path):  # a policy server's model (`nomad_jax.serve`): token from $NOMAD_SERVER_TOKEN
+            if num_inference_steps is not None:
+                raise ValueError("a policy server's graphs have their denoising steps; set them where it serves")
+            graphs = RemoteGraphs(path)
+            kw["deployment"] = resolve(kw.get("deployment", graphs.deployment), **(overrides or {}))
+            return cls(graphs, graphs.normalization, **kw)
         kind = checkpoint_kind(path)
         if kind == "export":
             if num_inference_steps is not None:

@@ -27,8 +27,9 @@ from pathlib import Path
 import numpy as np
 
 from nomad_jax.camera import CAMERA
-from nomad_jax.cli import non_negative_int, positive_int
+from nomad_jax.cli import non_negative_int, positive_int, run
 from nomad_jax.deployment import PROFILES, add_flags, overrides
+from nomad_jax.runtime.remote import is_server_url
 from nomad_jax.runtime.sim_policy import LOCALIZERS, NoMaDSimPolicy  # the robot runtime's policy
 from nomad_jax.sim import TEST_SEEDS
 from nomad_jax.sim.layout import make_layout
@@ -243,6 +244,9 @@ def run_benchmark(name: str, policy, out_dir: str | Path | None = None, episodes
     return report
 
 
+SERVER_WAIT_S = 600.0  # how long a simulated robot waits for a policy server's answer (its first compiles)
+
+
 def load_policy(name: str, seed: int = 0, localize: str = "model", **deployment):
     """A built-in policy, or a checkpoint's through the robot runtime; `deployment`: overrides of the
     checkpoint's recorded deployment (`nomad_jax.deployment.overrides`), for a checkpoint only."""
@@ -255,18 +259,23 @@ def load_policy(name: str, seed: int = 0, localize: str = "model", **deployment)
         if flags:
             raise ValueError(f"{', '.join(flags)}: for a checkpoint's policy, not the built-in {name!r}")
         return policy
-    if not Path(name).exists():
+    if not (Path(name).exists() or is_server_url(name)):
         raise FileNotFoundError(f"--policy {name!r} is neither 'expert', 'oracle', 'random' nor a checkpoint directory")
     if deployment.get("rate", PROFILES["sim"].rate) != PROFILES["sim"].rate:
         raise ValueError(f"--rate {deployment['rate']}: the simulator steps at {PROFILES['sim'].rate} Hz")
-    return NoMaDSimPolicy.from_checkpoint(name, localize=localize, seed=seed, **deployment)
+    policy = NoMaDSimPolicy.from_checkpoint(name, localize=localize, seed=seed, **deployment)
+    if is_server_url(name):  # simulated time stands still while the server answers: no tick budget
+        policy.policy.graphs.timeout_s = SERVER_WAIT_S
+    return policy
 
 
+@run
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m nomad_jax.sim.benchmark", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("name", choices=sorted(BENCHMARKS))
-    ap.add_argument("--policy", default="expert", help="expert | oracle | random | CHECKPOINT_DIR")
+    ap.add_argument("--policy", default="expert", help="expert | oracle | random | CHECKPOINT_DIR | ws://HOST:PORT "
+                    "(a policy server, `nomad_jax.serve`)")
     ap.add_argument("--out", required=True)
     ap.add_argument("--episodes", type=positive_int, help="override the episode count (numbers then not comparable)")
     ap.add_argument("--worlds", type=int, default=0, choices=range(WORLD_BLOCKS), metavar="BLOCK",
@@ -282,18 +291,13 @@ def main(argv=None) -> int:
     deployment = overrides(args)
     try:
         policy = load_policy(args.policy, seed=args.seed, localize=args.localize, **deployment)
-        if Path(args.policy).exists():
-            from nomad_jax.artifacts import check_output
+    except ImportError as e:  # the simulator is an extra: a missing package is the user's to install
+        raise ValueError(str(e)) from e
+    if Path(args.policy).exists():
+        from nomad_jax.artifacts import check_output
 
-            check_output(args.out, flag="--out", inputs=(args.policy,), overwrite=True)
-    except (FileNotFoundError, ImportError, ValueError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    try:
-        rep = run_benchmark(args.name, policy, args.out, args.episodes, worlds=args.worlds)
-    except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+        check_output(args.out, flag="--out", inputs=(args.policy,), overwrite=True)
+    rep = run_benchmark(args.name, policy, args.out, args.episodes, worlds=args.worlds)
     print(json.dumps({"benchmark": args.name, "policy": args.policy, "worlds": args.worlds, **rep["summary"]},
                      indent=2))
     return 0
