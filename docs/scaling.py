@@ -90,13 +90,17 @@ def row(name: str, topology: str, chips: int, per_chip: int, known: dict, kinds:
     same = known.get((kinds.get(topology.split(":")[0]), per_chip), [])
     if not same:
         return f"| {name} | {per_chip} | {per_chip * chips} | (not compiled) |||||||"
-    r = next((r for r in same if r["topology"] == topology), same[0])
+    # a report of the packed update (it records its bytes per parameter) before an older one
+    same = sorted(same, key=lambda r: ("update_bytes_per_parameter" not in r, r["topology"] != topology))
+    r = same[0]
     est, step = r["estimate"], r["per_step_per_chip"]
     sps_chip = est["samples_per_s_per_chip"]
     sps_slice = sps_chip * chips
     host_rate = sps_chip * chips / hosts[topology]
     direct = r["topology"] == topology
     src = "compiled" if direct else f"from {r['topology']}"
+    if "update_bytes_per_parameter" not in r:  # compiled before the update was packed: its figures are that step's
+        src += ", leaf-by-leaf update (not recompiled)"
     mib = r["hbm_in_use_bytes"] / 2**20
     return (f"| {name} | {per_chip} | {per_chip * chips} | {mib:,.0f} MiB of {r['hbm_capacity_bytes'] / 2**30:.0f} GiB "
             f"| {est['step_s'] * 1e3:.1f} ms | {sps_chip:,.0f} | {sps_slice:,.0f} | {step['collective_bytes'] / 2**20:.1f} MiB "
@@ -148,13 +152,16 @@ def plot() -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    v5e = [json.loads(f.read_text()) for f in REPORTS.glob("v5e_*.json")]
+    v5e = [r for r in (json.loads(f.read_text()) for f in REPORTS.glob("v5e_*.json")) if "update_bytes_per_parameter" in r]
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
     lines = ((0, "o-", "nomad, 32 per chip, encoder unchunked (the default)"),
              (16, "s--", "nomad, 32 per chip, encoder in 16-frame chunks per chip"))
     top = {"temporaries_bytes": 0, "collective_bytes": 0}
     for chunk, style, label in lines:
-        pts = sorted((r["chips"], r) for r in v5e if r["batch"]["per_chip"] == 32 and r["forms"]["encoder_chunk"] == chunk)
+        pts = sorted(((r["chips"], r) for r in v5e if r["batch"]["per_chip"] == 32 and r["forms"]["encoder_chunk"] == chunk),
+                     key=lambda p: p[0])
+        if not pts:  # not recompiled since the update was packed
+            continue
         for ax, key in zip(axes, top):
             ys = [(r[key] if key in r else r["per_step_per_chip"][key]) / 2**20 for _, r in pts]
             ax.plot([c for c, _ in pts], ys, style, label=label)

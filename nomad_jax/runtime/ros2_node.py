@@ -50,7 +50,8 @@ TOPIC_HELP = {"image": "camera topic", "cmd_vel": "velocity commands to the base
 def parse_args(argv=None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(prog="python -m nomad_jax.runtime.ros2_node", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--checkpoint", required=True, help="an export (ONNX Runtime), a model directory or a workdir")
+    ap.add_argument("--checkpoint", required=True, help="an export (ONNX Runtime), a model directory, a workdir, or "
+                    "a policy server's ws://HOST:PORT (nomad_jax.serve; its token from $NOMAD_SERVER_TOKEN)")
     ap.add_argument("--mode", choices=("explore", "navigate"), default="explore", help="(default: %(default)s)")
     ap.add_argument("--topomap", help="directory of 0.png ... N-1.png (navigate mode)")
     ap.add_argument("--goal", help="goal image to search for (explore mode)")
