@@ -109,10 +109,12 @@ class Stats:
     errors: int = 0
     refused_connections: int = 0
     batches: collections.Counter = dataclasses.field(default_factory=collections.Counter)  # size -> device calls
+    device_s: collections.Counter = dataclasses.field(default_factory=collections.Counter)  # size -> seconds in them
 
     def to_dict(self) -> dict:
         return {"requests": self.requests, "errors": self.errors, "refused_connections": self.refused_connections,
-                "batches": {str(k): v for k, v in sorted(self.batches.items())}}
+                "batches": {str(k): v for k, v in sorted(self.batches.items())},
+                "device_s": {str(k): round(v, 4) for k, v in sorted(self.device_s.items())}}
 
 
 class PolicyServer:
@@ -138,13 +140,17 @@ class PolicyServer:
     # -- the device side -----------------------------------------------------------------------------
     def _run(self, method: str, group: list[tuple]) -> list[dict]:
         """One device call for a group of same-shaped requests (or one call each where unbatchable)."""
+        t0 = time.perf_counter()
         self.stats.batches[len(group)] += 1
         if len(group) == 1 or not self._batched:
-            return [_outputs(method, getattr(self.graphs, method)(*inputs)) for inputs in group]
-        stacked = [np.stack(parts) for parts in zip(*group)]
-        out = self.graphs.batched(method)(*stacked)
-        out = out if isinstance(out, tuple) else (out,)
-        return [{n: np.asarray(o[i]) for n, o in zip(METHODS[method][1], out)} for i in range(len(group))]
+            out = [_outputs(method, getattr(self.graphs, method)(*inputs)) for inputs in group]
+        else:
+            stacked = [np.stack(parts) for parts in zip(*group)]
+            res = self.graphs.batched(method)(*stacked)
+            res = res if isinstance(res, tuple) else (res,)
+            out = [{n: np.asarray(o[i]) for n, o in zip(METHODS[method][1], res)} for i in range(len(group))]
+        self.stats.device_s[len(group)] += time.perf_counter() - t0
+        return out
 
     async def _batcher(self) -> None:
         loop = asyncio.get_running_loop()

@@ -158,12 +158,16 @@ def measure(args) -> dict:
             for n, rate, duration in runs:
                 from nomad_jax.runtime.remote import RemoteGraphs
 
-                before = RemoteGraphs(url).server_stats()["batches"]
+                before = RemoteGraphs(url).server_stats()
                 r = run_fleet(url, n, rate, duration)
-                after = RemoteGraphs(url).server_stats()["batches"]
+                after = RemoteGraphs(url).server_stats()
                 r["max_batch"] = max_batch
-                r["server_batches"] = {k: v - before.get(k, 0) for k, v in sorted(after.items(), key=lambda kv: int(kv[0]))
-                                       if v - before.get(k, 0)}
+                calls = {k: v - before["batches"].get(k, 0) for k, v in after["batches"].items()}
+                busy = {k: v - before["device_s"].get(k, 0.0) for k, v in after["device_s"].items()}
+                r["server_batches"] = {k: calls[k] for k in sorted(calls, key=int) if calls[k]}
+                # the server's time in its graph calls: per call by batch size, and its share of the run
+                r["server_ms_per_call"] = {k: round(1e3 * busy[k] / calls[k], 1) for k in sorted(calls, key=int) if calls[k]}
+                r["server_busy_fraction"] = round(sum(busy.values()) / duration, 3)
                 print(json.dumps(r), file=sys.stderr, flush=True)
                 result["fleets"].append(r)
         finally:

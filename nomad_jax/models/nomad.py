@@ -39,8 +39,11 @@ class NoMaD(nn.Module):
     config: ModelConfig
 
     def setup(self):
-        self.vision_encoder = VisionEncoder(self.config)
-        self.noise_pred_net = ConditionalUnet1D(self.config)
+        # A config with "auto" forms gets this process's backend's (`on_this_backend`); a program compiled
+        # for other devices passes `config.for_platform(platform)`, and its choices are kept.
+        cfg = on_this_backend(self.config) if "auto" in (self.config.conv_impl, self.config.depthwise_impl) else self.config
+        self.vision_encoder = VisionEncoder(cfg)
+        self.noise_pred_net = ConditionalUnet1D(cfg)
         self.dist_pred_net = DistanceHead(self.config.encoding_size, self.config.distance_negative_slope)
 
     def encode(self, obs: jax.Array, goal: jax.Array, goal_mask: jax.Array, train: bool = False) -> jax.Array:
