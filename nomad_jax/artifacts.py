@@ -29,7 +29,6 @@ import dataclasses
 import gc
 import json
 import logging
-import os
 import warnings
 from pathlib import Path
 from typing import Any
@@ -55,63 +54,7 @@ EXPORT_JSON = "export.json"
 log = logging.getLogger(__name__)
 
 
-# -- outputs ------------------------------------------------------------------------------------------
-def _inside(a, b) -> bool:
-    """Whether a is b or lies inside it (both resolved local paths, or both URLs)."""
-    a, b = str(a).rstrip("/"), str(b).rstrip("/")
-    return a == b or a.startswith(b + "/")
-
-
-def _real(path):
-    """`path` with its links resolved (a URL as it is)."""
-    return path if is_remote(path) else Path(os.path.realpath(absolute(path)))
-
-
-def read_places(src) -> list:
-    """Where reading the input `src` goes: its resolved path and, for a local directory, the resolved
-    target of every link inside it (a trajectory or a frame linked in from elsewhere)."""
-    real = _real(as_path(src))
-    places = [real]
-    if not is_remote(real) and real.is_dir():
-        for root, dirs, files in os.walk(real):
-            for name in dirs + files:
-                p = os.path.join(root, name)
-                if os.path.islink(p):
-                    places.append(Path(os.path.realpath(p)))
-    return places
-
-
-def check_apart(out, *, flag: str, inputs: tuple, inputs_inside_ok: bool = False) -> None:
-    """Refuses (one line naming `flag`) a directory `out` that is, contains or lies inside anything read
-    from `inputs`: an input, or what a link inside one leads to (`read_places`). `inputs_inside_ok`: an
-    input inside `out` is allowed (a run's workdir holding data the run made, beside what it writes)."""
-    real = _real(absolute(out, flag))
-    for src in inputs:
-        if src is None:
-            continue
-        for place in read_places(src):
-            if _inside(real, place) or (_inside(place, real) and not (inputs_inside_ok and place != real)):
-                via = "" if place == _real(as_path(src)) else f" (a link inside it leads to {place})"
-                raise ValueError(f"{flag} {out} overlaps the input {src}{via}; choose an output outside every input")
-
-
-def check_output(out, *, flag: str, inputs: tuple = (), overwrite: bool = False):
-    """The absolute output directory `out` of a command (local, or gs://), refused (one line naming
-    `flag`) when it is a file or a link, when it is non-empty and `overwrite` is off, or when it is,
-    contains or lies inside anything it reads: one of `inputs`, or what a link inside one leads to
-    (`read_places`), so no output can delete or overwrite what it reads."""
-    path = absolute(out, flag)
-    if not is_remote(path) and os.path.islink(path):
-        raise ValueError(f"{flag} {out} is a symbolic link (to {os.path.realpath(path)}); give the directory "
-                         "itself, which is replaced whole")
-    check_apart(out, flag=flag, inputs=inputs)
-    if path.exists() and not path.is_dir():
-        raise ValueError(f"{flag} {out} is a file, not a directory")
-    if path.is_dir() and any(path.iterdir()) and not overwrite:
-        raise FileExistsError(f"{flag} {out} is not empty; pass --overwrite to replace it or choose another")
-    return path
-
-
+# -- the directories' formats ----------------------------------------------------------------------------
 def read_format_json(directory: str | Path, name: str, fmt: str, kind: str) -> dict:
     """DIR/name parsed, refused unless its "format" is `fmt` (whose files are then checked against their
     digests) or the same format's version 1 (read with a warning: written before digests were recorded)."""
@@ -172,7 +115,7 @@ def save_model(directory: str | Path, config: ModelConfig, variables: dict, *,
 
     from nomad_jax import staging
 
-    directory = check_output(directory, flag="--out", overwrite=overwrite)
+    directory = staging.check_output(directory, flag="--out", overwrite=overwrite)
     meta = _json({"format": MODEL_FORMAT, "model": config.to_dict(), "normalization": normalization.to_dict(),
                   "deployment": deployment.to_dict(), "source": source})
     tree = {"params": jax.tree.map(np.asarray, variables["params"])}

@@ -152,8 +152,8 @@ def main(argv=None) -> int:
         cfg, source = eval_config(ckpt, next(iter(variants.values()))[0], args.data)
     except (FileNotFoundError, ValueError) as e:
         raise ValueError(f"--checkpoint {ckpt}: {e}") from None
-    from nomad_jax.artifacts import check_output
     from nomad_jax.data.pipeline import check_datasets
+    from nomad_jax.staging import check_output
 
     try:
         check_datasets(cfg.data, (args.split,), cfg.model)

@@ -141,8 +141,8 @@ def main(argv=None) -> int:
     ap.add_argument("--benchmark", default="navigation", choices=[n for n in BENCHMARKS if n.startswith("navigation")])
     args = ap.parse_args(argv)
     try:
-        from nomad_jax.artifacts import check_output
         from nomad_jax.runtime.policy import Policy
+        from nomad_jax.staging import check_output
 
         check_output(args.out, flag="--out", inputs=(args.policy,), overwrite=True)
         policy = Policy.from_checkpoint(args.policy)

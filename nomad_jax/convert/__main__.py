@@ -28,10 +28,11 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--parity", metavar="NPZ", help="compare against golden outputs (model_cases.npz layout)")
     args = ap.parse_args(argv)
 
-    from nomad_jax.artifacts import check_output, save_model
+    from nomad_jax.artifacts import save_model
     from nomad_jax.config import Normalization
     from nomad_jax.convert import load_torch_checkpoint
     from nomad_jax.models import count_params
+    from nomad_jax.staging import check_output
 
     # everything that can be refused is refused before OUTDIR is touched
     norm = Normalization(metric_waypoint_spacing=args.metric_waypoint_spacing)

@@ -21,12 +21,12 @@ from pathlib import Path
 import numpy as np
 
 from nomad_jax import cli
-from nomad_jax.artifacts import check_output
 from nomad_jax.config import ModelConfig
 from nomad_jax.data.gnm import TrajectoryError, list_trajectories, read_trajectory, split_trajectories
 from nomad_jax.data.registry import load_registry
 from nomad_jax.data.rlds import make_episode, write_rlds
 from nomad_jax.paths import not_regular
+from nomad_jax.staging import check_output
 
 # A trajectory shorter than this yields no training sample at the reference model's context and horizon
 # (end_slack 0); it is kept, since its frames still serve as goals.

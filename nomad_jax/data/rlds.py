@@ -17,10 +17,10 @@ from typing import Callable, Iterable, Iterator
 import numpy as np
 
 from nomad_jax import staging
-from nomad_jax.artifacts import check_output
 from nomad_jax.data.registry import CONVERSION_FILE
 from nomad_jax.data.tf_setup import import_tf
 from nomad_jax.paths import is_remote, upload_tree
+from nomad_jax.staging import check_output
 
 VERSION = "1.0.0"
 

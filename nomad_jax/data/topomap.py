@@ -36,7 +36,7 @@ def episode_frames(dataset: str, split: str = "test", episode: int = 0) -> list[
 
 
 def write_map(frames: list[np.ndarray], out: str | Path, every: int = 1) -> Path:
-    from nomad_jax.artifacts import check_output
+    from nomad_jax.staging import check_output
 
     if every < 1:
         raise ValueError(f"--every must be >= 1, got {every}")
@@ -67,7 +67,7 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     if (a.dataset is None) == (a.bag is None) or (a.bag and not a.image_topic):
         ap.error("give a DATASET, or --bag with --image-topic")
-    from nomad_jax.artifacts import check_output
+    from nomad_jax.staging import check_output
 
     if a.bag:
         from nomad_jax.data.rosbag import bag_images

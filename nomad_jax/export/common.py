@@ -13,12 +13,13 @@ import jax
 import numpy as np
 
 from nomad_jax import __version__, digests, staging
-from nomad_jax.artifacts import EXPORT_FORMAT, check_output, load_deployable, write_export_json
+from nomad_jax.artifacts import EXPORT_FORMAT, load_deployable, write_export_json
 from nomad_jax.config import ModelConfig
 from nomad_jax.paths import absolute
 from nomad_jax.runtime.controller import NUM_SAMPLES
 from nomad_jax.runtime.graphs import JaxGraphs, num_steps
 from nomad_jax.runtime.onnx_graphs import GRAPH_IO
+from nomad_jax.staging import check_output
 
 TOLERANCE = 1e-4
 

@@ -294,7 +294,7 @@ def main(argv=None) -> int:
     except ImportError as e:  # the simulator is an extra: a missing package is the user's to install
         raise ValueError(str(e)) from e
     if Path(args.policy).exists():
-        from nomad_jax.artifacts import check_output
+        from nomad_jax.staging import check_output
 
         check_output(args.out, flag="--out", inputs=(args.policy,), overwrite=True)
     rep = run_benchmark(args.name, policy, args.out, args.episodes, worlds=args.worlds)

@@ -24,13 +24,13 @@ from nomad_jax.artifacts import (
     RUN_CONFIG,
     RUN_FORMAT,
     RUN_METRICS,
-    check_apart,
     complete_lines,
     restore_numpy,
     saved_steps,
 )
 from nomad_jax.config import ModelConfig, Normalization
 from nomad_jax.paths import absolute, as_path, is_remote
+from nomad_jax.staging import check_apart
 from nomad_jax.training.batches import batch_spec, make_batches, on_device, to_global
 from nomad_jax.training.checkpoints import Checkpointer
 from nomad_jax.training.config import TrainConfig
