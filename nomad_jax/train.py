@@ -5,7 +5,7 @@
 The same code on a laptop CPU, a GPU box, SLURM and TPU pods: one mesh over all devices, a jit-compiled
 step with explicit shardings and donated state, host-local batches assembled into global arrays, orbax
 checkpoints with exact resume (`nomad_jax.training.loop`). A preset with DAgger rounds (`sim`;
-`dagger.rounds=N`) trains them as stages after its schedule (`nomad_jax.training.recipe`: WORKDIR/base,
+`dagger.rounds=N`) trains them as stages after its schedule (`nomad_jax.recipe`: WORKDIR/base,
 WORKDIR/dagger<r>/, the finished policy in WORKDIR). This module only parses, checks the workdir and calls it.
 """
 
@@ -20,10 +20,10 @@ import jax
 
 from nomad_jax.cli import parse_overrides, positive_ints, run
 from nomad_jax.paths import absolute, check_writable
-from nomad_jax.training.batches import ensure_default_data, with_dataset_action_stats
+from nomad_jax.recipe import ensure_default_data, final_steps, run_recipe
+from nomad_jax.training.batches import with_dataset_action_stats
 from nomad_jax.training.config import PRESET_FLAGS, PRESETS, TrainConfig, apply_overrides, get_train_config
 from nomad_jax.training.processes import init_distributed
-from nomad_jax.training.recipe import final_steps, run_recipe
 from nomad_jax.training.run_lock import LOCK_FILE, RunLock
 
 

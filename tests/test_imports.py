@@ -65,6 +65,16 @@ def test_no_import_cycle_between_subpackages():
     assert cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]  # the search finds one
 
 
+def test_training_imports_neither_the_simulator_nor_the_recipe():
+    """The training library trains what it is given; the recipe (stages, DAgger, the default simulator
+    data, `nomad_jax.recipe`) and the simulator sit above it. (The closed-loop evaluator reaches the
+    simulator through `evaluation`, which training hands its weights.)"""
+    reach = sorted((name, f) for name, f in imports()["training"]
+                   if name.split(".")[:2] in (["nomad_jax", "sim"], ["nomad_jax", "recipe"]))
+    assert not reach, reach
+    assert "training" in graph()["recipe"]  # the recipe is read as a unit of its own, and uses training
+
+
 def test_the_library_never_imports_the_lab_torch_or_tensorflow_outside_its_data_layer():
     found = imports()
     lab = sorted(f for fs in found.values() for n, f in fs if n.split(".")[0] == "research")

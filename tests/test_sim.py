@@ -344,7 +344,7 @@ def test_a_generated_dataset_from_another_camera_is_refused_by_name(tmp_path, mo
     camera is used as it is, from $NOMAD_DATA_DIR too."""
     import nomad_jax.data.registry as registry
     from nomad_jax.camera import CAMERA
-    from nomad_jax.training.batches import ensure_default_data
+    from nomad_jax.recipe import ensure_default_data
     from nomad_jax.training.config import get_train_config
 
     d = tmp_path / "minisim"

@@ -761,8 +761,8 @@ def test_dagger_rounds_run_as_resumable_stages_of_one_command(minisim_tiny, tmp_
     the fine-tune on both (half and half, from the base's weights) in WORKDIR itself. Stopped inside the
     fine-tune and resumed, it neither retrains the base nor collects again."""
     from nomad_jax.artifacts import read_run_config, saved_steps
+    from nomad_jax.recipe import run_recipe
     from nomad_jax.training.config import get_train_config
-    from nomad_jax.training.recipe import run_recipe
 
     cfg = get_train_config("tiny", **{"data.datasets": (str(minisim_tiny),), "steps": 2, "dagger.rounds": 1,
                                       "dagger.tasks": 1, "dagger.test_tasks": 1, "dagger.kinds": ("navigation-tiny",),
@@ -786,7 +786,8 @@ def test_dagger_rounds_run_as_resumable_stages_of_one_command(minisim_tiny, tmp_
 def test_a_stage_stopped_early_ends_the_recipe_there(minisim_tiny, tmp_path, monkeypatch):
     """A base stage that stops before its last step (preempted) is not followed by a round collected
     from its unfinished policy."""
-    from nomad_jax.training import loop, recipe
+    from nomad_jax import recipe
+    from nomad_jax.training import loop
     from nomad_jax.training.config import get_train_config
 
     cfg = get_train_config("tiny", **{"data.datasets": (str(minisim_tiny),), "dagger.rounds": 2})

@@ -6,13 +6,11 @@ from __future__ import annotations
 import collections
 import dataclasses
 import itertools
-import sys
 from typing import Iterable, Iterator
 
 import jax
 import numpy as np
 
-from nomad_jax.paths import check_writable
 from nomad_jax.training.config import TrainConfig
 from nomad_jax.training.processes import process_barrier
 
@@ -88,32 +86,3 @@ def with_dataset_action_stats(cfg: TrainConfig) -> TrainConfig:
     process_barrier("action_stats_ready")
     stats = action_stats_of(cfg.action_stats_from, cfg.model, cfg.data.waypoint_spacing)
     return dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, action_stats=stats))
-
-
-def ensure_default_data(cfg: TrainConfig) -> None:
-    """Simulator datasets of the registry (`"format": "sim"`, with their `collect` settings) are generated
-    on first use (in `$NOMAD_DATA_DIR`, else the user cache: `data.registry.generation_path`) unless
-    found where `data.registry.locate` looks, so a fresh machine trains
-    with no download. One already there that another camera rendered (its `nomad_conversion.json` says
-    which) is refused by name rather than trained on or overwritten."""
-    from nomad_jax.data.registry import check_camera, generation_path, load_registry, locate
-
-    for name, entry in load_registry().items():
-        if entry.get("format") != "sim" or name not in cfg.data.datasets:
-            continue
-        found = locate(name, entry)[0]
-        if found is not None:
-            check_camera(name, found)
-            continue
-        path = generation_path(name, entry)
-        check_writable(path, f"the simulator dataset {name!r}, generated on first use at")
-        if jax.process_index() == 0:
-            from nomad_jax.sim.collect import collect, held_out_episodes
-
-            settings = {"episodes": 40, "seed": 0, **entry.get("collect", {})}
-            n = settings["episodes"] + held_out_episodes(settings["episodes"], settings.get("test_episodes"))
-            # ~0.85 s an episode on a quiet 2-core machine (1 200 in 17 min), ~1.05 s with the other core busy
-            print(f"generating the simulator dataset {name!r} at {path} ({n} episodes with the test split, about "
-                  f"{max(1, round(n * 0.85 / 60))} min)...", file=sys.stderr, flush=True)
-            collect(path, **settings)
-    process_barrier("default_data_ready")  # the others read what process 0 wrote (a shared filesystem)

@@ -16,7 +16,7 @@ COMPUTE_DTYPES = ("auto", "float32", "bfloat16")
 
 @dataclasses.dataclass(frozen=True)
 class DaggerConfig(Corrections):
-    """Rounds of corrections after the schedule (`training.recipe`; docs/deviations.md, "dagger-rounds").
+    """Rounds of corrections after the schedule (`nomad_jax.recipe`; docs/deviations.md, "dagger-rounds").
     Each round lets the latest policy collect corrections (`Corrections`: tasks with expert branches in
     training worlds, `sim.dagger`), then fine-tunes it from its EMA weights for `steps` steps at `lr` on
     the run's own data (weight `expert_weight`, split evenly) and every round's branches so far (the
@@ -199,7 +199,7 @@ PRESETS: dict[str, TrainConfig] = {
     # The closed-loop recipe (docs/results.md): the small model with flattened ConvNet encoders, trained
     # from scratch on `minisim_arcs` (made on first use, ~17 min on 2 cores), c_t the context mean plus the
     # goal token, offline evaluation on 512 test samples every 500 steps; then one DAgger round
-    # (`training.recipe`; deviation "dagger-rounds"). About 55 min on 2 quiet CPU cores. `sim_eval_every=1000`
+    # (`nomad_jax.recipe`; deviation "dagger-rounds"). About 55 min on 2 quiet CPU cores. `sim_eval_every=1000`
     # adds a short closed-loop benchmark on held-out worlds every 1000 steps (~2 min each).
     "sim": TrainConfig(model=_small_model(**{**_SIM_CPU_MODEL, "readout": "goal_plus_mean"}), data=_SIM_ARCS_DATA,
                        batch_size=32, steps=5000, warmup_steps=100, log_every=25, eval_every=500, eval_batches=16,

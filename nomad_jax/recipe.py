@@ -1,4 +1,6 @@
-"""A run with DAgger rounds after its schedule (`TrainConfig.dagger`): one command, resumable stage by stage.
+"""The recipe around training: the default simulator data made on first use (`ensure_default_data`),
+and a run with DAgger rounds after its schedule (`TrainConfig.dagger`): one command, resumable stage by
+stage. The training library (`nomad_jax.training`) imports neither this nor the simulator.
 
     WORKDIR/base/            the schedule from scratch (cfg as given, without the rounds)
     WORKDIR/dagger<r>/data   round r's expert branches from the previous stage's policy (`sim.dagger`)
@@ -16,9 +18,12 @@ import dataclasses
 import sys
 from pathlib import Path
 
+import jax
+
 from nomad_jax.data.registry import CONVERSION_FILE, read_conversion, resolve
-from nomad_jax.paths import absolute
+from nomad_jax.paths import absolute, check_writable
 from nomad_jax.training.config import TrainConfig
+from nomad_jax.training.processes import process_barrier
 
 
 @dataclasses.dataclass(frozen=True)
@@ -87,8 +92,6 @@ def run_recipe(cfg: TrainConfig, workdir: str | Path, resume: bool, use_wandb: b
                stop_at: int | None = None) -> dict:
     """Every stage in turn (`training.loop.train` for each); returns the last stage's last metrics.
     `stop_at` stops the stage that trains in WORKDIR at that step (as a preemption there)."""
-    import jax
-
     from nomad_jax.artifacts import saved_steps
     from nomad_jax.training.loop import train
 
@@ -112,3 +115,32 @@ def run_recipe(cfg: TrainConfig, workdir: str | Path, resume: bool, use_wandb: b
         if not finished(stage):
             break  # stopped inside the stage (preempted): `--resume` continues it, the later stages wait
     return last
+
+
+def ensure_default_data(cfg: TrainConfig) -> None:
+    """Simulator datasets of the registry (`"format": "sim"`, with their `collect` settings) are generated
+    on first use (in `$NOMAD_DATA_DIR`, else the user cache: `data.registry.generation_path`) unless
+    found where `data.registry.locate` looks, so a fresh machine trains
+    with no download. One already there that another camera rendered (its `nomad_conversion.json` says
+    which) is refused by name rather than trained on or overwritten."""
+    from nomad_jax.data.registry import check_camera, generation_path, load_registry, locate
+
+    for name, entry in load_registry().items():
+        if entry.get("format") != "sim" or name not in cfg.data.datasets:
+            continue
+        found = locate(name, entry)[0]
+        if found is not None:
+            check_camera(name, found)
+            continue
+        path = generation_path(name, entry)
+        check_writable(path, f"the simulator dataset {name!r}, generated on first use at")
+        if jax.process_index() == 0:
+            from nomad_jax.sim.collect import collect, held_out_episodes
+
+            settings = {"episodes": 40, "seed": 0, **entry.get("collect", {})}
+            n = settings["episodes"] + held_out_episodes(settings["episodes"], settings.get("test_episodes"))
+            # ~0.85 s an episode on a quiet 2-core machine (1 200 in 17 min), ~1.05 s with the other core busy
+            print(f"generating the simulator dataset {name!r} at {path} ({n} episodes with the test split, about "
+                  f"{max(1, round(n * 0.85 / 60))} min)...", file=sys.stderr, flush=True)
+            collect(path, **settings)
+    process_barrier("default_data_ready")  # the others read what process 0 wrote (a shared filesystem)
