@@ -136,6 +136,22 @@ def test_a_configuration_that_cannot_fit_is_refused_with_its_numbers(capsys):
                      r"[\d.]+G of HBM", err[0]) and "--fsdp" in err[0] and "batch_size" in err[0]
 
 
+def test_the_per_chip_batch_sweep_names_the_fastest_that_fits(capsys):
+    """`--per-chip-batches`: each per-chip batch compiled, one that cannot fit reported as such (not an
+    error), and the best the highest estimated rate among those that fit."""
+    from nomad_jax.train import main
+
+    assert main(["--config", "tiny", "--compile-only", "--topology", "v5e:2x2", "batch_size=16",
+                 "--per-chip-batches", "2,8,262144"]) == 0
+    sweep = json.loads(capsys.readouterr().out)["batch_sweep"]
+    rows = {r["per_chip"]: r for r in sweep["per_chip_batches"]}
+    assert set(rows) == {2, 8, 262144} and not rows[262144]["fits"] and "does not fit" in rows[262144]["why"]
+    fitting = {n: r["samples_per_s_per_chip"] for n, r in rows.items() if r["fits"]}
+    assert sweep["best_per_chip_batch"] == max(fitting, key=fitting.get) and sweep["best_global_batch"] == 4 * \
+        sweep["best_per_chip_batch"]
+    assert all(r["is_estimate"] for r in rows.values() if r["fits"])
+
+
 def test_compile_only_prints_one_json_object_and_refuses_what_it_cannot_compile(capsys):
     from nomad_jax.train import main
 
