@@ -15,7 +15,7 @@ import numpy as np
 
 from nomad_jax.config import ModelConfig
 from nomad_jax.diffusion import DDPM
-from nomad_jax.models.nomad import NoMaD, on_this_backend
+from nomad_jax.models.nomad import NoMaD
 
 
 def obs_from_torch(obs_nchw: np.ndarray) -> np.ndarray:
@@ -35,7 +35,7 @@ def programs(config: ModelConfig) -> dict[str, Callable]:
     every parity check of one config in the process:
     encode(v, obs, goal, goal_mask) -> c; distance(v, c) -> (B,); noise(v, x, t, c) -> eps;
     sample(v, c, init_noise, step_noise) -> x_0 (the full reverse chain, one sample per context)."""
-    model, ddpm = NoMaD(on_this_backend(config)), DDPM.of(config)
+    model, ddpm = NoMaD(config), DDPM.of(config)
 
     def sample(v, c, init, z):
         return ddpm.sample(lambda x, t: model.apply(v, x, t, c, method=NoMaD.predict_noise), init, z)

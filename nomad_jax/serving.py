@@ -129,7 +129,7 @@ class PolicyServer:
         self.shapes = input_shapes(graphs)
         self.stats = Stats()
         self.hello = wire.encode({"hello": {
-            "model": graphs.config.to_dict(), "normalization": dataclasses.asdict(normalization),
+            "model": graphs.config.to_dict(), "normalization": normalization.to_dict(),
             "deployment": deployment.to_dict(), "num_samples": graphs.num_samples, "num_steps": graphs.num_steps,
             "guides": bool(getattr(graphs, "guides", False)), "caches_frames": bool(getattr(graphs, "caches_frames", False)),
             "backend": f"server:{getattr(graphs, 'backend', type(graphs).__name__)}"}})
@@ -145,10 +145,8 @@ class PolicyServer:
         if len(group) == 1 or not self._batched:
             out = [_outputs(method, getattr(self.graphs, method)(*inputs)) for inputs in group]
         else:
-            stacked = [np.stack(parts) for parts in zip(*group)]
-            res = self.graphs.batched(method)(*stacked)
-            res = res if isinstance(res, tuple) else (res,)
-            out = [{n: np.asarray(o[i]) for n, o in zip(METHODS[method][1], res)} for i in range(len(group))]
+            stacked = _outputs(method, self.graphs.batched(method)(*(np.stack(parts) for parts in zip(*group))))
+            out = [{n: a[i] for n, a in stacked.items()} for i in range(len(group))]
         self.stats.device_s[len(group)] += time.perf_counter() - t0
         return out
 
@@ -271,4 +269,3 @@ class ServerThread:
     def close(self) -> None:
         self._loop.call_soon_threadsafe(self._stop.set)
         self._thread.join(10)
-        time.sleep(0)

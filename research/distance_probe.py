@@ -58,7 +58,7 @@ def distance_fn(path: str, model_cfg, max_distance: int, init_scheme: str = "tor
     `init_scheme`: how `--path full` draws NoMaD's weights (`init_variables`, as training does); the other
     paths always use Flax's defaults."""
     from nomad_jax.data.preprocess import to_model_input
-    from nomad_jax.models.nomad import NoMaD, init_variables, on_this_backend
+    from nomad_jax.models.nomad import NoMaD, init_variables
 
     def with_bias(params):  # the mean label added to the head's initial bias (near distance_bias_init's start)
         return jax.tree_util.tree_map_with_path(
@@ -66,7 +66,7 @@ def distance_fn(path: str, model_cfg, max_distance: int, init_scheme: str = "tor
             jax.tree_util.keystr(p).endswith("['bias']") else x, params)
 
     if path == "full":
-        model = NoMaD(on_this_backend(model_cfg))
+        model = NoMaD(model_cfg)
 
         def apply(params, batch, rng, train, capture=False):
             obs, goal = to_model_input(batch["obs"]), to_model_input(batch["goal"])

@@ -38,9 +38,9 @@ def representation_stats(model_cfg, params, batch: dict) -> dict[str, float]:
 def _outputs_fn(model_cfg):
     """(params, obs, goal) -> both encoders' features, c_t and the distance, as one program per model."""
     from nomad_jax.data.preprocess import to_model_input
-    from nomad_jax.models.nomad import NoMaD, on_this_backend
+    from nomad_jax.models.nomad import NoMaD
 
-    model = NoMaD(on_this_backend(model_cfg))
+    model = NoMaD(model_cfg)
 
     @jax.jit
     def outputs(params, obs, goal):

@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 
 from nomad_jax.models import NoMaD, count_params, get_model_config, init_variables, param_shapes
-from nomad_jax.models.nomad import on_this_backend
 from nomad_jax.parity import image_from_torch, obs_from_torch, programs, reference_outputs
 
 
@@ -78,7 +77,7 @@ def test_undirected_encoding_skips_the_goal_encoder_and_equals_a_hidden_goal(tin
     rng = np.random.default_rng(4)
     obs = rng.normal(size=(2, cfg.num_frames, h, w, 3)).astype(np.float32)
     goal = rng.normal(size=(2, h, w, 3)).astype(np.float32) * 3
-    model = NoMaD(on_this_backend(cfg))
+    model = NoMaD(cfg)
     params = v["params"]
     without_goal_encoder = {**params, "vision_encoder": {k: p for k, p in params["vision_encoder"].items()
                                                          if k not in ("goal_encoder", "compress_goal_enc")}}
@@ -104,7 +103,7 @@ def test_goal_readout_is_the_goal_token_when_shown_and_the_mean_when_hidden(tiny
     obs = rng.normal(size=(4, cfg.num_frames, h, w, 3)).astype(np.float32)
     goal, other = rng.normal(size=(2, 4, h, w, 3)).astype(np.float32)
     mask = jnp.array([True, False, True, False])
-    encoders = {r: jax.jit(lambda g, r=r: NoMaD(on_this_backend(dataclasses.replace(cfg, readout=r))).apply(
+    encoders = {r: jax.jit(lambda g, r=r: NoMaD(dataclasses.replace(cfg, readout=r)).apply(
         v, obs, g, mask, method=NoMaD.encode)) for r in ("mean", "goal")}
     c_mean, c_goal = encoders["mean"](goal), encoders["goal"](goal)
     np.testing.assert_allclose(c_goal[mask], c_mean[mask], rtol=1e-6, atol=1e-6)
@@ -128,7 +127,7 @@ def test_goal_plus_mean_readout_adds_the_goal_token_to_the_context_mean():
     obs = rng.normal(size=(4, cfg.num_frames, h, w, 3)).astype(np.float32)
     goal, other = rng.normal(size=(2, 4, h, w, 3)).astype(np.float32)
     mask = jnp.array([True, False, True, False])
-    enc = jax.jit(lambda r, g, m: NoMaD(on_this_backend(dataclasses.replace(cfg, readout=r))).apply(v, obs, g, m, method=NoMaD.encode),
+    enc = jax.jit(lambda r, g, m: NoMaD(dataclasses.replace(cfg, readout=r)).apply(v, obs, g, m, method=NoMaD.encode),
                   static_argnums=0)
     c_sum, c_goal, c_ctx = enc("goal_plus_mean", goal, mask), enc("goal", goal, mask), enc("goal", goal, jnp.ones(4, bool))
     np.testing.assert_allclose(c_sum[mask], c_ctx[mask], rtol=1e-6, atol=1e-6)
@@ -158,7 +157,7 @@ def test_convnet_backbone_replaces_both_efficientnets_behind_the_same_interface(
     obs = rng.normal(size=(2, cfg.num_frames, h, w, 3)).astype(np.float32)
     goal, other = rng.normal(size=(2, 2, h, w, 3)).astype(np.float32)
     mask = jnp.array([True, False])
-    encode = jax.jit(lambda g: NoMaD(on_this_backend(cfg)).apply(v, obs, g, mask, method=NoMaD.encode))
+    encode = jax.jit(lambda g: NoMaD(cfg).apply(v, obs, g, mask, method=NoMaD.encode))
     c, c_other = encode(goal), encode(other)
     assert c.shape == (2, cfg.encoding_size)
     np.testing.assert_array_equal(c[0], c_other[0])
@@ -206,7 +205,7 @@ def test_without_the_position_table_the_mean_context_ignores_frame_order(tiny_mo
     shown = jnp.zeros(2, bool)
     reversed_obs = np.concatenate([obs[:, -2::-1], obs[:, -1:]], axis=1)
     for scale, same in ((0.0, True), (1.0, False)):
-        model = NoMaD(on_this_backend(dataclasses.replace(cfg, position_scale=scale)))
+        model = NoMaD(dataclasses.replace(cfg, position_scale=scale))
         enc = jax.jit(lambda o: model.apply(v, o, goal, shown, method=NoMaD.encode))  # noqa: B023
         diff = float(np.abs(enc(obs) - enc(reversed_obs)).max())
         assert (diff < 1e-5) == same, (scale, diff)
@@ -227,7 +226,7 @@ def test_a_leaky_distance_head_passes_gradient_through_units_that_are_off(tiny_m
     off = dict(head, network_2=dict(head["network_2"], bias=jnp.asarray(head["network_2"]["bias"]).at[0].set(-1e3)))
     grads = {}
     for slope in (0.0, 0.1):
-        model = NoMaD(on_this_backend(dataclasses.replace(cfg, distance_negative_slope=slope)))
+        model = NoMaD(dataclasses.replace(cfg, distance_negative_slope=slope))
         d = model.apply({"params": dict(v["params"], dist_pred_net=off)}, c, method=NoMaD.predict_distance)
         ref = DistanceHead(cfg.encoding_size).apply({"params": off}, c)
         assert (np.array_equal(d, ref)) == (slope == 0.0)
@@ -246,7 +245,7 @@ def test_nomad_preset_parameter_count():
 
 def test_train_mode_is_stochastic_and_eval_deterministic(tiny_model):
     cfg, v = tiny_model
-    model = NoMaD(on_this_backend(cfg))
+    model = NoMaD(cfg)
     h, w = cfg.image_size
     rng = np.random.default_rng(1)
     obs = rng.normal(size=(2, cfg.num_frames, h, w, 3)).astype(np.float32)
@@ -264,7 +263,7 @@ def test_wrong_frame_count_is_refused(tiny_model):
     cfg, v = tiny_model
     h, w = cfg.image_size
     with pytest.raises(ValueError, match="frames"):
-        NoMaD(on_this_backend(cfg)).apply(v, np.zeros((1, 2, h, w, 3)), np.zeros((1, h, w, 3)), np.zeros(1, bool),
+        NoMaD(cfg).apply(v, np.zeros((1, 2, h, w, 3)), np.zeros((1, h, w, 3)), np.zeros(1, bool),
                          method=NoMaD.encode)
 
 
@@ -326,7 +325,7 @@ def test_conv_implementations_agree():
     v, inputs = init_variables(cfg, 0), dummy_inputs(cfg, 2)
     kernels = [path for path, leaf in jax.tree_util.tree_leaves_with_path(v)
                if leaf.ndim >= 3 and "_depthwise_conv" not in jax.tree_util.keystr(path)]
-    convs = {i: _count_primitive(jax.make_jaxpr(NoMaD(on_this_backend(dataclasses.replace(cfg, conv_impl=i))).apply)(v, *inputs).jaxpr,
+    convs = {i: _count_primitive(jax.make_jaxpr(NoMaD(dataclasses.replace(cfg, conv_impl=i)).apply)(v, *inputs).jaxpr,
                                  "conv_general_dilated") for i in ("matmul", "conv")}
     assert convs == {"matmul": 0, "conv": len(kernels)}, (convs, len(kernels))
 

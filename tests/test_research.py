@@ -60,12 +60,12 @@ def test_distance_probe_counts_the_head_units_that_died(tiny_model):
     import jax
     import jax.numpy as jnp
 
-    from nomad_jax.models.nomad import NoMaD, on_this_backend
+    from nomad_jax.models.nomad import NoMaD
     from research.distance_probe import active_units
 
     cfg, v = tiny_model
     c = jnp.asarray(np.random.default_rng(5).normal(size=(6, cfg.encoding_size)), jnp.float32)
-    count = jax.jit(lambda p: active_units(*NoMaD(on_this_backend(cfg)).apply(p, c, method=NoMaD.predict_distance,
+    count = jax.jit(lambda p: active_units(*NoMaD(cfg).apply(p, c, method=NoMaD.predict_distance,
                                                              capture_intermediates=True)))
     _, alive = count(v)
     assert [a.shape[0] for a in alive] == [cfg.encoding_size // 4, cfg.encoding_size // 16]

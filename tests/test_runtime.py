@@ -235,7 +235,7 @@ def test_guided_samples_weigh_the_goal_shown_and_hidden_chains(tiny_model):
     import jax.numpy as jnp
 
     from nomad_jax.diffusion import DDPM
-    from nomad_jax.models.nomad import NoMaD, on_this_backend
+    from nomad_jax.models.nomad import NoMaD
     from nomad_jax.runtime.graphs import JaxGraphs
 
     cfg, v = tiny_model
@@ -246,7 +246,7 @@ def test_guided_samples_weigh_the_goal_shown_and_hidden_chains(tiny_model):
     z = rng.standard_normal((g.num_steps,) + init.shape).astype(np.float32)
     np.testing.assert_allclose(g.sample_guided(shown, hidden, 1.0, init, z), g.sample(shown, init, z), atol=1e-5)
     np.testing.assert_allclose(g.sample_guided(shown, hidden, 0.0, init, z), g.sample(hidden, init, z), atol=1e-5)
-    model = NoMaD(on_this_backend(cfg))
+    model = NoMaD(cfg)
 
     def eps(x, t):
         e_s, e_h = (model.apply(v, x, jnp.broadcast_to(t, (k,)), jnp.broadcast_to(c, (k, c.shape[1])),

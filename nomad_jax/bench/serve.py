@@ -64,7 +64,7 @@ def _robot(url: str, seed: int, rate: float, duration: float, start_at: float, o
     budget = 1.0 / rate if rate else None  # None: back to back, as fast as answers come (capacity)
     policy.graphs.timeout_s = budget or 10.0
     frames = np.random.default_rng(seed).integers(0, 256, (16, 120, 160, 3), np.uint8)
-    lat, dropped, ticks = [], 0, 0
+    lat, dropped = [], 0
     while time.monotonic() < start_at:
         time.sleep(0.001)
     k = 0
@@ -87,7 +87,7 @@ def _robot(url: str, seed: int, rate: float, duration: float, start_at: float, o
             dropped += bool(budget) and dt > budget
         except PolicyUnavailable:
             dropped += 1
-        ticks, k = ticks + 1, k + 1
+        k += 1
     out[seed] = {"latency": lat, "dropped": dropped, "ticks": k}
 
 

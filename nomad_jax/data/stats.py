@@ -143,7 +143,6 @@ def write_cache(path, key: str, entry: dict) -> None:
         raise
 
 
-
 def action_stats_of(name_or_path: str, model: ModelConfig, waypoint_spacing: int) -> ActionStats:
     """The `action_stats` range of a dataset's training split for `model` (computed once, then cached)."""
     r = dataset_statistics(name_or_path, model, waypoint_spacing=waypoint_spacing)["action_stats"]
@@ -152,7 +151,6 @@ def action_stats_of(name_or_path: str, model: ModelConfig, waypoint_spacing: int
 
 @run
 def main(argv=None) -> int:
-
     ap = argparse.ArgumentParser(prog="python -m nomad_jax.data.stats", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("datasets", nargs="+", metavar="DATASET", help="registry names or TFDS directories")

@@ -132,9 +132,9 @@ def _sampling_fn(model_cfg):
     from nomad_jax.actions import normalized_to_positions
     from nomad_jax.data.preprocess import to_model_input
     from nomad_jax.diffusion import DDPM
-    from nomad_jax.models.nomad import NoMaD, on_this_backend
+    from nomad_jax.models.nomad import NoMaD
 
-    model, ddpm, stats = NoMaD(on_this_backend(model_cfg)), DDPM.of(model_cfg), model_cfg.action_stats
+    model, ddpm, stats = NoMaD(model_cfg), DDPM.of(model_cfg), model_cfg.action_stats
 
     def run(params, obs, goal, mask, init, z):
         c = model.apply(params, to_model_input(obs), to_model_input(goal), mask, method=NoMaD.encode)

@@ -39,9 +39,9 @@ class NoMaD(nn.Module):
     config: ModelConfig
 
     def setup(self):
-        # A config with "auto" forms gets this process's backend's (`on_this_backend`); a program compiled
-        # for other devices passes `config.for_platform(platform)`, and its choices are kept.
-        cfg = on_this_backend(self.config) if "auto" in (self.config.conv_impl, self.config.depthwise_impl) else self.config
+        # "auto" forms become this process's backend's; a program compiled for other devices passes
+        # `config.for_platform(platform)`, whose choices are kept
+        cfg = on_this_backend(self.config)
         self.vision_encoder = VisionEncoder(cfg)
         self.noise_pred_net = ConditionalUnet1D(cfg)
         self.dist_pred_net = DistanceHead(self.config.encoding_size, self.config.distance_negative_slope)
@@ -118,10 +118,11 @@ def check_model_images(*images) -> None:
 
 
 def on_this_backend(config: ModelConfig) -> ModelConfig:
-    """`config` as a program built in this process for its default backend computes it: the one place the
-    model's forms follow the process's backend (a program for other devices, such as a TPU step compiled
-    on a CPU host, calls `config.for_platform` with their platform)."""
-    return config.for_platform(jax.default_backend())
+    """`config` as a program built in this process for its default backend computes it: its "auto" forms
+    made (`ModelConfig.for_platform`), explicit ones and its batch shards kept, so it is idempotent and a
+    config already made for other devices (a TPU step compiled on a CPU host) passes through unchanged.
+    The one place the model's forms follow the process's backend; `NoMaD` applies it."""
+    return config.for_platform(jax.default_backend(), config.batch_shards)
 
 
 def dummy_inputs(config: ModelConfig, batch: int = 1) -> tuple[jax.Array, ...]:
@@ -134,8 +135,7 @@ def dummy_inputs(config: ModelConfig, batch: int = 1) -> tuple[jax.Array, ...]:
 
 def param_shapes(config: ModelConfig) -> dict:
     """{'params': ShapeDtypeStruct tree} without allocating anything."""
-    model = NoMaD(on_this_backend(config))  # the shapes are every form's
-    return jax.eval_shape(lambda: model.init(jax.random.key(0), *dummy_inputs(config)))
+    return jax.eval_shape(lambda: NoMaD(config).init(jax.random.key(0), *dummy_inputs(config)))
 
 
 def init_variables(config: ModelConfig, seed: int | jax.Array = 0, scheme: str = "torch") -> dict:

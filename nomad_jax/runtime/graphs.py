@@ -23,12 +23,12 @@ import numpy as np
 from nomad_jax.config import ModelConfig
 from nomad_jax.data.preprocess import to_model_input
 from nomad_jax.diffusion import DDPM
-from nomad_jax.models.nomad import NoMaD, on_this_backend
+from nomad_jax.models.nomad import NoMaD
 
 
 def encoder_fn(config: ModelConfig) -> Callable:
     """(params, obs, goals, goal_mask) -> (context, distance); the frames are encoded once for all M goals."""
-    model = NoMaD(on_this_backend(config))
+    model = NoMaD(config)
 
     def encode(params, obs, goals, goal_mask):
         c = model.apply(params, to_model_input(obs), to_model_input(goals), goal_mask, method=NoMaD.encode_goals)
@@ -39,7 +39,7 @@ def encoder_fn(config: ModelConfig) -> Callable:
 
 def undirected_fn(config: ModelConfig) -> Callable:
     """(params, obs) -> context (1, D) with the goal hidden; the goal encoder is not run (exploration)."""
-    model = NoMaD(on_this_backend(config))
+    model = NoMaD(config)
     return lambda params, obs: model.apply(params, to_model_input(obs), method=NoMaD.encode_undirected)
 
 
@@ -49,7 +49,7 @@ def token_fns(config: ModelConfig) -> tuple[Callable, Callable, Callable]:
     goals(params, tokens (1, T, D), current uint8 (1, H, W, 3), goals (M, H, W, 3), goal_mask (M,))
         -> (context (M, D), distance (M,)), as `encoder_fn` on the frames the tokens came from;
     undirected(params, tokens (1, T, D)) -> context (1, D), as `undirected_fn`."""
-    model = NoMaD(on_this_backend(config))
+    model = NoMaD(config)
 
     def goals(params, tokens, current, goal_frames, goal_mask):
         c = model.apply(params, tokens, to_model_input(current), to_model_input(goal_frames), goal_mask,
@@ -62,7 +62,7 @@ def token_fns(config: ModelConfig) -> tuple[Callable, Callable, Callable]:
 
 def sampler_fn(config: ModelConfig, num_inference_steps: int | None = None, unroll: bool = False) -> Callable:
     """(params, context (1, D), init_noise, step_noise) -> x_0: the reverse chain for K samples of one context."""
-    model, ddpm = NoMaD(on_this_backend(config)), DDPM.of(config)
+    model, ddpm = NoMaD(config), DDPM.of(config)
 
     ts = ddpm.timesteps(num_inference_steps)
 
@@ -84,7 +84,7 @@ def sampler_step_fns(config: ModelConfig, num_inference_steps: int | None = None
     films(params, context (1, D)) -> (n, F): every step's FiLM biases (`NoMaD.noise_film`), concatenated;
     step(params, x (K, L, 2), films (n, F), step () int32, noise (K, L, 2)) -> x one reverse step on.
     `step` run for 0 ... n-1 from x = init_noise, with step_noise[i], equals `sampler_fn`."""
-    model, ddpm = NoMaD(on_this_backend(config)), DDPM.of(config)
+    model, ddpm = NoMaD(config), DDPM.of(config)
     ts = ddpm.timesteps(num_inference_steps)
     coefs = ddpm.coefficients(ts, "ddpm", 0.0)
 
@@ -113,7 +113,7 @@ def guided_sampler_fn(config: ModelConfig, num_inference_steps: int | None = Non
     classifier-free guidance: each step's noise estimate is eps_hidden + guidance * (eps_shown - eps_hidden),
     from the goal-shown and goal-hidden contexts of one observation (goal masking trains both). guidance 1
     is `sampler_fn` on `shown`; above 1 the samples follow the goal more than the data's average does."""
-    model, ddpm = NoMaD(on_this_backend(config)), DDPM.of(config)
+    model, ddpm = NoMaD(config), DDPM.of(config)
     ts = ddpm.timesteps(num_inference_steps)
 
     def sample(params, shown, hidden, guidance, init_noise, step_noise):
@@ -273,21 +273,21 @@ class JaxGraphs:
             graphs = model_programs(config, n)
         (self._encode, self._sample, self._explore, self._tokens, self._goals_from_tokens,
          self._undirected_from_tokens, self._guided, self._explore_from_tokens) = graphs
-        self._stacked = {}
 
     def batched(self, method: str) -> Callable:
         """`method` (e.g. "frame_tokens") over R same-shaped calls at once: every input with a leading R axis,
         the outputs likewise; one device call (a `jax.vmap` of the method's program, compiled per R)."""
-        if method not in self._stacked:
-            programs = {"frame_tokens": (self._tokens, 1), "encode_tokens": (self._goals_from_tokens, 4),
-                        "undirected_context": (self._undirected_from_tokens, 1),
-                        "explore_tokens": (self._explore_from_tokens, 3), "encode": (self._encode, 3),
-                        "sample": (self._sample, 3), "sample_guided": (self._guided, 5), "explore": (self._explore, 3)}
-            program, n = programs[method]
+        programs = {"frame_tokens": self._tokens, "encode_tokens": self._goals_from_tokens,
+                    "undirected_context": self._undirected_from_tokens, "explore_tokens": self._explore_from_tokens,
+                    "encode": self._encode, "sample": self._sample, "sample_guided": self._guided,
+                    "explore": self._explore}
+        program = programs[method]
+
+        def stacked_call(*stacked):
             # vmap of the compiled program itself: the batched one keeps its compiler options
-            self._stacked[method] = jax.vmap(program, in_axes=(None,) + (0,) * n)
-        fn = self._stacked[method]
-        return lambda *stacked: fn(self.params, *stacked)
+            return jax.vmap(program, in_axes=(None,) + (0,) * len(stacked))(self.params, *stacked)
+
+        return stacked_call
 
     @property
     def backend(self) -> str:

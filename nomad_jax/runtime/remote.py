@@ -48,7 +48,7 @@ class RemoteGraphs:
         except PolicyUnavailable as e:
             raise ValueError(f"--checkpoint {url}: {e}") from None
         self.config = ModelConfig.from_dict(hello["model"])
-        self.normalization = Normalization(**hello["normalization"])
+        self.normalization = Normalization.from_dict(hello["normalization"])
         self.deployment = DeploymentConfig.from_dict(hello["deployment"])
         self.num_samples, self.num_steps = hello["num_samples"], int(hello["num_steps"])
         self.guides, self.caches_frames, self.backend = bool(hello["guides"]), bool(hello["caches_frames"]), hello["backend"]
@@ -87,6 +87,16 @@ class RemoteGraphs:
     def call(self, method: str, **arrays) -> dict[str, np.ndarray]:
         """One graph call on the server: its outputs by name. PolicyUnavailable where there is no answer in
         `timeout_s`; ValueError where the server refused the request."""
+        fields, out = self._request({"method": method}, arrays)
+        if "error" in fields:
+            raise ValueError(f"the policy server refused {method}: {fields['error']}")
+        return {k: np.array(v) for k, v in out.items()}
+
+    def _request(self, fields: dict, arrays: dict) -> tuple[dict, dict]:
+        """Sends one request (reconnecting first where the link was lost, unless backing off) and waits
+        `timeout_s` for its answer (an earlier request's late answer dropped)."""
+        from websockets.exceptions import WebSocketException
+
         if self._ws is None:
             if time.monotonic() < self._next_try:
                 raise PolicyUnavailable(f"the policy server at {self.url} is away; next try in "
@@ -95,15 +105,6 @@ class RemoteGraphs:
                 self._connect()
             except PolicyUnavailable as e:
                 raise self._drop(str(e)) from None
-        fields, out = self._request({"method": method}, arrays)
-        if "error" in fields:
-            raise ValueError(f"the policy server refused {method}: {fields['error']}")
-        return {k: np.array(v) for k, v in out.items()}
-
-    def _request(self, fields: dict, arrays: dict) -> tuple[dict, dict]:
-        """Sends one request and waits `timeout_s` for its answer (an earlier request's late answer dropped)."""
-        from websockets.exceptions import WebSocketException
-
         rid = next(self._ids)
         deadline = time.monotonic() + self.timeout_s
         try:

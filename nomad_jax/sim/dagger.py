@@ -115,8 +115,7 @@ def collect_corrections(out_dir, policy, settings: Corrections, *, seed: int = 0
     if fork_ticks <= horizon:  # a sample needs its predicted future positions inside the branch
         raise ValueError(f"--fork-ticks {fork_ticks}: a branch must be longer than the policy's {horizon} frames of "
                          "predicted waypoints (len_traj_pred * waypoint_spacing), or it holds no training sample")
-    test_tasks = settings.test_tasks
-    test_tasks = held_out(tasks, test_tasks, per=10)
+    test_tasks = held_out(tasks, settings.test_tasks, per=10)
     image_size = tuple(image_size)
     specs = [BENCHMARKS[k] for k in kinds]
     report = {"dataset_name": DATASET_NAME, "seed": seed, "image_size": list(image_size), "camera": CAMERA.record(),

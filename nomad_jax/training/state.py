@@ -143,10 +143,9 @@ def _init_fn(cfg: TrainConfig):
 
 
 def param_layout(mesh, params, min_size: int) -> Layout:
-    """The packed layout of `params` on `mesh`: with fsdp, leaves of at least `min_size` elements in the
-    buffers split over the fsdp axis, the rest replicated (as `mesh.param_sharding` places unpacked ones)."""
-    n = mesh.shape[FSDP]
-    return Layout.of(params, lambda x: n > 1 and math.prod(x.shape) >= min_size, n)
+    """The packed layout of `params` on `mesh`: the leaves `mesh.param_sharding` would shard (with fsdp) in
+    the buffers split over the fsdp axis, the rest replicated."""
+    return Layout.of(params, lambda x: not param_sharding(mesh, x, min_size).is_fully_replicated, mesh.shape[FSDP])
 
 
 def create_state(cfg: TrainConfig, mesh) -> tuple[TrainState, TrainState]:
