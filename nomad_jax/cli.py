@@ -5,10 +5,12 @@ from __future__ import annotations
 
 import argparse
 import ast
+import dataclasses
 import functools
-import math
 import sys
-from typing import Callable
+from typing import Any, Callable
+
+from nomad_jax.config import NON_NEGATIVE, NON_NEGATIVE_INT, POSITIVE, POSITIVE_INT, SWITCH, Kind
 
 # What a command raises for input it refuses (a missing, existing or wrong-kind path, a bad value): one
 # line on stderr and exit code 2. Anything else is a bug and keeps its traceback.
@@ -29,32 +31,56 @@ def run(main: Callable[..., int]) -> Callable[..., int]:
     return entry
 
 
-def positive_int(text: str) -> int:
-    v = int(text)
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 1, got {text}")
-    return v
+def flag_type(kind: Kind, name: str) -> Callable[[str], Any]:
+    """An argparse `type` for values of `kind`: the text parsed, then tested, or refused in its words."""
+    def parse(text: str):
+        try:
+            v = kind.parse(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be {kind.description}, got {text!r}") from None
+        if not kind.test(v):
+            raise argparse.ArgumentTypeError(f"must be {kind.description}, got {text}")
+        return v
+
+    parse.__name__ = name
+    return parse
 
 
-def non_negative_int(text: str) -> int:
-    v = int(text)
-    if v < 0:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {text}")
-    return v
+positive_int = flag_type(POSITIVE_INT, "positive_int")
+non_negative_int = flag_type(NON_NEGATIVE_INT, "non_negative_int")
+positive_float = flag_type(POSITIVE, "positive_float")
+non_negative_float = flag_type(NON_NEGATIVE, "non_negative_float")
 
 
-def positive_float(text: str) -> float:
-    v = float(text)
-    if not (math.isfinite(v) and v > 0):
-        raise argparse.ArgumentTypeError(f"must be a finite number > 0, got {text}")
-    return v
+def add_setting_flags(group, cls, skip: tuple[str, ...] = ()) -> tuple[str, ...]:
+    """`--field-name` flags for the fields of dataclass `cls` declared with `config.setting`, typed by their
+    kind, default unset (None: the caller's value stands); returns their names (`setting_values`)."""
+    names = []
+    for f in dataclasses.fields(cls):
+        meta = f.metadata
+        if "kind" not in meta or f.name in skip:
+            continue
+        kind, parse = meta["kind"], flag_type(meta["kind"], f.name)
+        if meta["off"]:  # "off" (None) stays apart from unset
+            parse = functools.partial(_or_off, parse)
+        metavar = meta["metavar"] or ("on|off" if kind is SWITCH else None)
+        group.add_argument("--" + f.name.replace("_", "-"), type=parse, metavar=metavar,
+                           help=meta["help"])
+        names.append(f.name)
+    return tuple(names)
 
 
-def non_negative_float(text: str) -> float:
-    v = float(text)
-    if not (math.isfinite(v) and v >= 0):
-        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text}")
-    return v
+def _or_off(parse, text: str):
+    return OFF if text == "off" else parse(text)
+
+
+OFF = "off"  # a flag's value for a setting set to None
+
+
+def setting_values(args: argparse.Namespace, names: tuple[str, ...]) -> dict[str, Any]:
+    """The settings `add_setting_flags`'s flags set, by field name ("off" as None)."""
+    out = {k: getattr(args, k) for k in names if getattr(args, k, None) is not None}
+    return {k: None if v is OFF else v for k, v in out.items()}
 
 
 def positive_ints(text: str) -> tuple[int, ...]:

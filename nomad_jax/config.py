@@ -15,20 +15,61 @@ import dataclasses
 import math
 import types
 import typing
-from typing import Any
+from typing import Any, Callable
+
+
+# -- what a setting may be: one test for values from code, files and overrides, one parser for flags --
+@dataclasses.dataclass(frozen=True)
+class Kind:
+    description: str  # the errors' words: "{field} must be {description}, got {value}"
+    test: Callable[[Any], bool]
+    parse: Callable[[str], Any]  # a command line's text -> the value (ValueError where it is not one)
+
+
+def _is_int(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _on_off(text: str) -> bool:
+    if text not in ("on", "off"):
+        raise ValueError(text)
+    return text == "on"
+
+
+POSITIVE_INT = Kind("an integer >= 1", lambda v: _is_int(v) and v >= 1, int)
+NON_NEGATIVE_INT = Kind("an integer >= 0", lambda v: _is_int(v) and v >= 0, int)
+POSITIVE = Kind("a finite number > 0", lambda v: _is_number(v) and v > 0, float)
+NON_NEGATIVE = Kind("a finite number >= 0", lambda v: _is_number(v) and v >= 0, float)
+SWITCH = Kind("true or false (on|off on a command line)", lambda v: isinstance(v, bool), _on_off)
+
+
+def setting(default, kind: Kind, help: str, *, metavar: str | None = None, off: bool = False):
+    """A config field with its kind (`check_settings`) and its flag's help (`cli.add_setting_flags`).
+    `off`: None is a value too, written "off" on a command line."""
+    return dataclasses.field(default=default, metadata={"kind": kind, "help": help, "metavar": metavar, "off": off})
+
+
+def check_settings(obj: Any, prefix: str) -> None:
+    """A settings dataclass's one-line error: the first field declared with `setting` whose value is not of
+    its kind, named `prefix + field`."""
+    for f in dataclasses.fields(obj):
+        kind, v = f.metadata.get("kind"), getattr(obj, f.name)
+        if kind is not None and not (v is None and f.metadata["off"]) and not kind.test(v):
+            raise ValueError(f"{prefix}{f.name} must be {kind.description}, got {v!r}")
 
 
 def check_positive(obj: Any, prefix: str, numbers: tuple[str, ...] = (), integers: tuple[str, ...] = ()) -> None:
-    """A settings dataclass's one-line error: the first of `numbers` that is not a finite number > 0, then
-    the first of `integers` that is not an integer >= 1, named `prefix + field`."""
-    for name in numbers:
-        v = getattr(obj, name)
-        if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-            raise ValueError(f"{prefix}{name} must be a finite number > 0, got {v!r}")
-    for name in integers:
-        v = getattr(obj, name)
-        if not (isinstance(v, int) and v >= 1):
-            raise ValueError(f"{prefix}{name} must be an integer >= 1, got {v!r}")
+    """`check_settings` for fields named here: the first of `numbers` that is not a finite number > 0,
+    then the first of `integers` that is not an integer >= 1."""
+    for names, kind in ((numbers, POSITIVE), (integers, POSITIVE_INT)):
+        for name in names:
+            v = getattr(obj, name)
+            if not kind.test(v):
+                raise ValueError(f"{prefix}{name} must be {kind.description}, got {v!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -182,19 +223,16 @@ class Corrections:
     `max_ticks` ticks each; every `fork_every` ticks the expert branches off for `fork_ticks` ticks. The
     one home of these settings: the recipe's `dagger` config extends it, the command's flags read it."""
 
-    tasks: int = 60
-    test_tasks: int | None = None
+    tasks: int = setting(60, POSITIVE_INT, "policy drives in training worlds")
+    test_tasks: int | None = setting(None, POSITIVE_INT, "drives in the dataset's test worlds (unset or 'off': "
+                                     "tasks / 10)", off=True)
     kinds: tuple[str, ...] = ("navigation", "exploration")
-    max_ticks: int = 160
-    fork_every: int = 4
-    fork_ticks: int = 24
+    max_ticks: int = setting(160, POSITIVE_INT, "policy ticks per drive at most")
+    fork_every: int = setting(4, POSITIVE_INT, "policy ticks between expert branches")
+    fork_ticks: int = setting(24, POSITIVE_INT, "expert ticks per branch")
 
     def __post_init__(self):
-        bad = [f"dagger.{k}={getattr(self, k)!r} (must be an integer >= 1)"
-               for k in ("tasks", "max_ticks", "fork_every", "fork_ticks")
-               if not (isinstance(getattr(self, k), int) and getattr(self, k) >= 1)]
-        if bad:
-            raise ValueError("invalid training config: " + "; ".join(bad))
+        check_settings(self, "dagger.")
 
 
 READOUTS = ("mean", "goal", "goal_plus_mean")
@@ -232,7 +270,7 @@ class Normalization:
         return from_dict(cls, d, where, strict)
 
 
-def _conforms(v, hint) -> bool:
+def conforms(v, hint) -> bool:
     """Whether the JSON value `v` is of the field type `hint` (an int is a float; a list is a tuple)."""
     origin, args = typing.get_origin(hint), typing.get_args(hint)
     if hint is bool:
@@ -246,14 +284,28 @@ def _conforms(v, hint) -> bool:
     if hint is type(None):
         return v is None
     if origin in (typing.Union, types.UnionType):
-        return any(_conforms(v, a) for a in args)
+        return any(conforms(v, a) for a in args)
     if origin is tuple:
         if not isinstance(v, (list, tuple)):
             return False
         if len(args) == 2 and args[1] is Ellipsis:
-            return all(_conforms(x, args[0]) for x in v)
-        return len(v) == len(args) and all(_conforms(x, a) for x, a in zip(v, args))
+            return all(conforms(x, args[0]) for x in v)
+        return len(v) == len(args) and all(conforms(x, a) for x, a in zip(v, args))
     return True
+
+
+def field_value(v, hint):
+    """A JSON or override value `v` that `conforms` to `hint`, as the field holds it: lists as tuples, an
+    integer of a float field as a float."""
+    if hint is float and isinstance(v, int):
+        return float(v)
+    if isinstance(v, list):
+        return tuple(tuple(x) if isinstance(x, list) else x for x in v)
+    return v
+
+
+def type_name(hint) -> str:
+    return str(hint) if typing.get_args(hint) else getattr(hint, "__name__", str(hint))
 
 
 def from_dict(cls, d: dict[str, Any], where: str = "", strict: bool = False):
@@ -276,10 +328,10 @@ def from_dict(cls, d: dict[str, Any], where: str = "", strict: bool = False):
         hint = hints[k]
         if dataclasses.is_dataclass(hint):
             v = from_dict(hint, v, f"{where}.{k}", strict)
-        elif strict and not _conforms(v, hint):
-            raise ValueError(f"{where}.{k}: expected {getattr(hint, '__name__', None) or hint}, got {v!r}")
+        elif strict and not conforms(v, hint):
+            raise ValueError(f"{where}.{k}: expected {type_name(hint)}, got {v!r}")
         elif isinstance(v, list):
-            v = tuple(tuple(x) if isinstance(x, list) else x for x in v)
+            v = field_value(v, hint)
         out[k] = v
     try:
         return cls(**out)

@@ -15,20 +15,30 @@ import argparse
 import dataclasses
 from typing import Any
 
-from nomad_jax.cli import non_negative_float, non_negative_int, positive_float, positive_int
-from nomad_jax.config import check_positive, from_dict
+from nomad_jax.cli import add_setting_flags, setting_values
+from nomad_jax.config import (
+    NON_NEGATIVE,
+    NON_NEGATIVE_INT,
+    POSITIVE,
+    POSITIVE_INT,
+    SWITCH,
+    check_settings,
+    from_dict,
+    setting,
+)
 
 
 @dataclasses.dataclass(frozen=True)
 class RobotProfile:
     """Limits and rate of a robot. The default is the reference deployment's LoCoBot (robot.yaml)."""
 
-    max_v: float = 0.2  # m/s
-    max_w: float = 0.4  # rad/s
-    rate: float = 4.0  # policy ticks per second (the reference's DT = 1 / rate)
+    max_v: float = setting(0.2, POSITIVE, "the robot's top speed (over --profile)", metavar="M/S")
+    max_w: float = setting(0.4, POSITIVE, "the robot's top turn rate (over --profile)", metavar="RAD/S")
+    # the reference's DT = 1 / rate
+    rate: float = setting(4.0, POSITIVE, "policy ticks per second (over --profile)", metavar="HZ")
 
     def __post_init__(self):
-        check_positive(self, "RobotProfile.", numbers=("max_v", "max_w", "rate"))
+        check_settings(self, "RobotProfile.")
 
     @property
     def dt(self) -> float:
@@ -42,36 +52,35 @@ PROFILES = {"locobot": RobotProfile(), "sim": RobotProfile(max_v=0.4, max_w=1.2,
 
 @dataclasses.dataclass(frozen=True)
 class DeploymentConfig:
-    """The settings of one deployment (docs/runtime.md, "Deployment settings")."""
+    """The settings of one deployment (docs/runtime.md, "Deployment settings"); each is a flag of the
+    commands that drive a checkpoint (`add_flags`)."""
 
-    radius: int = 4  # localisation window: map nodes either side of the last localised one
-    subgoal_ahead: int = 1  # nodes past the localised one to head for
-    close_threshold: float | None = 3.0  # predicted steps within which a node counts as reached; None: always
-    detect_threshold: float = 4.0  # exploration: predicted steps to the goal image under which to head for it
-    goal_hold: int = 0  # exploration: ticks to keep heading for the goal after a detection
-    revisit: int = 0  # exploration: older graph nodes compared each tick, in turn, so loops close
-    stop_at_goal: bool = True  # navigation: zero velocity while localised at the goal node
-    recovery: bool = False  # turn in place when driving on does not move the base (needs odometry)
-    orient: bool = False  # navigation: one turn in place first, then face the heading that sees the route
-    guidance: float = 1.0  # classifier-free guidance of goal-conditioned samples (1: none)
-    resample_noise: bool = True  # fresh diffusion noise every tick (False: one draw per episode)
+    radius: int = setting(4, POSITIVE_INT, "localisation window: map nodes either side of the last localised one")
+    subgoal_ahead: int = setting(1, POSITIVE_INT, "nodes past the localised one to head for")
+    close_threshold: float | None = setting(
+        3.0, POSITIVE, "predicted steps within which the closest node counts as reached and the robot heads "
+        "past it ('off': always past it)", off=True)
+    detect_threshold: float = setting(
+        4.0, POSITIVE, "exploration: predicted steps to the goal image under which the robot heads for it")
+    goal_hold: int = setting(0, NON_NEGATIVE_INT, "exploration: ticks the robot keeps heading for the goal after a "
+                             "detection", metavar="TICKS")
+    revisit: int = setting(0, NON_NEGATIVE_INT, "exploration: older graph nodes outside the neighbourhood compared "
+                           "each tick, in turn, so loops close", metavar="NODES")
+    stop_at_goal: bool = setting(True, SWITCH, "navigation: zero velocity while localised at the goal node")
+    recovery: bool = setting(False, SWITCH, "turn in place when driving on does not move the base (needs "
+                             "odometry; runtime.recovery)")
+    orient: bool = setting(False, SWITCH, "navigation: turn once in place first, then face the heading that sees "
+                           "the route")
+    guidance: float = setting(1.0, NON_NEGATIVE, "classifier-free guidance of goal-conditioned samples (1: none)",
+                              metavar="W")
+    resample_noise: bool = setting(True, SWITCH, "fresh diffusion noise every tick (off: one draw per episode)")
     profile: RobotProfile = RobotProfile()
 
     def __post_init__(self):
-        check_positive(self, "deployment.", integers=("radius", "subgoal_ahead"),
-                       numbers=("detect_threshold",) + (("close_threshold",) if self.close_threshold is not None else ()))
-        for name in ("goal_hold", "revisit"):
-            v = getattr(self, name)
-            if not (isinstance(v, int) and not isinstance(v, bool) and v >= 0):
-                raise ValueError(f"deployment.{name} must be an integer >= 0, got {v!r}")
+        check_settings(self, "deployment.")
         if not 1 <= self.subgoal_ahead <= self.radius + 1:
             raise ValueError(f"deployment.subgoal_ahead must be in 1 ... radius + 1 = {self.radius + 1} (the "
                              f"localisation window's last node), got {self.subgoal_ahead}")
-        if not (isinstance(self.guidance, (int, float)) and 0 <= self.guidance < float("inf")):
-            raise ValueError(f"deployment.guidance must be a finite number >= 0 (1: none), got {self.guidance!r}")
-        for name in ("stop_at_goal", "recovery", "orient", "resample_noise"):
-            if not isinstance(getattr(self, name), bool):
-                raise ValueError(f"deployment.{name} must be true or false, got {getattr(self, name)!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -99,44 +108,13 @@ def get_deployment(name: str) -> DeploymentConfig:
 
 
 # -- command lines --------------------------------------------------------------------------------------
-def _on_off(text: str) -> bool:
-    if text not in ("on", "off"):
-        raise argparse.ArgumentTypeError(f"expected on or off, got {text!r}")
-    return text == "on"
-
-
-def _threshold(text: str) -> float | str:
-    return "off" if text == "off" else positive_float(text)  # "off" (None) stays apart from unset
-
-
 def add_flags(ap: argparse.ArgumentParser) -> None:
     """The flags that override single fields of a checkpoint's recorded deployment (unset: recorded)."""
     g = ap.add_argument_group("deployment (defaults: the checkpoint's recorded settings; docs/runtime.md)")
     g.add_argument("--deployment", choices=sorted(DEPLOYMENTS), help="start from this preset instead")
     g.add_argument("--profile", choices=sorted(PROFILES), help="robot limits and rate")
-    g.add_argument("--max-v", type=positive_float, metavar="M/S", help="the robot's top speed (over --profile)")
-    g.add_argument("--max-w", type=positive_float, metavar="RAD/S", help="the robot's top turn rate (over --profile)")
-    g.add_argument("--rate", type=positive_float, metavar="HZ", help="policy ticks per second (over --profile)")
-    g.add_argument("--radius", type=positive_int, help="localisation window: nodes either side of the last")
-    g.add_argument("--close-threshold", type=_threshold, help="predicted steps within which the closest node "
-                   "counts as reached and the robot heads past it ('off': always past it)")
-    g.add_argument("--subgoal-ahead", type=positive_int, help="nodes past the reached one to head for")
-    g.add_argument("--detect-threshold", type=positive_float,
-                   help="exploration: predicted steps to the goal image under which the robot heads for it")
-    g.add_argument("--goal-hold", type=non_negative_int, metavar="TICKS",
-                   help="exploration: ticks the robot keeps heading for the goal after a detection")
-    g.add_argument("--revisit", type=non_negative_int, metavar="NODES",
-                   help="exploration: older graph nodes outside the neighbourhood compared each tick, in turn")
-    g.add_argument("--stop-at-goal", type=_on_off, metavar="on|off",
-                   help="navigation: zero velocity while localised at the goal node")
-    g.add_argument("--recovery", type=_on_off, metavar="on|off",
-                   help="turn in place when driving on does not move the base (runtime.recovery)")
-    g.add_argument("--orient", type=_on_off, metavar="on|off",
-                   help="navigation: turn once in place first, then face the heading that sees the route")
-    g.add_argument("--guidance", type=non_negative_float, metavar="W",
-                   help="classifier-free guidance of goal-conditioned samples (1: none)")
-    g.add_argument("--resample-noise", type=_on_off, metavar="on|off",
-                   help="fresh diffusion noise every tick (off: one draw per episode)")
+    add_setting_flags(g, RobotProfile)
+    add_setting_flags(g, DeploymentConfig)
 
 
 FIELDS = tuple(f.name for f in dataclasses.fields(DeploymentConfig) if f.name != "profile")
@@ -145,9 +123,7 @@ PROFILE_FIELDS = tuple(f.name for f in dataclasses.fields(RobotProfile))
 
 def overrides(args: argparse.Namespace) -> dict[str, Any]:
     """The fields `add_flags`'s flags set, as keyword overrides of `resolve` (the preset under "deployment")."""
-    out = {k: getattr(args, k) for k in FIELDS + PROFILE_FIELDS if getattr(args, k, None) is not None}
-    if out.get("close_threshold") == "off":
-        out["close_threshold"] = None
+    out = setting_values(args, FIELDS + PROFILE_FIELDS)
     if getattr(args, "profile", None) is not None:
         out["profile"] = PROFILES[args.profile]
     if getattr(args, "deployment", None) is not None:

@@ -40,8 +40,9 @@ def final_steps(cfg: TrainConfig) -> int:
 
 
 def stages(cfg: TrainConfig, workdir: str | Path) -> list[Stage]:
-    """The base schedule, then one fine-tune per round on the run's data and the rounds' branches so far."""
-    workdir, d = absolute(workdir, "--workdir"), cfg.dagger  # absolute: the stages' configs name these paths
+    """The base schedule, then one fine-tune per round on the run's data and the rounds' branches so far,
+    under `workdir` (absolute: the stages' configs name these paths)."""
+    d = cfg.dagger
     if not d.rounds:
         return [Stage("train", cfg, workdir)]
     base = dataclasses.replace(cfg, dagger=dataclasses.replace(d, rounds=0))
@@ -54,7 +55,8 @@ def stages(cfg: TrainConfig, workdir: str | Path) -> list[Stage]:
         weights = tuple(d.expert_weight * w / sum(own) for w in own) + ((1 - d.expert_weight) / r,) * r
         run = workdir if r == d.rounds else workdir / f"dagger{r}" / "run"
         out.append(Stage(f"dagger{r}", dataclasses.replace(
-            base, init_from=str(prev), steps=d.steps, lr=d.lr, warmup_steps=d.warmup_steps, warmup_fraction=None, sim_eval_every=0,
+            base, init_from=str(prev), steps=d.steps, lr=d.lr, warmup_steps=d.warmup_steps, warmup_fraction=None,
+            sim_eval=dataclasses.replace(base.sim_eval, every=0),
             data=dataclasses.replace(cfg.data, datasets=expert + tuple(branches), weights=weights)), run, data))
         prev = run
     return out

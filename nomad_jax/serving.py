@@ -30,20 +30,10 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 
 from nomad_jax import wire
+from nomad_jax.runtime.interface import METHODS, shape, sizes
 
 log = logging.getLogger(__name__)
 
-# The graph calls a robot may make: method -> (input names, output names), in the graphs' argument order.
-METHODS = {
-    "frame_tokens": (("frames",), ("tokens",)),
-    "encode_tokens": (("tokens", "current", "goals", "goal_mask"), ("context", "distance")),
-    "undirected_context": (("tokens",), ("context",)),
-    "explore_tokens": (("tokens", "init", "z"), ("actions",)),
-    "encode": (("obs", "goals", "goal_mask"), ("context", "distance")),
-    "sample": (("context", "init", "z"), ("actions",)),
-    "sample_guided": (("shown", "hidden", "guidance", "init", "z"), ("actions",)),
-    "explore": (("obs", "init", "z"), ("actions",)),
-}
 MAX_FRAMES, MAX_GOALS, MAX_SAMPLES = 64, 256, 256  # per request: a tick's, with room
 REFUSED = "refused"  # all a client with a wrong token learns
 
@@ -59,46 +49,40 @@ def is_loopback(host: str) -> bool:
 
 def input_shapes(graphs) -> dict:
     """name -> (dtype, shape with None for a free size) of every input the methods take, for `graphs`'
-    model: frames at the model's size, its context length and width, its horizon and steps."""
-    c, (h, w) = graphs.config, graphs.config.image_size
-    k = graphs.num_samples  # None: any
-    act = (k, c.len_traj_pred, c.action_dim)
-    return {"frames": ("uint8", (None, h, w, 3)), "current": ("uint8", (1, h, w, 3)),
-            "goals": ("uint8", (None, h, w, 3)), "goal_mask": ("bool", (None,)),
-            "obs": ("uint8", (1, c.num_frames, h, w, 3)), "tokens": ("float32", (1, c.num_frames, c.encoding_size)),
-            "context": ("float32", (1, c.encoding_size)), "shown": ("float32", (1, c.encoding_size)),
-            "hidden": ("float32", (1, c.encoding_size)), "guidance": ("float32", ()),
-            "init": ("float32", act), "z": ("float32", (graphs.num_steps,) + act)}
+    model: frames at the model's size, its context length and width, its horizon and steps, its K where
+    the graphs fix one (`interface.GRAPHS`)."""
+    known = sizes(graphs.config, graphs.num_steps, graphs.num_samples)
+    return {name: (dtype, shape(s, known)) for g in METHODS.values() for name, dtype, s in g.inputs}
 
 
 def check_request(method, arrays: dict, shapes: dict) -> tuple:
     """The inputs of `method` in order, each checked against `shapes`; ValueError naming the first wrong one."""
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; one of {', '.join(METHODS)}")
-    names = METHODS[method][0]
+    names = METHODS[method].input_names
     if set(arrays) != set(names):
         raise ValueError(f"{method} takes {', '.join(names)}, got {', '.join(sorted(arrays)) or 'nothing'}")
     out = []
     for name in names:
-        a, (dtype, shape) = arrays[name], shapes[name]
-        if str(a.dtype) != dtype or a.ndim != len(shape) or any(s is not None and s != d for s, d in zip(shape, a.shape)):
-            want = "(" + ", ".join("N" if s is None else str(s) for s in shape) + ")"
-            raise ValueError(f"{method}: {name} must be {dtype} {want}, got {a.dtype} {tuple(a.shape)}")
+        a, (dtype, want) = arrays[name], shapes[name]
+        if str(a.dtype) != dtype or a.ndim != len(want) or any(s is not None and s != d for s, d in zip(want, a.shape)):
+            text = "(" + ", ".join("N" if s is None else str(s) for s in want) + ")"
+            raise ValueError(f"{method}: {name} must be {dtype} {text}, got {a.dtype} {tuple(a.shape)}")
         out.append(a)
-    sizes = {"frames": MAX_FRAMES, "goals": MAX_GOALS, "init": MAX_SAMPLES}
-    for name, most in sizes.items():
-        if name in arrays and arrays[name].shape[0] > most:
-            raise ValueError(f"{method}: {name} holds {arrays[name].shape[0]}, more than {most} per request")
+    most = {"frames": MAX_FRAMES, "goals": MAX_GOALS, "init_noise": MAX_SAMPLES}
+    for name, n in most.items():
+        if name in arrays and arrays[name].shape[0] > n:
+            raise ValueError(f"{method}: {name} holds {arrays[name].shape[0]}, more than {n} per request")
     if "goals" in arrays and arrays["goals"].shape[0] != arrays["goal_mask"].shape[0]:
         raise ValueError(f"{method}: goals and goal_mask differ in length")
-    if "z" in arrays and arrays["z"].shape[1:] != arrays["init"].shape:
-        raise ValueError(f"{method}: z must be (steps,) + init's shape")
+    if "step_noise" in arrays and arrays["step_noise"].shape[1:] != arrays["init_noise"].shape:
+        raise ValueError(f"{method}: step_noise must be (steps,) + init_noise's shape")
     return tuple(out)
 
 
 def _outputs(method: str, result) -> dict[str, np.ndarray]:
     result = result if isinstance(result, tuple) else (result,)
-    return {name: np.asarray(r) for name, r in zip(METHODS[method][1], result)}
+    return {name: np.asarray(r) for name, r in zip(METHODS[method].outputs, result)}
 
 
 @dataclasses.dataclass

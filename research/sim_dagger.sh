@@ -32,7 +32,7 @@ for R in $(seq 1 "$ROUNDS"); do
   W=$(python3 -c "import sys; n = int(sys.argv[1]); print('(0.5,' + ','.join([str(0.5 / n)] * n) + ')')" ${#SETS[@]})
   # one fine-tune per round (dagger.rounds=0: the preset's own DAgger stage would collect a second round)
   python3 -m nomad_jax.train --config sim --workdir "$OUT/run" --resume --init-from "$PREV" --steps "$STEPS" \
-      "data.datasets=$DATA" "data.weights=$W" lr=0.0001 warmup_steps=50 sim_eval_every=0 dagger.rounds=0
+      "data.datasets=$DATA" "data.weights=$W" lr=0.0001 warmup_steps=50 sim_eval.every=0 dagger.rounds=0
   PIDS=()
   for B in 0 1; do  # the two blocks side by side: each benchmark keeps about one core busy
     ( for K in navigation exploration; do

@@ -111,6 +111,23 @@ def minisim_tiny(tmp_path_factory) -> Path:
     return out
 
 
+def label_spec(dataset, *, model: str = "nomad", action_stats=None, **data):
+    """The labels of `dataset` (a registry name or TFDS directory, or a float: poses in a dataset with that
+    metric_waypoint_spacing in metres) under `DataConfig(**data)` for the `model` preset."""
+    import dataclasses
+
+    from nomad_jax.config import get_model_config
+    from nomad_jax.data.labels import LabelSpec
+    from nomad_jax.data.pipeline import DataConfig
+    from nomad_jax.data.registry import DatasetSpec, resolve
+
+    m = get_model_config(model)
+    if action_stats is not None:
+        m = dataclasses.replace(m, action_stats=action_stats)
+    where = DatasetSpec("poses", "", dataset) if isinstance(dataset, float) else resolve(str(dataset))
+    return LabelSpec.of(DataConfig(**data), m, where)
+
+
 EXPORT_TOL = 1e-4  # the bound on every exported output (measured ~1e-6)
 TINY_DEPLOYMENT_FIELDS = {"radius": 3, "goal_hold": 2}  # over `sim`: recorded with the model, carried by its exports
 

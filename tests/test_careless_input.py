@@ -269,12 +269,13 @@ def test_caches_and_conversion_records_that_are_damaged_are_named_or_rebuilt(min
 
     data = shutil.copytree(minisim_tiny, tmp_path / "minisim")
     from nomad_jax.config import get_model_config
+    from nomad_jax.data.pipeline import DataConfig
 
     model = get_model_config("nomad")
-    first = stats.dataset_statistics(str(data), model)
+    first = stats.dataset_statistics(str(data), model, DataConfig())
     cache = data / stats.CACHE_FILE
     cache.write_text(cache.read_text()[:40])  # cut short
-    assert stats.dataset_statistics(str(data), model) == first
+    assert stats.dataset_statistics(str(data), model, DataConfig()) == first
     assert f"{cache} is damaged" in capsys.readouterr().err and json.loads(cache.read_text())
     assert not list(data.glob(f".{stats.CACHE_FILE}.*"))  # no temporary file left beside it
     conv = data / registry.CONVERSION_FILE

@@ -9,7 +9,7 @@ import pytest
 
 from nomad_jax.config import get_model_config
 from nomad_jax.data.convert import convert_gnm
-from nomad_jax.data.labels import compute_labels, context_times
+from nomad_jax.data.labels import LabelSpec, compute_labels, context_times
 from nomad_jax.data.pipeline import DataConfig, iterate
 from nomad_jax.data.preprocess import crop_and_resize, decode_jpeg
 from nomad_jax.data.registry import resolve
@@ -63,6 +63,7 @@ def test_batch_layout_labels_and_provenance(gnm_tiny_rlds, reference_dir):
     names, _ = _names(gnm_tiny_rlds)
     it = iterate(cfg, MODEL, "train", 8, seed=3)
     batches = [next(it) for _ in range(12)]
+    labels = LabelSpec.of(cfg, MODEL, resolve(str(gnm_tiny_rlds)))
     b = batches[0]
     want = {"obs": (np.uint8, (8, 4, 96, 96, 3)), "goal": (np.uint8, (8, 96, 96, 3)),
             "actions": (np.float32, (8, 8, 2)), "normalized_deltas": (np.float32, (8, 8, 2)),
@@ -87,14 +88,14 @@ def test_batch_layout_labels_and_provenance(gnm_tiny_rlds, reference_dir):
             traj = _pickle(reference_dir, names[b["episode_id"][i]])
             lab = compute_labels(traj["position"], traj["yaw"], int(b["time"][i]),
                                  int(b["goal_time"][i]) if not b["goal_is_negative"][i] else int(b["time"][i]),
-                                 bool(b["goal_is_negative"][i]), metric_waypoint_spacing=0.25)
+                                 bool(b["goal_is_negative"][i]), labels)
             np.testing.assert_allclose(b["actions"][i], lab["actions"], atol=1e-6)
             np.testing.assert_allclose(b["normalized_deltas"][i], lab["normalized_deltas"], atol=1e-6)
             assert b["distance"][i] == lab["distance"] and b["action_mask"][i] == lab["action_mask"]
             # the reference's labels: a goal-shown sample learns the same as a goal-hidden one
             np.testing.assert_array_equal(b["goal_normalized_deltas"][i], b["normalized_deltas"][i])
             assert b["goal_action_mask"][i] == b["action_mask"][i]
-            for j, t in enumerate(context_times(int(b["time"][i]))):
+            for j, t in enumerate(context_times(int(b["time"][i]), labels)):
                 np.testing.assert_array_equal(b["obs"][i, j], frame(b["episode_id"][i], t))
             np.testing.assert_array_equal(b["goal"][i], frame(b["goal_episode_id"][i], b["goal_time"][i]))
             if b["goal_is_negative"][i]:
@@ -390,12 +391,14 @@ def test_stop_at_goal_labels_reach_the_batches(gnm_tiny_rlds, reference_dir):
     cfg = DataConfig(datasets=(str(gnm_tiny_rlds),), **SMALL, stop_at_goal_labels=True)
     names, _ = _names(gnm_tiny_rlds)
     it = iterate(cfg, MODEL, "train", 8, seed=3)
+    labels = LabelSpec.of(cfg, MODEL, resolve(str(gnm_tiny_rlds)))
+    assert labels.stop_at_goal and labels.metric_waypoint_spacing == 0.25
     near = 0
     for b in (next(it) for _ in range(6)):
         for i in np.flatnonzero(~b["goal_is_negative"]):
             traj = _pickle(reference_dir, names[b["episode_id"][i]])
             lab = compute_labels(traj["position"], traj["yaw"], int(b["time"][i]), int(b["goal_time"][i]), False,
-                                 metric_waypoint_spacing=0.25, stop_at_goal=True)
+                                 labels)
             np.testing.assert_allclose(b["goal_actions"][i], lab["goal_actions"], atol=1e-6)
             np.testing.assert_allclose(b["goal_normalized_deltas"][i], lab["goal_normalized_deltas"], atol=1e-6)
             np.testing.assert_allclose(b["actions"][i], lab["actions"], atol=1e-6)

@@ -8,6 +8,7 @@ import pytest
 
 from nomad_jax.config import ActionStats, get_model_config
 from nomad_jax.data import stats
+from nomad_jax.data.pipeline import DataConfig
 
 
 @pytest.fixture
@@ -35,7 +36,7 @@ def test_statistics_are_the_pipelines_action_deltas_and_are_cached(dataset, monk
     poses = list(stats.trajectory_poses(spec, "train"))
     want = np.concatenate([deltas_by_hand(p, y, spec.metric_waypoint_spacing) for p, y in poses])
     model = get_model_config("nomad")
-    got = stats.dataset_statistics(str(dataset), model)
+    got = stats.dataset_statistics(str(dataset), model, DataConfig())
     assert got["samples"] == len(want) == 3 * (40 - 3 - 8) * 8
     np.testing.assert_allclose(got["min"], want.min(0), atol=1e-5)
     np.testing.assert_allclose(got["max"], want.max(0), atol=1e-5)
@@ -45,12 +46,13 @@ def test_statistics_are_the_pipelines_action_deltas_and_are_cached(dataset, monk
     cache = json.loads((dataset / stats.CACHE_FILE).read_text())
     assert list(cache) == [got["fingerprint"]]
     monkeypatch.setattr(stats, "action_deltas", lambda *a, **k: pytest.fail("recomputed despite the cache"))
-    assert stats.dataset_statistics(str(dataset), model) == got
+    assert stats.dataset_statistics(str(dataset), model, DataConfig()) == got
     monkeypatch.undo()
-    other = stats.dataset_statistics(str(dataset), model, waypoint_spacing=2)  # other settings: another key
+    other = stats.dataset_statistics(str(dataset), model, DataConfig(waypoint_spacing=2))  # other settings: another key
     assert other["fingerprint"] != got["fingerprint"] and other["samples"] < got["samples"]
     # the samples are the run's model's: a longer context starts them later, a longer horizon ends them sooner
-    longer = stats.dataset_statistics(str(dataset), get_model_config("nomad", context_size=5, len_traj_pred=10))
+    longer = stats.dataset_statistics(str(dataset), get_model_config("nomad", context_size=5, len_traj_pred=10),
+                                     DataConfig())
     assert longer["samples"] == 3 * (40 - 5 - 10) * 10 and longer["fingerprint"] != got["fingerprint"]
     assert len(json.loads((dataset / stats.CACHE_FILE).read_text())) == 3
 
@@ -75,7 +77,7 @@ def test_a_run_takes_a_datasets_statistics(dataset):
 
     cfg = get_train_config("tiny", action_stats_from=str(dataset))
     got = with_dataset_action_stats(cfg).model.action_stats
-    assert got == stats.action_stats_of(str(dataset), cfg.model, cfg.data.waypoint_spacing) != cfg.model.action_stats
+    assert got == stats.action_stats_of(str(dataset), cfg.model, cfg.data) != cfg.model.action_stats
     assert isinstance(got, ActionStats) and all(a < b for a, b in zip(got.min, got.max))
     assert with_dataset_action_stats(get_train_config("tiny")) == get_train_config("tiny")
 

@@ -7,9 +7,10 @@ import sys
 
 import numpy as np
 import pytest
+from conftest import label_spec
 
 from nomad_jax.config import ActionStats
-from nomad_jax.data.labels import compute_labels, context_times, sample_times
+from nomad_jax.data.labels import LabelSpec, compute_labels, context_times, sample_times
 from nomad_jax.data.preprocess import crop_and_resize, decode_jpeg, preprocess_image
 
 
@@ -19,6 +20,21 @@ def cases(reference_dir):
     return meta, dict(np.load(reference_dir / "data_cases.npz"))
 
 
+def _reference_labels(meta) -> LabelSpec:
+    """The reference sampler's settings, as data_cases.json records them."""
+    stats = ActionStats(min=tuple(meta["action_stats"]["min"]), max=tuple(meta["action_stats"]["max"]))
+    return LabelSpec(metric_waypoint_spacing=meta["metric_waypoint_spacing"], end_slack=meta["end_slack"],
+                     context_size=meta["context_size"], len_traj_pred=meta["len_traj_pred"], action_stats=stats,
+                     waypoint_spacing=meta["waypoint_spacing"], max_goal_distance=meta["distance_range"][1],
+                     action_distance_range=tuple(meta["action_distance_range"]), stop_at_goal=False)
+
+
+def test_the_default_configs_label_as_the_reference(cases):
+    """The presets' defaults (`DataConfig`, the `nomad` model) are the reference sampler's settings."""
+    meta, _ = cases
+    assert label_spec(meta["metric_waypoint_spacing"]) == _reference_labels({**meta, "end_slack": 0})  # slack: the dataset's
+
+
 def _traj(reference_dir, name):
     with open(reference_dir / "gnm_tiny" / "data" / name / "traj_data.pkl", "rb") as f:
         return pickle.load(f)
@@ -26,14 +42,10 @@ def _traj(reference_dir, name):
 
 def test_labels_match_reference(cases, reference_dir):
     meta, ref = cases
-    stats = ActionStats(min=tuple(meta["action_stats"]["min"]), max=tuple(meta["action_stats"]["max"]))
+    labels = _reference_labels(meta)
     for i, q in enumerate(meta["queries"]):
         traj = _traj(reference_dir, q["trajectory"])
-        out = compute_labels(traj["position"], traj["yaw"], q["time"], q["goal_time"], q["goal_is_negative"],
-                             metric_waypoint_spacing=meta["metric_waypoint_spacing"],
-                             waypoint_spacing=meta["waypoint_spacing"], len_traj_pred=meta["len_traj_pred"],
-                             max_goal_distance=meta["distance_range"][1],
-                             action_distance_range=tuple(meta["action_distance_range"]), action_stats=stats)
+        out = compute_labels(traj["position"], traj["yaw"], q["time"], q["goal_time"], q["goal_is_negative"], labels)
         np.testing.assert_allclose(out["actions"], ref["actions"][i], atol=1e-5)
         np.testing.assert_allclose(out["normalized_deltas"], ref["normalized_deltas"][i], atol=1e-5)
         np.testing.assert_allclose(out["goal_pos"], ref["goal_pos"][i], atol=1e-5)
@@ -44,20 +56,19 @@ def test_labels_match_reference(cases, reference_dir):
 def test_sample_index_size_matches_reference(cases, reference_dir):
     meta, _ = cases
     names = (reference_dir / "gnm_tiny" / "split" / "traj_names.txt").read_text().split()
-    total = sum(len(sample_times(len(_traj(reference_dir, n)["position"]), context_size=meta["context_size"],
-                                 len_traj_pred=meta["len_traj_pred"], end_slack=meta["end_slack"]))
-                for n in names)
+    labels = _reference_labels(meta)
+    total = sum(len(sample_times(len(_traj(reference_dir, n)["position"]), labels)) for n in names)
     assert total == meta["samples_index_size"]
-    assert context_times(10).tolist() == [7, 8, 9, 10]
+    assert context_times(10, labels).tolist() == [7, 8, 9, 10]
 
 
 def test_labels_invariant_to_world_rotation():
     rng = np.random.default_rng(0)
     pos = np.cumsum(rng.normal(size=(30, 2)), axis=0)
     yaw = rng.uniform(-np.pi, np.pi, 30)
-    a = compute_labels(pos, yaw, 5, 12, False, metric_waypoint_spacing=0.3)
+    a = compute_labels(pos, yaw, 5, 12, False, label_spec(0.3))
     r = np.array([[0, -1], [1, 0]])  # rotate the world by +90 degrees
-    b = compute_labels(pos @ r.T + 7.0, yaw + np.pi / 2, 5, 12, False, metric_waypoint_spacing=0.3)
+    b = compute_labels(pos @ r.T + 7.0, yaw + np.pi / 2, 5, 12, False, label_spec(0.3))
     np.testing.assert_allclose(a["actions"], b["actions"], atol=1e-5)
 
 
@@ -65,7 +76,7 @@ def test_images_match_reference(cases, reference_dir):
     meta, ref = cases
     frames = lambda traj, t: decode_jpeg((reference_dir / "gnm_tiny" / "data" / traj / f"{t}.jpg").read_bytes())  # noqa: E731
     for i, q in enumerate(meta["queries"]):
-        for j, t in enumerate(context_times(q["time"])):
+        for j, t in enumerate(context_times(q["time"], _reference_labels(meta))):
             got = preprocess_image(frames(q["trajectory"], t))
             want = ref["obs_image"][i, 3 * j: 3 * j + 3].transpose(1, 2, 0)
             assert np.abs(got - want).mean() < 0.01
@@ -117,18 +128,18 @@ def test_stop_at_goal_labels_hold_the_goal_from_its_waypoint_on():
     rng = np.random.default_rng(1)
     pos = np.cumsum(rng.uniform(0.1, 0.5, size=(40, 2)), axis=0)
     yaw = rng.uniform(-np.pi, np.pi, 40)
-    kw = dict(metric_waypoint_spacing=0.3)
+    reference, stopping = label_spec(0.3), label_spec(0.3, stop_at_goal_labels=True)
     for d in (1, 3, 5, 7):
-        ref = compute_labels(pos, yaw, 5, 5 + d, False, **kw)
-        out = compute_labels(pos, yaw, 5, 5 + d, False, **kw, stop_at_goal=True)
+        ref = compute_labels(pos, yaw, 5, 5 + d, False, reference)
+        out = compute_labels(pos, yaw, 5, 5 + d, False, stopping)
         np.testing.assert_array_equal(out["actions"], ref["actions"])
         np.testing.assert_array_equal(out["normalized_deltas"], ref["normalized_deltas"])
         np.testing.assert_allclose(out["goal_actions"][:d], ref["actions"][:d])
         np.testing.assert_allclose(out["goal_actions"][d - 1:], np.repeat(out["goal_pos"][None], 9 - d, 0), atol=1e-5)
         assert np.all(out["goal_normalized_deltas"][d:] == out["goal_normalized_deltas"][-1])  # zero steps
         assert out["goal_action_mask"] and ref["goal_action_mask"] == ref["action_mask"] == (d > 3)
-    far = compute_labels(pos, yaw, 5, 17, False, **kw, stop_at_goal=True)
+    far = compute_labels(pos, yaw, 5, 17, False, stopping)
     np.testing.assert_array_equal(far["goal_actions"], far["actions"])
-    neg = compute_labels(pos, yaw, 5, 5, True, **kw, stop_at_goal=True)
+    neg = compute_labels(pos, yaw, 5, 5, True, stopping)
     assert not neg["goal_action_mask"] and not neg["action_mask"]
     np.testing.assert_array_equal(neg["goal_actions"], neg["actions"])

@@ -27,13 +27,13 @@ def test_robot_sampler_equals_the_step_by_step_chain(reference_model, model_case
     """The runtime's sampler (the condition's biases computed for every step before the loop, one context
     for K samples; compiled with its own XLA options, and unrolled for export) gives the chain of
     `predict_noise` calls to 1e-5."""
-    from nomad_jax.runtime.graphs import model_graphs, sampler_fn
+    from nomad_jax.runtime.graphs import model_programs, sampler_fn
 
     cfg, v = reference_model
     c = jnp.asarray(model_cases["encoder_out"][:1])
     init, z = model_cases["sampling_init_noise"], model_cases["sampling_step_noise"]
     want = programs(cfg)["sample"](v, jnp.broadcast_to(c, (init.shape[0], c.shape[1])), init, z)
-    for sample in (model_graphs(cfg)[1], jax.jit(sampler_fn(cfg, unroll=True))):
+    for sample in (model_programs(cfg)["sample"], jax.jit(sampler_fn(cfg, unroll=True))):
         np.testing.assert_allclose(sample(v, c, init, z), want, rtol=1e-5, atol=1e-5)
 
 

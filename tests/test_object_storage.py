@@ -65,7 +65,7 @@ def run(env, *args, timeout=600) -> subprocess.CompletedProcess:
 
 def train_args(data, workdir) -> list[str]:
     return ["-m", "nomad_jax.train", "--config", "tiny", "--workdir", workdir, "--data", str(data),
-            "--steps", "8", "checkpoint_every=2", "log_every=1", "eval_every=1000"]
+            "--steps", "8", "checkpoint_every=2", "log_every=1", "test_eval.every=1000"]
 
 
 @pytest.mark.slow

@@ -129,15 +129,18 @@ def test_round_trip_through_conversion_and_pipeline(kind, compressed, tmp_path):
         assert err(int(kept[k])) < 1.0 < err(int(kept[k]) + RATE // 4)  # this frame, not the next one
     # Training samples: labels equal those computed from the poses the bag recorded.
     from nomad_jax.config import get_model_config
-    from nomad_jax.data.labels import compute_labels
+    from nomad_jax.data.labels import LabelSpec, compute_labels
     from nomad_jax.data.pipeline import DataConfig, iterate
+    from nomad_jax.data.registry import resolve
 
     cfg = DataConfig(datasets=(str(out),), shuffle_buffer=16, negative_buffer=8)
     b = next(iterate(cfg, get_model_config("tiny"), "train", 4, seed=0))
+    labels = LabelSpec.of(cfg, get_model_config("tiny"), resolve(str(out)))
+    assert labels.metric_waypoint_spacing == rep["metric_waypoint_spacing"]
     for i in range(4):
         neg = bool(b["goal_is_negative"][i])
         lab = compute_labels(want[:, :2], want[:, 2], int(b["time"][i]), int(b["time"][i] if neg else b["goal_time"][i]),
-                             neg, metric_waypoint_spacing=rep["metric_waypoint_spacing"])
+                             neg, labels)
         np.testing.assert_allclose(b["actions"][i], lab["actions"], atol=1e-4)
         assert b["distance"][i] == lab["distance"]
 

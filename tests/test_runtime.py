@@ -6,6 +6,7 @@ import sys
 
 import numpy as np
 import pytest
+from conftest import label_spec
 
 from nomad_jax.deployment import DEPLOYMENTS, RobotProfile
 from nomad_jax.runtime.controller import choose_waypoint, waypoint_to_command
@@ -397,7 +398,7 @@ def test_units_from_dataset_poses_to_command(reference_dir):
     with open(reference_dir / "gnm_tiny" / "data" / "traj_0_0" / "traj_data.pkl", "rb") as f:
         traj = pickle.load(f)
     t = 10
-    lab = compute_labels(traj["position"], traj["yaw"], t, t + 5, False, metric_waypoint_spacing=0.25)
+    lab = compute_labels(traj["position"], traj["yaw"], t, t + 5, False, label_spec(0.25))
     metres = to_metres(normalized_to_positions(lab["normalized_deltas"].astype(np.float64)), 0.25)
     truth = to_robot_frame(traj["position"][t + 1:t + 9], traj["position"][t], traj["yaw"][t])
     np.testing.assert_allclose(metres, truth, atol=1e-4)

@@ -15,6 +15,7 @@ pytest.importorskip("websockets")
 jax = pytest.importorskip("jax")
 
 from nomad_jax import wire  # noqa: E402
+from nomad_jax.runtime.interface import METHODS  # noqa: E402
 
 H, W = 120, 160  # camera frames (the robot crops and resizes them to the model's size)
 
@@ -119,8 +120,7 @@ class _Slow:
 
     def __getattr__(self, name):
         attr = getattr(self.graphs, name)
-        if name not in ("frame_tokens", "encode_tokens", "explore_tokens", "undirected_context", "encode",
-                        "sample", "sample_guided", "explore"):
+        if name not in METHODS:
             return attr
 
         def call(*a):

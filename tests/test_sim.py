@@ -5,6 +5,7 @@ import math
 
 import numpy as np
 import pytest
+from conftest import label_spec
 
 from nomad_jax.sim import TEST_SEEDS, TRAIN_SEEDS
 
@@ -239,8 +240,9 @@ def test_collected_dataset_loads_with_correct_labels(tmp_path):
 
     from nomad_jax.camera import CAMERA
     from nomad_jax.config import get_model_config
-    from nomad_jax.data.labels import compute_labels
+    from nomad_jax.data.labels import LabelSpec, compute_labels
     from nomad_jax.data.pipeline import DataConfig, iterate
+    from nomad_jax.data.registry import resolve
     from nomad_jax.sim.collect import collect
 
     rep = collect(tmp_path / "sim", episodes=2, test_episodes=1, frames=30, image_size=(48, 64), progress=False)
@@ -257,11 +259,12 @@ def test_collected_dataset_loads_with_correct_labels(tmp_path):
     cfg = DataConfig(datasets=(str(tmp_path / "sim"),), shuffle_buffer=32, negative_buffer=16)
     b = next(iterate(cfg, get_model_config("tiny"), "train", 6, seed=0))
     assert b["obs"].shape == (6, 4, 32, 32, 3)
+    labels = LabelSpec.of(cfg, get_model_config("tiny"), resolve(str(tmp_path / "sim")))
+    assert labels.metric_waypoint_spacing == meta["metric_waypoint_spacing"]
     for i in range(6):
         pos, yaw = poses[int(b["episode_id"][i])]
         neg = bool(b["goal_is_negative"][i])
-        lab = compute_labels(pos, yaw, int(b["time"][i]), int(b["time"][i] if neg else b["goal_time"][i]), neg,
-                             metric_waypoint_spacing=meta["metric_waypoint_spacing"])
+        lab = compute_labels(pos, yaw, int(b["time"][i]), int(b["time"][i] if neg else b["goal_time"][i]), neg, labels)
         np.testing.assert_allclose(b["actions"][i], lab["actions"], atol=1e-5)
         assert b["distance"][i] == lab["distance"]
 
@@ -387,8 +390,8 @@ def test_sim_action_stats_cover_the_expert_and_spread_its_deltas():
         spacing = float(np.linalg.norm(np.diff(ep["position"], axis=0), axis=1).mean())  # as sim.collect
         for t in range(len(ep["position"]) - 8):
             for stats, out in ((SIM_ACTION_STATS, ours), (ActionStats(), reference)):
-                out.append(compute_labels(ep["position"], ep["yaw"], t, t + 5, False, metric_waypoint_spacing=spacing,
-                                          action_stats=stats)["normalized_deltas"])
+                out.append(compute_labels(ep["position"], ep["yaw"], t, t + 5, False,
+                                          label_spec(spacing, action_stats=stats))["normalized_deltas"])
     ours, reference = np.array(ours), np.array(reference)
     assert np.mean(np.abs(ours) <= 1.0) >= 0.99 and np.abs(ours[..., 1]).max() <= 1.0
     assert np.all(ours.std(axis=(0, 1)) >= 3 * reference.std(axis=(0, 1))), (ours.std((0, 1)), reference.std((0, 1)))

@@ -10,7 +10,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from nomad_jax.training.config import get_train_config
+from nomad_jax.training.config import ClosedLoopEval, OfflineEval, get_train_config
 from nomad_jax.training.state import ema_decay, lr_schedule
 
 # The tiny preset's leaves are at most 32768 elements, under the default FSDP threshold; the sharding
@@ -153,8 +153,8 @@ def uninterrupted_run(tiny_run_config, tmp_path_factory) -> Path:
 
     from nomad_jax.training.loop import train
 
-    cfg = dataclasses.replace(tiny_run_config, sim_eval_every=4, sim_eval_benchmarks=("navigation-tiny",),
-                              sim_eval_episodes=1)
+    cfg = dataclasses.replace(tiny_run_config, sim_eval=ClosedLoopEval(every=4, benchmarks=("navigation-tiny",),
+                                                                      episodes=1))
     wd = tmp_path_factory.mktemp("uninterrupted") / "run"
     train(cfg, wd, resume=False)
     return wd
@@ -273,7 +273,7 @@ def test_bfloat16_activations_train_within_a_band_of_float32(tiny_run_config, tm
     from nomad_jax.training.loop import train
 
     for dt in ("float32", "bfloat16"):
-        train(dataclasses.replace(tiny_run_config, compute_dtype=dt, eval_every=100, checkpoint_every=100),
+        train(dataclasses.replace(tiny_run_config, compute_dtype=dt, test_eval=OfflineEval(every=100), checkpoint_every=100),
               tmp_path / dt, resume=False)
     a, b = _losses(tmp_path / "float32"), _losses(tmp_path / "bfloat16")
     assert sorted(a) == sorted(b) == list(range(1, 7))
@@ -305,7 +305,7 @@ def test_checkpoint_restores_on_another_device_count(tmp_path):
         jax.config.update("jax_num_cpu_devices", 8)
         from nomad_jax.artifacts import restore_numpy
         from nomad_jax.training.checkpoints import Checkpointer
-        from nomad_jax.training.config import get_train_config
+        from nomad_jax.training.config import ClosedLoopEval, OfflineEval, get_train_config
         from nomad_jax.training.mesh import make_mesh
         from nomad_jax.training.state import create_state, packed, saved_form, unpacked
         cfg = get_train_config("tiny", fsdp=2, fsdp_min_size={TINY_SHARDED})
@@ -419,7 +419,7 @@ def test_nan_loss_stops_with_message(tmp_path):
 
     from nomad_jax.training.loop import loop
 
-    cfg = get_train_config("tiny", checkpoint_every=2, log_every=100, eval_every=100)
+    cfg = get_train_config("tiny", checkpoint_every=2, log_every=100, **{"test_eval.every": 100})
     step_fn = lambda s, b, lr: ({"w": s["w"] + 1}, {"loss": jnp.where(s["w"][0] >= 2, jnp.nan, 1.0)})  # noqa: E731
     run = _fake_run(tmp_path, cfg, step_fn)
     with pytest.raises(FloatingPointError, match="loss is nan at step 4.*last good checkpoint is step 2"):
@@ -436,7 +436,7 @@ def test_evaluates_every_eval_every_steps_whatever_log_every(tmp_path):
 
     from nomad_jax.training.loop import loop
 
-    cfg = get_train_config("tiny", steps=12, log_every=4, eval_every=6, checkpoint_every=100)
+    cfg = get_train_config("tiny", steps=12, log_every=4, checkpoint_every=100, **{"test_eval.every": 6})
     seen = []
     step_fn = lambda s, b, lr: ({"w": s["w"] + 1, "lr": lr}, {"loss": jnp.float32(1.0)})  # noqa: E731
 
@@ -444,7 +444,7 @@ def test_evaluates_every_eval_every_steps_whatever_log_every(tmp_path):
         seen.append(int(state["w"][0]))
         return {"eval_metric": 1.0}
 
-    run = _fake_run(tmp_path, cfg, step_fn, [(cfg.eval_every, evaluate)])
+    run = _fake_run(tmp_path, cfg, step_fn, [(cfg.test_eval.every, evaluate)])
     loop(run, {"w": jnp.zeros(1), "lr": jnp.float32(0)}, 0, 12)
     run.ckpt.close()
     run.logger.close()
@@ -542,7 +542,7 @@ def _run_until(cmd: list[str], metrics: Path, lines: int, sig: int, log: Path, t
 
 def _train_cmd(data, wd, processes: int = 1) -> list[str]:
     return [*_command("nomad_jax.train", processes), "--config", "tiny", "--workdir", str(wd), "--data", str(data),
-            "--steps", "100000", "checkpoint_every=2", "log_every=1", "eval_every=1000"]
+            "--steps", "100000", "checkpoint_every=2", "log_every=1", "test_eval.every=1000"]
 
 
 def _records(metrics: Path) -> list[tuple[int, float]]:
@@ -614,7 +614,7 @@ def test_a_failure_with_the_pipeline_running_ends_the_process(minisim_tiny, tmp_
     code = textwrap.dedent(f"""
         import nomad_jax.training.batches as B
         import nomad_jax.training.loop as L
-        from nomad_jax.training.config import get_train_config
+        from nomad_jax.training.config import ClosedLoopEval, OfflineEval, get_train_config
         place, calls = B.to_global, []
         def fail(batch, sharding):
             calls.append(1)
@@ -747,7 +747,7 @@ def test_a_resume_that_changes_what_labels_mean_is_refused_and_other_changes_are
 
 
 def test_periodic_closed_loop_evaluation_is_logged(uninterrupted_run):
-    """sim_eval_every: the simulator benchmark runs on the EMA weights during training (its own block of
+    """sim_eval.every: the simulator benchmark runs on the EMA weights during training (its own block of
     unseen worlds) and its scores land in metrics.jsonl beside the offline metrics, with episode pictures."""
     records = {r["step"]: r for r in map(json.loads, (uninterrupted_run / "metrics.jsonl").read_text().splitlines())}
     sim = {s: r["sim navigation-tiny success_rate"] for s, r in records.items() if "sim navigation-tiny success_rate" in r}
@@ -813,3 +813,32 @@ def test_a_tuple_override_takes_any_length():
     convs = {k for k in param_shapes(cfg.model)["params"]["vision_encoder"]["obs_encoder"]}
     assert {"conv_0", "conv_1", "conv_2"} <= convs and "conv_3" not in convs, convs
     assert jax.tree.leaves(param_shapes(cfg.model))
+
+
+def test_a_config_of_an_earlier_version_reads_in_todays_fields():
+    """A run recorded with the flat evaluation fields (eval_every, sim_eval_*) resumes with no change
+    reported, and the old override keys still set the new fields."""
+    from nomad_jax.training.config import TrainConfig
+    from nomad_jax.training.state import resume_changes
+
+    cfg = get_train_config("tiny", **{"sim_eval.every": 4})
+    old = json.loads(json.dumps(cfg.to_dict()))
+    test, sim = old.pop("test_eval"), old.pop("sim_eval")
+    old.update(eval_every=test["every"], eval_batches=test["batches"], eval_sampling=test["sampling"],
+               sim_eval_every=sim["every"], sim_eval_benchmarks=sim["benchmarks"], sim_eval_episodes=sim["episodes"],
+               sim_eval_worlds=sim["worlds"])
+    assert TrainConfig.from_dict(old) == cfg
+    assert resume_changes(old, cfg, "--resume") == []
+    assert get_train_config("tiny", eval_every=7, sim_eval_episodes=2).test_eval.every == 7
+    assert get_train_config("tiny", sim_eval_episodes=2).sim_eval.episodes == 2
+
+
+def test_the_run_evaluates_what_its_config_names():
+    """One evaluator per evaluation entry whose `every` is set, at that period; none for `sim_eval.every=0`."""
+    from nomad_jax.training import evals
+
+    cfg = get_train_config("tiny")
+    got = evals.evaluators(evals.Trainer(cfg, None, {}, None))
+    assert [every for every, _ in got] == [cfg.test_eval.every] and cfg.sim_eval.every == 0
+    with pytest.raises(ValueError, match="sim_eval.episodes must be an integer >= 1, got 0"):
+        get_train_config("tiny", **{"sim_eval.episodes": 0})

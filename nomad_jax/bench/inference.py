@@ -110,12 +110,12 @@ def current_export(directory: Path) -> bool:
     later) and the sampler's K fixed (it came later too)."""
     import json
 
-    from nomad_jax.runtime.onnx_graphs import FILE_IO
+    from nomad_jax.runtime.interface import in_format
 
     path = directory / "export.json"
     meta = json.loads(path.read_text()) if path.is_file() else {}
     k = meta.get("inputs", {}).get("step", {}).get("x", ["K"])[0]  # the recorded shape: "8" or "K"
-    return set(meta.get("graphs", {}).get("onnx", {})) == set(FILE_IO) and k.isdigit()
+    return set(meta.get("graphs", {}).get("onnx", {})) == set(in_format("onnx")) and k.isdigit()
 
 
 def main(argv=None) -> None:

@@ -43,7 +43,14 @@ from typing import Any, NamedTuple
 import numpy as np
 
 from nomad_jax.config import ModelConfig
-from nomad_jax.data.labels import compute_labels, context_times, sample_goal_offsets, sample_times
+from nomad_jax.data.labels import (
+    LabelSpec,
+    compute_labels,
+    context_times,
+    min_frames,
+    sample_goal_offsets,
+    sample_times,
+)
 from nomad_jax.data.preprocess import crop_and_resize, decode_jpeg
 from nomad_jax.data.registry import DatasetSpec, resolve
 from nomad_jax.data.shards import check_shards
@@ -123,27 +130,19 @@ def _decoder(model: ModelConfig):
 
 def label_episode(cfg: DataConfig, model: ModelConfig, spec: DatasetSpec, seed: int, dataset_index: int):
     """NumPy: one episode's (position, yaw, visit) -> the `LABEL_FIELDS` arrays of its samples."""
-    L = model.len_traj_pred
+    labels = LabelSpec.of(cfg, model, spec)
 
     def fn(position, yaw, visit):
         n = len(position)
-        times = sample_times(n, context_size=model.context_size, waypoint_spacing=cfg.waypoint_spacing,
-                             len_traj_pred=L, end_slack=spec.end_slack)
+        times = sample_times(n, labels)
         rng = np.random.default_rng([seed, dataset_index, int(visit)])
-        offsets = sample_goal_offsets(rng, n, times, waypoint_spacing=cfg.waypoint_spacing,
-                                      max_goal_distance=cfg.max_goal_distance)
+        offsets = sample_goal_offsets(rng, n, times, labels)
         negative = offsets == 0
-        goal_times = times + offsets * cfg.waypoint_spacing  # = time for negatives (goal comes later)
-        rows = [compute_labels(position, yaw, int(t), int(g), bool(neg),
-                               metric_waypoint_spacing=spec.metric_waypoint_spacing,
-                               waypoint_spacing=cfg.waypoint_spacing, len_traj_pred=L,
-                               max_goal_distance=cfg.max_goal_distance,
-                               action_distance_range=cfg.action_distance_range, action_stats=model.action_stats,
-                               stop_at_goal=cfg.stop_at_goal_labels)
+        goal_times = times + offsets * labels.waypoint_spacing  # = time for negatives (goal comes later)
+        rows = [compute_labels(position, yaw, int(t), int(g), bool(neg), labels)
                 for t, g, neg in zip(times, goal_times, negative)]
         for r, t, g, neg in zip(rows, times, goal_times, negative):
-            r.update(time=t, goal_time=g, goal_is_negative=neg,
-                     ctx=context_times(int(t), context_size=model.context_size, waypoint_spacing=cfg.waypoint_spacing))
+            r.update(time=t, goal_time=g, goal_is_negative=neg, ctx=context_times(int(t), labels))
         return tuple(np.array([r[k] for r in rows], dt).reshape((len(rows),) + _shape(shape, model))
                      for k, dt, shape in LABEL_FIELDS)
 
@@ -181,7 +180,7 @@ def check_has_a_sample(cfg: DataConfig, model: ModelConfig, spec: DatasetSpec, s
     """A stream with no sample would never yield a batch: refused with the frames a sample needs. Reads
     trajectory lengths only until the first long enough one (the first, in any usable dataset)."""
     w = cfg.waypoint_spacing
-    need = (model.context_size + model.len_traj_pred) * w + spec.end_slack + 1
+    need = min_frames(LabelSpec.of(cfg, model, spec))
     tf, _ = import_tf()
     lengths = trajectories(spec, split).dataset.map(lambda ep: tf.shape(ep["yaw"])[0])
     if not any(int(n) >= need for n in lengths.as_numpy_iterator()):

@@ -26,7 +26,8 @@ import numpy as np
 from nomad_jax.actions import positions_to_deltas
 from nomad_jax.cli import positive_int, run
 from nomad_jax.config import PRESETS, ActionStats, ModelConfig, get_model_config
-from nomad_jax.data.labels import compute_labels, sample_times
+from nomad_jax.data.labels import LabelSpec, future_positions, sample_times
+from nomad_jax.data.pipeline import DataConfig, trajectories
 from nomad_jax.data.registry import DatasetSpec, resolve
 from nomad_jax.paths import as_path
 from nomad_jax.staging import umask
@@ -46,22 +47,14 @@ def fingerprint(spec: DatasetSpec, settings: dict) -> str:
 
 def trajectory_poses(spec: DatasetSpec, split: str):
     """(position (N, 2) m, yaw (N,) rad) of every episode of `split`, in order (no image is decoded)."""
-    from nomad_jax.data.pipeline import trajectories
-
     ds = trajectories(spec, split).dataset.map(lambda ep: (ep["position"], ep["yaw"]))
     yield from ds.as_numpy_iterator()
 
 
-def action_deltas(poses, metric_waypoint_spacing: float, *, waypoint_spacing: int, context_size: int,
-                  len_traj_pred: int, end_slack: int = 0) -> np.ndarray:
+def action_deltas(poses, labels: LabelSpec) -> np.ndarray:
     """(S * len_traj_pred, 2) per-step deltas of the action labels of every sample time of every trajectory."""
-    out = []
-    for position, yaw in poses:
-        for t in sample_times(len(position), context_size=context_size, waypoint_spacing=waypoint_spacing,
-                              len_traj_pred=len_traj_pred, end_slack=end_slack):
-            a = compute_labels(position, yaw, int(t), int(t), False, metric_waypoint_spacing=metric_waypoint_spacing,
-                               waypoint_spacing=waypoint_spacing, len_traj_pred=len_traj_pred)["actions"]
-            out.append(positions_to_deltas(a.astype(np.float64)))
+    out = [positions_to_deltas(future_positions(position, yaw, int(t), labels))
+           for position, yaw in poses for t in sample_times(len(position), labels)]
     return np.concatenate(out) if out else np.zeros((0, 2))
 
 
@@ -79,24 +72,24 @@ def summarize(deltas: np.ndarray, percentiles=PERCENTILES) -> dict:
             "action_stats": {"min": [round(x, 4) for x in stats.min], "max": [round(x, 4) for x in stats.max]}}
 
 
-def dataset_statistics(name_or_path: str, model: ModelConfig, *, split: str = "train", waypoint_spacing: int = 1,
+def dataset_statistics(name_or_path: str, model: ModelConfig, data: DataConfig, *, split: str = "train",
                        percentiles=PERCENTILES, cache: bool = True, poses=None) -> dict:
-    """The statistics of one dataset (a registry name or a TFDS directory) for `model`'s samples (its
-    context and horizon set which times are samples and how far their labels reach), from the cache when
-    its fingerprint matches. `poses`: the trajectories, where the caller has them already (tests)."""
+    """The statistics of one dataset (a registry name or a TFDS directory) for the samples `data` draws
+    for `model` (its context and horizon set which times are samples and how far their labels reach),
+    from the cache when its fingerprint matches. `poses`: the trajectories, where the caller has them
+    already (tests)."""
     spec = resolve(name_or_path)
-    settings = {"split": split, "waypoint_spacing": waypoint_spacing, "percentiles": list(percentiles),
-                "context_size": model.context_size, "len_traj_pred": model.len_traj_pred,
-                "end_slack": spec.end_slack, "margin": MARGIN, "round": ROUND}
+    labels = LabelSpec.of(data, model, spec)
+    settings = {"split": split, "waypoint_spacing": labels.waypoint_spacing, "percentiles": list(percentiles),
+                "context_size": labels.context_size, "len_traj_pred": labels.len_traj_pred,
+                "end_slack": labels.end_slack, "margin": MARGIN, "round": ROUND}
     key = fingerprint(spec, settings)
     path = as_path(spec.path) / CACHE_FILE
     cached = read_cache(path) if cache else {}
     if key in cached:
         return cached[key]
-    deltas = action_deltas(trajectory_poses(spec, split) if poses is None else poses, spec.metric_waypoint_spacing,
-                           waypoint_spacing=waypoint_spacing, context_size=model.context_size,
-                           len_traj_pred=model.len_traj_pred, end_slack=spec.end_slack)
-    out = {"dataset": spec.name, "fingerprint": key, **settings, "unit_m": spec.metric_waypoint_spacing * waypoint_spacing,
+    deltas = action_deltas(trajectory_poses(spec, split) if poses is None else poses, labels)
+    out = {"dataset": spec.name, "fingerprint": key, **settings, "unit_m": labels.unit_m,
            **summarize(deltas, percentiles)}
     if cache:
         try:
@@ -143,9 +136,9 @@ def write_cache(path, key: str, entry: dict) -> None:
         raise
 
 
-def action_stats_of(name_or_path: str, model: ModelConfig, waypoint_spacing: int) -> ActionStats:
+def action_stats_of(name_or_path: str, model: ModelConfig, data: DataConfig) -> ActionStats:
     """The `action_stats` range of a dataset's training split for `model` (computed once, then cached)."""
-    r = dataset_statistics(name_or_path, model, waypoint_spacing=waypoint_spacing)["action_stats"]
+    r = dataset_statistics(name_or_path, model, data)["action_stats"]
     return ActionStats(min=tuple(r["min"]), max=tuple(r["max"]))
 
 
@@ -155,7 +148,8 @@ def main(argv=None) -> int:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("datasets", nargs="+", metavar="DATASET", help="registry names or TFDS directories")
     ap.add_argument("--split", default="train")
-    ap.add_argument("--waypoint-spacing", type=positive_int, default=1, help="the training's data.waypoint_spacing")
+    ap.add_argument("--waypoint-spacing", type=positive_int, default=DataConfig.waypoint_spacing,
+                    help="the training's data.waypoint_spacing")
     ap.add_argument("--model", default="nomad", help="the model preset whose samples are counted (its context_size "
                     "and len_traj_pred): " + ", ".join(PRESETS))
     ap.add_argument("--percentiles", type=float, nargs="+", default=list(PERCENTILES), metavar="P")
@@ -165,8 +159,8 @@ def main(argv=None) -> int:
         ap.error(f"--percentiles {args.percentiles}: each must be within 0 ... 100")
     out = {}
     for name in args.datasets:
-        out[name] = dataset_statistics(name, get_model_config(args.model), split=args.split,
-                                       waypoint_spacing=args.waypoint_spacing,
+        out[name] = dataset_statistics(name, get_model_config(args.model),
+                                       DataConfig(waypoint_spacing=args.waypoint_spacing), split=args.split,
                                        percentiles=tuple(args.percentiles), cache=not args.no_cache)
     print(json.dumps(out, indent=2))
     return 0

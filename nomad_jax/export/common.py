@@ -18,65 +18,68 @@ from nomad_jax.config import ModelConfig
 from nomad_jax.paths import absolute
 from nomad_jax.runtime.controller import NUM_SAMPLES
 from nomad_jax.runtime.graphs import JaxGraphs, num_steps
-from nomad_jax.runtime.onnx_graphs import GRAPH_IO
+from nomad_jax.runtime.interface import FREE, GRAPHS, shape, sizes
 from nomad_jax.staging import check_output
 
 TOLERANCE = 1e-4
+# The graphs an export is checked on, each run by its method on JAX and on the written files: those a
+# format writes that a runtime calls (ONNX's step graphs are checked as the sampler they make up).
+CHECKED = tuple(n for n, g in GRAPHS.items() if g.method and g.formats)
+
+
+CHECK_SIZES = {"N": 4, "M": 3}  # the check's frames and goal candidates; its K is the export's
 
 
 @dataclasses.dataclass(frozen=True)
 class Specs:
-    """Shapes of the graphs: M goal candidates and N frames are dynamic, K samples too unless fixed."""
+    """Shapes of the graphs (`interface.GRAPHS`): M goal candidates and N frames are dynamic, K samples
+    too unless fixed."""
 
     config: ModelConfig
     num_samples: int
     num_steps: int
 
-    def structs(self, fixed_samples: bool = False) -> dict[str, list[jax.ShapeDtypeStruct]]:
-        """The graphs' input specs, with M and N symbolic, and K too unless `fixed_samples` (then
-        `num_samples`)."""
+    def structs(self, graphs, fixed_samples: bool = False, known: dict | None = None) -> dict[str, list]:
+        """`jax.ShapeDtypeStruct`s of the inputs of `graphs` (names), M and N symbolic, and K too unless
+        `fixed_samples` (then `num_samples`); `known`: sizes the registry leaves open (F)."""
         import jax.numpy as jnp
 
-        c, (h, w) = self.config, self.config.image_size
-        m_dim, k_dim, n_dim = jax.export.symbolic_shape("M, K, N")
-        act = (self.num_samples if fixed_samples else k_dim, c.len_traj_pred, c.action_dim)
-        frame, goals = jax.ShapeDtypeStruct((1, h, w, 3), jnp.uint8), jax.ShapeDtypeStruct((m_dim, h, w, 3), jnp.uint8)
-        tokens = jax.ShapeDtypeStruct((1, c.num_frames, c.encoding_size), jnp.float32)
-        mask = jax.ShapeDtypeStruct((m_dim,), jnp.bool_)
-        return {"encoder": [jax.ShapeDtypeStruct((1, c.num_frames, h, w, 3), jnp.uint8), goals, mask],
-                "sampler": [jax.ShapeDtypeStruct((1, c.encoding_size), jnp.float32),
-                            jax.ShapeDtypeStruct(act, jnp.float32),
-                            jax.ShapeDtypeStruct((self.num_steps,) + act, jnp.float32)],
-                "tokens": [jax.ShapeDtypeStruct((n_dim, h, w, 3), jnp.uint8)],
-                "goals": [tokens, frame, goals, mask],
-                "undirected": [tokens]}
+        symbols = dict(zip(FREE, jax.export.symbolic_shape(", ".join(FREE))))
+        fixed = sizes(self.config, self.num_steps, self.num_samples if fixed_samples else None)
+        dims = {**symbols, **fixed, **(known or {})}
+        return {name: [jax.ShapeDtypeStruct(shape(s, dims), jnp.dtype(dtype)) for _, dtype, s in GRAPHS[name].inputs]
+                for name in graphs}
 
-    def check_inputs(self, num_goals: int = 3, seed: int = 0) -> dict[str, tuple[np.ndarray, ...]]:
-        c, rng = self.config, np.random.default_rng(seed)
-        h, w = c.image_size
-        act = (self.num_samples, c.len_traj_pred, c.action_dim)
-        mask = np.zeros(num_goals, bool)
-        mask[-1] = True  # one hidden goal: both branches of the goal mask are checked
-        obs = rng.integers(0, 256, (1, c.num_frames, h, w, 3), np.uint8)
-        goals = rng.integers(0, 256, (num_goals, h, w, 3), np.uint8)
-        tokens = rng.standard_normal((1, c.num_frames, c.encoding_size)).astype(np.float32)
-        return {"encoder": (obs, goals, mask),
-                "sampler": (rng.standard_normal((1, c.encoding_size)).astype(np.float32),
-                            rng.standard_normal(act).astype(np.float32),
-                            rng.standard_normal((self.num_steps,) + act).astype(np.float32)),
-                "tokens": (obs[0],), "goals": (tokens, obs[:, -1], goals, mask), "undirected": (tokens,)}
+    def check_inputs(self, seed: int = 0) -> dict[str, tuple[np.ndarray, ...]]:
+        """Seeded inputs of every graph a runtime runs by name (`CHECKED`): uint8 pixels, standard normal
+        floats, a goal mask with its last goal hidden (both branches checked)."""
+        rng = np.random.default_rng(seed)
+        dims = {**CHECK_SIZES, **sizes(self.config, self.num_steps, self.num_samples)}
+
+        def draw(dtype: str, template: tuple) -> np.ndarray:
+            s = shape(template, dims)
+            if dtype == "uint8":
+                return rng.integers(0, 256, s, np.uint8)
+            if dtype == "bool":
+                return np.arange(s[0]) == s[0] - 1
+            return rng.standard_normal(s).astype(dtype)
+
+        return {name: tuple(draw(dtype, s) for _, dtype, s in GRAPHS[name].inputs) for name in CHECKED}
 
 
-def run_graphs(g, inputs: dict, names=tuple(GRAPH_IO)) -> dict[str, tuple[np.ndarray, ...]]:
+def run_graphs(g, inputs: dict, names=CHECKED) -> dict[str, tuple[np.ndarray, ...]]:
     """Every graph in `names` of `g` (`JaxGraphs`, `OnnxGraphs`: the same interface) on its check inputs,
-    as NumPy outputs in `GRAPH_IO` order."""
-    calls = {"encoder": g.encode, "sampler": g.sample, "tokens": g.frame_tokens, "goals": g.encode_tokens,
-             "undirected": g.undirected_context}
+    as NumPy outputs in `interface.GRAPHS` order."""
     out = {}
     for name in names:
-        result = calls[name](*inputs[name])
+        result = getattr(g, GRAPHS[name].method)(*inputs[name])
         out[name] = tuple(np.asarray(r) for r in (result if isinstance(result, tuple) else (result,)))
     return out
+
+
+def checked(graphs) -> tuple[str, ...]:
+    """The graphs of `CHECKED` that `graphs` runs: the token graphs only where it encodes from tokens."""
+    return tuple(n for n in CHECKED if graphs.caches_frames or "tokens" not in GRAPHS[n].input_names + GRAPHS[n].outputs)
 
 
 def reference_outputs(config: ModelConfig, variables: dict, num_inference_steps: int | None,
@@ -88,7 +91,7 @@ def reference_outputs(config: ModelConfig, variables: dict, num_inference_steps:
 def max_errors(got: dict, want: dict) -> dict[str, float]:
     """Max abs error of every output of the graphs a format wrote (`got`) against JAX (`want`)."""
     return {f"{graph}.{n}": float(np.max(np.abs(np.asarray(a, np.float64) - np.asarray(b, np.float64))))
-            for graph in got for n, a, b in zip(GRAPH_IO[graph][1], got[graph], want[graph])}
+            for graph in got for n, a, b in zip(GRAPHS[graph].outputs, got[graph], want[graph])}
 
 
 def export_model(checkpoint: str | Path, out: str | Path, fmt: str = "onnx", *, num_samples: int = NUM_SAMPLES,
@@ -110,7 +113,8 @@ def export_model(checkpoint: str | Path, out: str | Path, fmt: str = "onnx", *, 
     else:
         raise ValueError(f"unknown export format {fmt!r}; choose onnx or stablehlo")
     try:
-        files, got, extra = writer.write(stage, config, variables, specs, num_inference_steps, inputs, log)
+        files, loaded, extra = writer.write(stage, config, variables, specs, num_inference_steps, log)
+        got = run_graphs(loaded, inputs, checked(loaded))
     except OSError as e:  # a full or failing disk: nothing half-written is left, nothing at OUT is touched
         shutil.rmtree(stage, ignore_errors=True)
         raise ValueError(f"--out {out}: writing the export failed ({e.strerror or e}: {e.filename or stage}); "

@@ -16,6 +16,7 @@ orbax-checkpoint in its metadata but never imports it, so it is installed withou
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 from pathlib import Path
 
@@ -24,9 +25,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from nomad_jax.artifacts import EXPORT_FORMAT
-from nomad_jax.export.common import run_graphs
-from nomad_jax.runtime.graphs import encoder_fn, sampler_step_fns, token_fns
-from nomad_jax.runtime.onnx_graphs import FILE_IO, OnnxGraphs
+from nomad_jax.runtime.graphs import build
+from nomad_jax.runtime.interface import in_format
+from nomad_jax.runtime.onnx_graphs import OnnxGraphs
 
 OPSET = 18  # Mish and GroupNorm lower cleanly from 18 on
 
@@ -43,39 +44,32 @@ def _import_jax2onnx():
     return jax2onnx
 
 
-def write(stage: Path, config, variables, specs, num_inference_steps, inputs, log):
+def write(stage: Path, config, variables, specs, num_inference_steps, log):
     jax2onnx = _import_jax2onnx()
     cfg = dataclasses.replace(config, depthwise_impl="conv", conv_impl="matmul", encoder_chunk=0)
     params = jax.tree.map(jnp.asarray, variables)
-    enc, (films, step) = encoder_fn(cfg), sampler_step_fns(cfg, num_inference_steps)
-    tokens, goals, undirected = token_fns(cfg)
-    fns = {"encoder": lambda obs, goal_frames, mask: enc(params, obs, goal_frames, mask),
-           "films": lambda ctx: films(params, ctx),
-           "step": lambda x, f, i, z: step(params, x, f, i, z),
-           "tokens": lambda frames: tokens(params, frames),
-           "goals": lambda tk, current, goal_frames, mask: goals(params, tk, current, goal_frames, mask),
-           "undirected": lambda tk: undirected(params, tk)}
-    structs = specs.structs(fixed_samples=True)
-    context, act, _ = structs.pop("sampler")
-    f = jax.eval_shape(fns["films"], context)
-    structs.update(films=[context], step=[act, f, jax.ShapeDtypeStruct((), jnp.int32), act])
-    graphs = {name: (fn, FILE_IO[name], structs[name]) for name, fn in fns.items()}
+    graphs = in_format("onnx")
+    fns = {name: functools.partial(build(g, cfg, num_inference_steps), params) for name, g in graphs.items()}
+    context = specs.structs(["films"])["films"][0]
+    films_width = jax.eval_shape(fns["films"], context).shape[-1]
+    structs = specs.structs(graphs, fixed_samples=True, known={"F": films_width})
     files = {}
-    for name, (fn, (ins, outs), shapes) in graphs.items():
+    for name, g in graphs.items():
         log(f"converting the {name} graph to ONNX (opset {OPSET}) ...")
         files[name] = f"{name}.onnx"
-        jax2onnx.to_onnx(fn, shapes, model_name=f"nomad_{name}", opset=OPSET, input_names=list(ins),
-                         output_names=list(outs), return_mode="file", output_path=str(stage / files[name]))
+        jax2onnx.to_onnx(fns[name], structs[name], model_name=f"nomad_{name}", opset=OPSET,
+                         input_names=list(g.input_names), output_names=list(g.outputs), return_mode="file",
+                         output_path=str(stage / files[name]))
     # The check runs the files just written, through the runtime's own loader.
-    g = OnnxGraphs(stage, meta={"format": EXPORT_FORMAT, "model": config.to_dict(), "num_steps": specs.num_steps,
-                                "graphs": {"onnx": files}})
+    loaded = OnnxGraphs(stage, meta={"format": EXPORT_FORMAT, "model": config.to_dict(), "num_steps": specs.num_steps,
+                                     "graphs": {"onnx": files}})
     from importlib.metadata import version
 
-    return files, run_graphs(g, inputs), {
+    return files, loaded, {
         "opset": OPSET, "jax2onnx": version("jax2onnx"), "onnxruntime": version("onnxruntime"),
-        "inputs": _describe(graphs)}
+        "inputs": _describe(graphs, structs)}
 
 
-def _describe(graphs) -> dict:
-    return {name: {n: [str(d) for d in s.shape] + [str(np.dtype(s.dtype))] for n, s in zip(io[0], shapes)}
-            for name, (_, io, shapes) in graphs.items()}
+def _describe(graphs, structs) -> dict:
+    return {name: {n: [str(d) for d in s.shape] + [str(np.dtype(s.dtype))] for n, s in zip(g.input_names, structs[name])}
+            for name, g in graphs.items()}

@@ -1,31 +1,38 @@
 """`jax.export` StableHLO modules (parameters baked in as constants) for JAX/XLA consumers; M and K
-symbolic. Checked by deserialising the written bytes and calling them."""
+symbolic. Checked by loading the written files as the runtime does (`runtime.graphs.StableHLOGraphs`)."""
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
-from nomad_jax.runtime.graphs import encoder_fn, sampler_fn
+from nomad_jax.runtime.graphs import StableHLOGraphs, build
+from nomad_jax.runtime.interface import in_format
 
 
-def write(stage: Path, config, variables, specs, num_inference_steps, inputs, log):
+def write(stage: Path, config, variables, specs, num_inference_steps, log):
     platform = jax.default_backend()  # a StableHLO module runs on the platform it was exported for
     cfg = dataclasses.replace(config.for_platform(platform), encoder_chunk=0)
     params = jax.tree.map(jnp.asarray, variables)
-    enc, samp = encoder_fn(cfg), sampler_fn(cfg, num_inference_steps)
-    structs = specs.structs()
-    graphs = {"encoder": (lambda obs, goals, mask: enc(params, obs, goals, mask), structs["encoder"]),
-              "sampler": (lambda ctx, init, z: (samp(params, ctx, init, z),), structs["sampler"])}
-    files, got = {}, {}
-    for name, (fn, shapes) in graphs.items():
+    graphs = in_format("stablehlo")
+    structs = specs.structs(graphs)
+    files = {}
+    for name, g in graphs.items():
         log(f"exporting the {name} graph as StableHLO for {platform} ...")
+        fn = functools.partial(build(g, cfg, num_inference_steps), params)
         files[name] = f"{name}.stablehlo"
-        (stage / files[name]).write_bytes(jax.export.export(jax.jit(fn), platforms=[platform])(*shapes).serialize())
-        loaded = jax.export.deserialize((stage / files[name]).read_bytes())
-        got[name] = tuple(np.asarray(o) for o in loaded.call(*inputs[name]))
-    return files, got, {"platforms": [platform]}
+        module = jax.export.export(jax.jit(lambda *a, fn=fn: _outputs(fn(*a))), platforms=[platform])(*structs[name])
+        (stage / files[name]).write_bytes(module.serialize())
+    # The check runs the files just written, through the runtime's own loader.
+    loaded = StableHLOGraphs(stage, {"model": config.to_dict(), "num_steps": specs.num_steps,
+                                     "graphs": {"stablehlo": files}})
+    return files, loaded, {"platforms": [platform]}
+
+
+def _outputs(result) -> tuple:
+    """A graph's outputs as a tuple, however many (`StableHLOGraphs` unpacks them by position)."""
+    return result if isinstance(result, tuple) else (result,)

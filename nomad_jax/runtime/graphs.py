@@ -1,12 +1,9 @@
-"""The two inference graphs, as plain JAX functions of (params, inputs): what the JAX policy runs and
-what `nomad_jax.export` writes to ONNX / StableHLO, so the robot runs exactly the tested computation.
-
-    encoder: obs uint8 (1, T, H, W, 3), goals uint8 (M, H, W, 3), goal_mask bool (M,)
-             -> context (M, D), distance (M,)    [goal_mask=True hides the goal: exploration]
-    sampler: context (1, D), init_noise (K, L, 2), step_noise (n, K, L, 2) -> normalised deltas (K, L, 2)
+"""The inference graphs as plain JAX functions of (params, inputs), one builder per entry of
+`runtime.interface.GRAPHS`: what the JAX policy runs and what `nomad_jax.export` writes to ONNX /
+StableHLO, so the robot runs exactly the tested computation.
 
 Frames are crop-and-resized uint8 (`data.preprocess.crop_and_resize`); the ImageNet normalisation is
-inside the encoder graph, so an edge runtime only resizes.
+inside the encoder graphs, so an edge runtime only resizes.
 """
 
 from __future__ import annotations
@@ -24,9 +21,13 @@ from nomad_jax.config import ModelConfig
 from nomad_jax.data.preprocess import to_model_input
 from nomad_jax.diffusion import DDPM
 from nomad_jax.models.nomad import NoMaD
+from nomad_jax.runtime.interface import METHODS, Graph
+
+# Every builder is `(config, num_inference_steps) -> f(params, *inputs)`, the inputs and outputs of its
+# entry in `interface.GRAPHS`.
 
 
-def encoder_fn(config: ModelConfig) -> Callable:
+def encoder_fn(config: ModelConfig, num_inference_steps: int | None = None) -> Callable:
     """(params, obs, goals, goal_mask) -> (context, distance); the frames are encoded once for all M goals."""
     model = NoMaD(config)
 
@@ -37,18 +38,22 @@ def encoder_fn(config: ModelConfig) -> Callable:
     return encode
 
 
-def undirected_fn(config: ModelConfig) -> Callable:
+def undirected_fn(config: ModelConfig, num_inference_steps: int | None = None) -> Callable:
     """(params, obs) -> context (1, D) with the goal hidden; the goal encoder is not run (exploration)."""
     model = NoMaD(config)
     return lambda params, obs: model.apply(params, to_model_input(obs), method=NoMaD.encode_undirected)
 
 
-def token_fns(config: ModelConfig) -> tuple[Callable, Callable, Callable]:
-    """The encoder split at the observation tokens, so a robot encodes each camera frame once:
-    tokens(params, frames uint8 (N, H, W, 3)) -> (N, D), one per frame;
-    goals(params, tokens (1, T, D), current uint8 (1, H, W, 3), goals (M, H, W, 3), goal_mask (M,))
-        -> (context (M, D), distance (M,)), as `encoder_fn` on the frames the tokens came from;
-    undirected(params, tokens (1, T, D)) -> context (1, D), as `undirected_fn`."""
+# The encoder split at the observation tokens, so a robot encodes each camera frame once.
+def tokens_fn(config: ModelConfig, num_inference_steps: int | None = None) -> Callable:
+    """(params, frames uint8 (N, H, W, 3)) -> tokens (N, D), one per frame."""
+    model = NoMaD(config)
+    return lambda params, frames: model.apply(params, to_model_input(frames), method=NoMaD.frame_tokens)
+
+
+def goals_fn(config: ModelConfig, num_inference_steps: int | None = None) -> Callable:
+    """(params, tokens (1, T, D), current uint8 (1, H, W, 3), goals (M, H, W, 3), goal_mask (M,))
+    -> (context (M, D), distance (M,)), as `encoder_fn` on the frames the tokens came from."""
     model = NoMaD(config)
 
     def goals(params, tokens, current, goal_frames, goal_mask):
@@ -56,8 +61,13 @@ def token_fns(config: ModelConfig) -> tuple[Callable, Callable, Callable]:
                         method=NoMaD.goals_from_tokens)
         return c, model.apply(params, c, method=NoMaD.predict_distance)
 
-    return (lambda params, frames: model.apply(params, to_model_input(frames), method=NoMaD.frame_tokens), goals,
-            lambda params, tokens: model.apply(params, tokens, method=NoMaD.undirected_from_tokens))
+    return goals
+
+
+def undirected_tokens_fn(config: ModelConfig, num_inference_steps: int | None = None) -> Callable:
+    """(params, tokens (1, T, D)) -> context (1, D), as `undirected_fn` on the frames the tokens came from."""
+    model = NoMaD(config)
+    return lambda params, tokens: model.apply(params, tokens, method=NoMaD.undirected_from_tokens)
 
 
 def sampler_fn(config: ModelConfig, num_inference_steps: int | None = None, unroll: bool = False) -> Callable:
@@ -78,26 +88,41 @@ def sampler_fn(config: ModelConfig, num_inference_steps: int | None = None, unro
     return sample
 
 
-def sampler_step_fns(config: ModelConfig, num_inference_steps: int | None = None) -> tuple[Callable, Callable]:
-    """The sampler as two graphs, for runtimes that run the reverse chain's loop on the host (ONNX: one
-    step is a graph a tenth the size of the unrolled chain, which converts ~100x faster):
-    films(params, context (1, D)) -> (n, F): every step's FiLM biases (`NoMaD.noise_film`), concatenated;
-    step(params, x (K, L, 2), films (n, F), step () int32, noise (K, L, 2)) -> x one reverse step on.
-    `step` run for 0 ... n-1 from x = init_noise, with step_noise[i], equals `sampler_fn`."""
+def explore_fn(config: ModelConfig, num_inference_steps: int | None = None) -> Callable:
+    """(params, obs, init_noise, step_noise) -> x_0 from the goal-hidden context (the goal encoder skipped)."""
+    undirected, sample = undirected_fn(config), sampler_fn(config, num_inference_steps)
+    return lambda params, obs, init, z: sample(params, undirected(params, obs), init, z)
+
+
+def explore_tokens_fn(config: ModelConfig, num_inference_steps: int | None = None) -> Callable:
+    """`explore_fn` from the context's tokens (1, T, D): an exploration tick's second and last call."""
+    undirected, sample = undirected_tokens_fn(config), sampler_fn(config, num_inference_steps)
+    return lambda params, tokens, init, z: sample(params, undirected(params, tokens), init, z)
+
+
+# The sampler as two graphs, for runtimes that run the reverse chain's loop on the host (ONNX: one step is
+# a graph a tenth the size of the unrolled chain, which converts ~100x faster). `step` run for
+# 0 ... S-1 from x = init_noise, with step_noise[i], on `films`' output equals `sampler_fn`.
+def _film_biases(model: NoMaD, ts: np.ndarray, params, context):
+    return model.apply(params, jnp.asarray(ts), jnp.broadcast_to(context, (len(ts), context.shape[-1])),
+                       method=NoMaD.noise_film)
+
+
+def films_fn(config: ModelConfig, num_inference_steps: int | None = None) -> Callable:
+    """(params, context (1, D)) -> (S, F): every step's FiLM biases (`NoMaD.noise_film`), concatenated."""
+    model, ts = NoMaD(config), DDPM.of(config).timesteps(num_inference_steps)
+    return lambda params, context: jnp.concatenate(_film_biases(model, ts, params, context), axis=-1)
+
+
+def step_fn(config: ModelConfig, num_inference_steps: int | None = None) -> Callable:
+    """(params, x (K, L, 2), films (S, F), step () int32, noise (K, L, 2)) -> x one reverse step on."""
     model, ddpm = NoMaD(config), DDPM.of(config)
     ts = ddpm.timesteps(num_inference_steps)
     coefs = ddpm.coefficients(ts, "ddpm", 0.0)
 
-    def biases(params, context):
-        return model.apply(params, jnp.asarray(ts), jnp.broadcast_to(context, (len(ts), context.shape[-1])),
-                           method=NoMaD.noise_film)
-
-    def films(params, context):
-        return jnp.concatenate(biases(params, context), axis=-1)
-
     def step(params, x, films_, i, noise):
-        widths = [b.shape[-1] for b in jax.eval_shape(biases, params, jax.ShapeDtypeStruct(
-            (1, config.encoding_size), jnp.float32))]
+        widths = [b.shape[-1] for b in jax.eval_shape(functools.partial(_film_biases, model, ts), params,
+                                                      jax.ShapeDtypeStruct((1, config.encoding_size), jnp.float32))]
         row, parts, at = films_[i], [], 0
         for w in widths:
             parts.append(row[None, at:at + w])
@@ -105,7 +130,7 @@ def sampler_step_fns(config: ModelConfig, num_inference_steps: int | None = None
         eps = lambda x, t, f: model.apply(params, x, tuple(f), method=NoMaD.predict_noise_with_film)  # noqa: E731
         return ddpm.reverse_step(eps, x, None, jnp.asarray(coefs)[i], noise, parts)
 
-    return films, step
+    return step
 
 
 def guided_sampler_fn(config: ModelConfig, num_inference_steps: int | None = None) -> Callable:
@@ -132,6 +157,11 @@ def guided_sampler_fn(config: ModelConfig, num_inference_steps: int | None = Non
     return sample
 
 
+def build(graph: Graph, config: ModelConfig, num_inference_steps: int | None = None) -> Callable:
+    """`graph`'s function of (params, *inputs), from its builder."""
+    return globals()[graph.builder](config, num_inference_steps)
+
+
 def num_steps(config: ModelConfig, num_inference_steps: int | None = None) -> int:
     return len(DDPM.of(config).timesteps(num_inference_steps))
 
@@ -153,47 +183,21 @@ def sampler_compiler_options() -> dict | None:
     return _CPU_SAMPLER_OPTIONS
 
 
-def jit_graphs(enc: Callable, samp: Callable, undirected: Callable | None = None) -> tuple[Callable, Callable, Callable]:
-    """`jax.jit` of the encoder and the sampler, and `explore(params, obs, init, z)`: the goal-hidden
-    context (`undirected(params, obs)`, by default the encoder on a blank goal), then the samples; two
-    compiled calls, since the sampler is compiled with its own options."""
-
-    def blank_goal(params, obs):
-        goal = jnp.zeros((1,) + obs.shape[2:], obs.dtype)
-        return enc(params, obs, goal, jnp.ones((1,), bool))[0]
-
-    context, sample = jax.jit(undirected or blank_goal), jax.jit(samp, compiler_options=sampler_compiler_options())
-    return jax.jit(enc), sample, lambda params, obs, init, z: sample(params, context(params, obs), init, z)
-
-
-def _programs(config: ModelConfig, num_inference_steps: int | None, wrap: Callable = lambda f: f) -> tuple:
-    """(encode, sample, explore, tokens, goals_from_tokens, undirected_from_tokens, guided,
-    explore_from_tokens): every graph a `JaxGraphs` runs, each function `wrap`ped before `jax.jit`, the
-    samplers with their compiler options. `explore_from_tokens(params, tokens, init, z)` is the
-    goal-hidden context and the samples in one program: an exploration tick's second and last call."""
-    n, options = num_inference_steps, sampler_compiler_options()
-    samp = sampler_fn(config, n)
-    graphs = jit_graphs(*(wrap(f) for f in (encoder_fn(config), samp, undirected_fn(config))))
-    token_graphs = token_fns(config)
-    tokens = tuple(jax.jit(wrap(f)) for f in token_graphs)
-    guided = jax.jit(wrap(guided_sampler_fn(config, n)), compiler_options=options)
-    undirected = token_graphs[2]
-    explore = jax.jit(wrap(lambda params, toks, init, z: samp(params, undirected(params, toks), init, z)),
-                      compiler_options=options)
-    return graphs + tokens + (guided, explore)
+def _programs(config: ModelConfig, num_inference_steps: int | None, wrap: Callable = lambda f: f) -> dict:
+    """method -> `jax.jit` program of (params, *inputs) for every graph of `interface.METHODS`, each
+    function `wrap`ped first, the samplers with their compiler options."""
+    options = sampler_compiler_options()
+    return {method: jax.jit(wrap(build(g, config, num_inference_steps)),
+                            compiler_options=options if g.draws_samples else None)
+            for method, g in METHODS.items()}
 
 
 @functools.lru_cache(maxsize=16)
-def model_programs(config: ModelConfig, num_inference_steps: int | None = None) -> tuple[Callable, ...]:
+def model_programs(config: ModelConfig, num_inference_steps: int | None = None) -> dict[str, Callable]:
     """`_programs` with the weights an argument, shared by every `JaxGraphs` of the model in the process:
     a second policy of the same model (periodic closed-loop evaluation, a benchmark's episodes, tests)
     reuses the programs compiled for the first instead of tracing and compiling again."""
     return _programs(config, num_inference_steps)
-
-
-def model_graphs(config: ModelConfig, num_inference_steps: int | None = None) -> tuple[Callable, Callable, Callable]:
-    """(encode, sample, explore) of `model_programs`."""
-    return model_programs(config, num_inference_steps)[:3]
 
 
 def fold_weights_default() -> bool:
@@ -222,7 +226,7 @@ _FOLDED: collections.OrderedDict = collections.OrderedDict()
 _FOLDED_KEPT = 4  # sets of programs with compiled-in weights kept in the process, the newest
 
 
-def folded_graphs(config: ModelConfig, num_inference_steps: int | None, variables: dict) -> tuple[Callable, ...]:
+def folded_graphs(config: ModelConfig, num_inference_steps: int | None, variables: dict) -> dict[str, Callable]:
     """`_programs` with `variables` compiled in, shared by every `JaxGraphs` of the same model and weights in
     the process (a benchmark's policies, tests), as `model_programs` is where the weights are an argument."""
     key = (config, num_inference_steps, weights_digest(variables))
@@ -239,7 +243,7 @@ class JaxGraphs:
     """The graphs compiled with `jax.jit` (once per input shape), the weights either compiled in
     (`fold_weights`, the default on CPU: programs per model and weights, `folded_graphs`, so `update`
     to new weights compiles again) or device-resident arguments of programs every instance of the model
-    shares (`model_programs`).
+    shares (`model_programs`). Its methods are `interface.METHODS`.
 
     `caches_frames`: the policy may keep each camera frame's observation token (`frame_tokens`) and run
     the tick from tokens (`encode_tokens`, `explore_tokens`); `weights_version` changes with the weights,
@@ -254,34 +258,26 @@ class JaxGraphs:
                  fold_weights: bool | None = None):
         self.fold_weights = fold_weights_default() if fold_weights is None else bool(fold_weights)
         self._inference_steps = num_inference_steps
-        self._setup(config, num_steps(config, num_inference_steps), None, None)
-        self._load(variables)
-
-    def _setup(self, config: ModelConfig, n_steps: int, params, graphs: tuple[Callable, Callable, Callable] | None):
-        self.config, self.num_steps, self.params = config, n_steps, params
-        if graphs is not None:
-            self._encode, self._sample, self._explore = graphs
+        self.config, self.num_steps = config, num_steps(config, num_inference_steps)
         self.weights_version = 0
+        self._load(variables)
 
     def _load(self, variables: dict) -> None:
         config, n = self.config, self._inference_steps
         if self.fold_weights:
             self.params = None  # inside the programs
-            graphs = folded_graphs(config, n, variables)
+            self._programs = folded_graphs(config, n, variables)
         else:
             self.params = jax.device_put(variables)
-            graphs = model_programs(config, n)
-        (self._encode, self._sample, self._explore, self._tokens, self._goals_from_tokens,
-         self._undirected_from_tokens, self._guided, self._explore_from_tokens) = graphs
+            self._programs = model_programs(config, n)
+
+    def _run(self, method: str, *inputs):
+        return self._programs[method](self.params, *inputs)
 
     def batched(self, method: str) -> Callable:
         """`method` (e.g. "frame_tokens") over R same-shaped calls at once: every input with a leading R axis,
         the outputs likewise; one device call (a `jax.vmap` of the method's program, compiled per R)."""
-        programs = {"frame_tokens": self._tokens, "encode_tokens": self._goals_from_tokens,
-                    "undirected_context": self._undirected_from_tokens, "explore_tokens": self._explore_from_tokens,
-                    "encode": self._encode, "sample": self._sample, "sample_guided": self._guided,
-                    "explore": self._explore}
-        program = programs[method]
+        program = self._programs[method]
 
         def stacked_call(*stacked):
             # vmap of the compiled program itself: the batched one keeps its compiler options
@@ -302,41 +298,42 @@ class JaxGraphs:
 
     def frame_tokens(self, frames: np.ndarray) -> np.ndarray:
         """uint8 (N, H, W, 3) -> observation tokens (N, D)."""
-        return np.asarray(self._tokens(self.params, frames))
+        return np.asarray(self._run("frame_tokens", frames))
 
     def encode_tokens(self, tokens: np.ndarray, current: np.ndarray, goals: np.ndarray, goal_mask: np.ndarray):
         """`encode` from the context's tokens (1, T, D) and its newest frame (1, H, W, 3)."""
-        c, d = self._goals_from_tokens(self.params, tokens, current, goals, goal_mask)
+        c, d = self._run("encode_tokens", tokens, current, goals, goal_mask)
         return c, np.asarray(d)
 
     def undirected_context(self, tokens: np.ndarray):
         """The goal-hidden context (1, D) from the context's tokens (1, T, D); stays on the device."""
-        return self._undirected_from_tokens(self.params, tokens)
+        return self._run("undirected_context", tokens)
 
     def explore_tokens(self, tokens: np.ndarray, init: np.ndarray, z: np.ndarray) -> np.ndarray:
         """`explore` from the context's tokens (1, T, D), in one compiled call."""
-        return np.asarray(self._explore_from_tokens(self.params, tokens, init, z))
+        return np.asarray(self._run("explore_tokens", tokens, init, z))
 
     def encode(self, obs: np.ndarray, goals: np.ndarray, goal_mask: np.ndarray):
         """Contexts stay on the device (they feed `sample`); distances come back as NumPy."""
-        c, d = self._encode(self.params, obs, goals, goal_mask)
+        c, d = self._run("encode", obs, goals, goal_mask)
         return c, np.asarray(d)
 
     def sample(self, context, init: np.ndarray, z: np.ndarray) -> np.ndarray:
-        return np.asarray(self._sample(self.params, context, init, z))
+        return np.asarray(self._run("sample", context, init, z))
 
     def sample_guided(self, shown, hidden, guidance: float, init: np.ndarray, z: np.ndarray) -> np.ndarray:
         """`sample` under classifier-free guidance (`guided_sampler_fn`): contexts (1, D) with the goal
         shown and hidden."""
-        return np.asarray(self._guided(self.params, shown, hidden, np.float32(guidance), init, z))
+        return np.asarray(self._run("sample_guided", shown, hidden, np.float32(guidance), init, z))
 
     def explore(self, obs: np.ndarray, init: np.ndarray, z: np.ndarray) -> np.ndarray:
         """The goal-hidden context (the goal encoder skipped), then K samples from it."""
-        return np.asarray(self._explore(self.params, obs, init, z))
+        return np.asarray(self._run("explore", obs, init, z))
 
 
 class StableHLOGraphs(JaxGraphs):
-    """The graphs of a `--format stablehlo` export (`jax.export` modules, weights inside), on JAX."""
+    """The graphs of a `--format stablehlo` export (`jax.export` modules, weights inside), on JAX: the
+    encoder and the sampler; exploration is the encoder on a blank, hidden goal, then the sampler."""
 
     caches_frames = False  # the export holds the whole encoder only
     guides = False
@@ -351,5 +348,13 @@ class StableHLOGraphs(JaxGraphs):
 
         files = meta["graphs"]["stablehlo"]
         enc, samp = (jax.export.deserialize((Path(directory) / files[k]).read_bytes()) for k in ("encoder", "sampler"))
-        self._setup(ModelConfig.from_dict(meta["model"]), int(meta["num_steps"]), None,
-                    jit_graphs(lambda _, *a: tuple(enc.call(*a)), lambda _, *a: samp.call(*a)[0]))
+        self.config, self.num_steps = ModelConfig.from_dict(meta["model"]), int(meta["num_steps"])
+        self.params, self.weights_version = None, 0
+        encode = jax.jit(lambda _, *a: tuple(enc.call(*a)))
+        sample = jax.jit(lambda _, *a: samp.call(*a)[0], compiler_options=sampler_compiler_options())
+
+        def explore(_, obs, init, z):
+            goal = np.zeros((1,) + obs.shape[2:], obs.dtype)
+            return sample(None, encode(None, obs, goal, np.ones((1,), bool))[0], init, z)
+
+        self._programs = {"encode": encode, "sample": sample, "explore": explore}

@@ -28,18 +28,16 @@ import numpy as np
 
 from nomad_jax.artifacts import read_export
 from nomad_jax.config import ModelConfig
+from nomad_jax.runtime.interface import GRAPHS, in_format
 
-# The graphs as the check and the JAX runtime know them (`export.common.run_graphs`): name -> (inputs, outputs).
-ENCODER_IO = (("obs", "goals", "goal_mask"), ("context", "distance"))
-SAMPLER_IO = (("context", "init_noise", "step_noise"), ("actions",))
-TOKEN_IO = {"tokens": (("frames",), ("tokens",)),
-            "goals": (("tokens", "current", "goals", "goal_mask"), ("context", "distance")),
-            "undirected": (("tokens",), ("context",))}
-GRAPH_IO = {"encoder": ENCODER_IO, "sampler": SAMPLER_IO, **TOKEN_IO}
-# The files an ONNX export holds: the sampler as its two step graphs.
-STEP_IO = {"films": (("context",), ("films",)), "step": (("x", "films", "step", "noise"), ("x_prev",))}
-FILE_IO = {"encoder": ENCODER_IO, **STEP_IO, **TOKEN_IO}
-OLD_FILE_IO = {"sampler": SAMPLER_IO}  # the unrolled chain of exports made before the step graphs
+TOKEN_GRAPHS = ("tokens", "goals", "undirected")  # with them the policy encodes each camera frame once
+STEP_GRAPHS = ("films", "step")  # the sampler's reverse chain, its loop run here
+UNROLLED = ("sampler",)  # what exports made before the step graphs hold instead: the chain in one graph
+
+
+def _io(name: str) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    g = GRAPHS[name]
+    return g.input_names, g.outputs
 
 
 class OnnxGraphs:
@@ -74,63 +72,59 @@ class OnnxGraphs:
         self._sessions = {}
         self.backend = f"onnxruntime_{ort.__version__}_{providers[0].removesuffix('ExecutionProvider').lower()}"
         files = meta["graphs"]["onnx"]
-        self.caches_frames = all(name in files for name in TOKEN_IO)
-        self.steps_on_host = all(name in files for name in STEP_IO)
-        wanted = FILE_IO if self.steps_on_host else {**{k: v for k, v in FILE_IO.items() if k not in STEP_IO},
-                                                      **OLD_FILE_IO}
-        for name, (ins, outs) in wanted.items():
-            if name in TOKEN_IO and not self.caches_frames:
-                continue
+        self.caches_frames = all(name in files for name in TOKEN_GRAPHS)
+        self.steps_on_host = all(name in files for name in STEP_GRAPHS)
+        wanted = [n for n in in_format("onnx") if n not in TOKEN_GRAPHS or self.caches_frames]
+        if not self.steps_on_host:
+            wanted = [n for n in wanted if n not in STEP_GRAPHS] + list(UNROLLED)
+        for name in wanted:
             path = directory / files[name]
             if not path.is_file():
                 raise FileNotFoundError(f"{path} is missing from the export")
             sess = ort.InferenceSession(str(path), opts, providers=providers)
             got = tuple(i.name for i in sess.get_inputs()), tuple(o.name for o in sess.get_outputs())
-            if got != (ins, outs):
-                raise ValueError(f"{path}: graph inputs/outputs {got}, expected {(ins, outs)}")
+            if got != _io(name):
+                raise ValueError(f"{path}: graph inputs/outputs {got}, expected {_io(name)}")
             self._sessions[name] = sess
         k = self._sessions["step" if self.steps_on_host else "sampler"].get_inputs()[0 if self.steps_on_host else 1]
         self.num_samples = k.shape[0] if isinstance(k.shape[0], int) else None  # the K it draws (None: any)
 
+    def _call(self, name: str, *inputs) -> list[np.ndarray]:
+        """Graph file `name` on `inputs` in its argument order, each cast to its dtype (`interface.GRAPHS`)."""
+        feed = {n: np.asarray(a, dtype) for (n, dtype, _), a in zip(GRAPHS[name].inputs, inputs)}
+        return self._sessions[name].run(None, feed)
+
     def frame_tokens(self, frames: np.ndarray) -> np.ndarray:
         """uint8 (N, H, W, 3) -> observation tokens (N, D)."""
-        return self._sessions["tokens"].run(None, {"frames": np.asarray(frames, np.uint8)})[0]
+        return self._call("tokens", frames)[0]
 
     def encode_tokens(self, tokens: np.ndarray, current: np.ndarray, goals: np.ndarray, goal_mask: np.ndarray):
         """`encode` from the context's tokens (1, T, D) and its newest frame (1, H, W, 3)."""
-        c, d = self._sessions["goals"].run(None, {"tokens": np.asarray(tokens, np.float32),
-                                                   "current": np.asarray(current, np.uint8),
-                                                   "goals": np.asarray(goals, np.uint8),
-                                                   "goal_mask": np.asarray(goal_mask, bool)})
-        return c, d
+        return tuple(self._call("goals", tokens, current, goals, goal_mask))
 
     def undirected_context(self, tokens: np.ndarray) -> np.ndarray:
         """The goal-hidden context (1, D) from the context's tokens (1, T, D)."""
-        return self._sessions["undirected"].run(None, {"tokens": np.asarray(tokens, np.float32)})[0]
+        return self._call("undirected", tokens)[0]
 
     def explore_tokens(self, tokens: np.ndarray, init: np.ndarray, z: np.ndarray) -> np.ndarray:
         """`explore` from the context's tokens (1, T, D)."""
         return self.sample(self.undirected_context(tokens), init, z)
 
     def encode(self, obs: np.ndarray, goals: np.ndarray, goal_mask: np.ndarray):
-        c, d = self._sessions["encoder"].run(None, {"obs": np.asarray(obs, np.uint8),
-                                                     "goals": np.asarray(goals, np.uint8),
-                                                     "goal_mask": np.asarray(goal_mask, bool)})
-        return c, d
+        return tuple(self._call("encoder", obs, goals, goal_mask))
 
     def sample(self, context, init: np.ndarray, z: np.ndarray) -> np.ndarray:
         if self.num_samples is not None and len(init) != self.num_samples:
             raise ValueError(f"this export's sampler draws {self.num_samples} samples, not {len(init)} "
                              f"(re-export with --num-samples {len(init)})")
-        context, init, z = np.asarray(context, np.float32), np.asarray(init, np.float32), np.asarray(z, np.float32)
         if not self.steps_on_host:
-            return self._sessions["sampler"].run(None, {"context": context, "init_noise": init, "step_noise": z})[0]
+            return self._call("sampler", context, init, z)[0]
         if len(z) != self.num_steps:
             raise ValueError(f"step_noise has {len(z)} steps, this export's sampler runs {self.num_steps}")
-        films = self._sessions["films"].run(None, {"context": context})[0]
-        step, x = self._sessions["step"], init
+        films = self._call("films", context)[0]
+        x = np.asarray(init, np.float32)
         for i in range(self.num_steps):
-            x = step.run(None, {"x": x, "films": films, "step": np.asarray(i, np.int32), "noise": z[i]})[0]
+            x = self._call("step", x, films, i, z[i])[0]
         return x
 
     def explore(self, obs: np.ndarray, init: np.ndarray, z: np.ndarray) -> np.ndarray:

@@ -20,6 +20,7 @@ import numpy as np
 from nomad_jax import wire
 from nomad_jax.config import ModelConfig, Normalization
 from nomad_jax.deployment import DeploymentConfig
+from nomad_jax.runtime.interface import METHODS
 
 TOKEN_ENV = "NOMAD_SERVER_TOKEN"
 BACKOFF_S = (0.1, 2.0)  # first and longest wait between reconnection tries
@@ -133,32 +134,32 @@ class RemoteGraphs:
             self._ws.close()
             self._ws = None
 
-    # -- the graphs' interface ----------------------------------------------------------------------
+    # -- the graphs' interface (`interface.METHODS`) --------------------------------------------------
+    def _run(self, method: str, *inputs) -> tuple:
+        g = METHODS[method]
+        out = self.call(method, **{n: np.asarray(a, dtype) for (n, dtype, _), a in zip(g.inputs, inputs)})
+        return tuple(out[n] for n in g.outputs)
+
     def frame_tokens(self, frames):
-        return self.call("frame_tokens", frames=np.asarray(frames, np.uint8))["tokens"]
+        return self._run("frame_tokens", frames)[0]
 
     def encode_tokens(self, tokens, current, goals, goal_mask):
-        out = self.call("encode_tokens", tokens=np.asarray(tokens, np.float32), current=np.asarray(current, np.uint8),
-                        goals=np.asarray(goals, np.uint8), goal_mask=np.asarray(goal_mask, bool))
-        return out["context"], out["distance"]
+        return self._run("encode_tokens", tokens, current, goals, goal_mask)
 
     def undirected_context(self, tokens):
-        return self.call("undirected_context", tokens=np.asarray(tokens, np.float32))["context"]
+        return self._run("undirected_context", tokens)[0]
 
     def explore_tokens(self, tokens, init, z):
-        return self.call("explore_tokens", tokens=np.asarray(tokens, np.float32), init=init, z=z)["actions"]
+        return self._run("explore_tokens", tokens, init, z)[0]
 
     def encode(self, obs, goals, goal_mask):
-        out = self.call("encode", obs=np.asarray(obs, np.uint8), goals=np.asarray(goals, np.uint8),
-                        goal_mask=np.asarray(goal_mask, bool))
-        return out["context"], out["distance"]
+        return self._run("encode", obs, goals, goal_mask)
 
     def sample(self, context, init, z):
-        return self.call("sample", context=np.asarray(context, np.float32), init=init, z=z)["actions"]
+        return self._run("sample", context, init, z)[0]
 
     def sample_guided(self, shown, hidden, guidance, init, z):
-        return self.call("sample_guided", shown=np.asarray(shown, np.float32), hidden=np.asarray(hidden, np.float32),
-                         guidance=np.float32(guidance), init=init, z=z)["actions"]
+        return self._run("sample_guided", shown, hidden, guidance, init, z)[0]
 
     def explore(self, obs, init, z):
-        return self.call("explore", obs=np.asarray(obs, np.uint8), init=init, z=z)["actions"]
+        return self._run("explore", obs, init, z)[0]

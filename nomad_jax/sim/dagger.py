@@ -23,12 +23,10 @@ import time
 import numpy as np
 
 from nomad_jax.camera import CAMERA
-from nomad_jax.cli import non_negative_int, positive_int, run
+from nomad_jax.cli import add_setting_flags, non_negative_int, run, setting_values
 from nomad_jax.config import Corrections, ModelConfig
 from nomad_jax.sim import DATASET_TEST_WORLDS, TRAIN_SEEDS, dataset_test_world, episode_id, held_out
 from nomad_jax.sim.collect import DATASET_NAME
-
-DEFAULTS = Corrections()
 
 
 def expert_branch(world, planner, goal, rng, ticks: int, turn_speed: float) -> tuple[list, list] | None:
@@ -192,17 +190,12 @@ def main(argv=None) -> int:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("out_dir")
     ap.add_argument("--policy", required=True, help="CHECKPOINT_DIR (or a built-in: random, expert, oracle)")
-    ap.add_argument("--tasks", type=positive_int, default=DEFAULTS.tasks, help="policy drives in training worlds")
-    ap.add_argument("--test-tasks", type=positive_int, help="drives in the dataset's test worlds (default tasks / 10)")
+    names = add_setting_flags(ap, Corrections)
     ap.add_argument("--seed", type=non_negative_int, default=0)
-    ap.add_argument("--kinds", nargs="+", default=list(DEFAULTS.kinds), help="benchmark kinds the drives take in turn")
-    ap.add_argument("--fork-every", type=positive_int, default=DEFAULTS.fork_every,
-                    help="policy ticks between expert branches")
-    ap.add_argument("--fork-ticks", type=positive_int, default=DEFAULTS.fork_ticks, help="expert ticks per branch")
+    ap.add_argument("--kinds", nargs="+", default=list(Corrections.kinds), help="benchmark kinds the drives take in turn")
     ap.add_argument("--context-frames", type=non_negative_int,
                     help="policy frames before each branch point (default: the policy's context_size * "
                          "waypoint_spacing, its first sample time)")
-    ap.add_argument("--max-ticks", type=positive_int, default=DEFAULTS.max_ticks, help="policy ticks per drive at most")
     ap.add_argument("--turn-speed", type=float, default=0.0, metavar="M_PER_S",
                     help="the expert's forward speed in sharp turns (as collect's)")
     ap.add_argument("--overwrite", action="store_true")
@@ -212,8 +205,7 @@ def main(argv=None) -> int:
     from nomad_jax.sim.benchmark import load_policy
 
     policy = load_policy(args.policy)
-    settings = Corrections(tasks=args.tasks, test_tasks=args.test_tasks, kinds=tuple(args.kinds),
-                           max_ticks=args.max_ticks, fork_every=args.fork_every, fork_ticks=args.fork_ticks)
+    settings = Corrections(kinds=tuple(args.kinds), **setting_values(args, names))
     rep = collect_corrections(args.out_dir, policy, settings, seed=args.seed, context_frames=args.context_frames,
                               turn_speed=args.turn_speed, metric_waypoint_spacing=policy_spacing(policy),
                               overwrite=args.overwrite, inputs=(args.policy,) if Path(args.policy).exists() else ())

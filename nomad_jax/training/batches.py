@@ -82,7 +82,7 @@ def with_dataset_action_stats(cfg: TrainConfig) -> TrainConfig:
     from nomad_jax.data.stats import action_stats_of
 
     if jax.process_index() == 0:
-        action_stats_of(cfg.action_stats_from, cfg.model, cfg.data.waypoint_spacing)
+        action_stats_of(cfg.action_stats_from, cfg.model, cfg.data)
     process_barrier("action_stats_ready")
-    stats = action_stats_of(cfg.action_stats_from, cfg.model, cfg.data.waypoint_spacing)
+    stats = action_stats_of(cfg.action_stats_from, cfg.model, cfg.data)
     return dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, action_stats=stats))

@@ -5,9 +5,25 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import math
+import typing
 from typing import Any
 
-from nomad_jax.config import INIT_SCHEMES, ActionStats, Corrections, ModelConfig, from_dict, get_model_config
+from nomad_jax.config import (
+    INIT_SCHEMES,
+    NON_NEGATIVE_INT,
+    POSITIVE_INT,
+    SWITCH,
+    ActionStats,
+    Corrections,
+    ModelConfig,
+    check_settings,
+    conforms,
+    field_value,
+    from_dict,
+    get_model_config,
+    setting,
+    type_name,
+)
 from nomad_jax.data.pipeline import DataConfig
 from nomad_jax.deployment import DEPLOYMENTS, DeploymentConfig
 
@@ -40,6 +56,54 @@ class DaggerConfig(Corrections):
             bad.append(f"dagger.lr={self.lr!r} (must be a finite number > 0)")
         if bad:
             raise ValueError("invalid training config: " + "; ".join(bad))
+
+
+@dataclasses.dataclass(frozen=True)
+class OfflineEval:
+    """Test-split metrics with the reference's names on the EMA weights (`training.evals`; logged
+    suffixed " (test)"), every `every` steps and at the last one."""
+
+    every: int = setting(1000, POSITIVE_INT, "steps between evaluations")
+    batches: int = setting(4, POSITIVE_INT, "test batches per evaluation")
+    sampling: bool = setting(True, SWITCH, "also the sampled-trajectory metrics (uc_/gc_*), as the reference "
+                             "logs; single-process runs only")
+
+    def __post_init__(self):
+        check_settings(self, "test_eval.")
+
+
+@dataclasses.dataclass(frozen=True)
+class ClosedLoopEval:
+    """Simulator benchmarks on the EMA weights during training (`training.evals`, `evaluation.closed_loop`):
+    `episodes` episodes of each of `benchmarks`, in block `worlds` of unseen worlds (not the benchmark's
+    block 0 or the second held-out block 1; docs/simulator.md), every `every` steps (0: never) and at the
+    last one. Single-process runs only."""
+
+    every: int = setting(0, NON_NEGATIVE_INT, "steps between runs (0: never)")
+    benchmarks: tuple[str, ...] = ("navigation", "exploration")
+    episodes: int = setting(4, POSITIVE_INT, "episodes per benchmark")
+    worlds: int = setting(9, NON_NEGATIVE_INT, "the block of unseen worlds the episodes are drawn from")
+
+    def __post_init__(self):
+        check_settings(self, "sim_eval.")
+
+
+# Fields of earlier configs (a run's config.json, checkpoint meta, command lines), and where they live now.
+RENAMED = {"eval_every": "test_eval.every", "eval_batches": "test_eval.batches", "eval_sampling": "test_eval.sampling",
+           "sim_eval_every": "sim_eval.every", "sim_eval_benchmarks": "sim_eval.benchmarks",
+           "sim_eval_episodes": "sim_eval.episodes", "sim_eval_worlds": "sim_eval.worlds"}
+
+
+def upgraded(d: dict[str, Any]) -> dict[str, Any]:
+    """A TrainConfig's dict as an earlier version wrote it, in today's fields (`RENAMED`)."""
+    out = {k: (dict(v) if isinstance(v, dict) else v) for k, v in d.items() if k not in RENAMED}
+    for old, new in RENAMED.items():
+        if old in d:
+            head, tail = new.split(".")
+            out.setdefault(head, {})
+            if isinstance(out[head], dict):
+                out[head].setdefault(tail, d[old])
+    return out
 
 
 @dataclasses.dataclass(frozen=True)
@@ -78,16 +142,8 @@ class TrainConfig:
     fsdp_min_size: int = 2**16
     seed: int = 0
     log_every: int = 50
-    eval_every: int = 1000
-    eval_batches: int = 4
-    eval_sampling: bool = True  # also the sampled-trajectory metrics (uc_/gc_*), as the reference logs
-    # Closed loop during training: every `sim_eval_every` steps (0: never) run these simulator benchmarks
-    # for `sim_eval_episodes` episodes each, in block `sim_eval_worlds` of unseen worlds (not the
-    # benchmark's block 0 or the second held-out block 1; docs/simulator.md).
-    sim_eval_every: int = 0
-    sim_eval_benchmarks: tuple[str, ...] = ("navigation", "exploration")
-    sim_eval_episodes: int = 4
-    sim_eval_worlds: int = 9
+    test_eval: OfflineEval = OfflineEval()
+    sim_eval: ClosedLoopEval = ClosedLoopEval()
     checkpoint_every: int = 1000
     keep_checkpoints: int = 3
     init_from: str | None = None  # a model directory (e.g. converted from nomad.pth): fine-tune from it
@@ -99,8 +155,7 @@ class TrainConfig:
     deployment: DeploymentConfig = DEPLOYMENTS["reference"]
 
     def __post_init__(self):
-        positive = ("batch_size", "steps", "log_every", "eval_every", "eval_batches", "checkpoint_every",
-                    "keep_checkpoints", "fsdp", "fsdp_min_size", "sim_eval_episodes")
+        positive = ("batch_size", "steps", "log_every", "checkpoint_every", "keep_checkpoints", "fsdp", "fsdp_min_size")
         bad = [f"{k}={getattr(self, k)!r} (must be an integer >= 1)" for k in positive
                if not (isinstance(getattr(self, k), int) and getattr(self, k) >= 1)]
         if not (isinstance(self.lr, (int, float)) and math.isfinite(self.lr) and self.lr > 0):
@@ -119,8 +174,6 @@ class TrainConfig:
             bad.append(f"init_scheme={self.init_scheme!r} (must be one of {', '.join(INIT_SCHEMES)})")
         if self.compute_dtype not in COMPUTE_DTYPES:
             bad.append(f"compute_dtype={self.compute_dtype!r} (must be one of {', '.join(COMPUTE_DTYPES)})")
-        if self.sim_eval_every < 0:
-            bad.append(f"sim_eval_every={self.sim_eval_every} (must be >= 0)")
         if not self.data.datasets:
             bad.append("data.datasets is empty")
         if bad:
@@ -144,8 +197,8 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "TrainConfig":
-        """What `to_dict` wrote (a run's config.json or checkpoint meta)."""
-        return from_dict(cls, d)
+        """What `to_dict` wrote (a run's config.json or checkpoint meta), of this version or an earlier one."""
+        return from_dict(cls, upgraded(d))
 
 
 def _small_model(**kw) -> ModelConfig:
@@ -190,37 +243,36 @@ PRESETS: dict[str, TrainConfig] = {
     # with it the action statistics) is the initial weights'; the labels are in the new data's units
     # (metres per unit measured from its poses), which the checkpoint records.
     "finetune": TrainConfig(data=DataConfig(datasets=(REQUIRED,)), batch_size=64, steps=2000, lr=1e-5,
-                            warmup_fraction=0.05, log_every=25, eval_every=500, checkpoint_every=500),
+                            warmup_fraction=0.05, log_every=25, test_eval=OfflineEval(every=500), checkpoint_every=500),
     # The README's main job: the `sim` recipe's model and training on the bundled simulator data, for a few
     # minutes on a laptop CPU.
     "demo": TrainConfig(model=_small_model(**_SIM_CPU_MODEL), data=DataConfig(datasets=("minisim",)),
-                        batch_size=32, steps=300, warmup_steps=30, log_every=10, eval_every=150, **_SIM_TRAIN,
-                        eval_batches=4, checkpoint_every=100),
+                        batch_size=32, steps=300, warmup_steps=30, log_every=10, test_eval=OfflineEval(every=150, batches=4),
+                        **_SIM_TRAIN, checkpoint_every=100),
     # The closed-loop recipe (docs/results.md): the small model with flattened ConvNet encoders, trained
     # from scratch on `minisim_arcs` (made on first use, ~17 min on 2 cores), c_t the context mean plus the
     # goal token, offline evaluation on 512 test samples every 500 steps; then one DAgger round
-    # (`nomad_jax.recipe`; deviation "dagger-rounds"). About 55 min on 2 quiet CPU cores. `sim_eval_every=1000`
+    # (`nomad_jax.recipe`; deviation "dagger-rounds"). About 55 min on 2 quiet CPU cores. `sim_eval.every=1000`
     # adds a short closed-loop benchmark on held-out worlds every 1000 steps (~2 min each).
     "sim": TrainConfig(model=_small_model(**{**_SIM_CPU_MODEL, "readout": "goal_plus_mean"}), data=_SIM_ARCS_DATA,
-                       batch_size=32, steps=5000, warmup_steps=100, log_every=25, eval_every=500, eval_batches=16,
-                       **{**_SIM_TRAIN, "alpha": _SIM_ALPHA}, checkpoint_every=500, sim_eval_every=0,
-                       sim_eval_episodes=4, dagger=DaggerConfig(rounds=1)),
+                       batch_size=32, steps=5000, warmup_steps=100, log_every=25, test_eval=OfflineEval(every=500, batches=16),
+                       **{**_SIM_TRAIN, "alpha": _SIM_ALPHA}, checkpoint_every=500, dagger=DaggerConfig(rounds=1)),
     # The same recipe at accelerator scale (launch/sim_gpu.sh): the reference-size model at 96 px, batch 256,
     # on the CPU recipe's data (the arcing expert), then two DAgger rounds (on the CPU recipe the second
     # round still raised the closed loop, a third did not).
     "sim_large": TrainConfig(model=get_model_config("nomad", **_SIM_MODEL), data=_SIM_ARCS_DATA, batch_size=256,
-                             steps=20000, warmup_steps=500, log_every=50, eval_every=1000,
-                             **{**_SIM_TRAIN, "alpha": _SIM_ALPHA},
-                             eval_batches=8, checkpoint_every=1000, sim_eval_every=2000, sim_eval_episodes=8,
-                             dagger=DaggerConfig(rounds=2)),
+                             steps=20000, warmup_steps=500, log_every=50, test_eval=OfflineEval(every=1000, batches=8),
+                             **{**_SIM_TRAIN, "alpha": _SIM_ALPHA}, checkpoint_every=1000,
+                             sim_eval=ClosedLoopEval(every=2000, episodes=8), dagger=DaggerConfig(rounds=2)),
     # Seconds: the tests' configuration. The `tiny` model with the CPU recipes' flattened ConvNet encoders
     # (half the compile time of the tiny EfficientNets, whose inference, export and gradients are tested
     # on the `tiny` model itself).
     "tiny": TrainConfig(model=get_model_config("tiny", backbone="convnet", convnet_widths=(8, 16),
                                                convnet_pool="flatten"),
                         data=DataConfig(datasets=("minisim",), shuffle_buffer=64, negative_buffer=32),
-                        batch_size=8, steps=6, lr=1e-3, warmup_steps=2, log_every=1, eval_every=3,
-                        eval_batches=1, eval_sampling=False, checkpoint_every=2, deployment=DEPLOYMENTS["sim"]),
+                        batch_size=8, steps=6, lr=1e-3, warmup_steps=2, log_every=1,
+                        test_eval=OfflineEval(every=3, batches=1, sampling=False), checkpoint_every=2,
+                        deployment=DEPLOYMENTS["sim"]),
 }
 
 
@@ -232,34 +284,14 @@ def get_train_config(name: str, **overrides: Any) -> TrainConfig:
     return apply_overrides(PRESETS[name], overrides)
 
 
-def _coerce(key: str, current: Any, value: Any, optional: bool = False) -> Any:
-    """`value` as the type of the field it replaces, or a one-line error naming the key; None where the
-    field is `optional` (declared `... | None`)."""
-    if current is None or (optional and value is None):
-        return value
-    if isinstance(current, bool):
-        ok = isinstance(value, bool)
-    elif isinstance(current, int):
-        ok = isinstance(value, int) and not isinstance(value, bool)
-    elif isinstance(current, float):
-        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
-        value = float(value) if ok else value
-    elif isinstance(current, tuple):
-        ok = isinstance(value, (tuple, list))  # of any length: a config whose tuple has a fixed length checks it
-        value = tuple(value) if ok else value
-    else:
-        ok = isinstance(value, type(current))
-    if not ok:
-        raise ValueError(f"override {key}={value!r}: expected {type(current).__name__} like {current!r}")
-    return value
-
-
 def apply_overrides(cfg, overrides: dict[str, Any], prefix: str = ""):
     """Dotted overrides: {'lr': 3e-4, 'data.shuffle_buffer': 100, 'model.num_layers': 2}. An unknown key
     or a value of the wrong type is refused naming the key (and the nearest known one)."""
-    fields = [f.name for f in dataclasses.fields(cfg)]
+    fields, hints = [f.name for f in dataclasses.fields(cfg)], typing.get_type_hints(type(cfg))
     nested: dict[str, dict[str, Any]] = {}
     flat = {}
+    if isinstance(cfg, TrainConfig):
+        overrides = {RENAMED.get(k, k): v for k, v in overrides.items()}
     for k, v in overrides.items():
         head, _, tail = k.partition(".")
         sub = getattr(cfg, head, None)
@@ -271,9 +303,10 @@ def apply_overrides(cfg, overrides: dict[str, Any], prefix: str = ""):
                                                                         if near else ""))
         if tail:
             nested.setdefault(head, {})[tail] = v
+        elif conforms(v, hints[head]):
+            flat[head] = field_value(v, hints[head])
         else:
-            optional = "None" in str(next(f.type for f in dataclasses.fields(cfg) if f.name == head))
-            flat[head] = _coerce(prefix + k, sub, v, optional)
+            raise ValueError(f"override {prefix + k}={v!r}: expected {type_name(hints[head])} like {sub!r}")
     for head, sub in nested.items():
         flat[head] = apply_overrides(flat.get(head, getattr(cfg, head)), sub, f"{prefix}{head}.")
     return dataclasses.replace(cfg, **flat)

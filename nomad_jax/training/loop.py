@@ -31,11 +31,12 @@ from nomad_jax.artifacts import (
 from nomad_jax.config import ModelConfig, Normalization
 from nomad_jax.paths import absolute, as_path, is_remote
 from nomad_jax.staging import check_apart
-from nomad_jax.training.batches import batch_spec, make_batches, on_device, to_global
+from nomad_jax.training import evals
+from nomad_jax.training.batches import batch_spec, make_batches, on_device
 from nomad_jax.training.checkpoints import Checkpointer
 from nomad_jax.training.config import TrainConfig
 from nomad_jax.training.mesh import batch_sharding, make_mesh
-from nomad_jax.training.processes import Preemption, all_processes, process_barrier
+from nomad_jax.training.processes import Preemption, process_barrier
 from nomad_jax.training.state import (
     check_same_model,
     create_state,
@@ -45,7 +46,7 @@ from nomad_jax.training.state import (
     saved_form,
     unpacked,
 )
-from nomad_jax.training.step import Objective, compile_train_step
+from nomad_jax.training.step import compile_train_step
 
 log = logging.getLogger(__name__)
 
@@ -127,37 +128,6 @@ class Logger:
             self.tb.close()
         if self.wandb:
             self.wandb.finish()
-
-
-def evaluate(cfg: TrainConfig, params, sharding) -> dict:
-    """Test-split metrics with the reference's names, on the given (EMA) weights."""
-    from nomad_jax.evaluation.evaluators import DiffusionEvalLosses, SamplingMetrics
-
-    losses_ev = DiffusionEvalLosses(Objective.of(cfg, sharding.mesh))
-    sampling = SamplingMetrics(cfg.model) if cfg.eval_sampling and jax.process_count() == 1 else None
-    with make_batches(cfg, "test", train=False) as batches:
-        for _ in range(cfg.eval_batches):
-            batch = next(batches, None)
-            if not all_processes(batch is not None):
-                break
-            losses_ev.update(params, to_global(batch, sharding))
-            if sampling is not None:
-                sampling.update(params, batch)
-    out = {**losses_ev.result(), **(sampling.result() if sampling is not None else {})}
-    return {f"{k} (test)": v for k, v in out.items() if k != "num_samples"}
-
-
-def closed_loop_evaluator(cfg: TrainConfig, meta: dict, workdir):
-    """state -> short closed-loop benchmark metrics on the EMA weights (`evaluation.closed_loop`); the
-    episode pictures go to WORKDIR/sim_eval/<step>/<benchmark>/. Single-process runs only."""
-    from nomad_jax.evaluation.closed_loop import ClosedLoop
-
-    if jax.process_count() > 1:
-        log.warning("sim_eval_every is ignored in multi-process runs (the benchmark runs in one process)")
-        return lambda state: {}
-    ev = ClosedLoop(cfg.model, Normalization.from_dict(meta["normalization"]), cfg.sim_eval_benchmarks,
-                    cfg.sim_eval_episodes, cfg.sim_eval_worlds, cfg.deployment)
-    return lambda state: ev(jax.device_get(state.ema_params), workdir / "sim_eval" / str(int(state.step)))
 
 
 @dataclasses.dataclass
@@ -291,11 +261,9 @@ def train(cfg: TrainConfig, workdir, resume: bool, use_wandb: bool = False,
         if cfg.init_from and start == 0 and jax.process_index() == 0:
             say_units(cfg.init_from, Normalization.from_dict(meta["normalization"]))
         bar = tqdm(total=cfg.steps, initial=start, desc="train", unit="step", disable=jax.process_index() != 0)
-        evaluators = [(cfg.eval_every, lambda s: evaluate(cfg, s.ema_params, sharding))]
-        if cfg.sim_eval_every:
-            evaluators.append((cfg.sim_eval_every, closed_loop_evaluator(cfg, meta, workdir)))
+        evaluators = evals.evaluators(evals.Trainer(cfg, sharding, meta, workdir))
         batches = on_device(itertools.chain([first], local), sharding)  # two batches in flight
-        run = Run(cfg, compiled, batches, ckpt, meta, logger, stop, tuple(evaluators), bar)
+        run = Run(cfg, compiled, batches, ckpt, meta, logger, stop, evaluators, bar)
         return loop(run, state, start, min(stop_at or cfg.steps, cfg.steps))
     finally:  # every exit path, error or not: the input pipeline is shut down before anything else
         local.close()

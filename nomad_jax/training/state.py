@@ -18,7 +18,7 @@ import numpy as np
 import optax
 
 from nomad_jax.config import IMPLEMENTATION_FIELDS
-from nomad_jax.training.config import TrainConfig
+from nomad_jax.training.config import TrainConfig, upgraded
 from nomad_jax.training.mesh import FSDP, packed_sharding, param_sharding, replicated
 from nomad_jax.training.packing import Layout, is_packed, pack_state, unpack_state
 
@@ -123,7 +123,7 @@ def resume_changes(saved: dict, cfg: TrainConfig, what: str) -> list[str]:
     """The run's saved TrainConfig (a dict, as its checkpoints record it) against this one, the model
     aside (`check_same_model`): refuses, naming them, differences in `MEANING_FIELDS`; returns the
     others as "key: old -> new"."""
-    old, new = _flat(saved), _flat(json.loads(json.dumps(cfg.to_dict(), default=list)))
+    old, new = _flat(upgraded(saved)), _flat(json.loads(json.dumps(cfg.to_dict(), default=list)))
     diff = {k: (old.get(k), new.get(k)) for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)}
     meaning = [f"{k} is {a!r} there but {b!r} in this run" for k, (a, b) in diff.items() if k in MEANING_FIELDS]
     if meaning:
