@@ -74,12 +74,19 @@ SHARED_FIXTURES = {"tiny_run": "tiny_run", "uninterrupted_run": "tiny_run", "tin
 
 
 def pytest_collection_modifyitems(config, items):
-    for item in items:
+    def group(item):
         groups = {SHARED_FIXTURES[f] for f in getattr(item, "fixturenames", ()) if f in SHARED_FIXTURES}
         if len(groups) > 1:
             raise pytest.UsageError(f"{item.nodeid} uses fixtures of two worker groups {sorted(groups)}")
-        if groups:
-            item.add_marker(pytest.mark.xdist_group(groups.pop()))
+        return groups.pop() if groups else None
+
+    # The multi-minute tests first, then the groups (each a costly fixture and its tests, run by one
+    # worker): the workers take work in this order, so the longest start while the other worker still has
+    # tests to take, instead of one of them finishing alone at the end.
+    items.sort(key=lambda item: (item.get_closest_marker("slow") is None, group(item) is None))
+    for item in items:
+        if group(item):
+            item.add_marker(pytest.mark.xdist_group(group(item)))
 
 
 def pytest_xdist_auto_num_workers(config):

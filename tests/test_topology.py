@@ -183,13 +183,35 @@ def test_cpu_devices_chunk_per_shard_too(tmp_path):
     assert report["per_step_per_chip"]["cost_counts_loop_bodies_once"]
 
 
-@pytest.mark.slow
-def test_nomad_compiles_for_a_v5e_256_on_this_host():
-    """The acceptance check: the full model for 256 chips at 32 per chip, on 2 CPU cores."""
-    out = subprocess.run([sys.executable, "-m", "nomad_jax.train", "--config", "nomad", "--compile-only",
-                          "--topology", "v5e:16x16", "batch_size=8192"], capture_output=True, text=True, timeout=900)
-    assert out.returncode == 0, out.stderr[-2000:]
-    report = json.loads(out.stdout)
-    assert (report["chips"], report["hosts"], report["batch"]["per_chip"]) == (256, 64, 32)
-    assert set(report["programs"]["gradients"]["collectives"]) == {"all-reduce"}
-    assert report["fits"]
+def test_nomad_lowers_for_a_v5e_256_with_the_batch_split_over_its_chips():
+    """The full model's step for 256 chips at 32 per chip, traced and lowered for the TPU (seconds): the
+    TPU's forms, the batch split 256 ways, the parameters whole on each chip. Compiling it (~7 min here;
+    its memory, bytes and collectives) is docs/scaling.py's, `train --compile-only --topology v5e:16x16
+    batch_size=8192`; the tiny model's compiles above pin what the compiled programs do."""
+    import re
+
+    from nomad_jax.training.batches import batch_spec
+    from nomad_jax.training.config import get_train_config
+    from nomad_jax.training.mesh import batch_sharding, make_mesh
+    from nomad_jax.training.state import abstract_train_state
+    from nomad_jax.training.step import Objective, train_programs
+    from nomad_jax.training.topology import target
+
+    cfg = get_train_config("nomad", batch_size=8192)
+    mesh = make_mesh(1, target("v5e:16x16").devices)
+    state, shardings = abstract_train_state(cfg, mesh)
+    batch = batch_spec(cfg, batch_sharding(mesh))
+    model = Objective.of(cfg, mesh).model
+    assert (model.depthwise_impl, model.conv_impl, model.batch_shards) == ("conv", "conv", 256)
+    grads, update = train_programs(cfg, mesh, shardings)
+    text = grads.lower(state, batch).as_text()
+    signature = text[text.index("func.func public @main"):].split(") -> (")[0]
+    args = [re.match(r"\d+: tensor<([^>]*)>(.*)", a, re.S).groups() for a in signature.split("%arg")[1:]]
+    split = ('[{"data", "fsdp"}', "devices=[256,")  # Shardy's or GSPMD's annotation of an axis over 256 chips
+    whole = ("[{}, {}]", "{replicated}")
+    batch_args = [(shape, sh) for shape, sh in args if shape.startswith("8192x")]
+    assert len(batch_args) >= 7 and all(any(k in sh for k in split) for _, sh in batch_args), batch_args
+    params = [sh for shape, sh in args if shape.endswith("x128xf32") and not shape.startswith("8192x")]
+    assert params and all(any(k in sh for k in whole) for sh in params), params
+    assert any(shape.startswith("8192x4x96x96x3xui8") for shape, _ in batch_args)  # frames cross as uint8
+    update.lower(state, state.params, 0.0)

@@ -26,19 +26,30 @@ def warnings_in(r) -> list[str]:
     return [line for line in r.stderr.splitlines() if WARNING.match(line)]
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("drives", [2, 1])
-def test_your_robot_from_bags_to_a_command(reference_dir, tmp_path, drives):
+def convert_drives(root, drives: int) -> tuple[list[str], dict]:
+    """`drives` recorded bags converted as docs/data.md says: (the bags, the converter's report)."""
     from bags import drive_bag
 
     for i in range(drives):
-        drive_bag(tmp_path / "bags" / f"drive{i}", seconds=40, camera_hz=10, odom_hz=50, t0=60.0 * i)
+        drive_bag(root / "bags" / f"drive{i}", seconds=40, camera_hz=10, odom_hz=50, t0=60.0 * i)
     bags = [f"bags/drive{i}" for i in range(drives)]
-    conv = run(tmp_path, "nomad_jax.data.convert", "rosbag", *bags, "data/myrobot", "--dataset-name", "myrobot",
+    conv = run(root, "nomad_jax.data.convert", "rosbag", *bags, "data/myrobot", "--dataset-name", "myrobot",
                "--image-topic", "/camera", "--odom-topic", "/odom")
     report = json.loads(conv.stdout)
-    assert report["episodes"]["train"] >= 1 and report["episodes"]["test"] >= 1  # one drive: split by time
+    assert report["episodes"]["train"] >= 1 and report["episodes"]["test"] >= 1
     assert ("split" in report["warnings"]) == (drives == 1)
+    return bags, report
+
+
+def test_one_drive_is_split_by_time_and_says_so(tmp_path):
+    """A single bag still gives a train and a test split (by time along the drive), with a warning."""
+    _, report = convert_drives(tmp_path, 1)
+    assert "time" in report["warnings"]["split"]
+
+
+@pytest.mark.slow
+def test_your_robot_from_bags_to_a_command(reference_dir, tmp_path):
+    bags, _ = convert_drives(tmp_path, 2)
     run(tmp_path, "nomad_jax.convert", "torch", str(reference_dir / "nomad_random.pth"), "models/nomad")
     # the fine-tune exactly as docs/data.md gives it, with a small batch and few steps for the test
     ft = run(tmp_path, "nomad_jax.train", "--config", "finetune", "--init-from", "models/nomad", "--data",

@@ -205,6 +205,17 @@ def _compile(fn, *args, cache: bool = True):
 _COMPILED: dict = {}
 
 
+def train_programs(cfg: TrainConfig, mesh, shardings: TrainState) -> tuple:
+    """The step's two programs, `jax.jit`ted with their shardings, not yet lowered: (grads(state, batch) ->
+    (gradients, metrics), update(state, gradients, lr) -> (state, metrics), the state donated)."""
+    objective, tx, rep = Objective.of(cfg, mesh), make_optimizer(cfg), replicated(mesh)
+    grads = jax.jit(lambda st, b: gradients(st, b, objective), in_shardings=(shardings, batch_sharding(mesh)),
+                    out_shardings=(shardings.params, rep))
+    update = jax.jit(lambda st, g, lr: apply_gradients(st, g, lr, tx, cfg.ema_power, cfg.ema_max_decay),
+                     donate_argnums=0, in_shardings=(shardings, shardings.params, rep), out_shardings=(shardings, rep))
+    return grads, update
+
+
 def compile_train_step(cfg: TrainConfig, mesh, shardings: TrainState, state: TrainState,
                        batch: dict) -> CompiledTrainStep:
     """The sharded train step compiled ahead of time for the shapes of `state` and `batch` (so the
@@ -216,12 +227,7 @@ def compile_train_step(cfg: TrainConfig, mesh, shardings: TrainState, state: Tra
     objective = Objective.of(cfg, mesh)
     key = (objective, cfg.weight_decay, cfg.clip_norm, cfg.ema_power, cfg.ema_max_decay, mesh, treedef, tuple(leaves))
     if key not in _COMPILED:
-        tx, rep = make_optimizer(cfg), replicated(mesh)
-        grads = jax.jit(lambda st, b: gradients(st, b, objective), in_shardings=(shardings, batch_sharding(mesh)),
-                        out_shardings=(shardings.params, rep))
-        update = jax.jit(lambda st, g, lr: apply_gradients(st, g, lr, tx, cfg.ema_power, cfg.ema_max_decay),
-                         donate_argnums=0, in_shardings=(shardings, shardings.params, rep),
-                         out_shardings=(shardings, rep))
+        grads, update = train_programs(cfg, mesh, shardings)
         here = mesh_platform(mesh) == jax.default_backend()
         _COMPILED[key] = CompiledTrainStep(_compile(grads, state, batch, cache=here),
                                            _compile(update, state, avals[0].params, jnp.float32(0), cache=here))
