@@ -303,7 +303,8 @@ def apply_overrides(cfg, overrides: dict[str, Any], prefix: str = ""):
                                                                         if near else ""))
         if tail:
             nested.setdefault(head, {})[tail] = v
-        elif conforms(v, hints[head]):
+        elif conforms(v, hints[head]) or (isinstance(v, (list, tuple)) and typing.get_origin(hints[head]) is tuple):
+            # a tuple of another length is the config's to refuse, in its own words
             flat[head] = field_value(v, hints[head])
         else:
             raise ValueError(f"override {prefix + k}={v!r}: expected {type_name(hints[head])} like {sub!r}")
