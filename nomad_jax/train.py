@@ -155,6 +155,8 @@ def main(argv=None) -> int:
     init_distributed(args.coordinator_address, args.num_processes, args.process_id)
     lock = RunLock(workdir) if jax.process_index() == 0 else None  # the coordinator's, on a shared workdir
     try:
+        if lock is not None:  # a run directory in use is refused before the data is generated or read
+            lock.check()
         ensure_default_data(cfg)
         cfg = with_dataset_action_stats(cfg)
         from nomad_jax.data.pipeline import check_datasets

@@ -18,7 +18,8 @@ def python_blocks(doc: str) -> list[str]:
 def test_the_readmes_model_example_runs_on_the_released_weights_format(reference_dir, model_cases, tmp_path,
                                                                       monkeypatch):
     """As written (its own inputs), and with the reference's inputs in place of its first paragraph: the
-    model paragraph then gives the official code's samples."""
+    model paragraph then gives the official code's samples. The reference's first two cases (one goal
+    shown, one hidden), so the second pass runs the shapes the first one compiled."""
     from nomad_jax.parity import image_from_torch, obs_from_torch
 
     (block,) = python_blocks("README.md")
@@ -32,13 +33,15 @@ def test_the_readmes_model_example_runs_on_the_released_weights_format(reference
         ns["model"].apply(ns["variables"], np.zeros((1, 4, 96, 96, 3), np.uint8), np.zeros((1, 96, 96, 3), np.uint8),
                           np.ones((1,), bool), method=type(ns["model"]).encode)
     model_part = block.split("\n\n")[-1]
-    ns.update(obs=obs_from_torch(model_cases["obs_img"]), goal=image_from_torch(model_cases["goal_img"]),
-              goal_mask=model_cases["goal_hidden"], init_noise=model_cases["sampling_init_noise"],
-              step_noise=model_cases["sampling_step_noise"])
+    b = 2
+    assert list(model_cases["goal_hidden"][:b]) == [False, True]
+    ns.update(obs=obs_from_torch(model_cases["obs_img"][:b]), goal=image_from_torch(model_cases["goal_img"][:b]),
+              goal_mask=model_cases["goal_hidden"][:b], init_noise=model_cases["sampling_init_noise"][:b],
+              step_noise=model_cases["sampling_step_noise"][:, :b])
     assert "obs =" not in model_part and "model = NoMaD" in model_part
     exec(compile(model_part, "README.md", "exec"), ns)
-    assert np.asarray(ns["d"]).shape == (3,) and np.asarray(ns["x0"]).shape == (3, 8, 2)
-    np.testing.assert_allclose(np.asarray(ns["x0"]), model_cases["sampling_out"], atol=1e-4)  # the reference's
+    assert np.asarray(ns["d"]).shape == (b,) and np.asarray(ns["x0"]).shape == (b, 8, 2)
+    np.testing.assert_allclose(np.asarray(ns["x0"]), model_cases["sampling_out"][:b], atol=1e-4)  # the reference's
 
 
 def test_the_runtime_examples_run_as_written(tiny_model, tmp_path, monkeypatch):

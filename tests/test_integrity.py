@@ -259,13 +259,16 @@ def test_two_train_processes_on_one_workdir_the_second_is_refused_and_the_first_
     from nomad_jax.training.run_lock import LOCK_FILE, RunLock
 
     holder = RunLock(tmp_path / "w").acquire()  # a live run in this process
+    # where tiny's default dataset would be found or made: empty, so a start that works first generates it
+    env = {**os.environ, "NOMAD_DATA_DIR": str(tmp_path / "data"), "XDG_CACHE_HOME": str(tmp_path / "cache")}
     try:
         r = subprocess.run([sys.executable, "-m", "nomad_jax.train", "--config", "tiny", "--workdir",
-                            str(tmp_path / "w"), "--resume"], capture_output=True, text=True, timeout=300)
+                            str(tmp_path / "w"), "--resume"], capture_output=True, text=True, timeout=300, env=env)
     finally:
         holder.release()
     assert r.returncode == 2 and r.stderr.strip().splitlines()[-1].startswith(
         f"error: --workdir {tmp_path / 'w'} is in use by pid {os.getpid()}")
+    assert not (tmp_path / "data").exists() and not (tmp_path / "cache").exists()  # refused before any work
     assert not (tmp_path / "w").exists()  # the second wrote nothing; the holder removed the workdir it made
     RunLock(tmp_path / "w").acquire().release()
     assert not (tmp_path / "w" / LOCK_FILE).exists()

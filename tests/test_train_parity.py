@@ -9,6 +9,7 @@ input). Dropout and drop-connect are off on both sides."""
 from __future__ import annotations
 
 import dataclasses
+import functools
 from pathlib import Path
 
 import jax
@@ -46,7 +47,10 @@ def test_twenty_steps_reproduce_the_reference_training_loop(reference_model):
     state = TrainState(jnp.zeros((), jnp.int32), params, params, tx.init(params),
                        jax.random.key_data(jax.random.key(0)))
 
-    @jax.jit
+    # The suite compiles without LLVM's optimisation (tests/conftest.py), right for programs that run for
+    # milliseconds; this one runs the full model 20 times: optimised, it compiles 20 % slower and runs 4x
+    # faster (5.1 -> 1.3 s a step on 2 cores), half the test's time. Same float32 results (atol 1e-6).
+    @functools.partial(jax.jit, compiler_options={"xla_backend_optimization_level": 3})
     def step(state, draws):
         return train_step(state, batch, jnp.float32(LR), objective, tx, cfg.ema_power, cfg.ema_max_decay, draws)
 

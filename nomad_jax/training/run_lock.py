@@ -78,6 +78,19 @@ class RunLock:
         tmp.write_text(body)
         os.replace(tmp, self.path)
 
+    def _other_holder(self) -> dict | None:
+        h = self.holder()
+        return h if h is not None and (h.get("host"), h.get("pid")) != (self.me["host"], self.me["pid"]) else None
+
+    def check(self) -> None:
+        """Raises `WorkdirInUse` naming the live holder, if another process holds the lock; reads only, so a
+        start refuses a run directory in use before it does any work (generating data, statistics)."""
+        h = self._other_holder()
+        if h is not None and not self.stale(h):
+            raise WorkdirInUse(f"--workdir {self.workdir} is in use by {_describe(h)}; wait for it to finish or "
+                               f"stop it (a holder that is gone is taken over {self.stale_s:.0f} s after its "
+                               "last heartbeat)")
+
     def acquire(self) -> "RunLock":
         """Takes the lock, or raises `WorkdirInUse` naming the live holder."""
         root = as_path(self.workdir)
@@ -86,12 +99,9 @@ class RunLock:
         if self.path.is_dir():
             raise ValueError(f"--workdir {self.workdir}: {self.path} is a directory, not the lock file this writes; "
                              "remove it")
-        h = self.holder()
-        if h is not None and not (h.get("host"), h.get("pid")) == (self.me["host"], self.me["pid"]):
-            if not self.stale(h):
-                raise WorkdirInUse(f"--workdir {self.workdir} is in use by {_describe(h)}; wait for it to finish or "
-                                   f"stop it (a holder that is gone is taken over {self.stale_s:.0f} s after its "
-                                   "last heartbeat)")
+        self.check()
+        h = self._other_holder()
+        if h is not None:
             log.warning("taking over the stale lock of %s on %s", self.workdir,
                         "an unreadable lock file" if h.get("unreadable") else _describe(h))
         self._write()
