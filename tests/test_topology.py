@@ -138,10 +138,11 @@ def test_a_configuration_that_cannot_fit_is_refused_with_its_numbers(capsys):
 
 def test_the_per_chip_batch_sweep_names_the_fastest_that_fits(capsys):
     """`--per-chip-batches`: each per-chip batch compiled, one that cannot fit reported as such (not an
-    error), and the best the highest estimated rate among those that fit."""
+    error), and the best the highest estimated rate among those that fit. The run's own batch (8 per
+    chip) is one of them: its step is compiled once, for the report and its row."""
     from nomad_jax.train import main
 
-    assert main(["--config", "tiny", "--compile-only", "--topology", "v5e:2x2", "batch_size=16",
+    assert main(["--config", "tiny", "--compile-only", "--topology", "v5e:2x2", "batch_size=32",
                  "--per-chip-batches", "2,8,262144"]) == 0
     sweep = json.loads(capsys.readouterr().out)["batch_sweep"]
     rows = {r["per_chip"]: r for r in sweep["per_chip_batches"]}
