@@ -30,7 +30,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 
 from nomad_jax import wire
-from nomad_jax.runtime.interface import METHODS, shape, sizes
+from nomad_jax.runtime.interface import METHODS, as_outputs, shape, sizes
 
 log = logging.getLogger(__name__)
 
@@ -81,8 +81,7 @@ def check_request(method, arrays: dict, shapes: dict) -> tuple:
 
 
 def _outputs(method: str, result) -> dict[str, np.ndarray]:
-    result = result if isinstance(result, tuple) else (result,)
-    return {name: np.asarray(r) for name, r in zip(METHODS[method].outputs, result)}
+    return {name: np.asarray(r) for name, r in zip(METHODS[method].outputs, as_outputs(result))}
 
 
 @dataclasses.dataclass

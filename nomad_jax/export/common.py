@@ -18,7 +18,7 @@ from nomad_jax.config import ModelConfig
 from nomad_jax.paths import absolute
 from nomad_jax.runtime.controller import NUM_SAMPLES
 from nomad_jax.runtime.graphs import JaxGraphs, num_steps
-from nomad_jax.runtime.interface import FREE, GRAPHS, shape, sizes
+from nomad_jax.runtime.interface import FREE, GRAPHS, as_outputs, shape, sizes
 from nomad_jax.staging import check_output
 
 TOLERANCE = 1e-4
@@ -73,7 +73,7 @@ def run_graphs(g, inputs: dict, names=CHECKED) -> dict[str, tuple[np.ndarray, ..
     out = {}
     for name in names:
         result = getattr(g, GRAPHS[name].method)(*inputs[name])
-        out[name] = tuple(np.asarray(r) for r in (result if isinstance(result, tuple) else (result,)))
+        out[name] = tuple(np.asarray(r) for r in as_outputs(result))
     return out
 
 

@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 
 from nomad_jax.runtime.graphs import StableHLOGraphs, build
-from nomad_jax.runtime.interface import in_format
+from nomad_jax.runtime.interface import as_outputs, in_format
 
 
 def write(stage: Path, config, variables, specs, num_inference_steps, log):
@@ -25,14 +25,11 @@ def write(stage: Path, config, variables, specs, num_inference_steps, log):
         log(f"exporting the {name} graph as StableHLO for {platform} ...")
         fn = functools.partial(build(g, cfg, num_inference_steps), params)
         files[name] = f"{name}.stablehlo"
-        module = jax.export.export(jax.jit(lambda *a, fn=fn: _outputs(fn(*a))), platforms=[platform])(*structs[name])
+        # a tuple of outputs, however many: `StableHLOGraphs` unpacks them by position
+        module = jax.export.export(jax.jit(lambda *a, fn=fn: as_outputs(fn(*a))), platforms=[platform])(*structs[name])
         (stage / files[name]).write_bytes(module.serialize())
     # The check runs the files just written, through the runtime's own loader.
     loaded = StableHLOGraphs(stage, {"model": config.to_dict(), "num_steps": specs.num_steps,
                                      "graphs": {"stablehlo": files}})
     return files, loaded, {"platforms": [platform]}
 
-
-def _outputs(result) -> tuple:
-    """A graph's outputs as a tuple, however many (`StableHLOGraphs` unpacks them by position)."""
-    return result if isinstance(result, tuple) else (result,)

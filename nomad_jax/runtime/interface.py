@@ -3,8 +3,8 @@ and shape in the model's sizes), its outputs, the function of `runtime.graphs` t
 export formats that write it as a file.
 
 Read by the JAX graphs (`runtime.graphs.JaxGraphs`), ONNX Runtime (`runtime.onnx_graphs`), both exporters
-and their check (`export`), the policy server and its client (`serving`, `runtime.remote`). Plain Python:
-the robot install (no JAX) reads it too.
+and their check (`export`), the policy server and its client (`serving`, `runtime.remote`). Python and
+NumPy only: the robot install (no JAX) reads it too.
 
 Sizes in shapes: T frames (context_size + 1), H x W the image, D the encoding width, L the horizon, A the
 action dimensions, S the denoising steps, F every step's FiLM biases; free: N frames, M goals, K samples
@@ -14,6 +14,8 @@ action dimensions, S the denoising steps, F every step's FiLM biases; free: N fr
 from __future__ import annotations
 
 import dataclasses
+
+import numpy as np
 
 FREE = ("N", "M", "K")  # sizes a call chooses
 
@@ -35,6 +37,15 @@ class Graph:
     def draws_samples(self) -> bool:
         """Runs the reverse diffusion chain (compiled with the sampler's options)."""
         return "step_noise" in self.input_names
+
+    def feed(self, inputs) -> dict[str, np.ndarray]:
+        """`inputs` in argument order, by input name, each as its dtype."""
+        return {n: np.asarray(a, dtype) for (n, dtype, _), a in zip(self.inputs, inputs)}
+
+
+def as_outputs(result) -> tuple:
+    """A graph's result as the tuple of its outputs, however many it has."""
+    return result if isinstance(result, tuple) else (result,)
 
 
 _OBS = ("obs", "uint8", (1, "T", "H", "W", 3))

@@ -91,8 +91,7 @@ class OnnxGraphs:
 
     def _call(self, name: str, *inputs) -> list[np.ndarray]:
         """Graph file `name` on `inputs` in its argument order, each cast to its dtype (`interface.GRAPHS`)."""
-        feed = {n: np.asarray(a, dtype) for (n, dtype, _), a in zip(GRAPHS[name].inputs, inputs)}
-        return self._sessions[name].run(None, feed)
+        return self._sessions[name].run(None, GRAPHS[name].feed(inputs))
 
     def frame_tokens(self, frames: np.ndarray) -> np.ndarray:
         """uint8 (N, H, W, 3) -> observation tokens (N, D)."""

@@ -137,7 +137,7 @@ class RemoteGraphs:
     # -- the graphs' interface (`interface.METHODS`) --------------------------------------------------
     def _run(self, method: str, *inputs) -> tuple:
         g = METHODS[method]
-        out = self.call(method, **{n: np.asarray(a, dtype) for (n, dtype, _), a in zip(g.inputs, inputs)})
+        out = self.call(method, **g.feed(inputs))
         return tuple(out[n] for n in g.outputs)
 
     def frame_tokens(self, frames):

@@ -11,6 +11,7 @@ from typing import Any
 from nomad_jax.config import (
     INIT_SCHEMES,
     NON_NEGATIVE_INT,
+    POSITIVE,
     POSITIVE_INT,
     SWITCH,
     ActionStats,
@@ -38,24 +39,16 @@ class DaggerConfig(Corrections):
     the run's own data (weight `expert_weight`, split evenly) and every round's branches so far (the
     rest, split evenly). 0 rounds: the schedule alone."""
 
-    rounds: int = 0
-    steps: int = 2000
-    lr: float = 1e-4
+    rounds: int = setting(0, NON_NEGATIVE_INT, "rounds of corrections after the schedule")
+    steps: int = setting(2000, POSITIVE_INT, "fine-tune steps per round")
+    lr: float = setting(1e-4, POSITIVE, "the rounds' learning rate")
     warmup_steps: int = 50
     expert_weight: float = 0.5
 
     def __post_init__(self):
-        super().__post_init__()
-        bad = [] if isinstance(self.steps, int) and self.steps >= 1 else [
-            f"dagger.steps={self.steps!r} (must be an integer >= 1)"]
-        if not (isinstance(self.rounds, int) and self.rounds >= 0):
-            bad.append(f"dagger.rounds={self.rounds!r} (must be an integer >= 0)")
+        super().__post_init__()  # every field declared with `setting`, these rounds' included
         if not 0 < self.expert_weight < 1:
-            bad.append(f"dagger.expert_weight={self.expert_weight!r} (must be in (0, 1))")
-        if not (math.isfinite(self.lr) and self.lr > 0):
-            bad.append(f"dagger.lr={self.lr!r} (must be a finite number > 0)")
-        if bad:
-            raise ValueError("invalid training config: " + "; ".join(bad))
+            raise ValueError(f"dagger.expert_weight must be in (0, 1), got {self.expert_weight!r}")
 
 
 @dataclasses.dataclass(frozen=True)
