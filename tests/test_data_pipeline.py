@@ -64,6 +64,7 @@ def test_batch_layout_labels_and_provenance(gnm_tiny_rlds, reference_dir):
     it = iterate(cfg, MODEL, "train", 8, seed=3)
     batches = [next(it) for _ in range(12)]
     labels = LabelSpec.of(cfg, MODEL, resolve(str(gnm_tiny_rlds)))
+    assert labels.metric_waypoint_spacing == 0.25  # the GNM dataset's, as its registry records it
     b = batches[0]
     want = {"obs": (np.uint8, (8, 4, 96, 96, 3)), "goal": (np.uint8, (8, 96, 96, 3)),
             "actions": (np.float32, (8, 8, 2)), "normalized_deltas": (np.float32, (8, 8, 2)),

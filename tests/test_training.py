@@ -305,7 +305,7 @@ def test_checkpoint_restores_on_another_device_count(tmp_path):
         jax.config.update("jax_num_cpu_devices", 8)
         from nomad_jax.artifacts import restore_numpy
         from nomad_jax.training.checkpoints import Checkpointer
-        from nomad_jax.training.config import ClosedLoopEval, OfflineEval, get_train_config
+        from nomad_jax.training.config import get_train_config
         from nomad_jax.training.mesh import make_mesh
         from nomad_jax.training.state import create_state, packed, saved_form, unpacked
         cfg = get_train_config("tiny", fsdp=2, fsdp_min_size={TINY_SHARDED})
@@ -614,7 +614,7 @@ def test_a_failure_with_the_pipeline_running_ends_the_process(minisim_tiny, tmp_
     code = textwrap.dedent(f"""
         import nomad_jax.training.batches as B
         import nomad_jax.training.loop as L
-        from nomad_jax.training.config import ClosedLoopEval, OfflineEval, get_train_config
+        from nomad_jax.training.config import get_train_config
         place, calls = B.to_global, []
         def fail(batch, sharding):
             calls.append(1)
