@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import gc
 import json
 import logging
@@ -221,10 +222,10 @@ def check_params(config: ModelConfig, params: dict, where: str | Path) -> None:
                  for k in set(want_s) | set(got_s) if want_s.get(k) != got_s.get(k))
     if bad:
         raise ValueError(f"parameters in {where} do not match its model config:\n  " + "\n  ".join(bad))
-    nonfinite = [k for k, v in leaves.items() if not np.all(np.isfinite(np.asarray(v)))]
-    if nonfinite:
-        raise ValueError(f"parameters in {where} are not finite (NaN or inf) in {len(nonfinite)} tensor(s): "
-                         f"{', '.join(sorted(nonfinite)[:5])}")
+    bad = nonfinite(params)
+    if bad:
+        raise ValueError(f"parameters in {where} are not finite (NaN or inf) in {len(bad)} tensor(s): "
+                         f"{', '.join(sorted(bad)[:5])}")
 
 
 # -- run directories ----------------------------------------------------------------------------------
@@ -293,18 +294,26 @@ def _quiet_asyncio():
 
 def nonfinite(tree) -> list[str]:
     """The key paths of the floating leaves of `tree` (NumPy or JAX arrays, sharded ones included) that
-    hold a NaN or an infinity."""
+    hold a NaN or an infinity. The JAX arrays are checked by one program for the whole tree (a check per
+    leaf would compile two programs for each distinct shape: hundreds for the full model)."""
     import jax
     import jax.numpy as jnp
 
-    bad = []
-    for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]:
-        if not (hasattr(leaf, "dtype") and jnp.issubdtype(leaf.dtype, jnp.inexact)):
-            continue
-        finite = np.isfinite(leaf).all() if isinstance(leaf, np.ndarray) else jnp.isfinite(leaf).all()
-        if not bool(finite):
-            bad.append(jax.tree_util.keystr(path))
-    return bad
+    named = [(jax.tree_util.keystr(path), leaf) for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]
+             if hasattr(leaf, "dtype") and jnp.issubdtype(leaf.dtype, jnp.inexact)]
+    on_device = [leaf for _, leaf in named if not isinstance(leaf, np.ndarray)]
+    flags = iter(np.asarray(_finite_flags()(on_device)) if on_device else ())
+    return [name for name, leaf in named
+            if not (np.isfinite(leaf).all() if isinstance(leaf, np.ndarray) else next(flags))]
+
+
+@functools.cache
+def _finite_flags():
+    """leaves -> a bool per leaf (all finite), compiled once per tree structure."""
+    import jax
+    import jax.numpy as jnp
+
+    return jax.jit(lambda leaves: jnp.stack([jnp.isfinite(x).all() for x in leaves]))
 
 
 def check_finite(tree, what: str) -> None:
