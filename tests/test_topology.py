@@ -99,8 +99,9 @@ def test_data_parallel_step_moves_gradients_only_and_its_memory_stays_flat(v5e_4
 def test_fsdp_divides_the_state_each_chip_holds():
     """fsdp=4 on 4 chips: the update program's arguments per chip (parameters, EMA, Adam moments,
     gradients) shrink by 4 on the leaves fsdp shards and keep the rest (leaves under `fsdp_min_size`,
-    replicated), within 10 %; the step gathers parameters to use them. (The U-Net at the reference's widths:
-    the tiny model's leaves are too small to shard, a TPU pads each to its tiles.)"""
+    replicated), within 10 % of the same program without fsdp; the step gathers parameters to use them.
+    (The U-Net at the reference's widths: the tiny model's leaves are too small to shard, a TPU pads each
+    to its tiles.)"""
     import math
 
     import jax
@@ -108,19 +109,25 @@ def test_fsdp_divides_the_state_each_chip_holds():
     from nomad_jax.models.nomad import param_shapes
     from nomad_jax.training.config import get_train_config
     from nomad_jax.training.mesh import make_mesh, param_sharding
+    from nomad_jax.training.state import abstract_train_state
+    from nomad_jax.training.step import compile_program, train_programs
     from nomad_jax.training.topology import target
 
     wide = {"model.down_dims": (64, 128, 256), "model.diffusion_step_embed_dim": 256}
-    full = check("v5e:2x2", **wide)
     sharded = check("v5e:2x2", fsdp=4, **wide)
     assert sharded["mesh"] == {"data": 1, "fsdp": 4}
+    # without fsdp: only the update program (what the arguments are about) is compiled
+    cfg = get_train_config("tiny", batch_size=32, **wide)
+    mesh = make_mesh(1, target("v5e:2x2").devices)
+    state, shardings = abstract_train_state(cfg, mesh)
+    _, update = train_programs(cfg, mesh, shardings)
+    a_full = compile_program(update, mesh, state, state.params, 0.0).memory_analysis().argument_size_in_bytes
     cfg = get_train_config("tiny", fsdp=4, **wide)
     shapes = jax.tree.leaves(param_shapes(cfg.model))
     specs = jax.tree.leaves(param_sharding(make_mesh(4, target("v5e:2x2").devices), shapes, cfg.fsdp_min_size))
     split = sum(math.prod(x.shape) for x, s in zip(shapes, specs) if any(s.spec)) / sum(
         math.prod(x.shape) for x in shapes)
     assert 0.5 < split < 1
-    a_full = full["programs"]["update"]["hbm_bytes"]["arguments"]
     a_sharded = sharded["programs"]["update"]["hbm_bytes"]["arguments"]
     assert a_sharded == pytest.approx(a_full * (1 - split + split / 4), rel=0.1), (a_full, a_sharded, split)
     assert "all-gather" in sharded["programs"]["gradients"]["collectives"]

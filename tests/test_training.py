@@ -273,7 +273,7 @@ def test_bfloat16_activations_train_within_a_band_of_float32(tiny_run_config, tm
     from nomad_jax.training.loop import train
 
     for dt in ("float32", "bfloat16"):
-        train(dataclasses.replace(tiny_run_config, compute_dtype=dt, test_eval=OfflineEval(every=100), checkpoint_every=100),
+        train(dataclasses.replace(tiny_run_config, compute_dtype=dt, test_eval=OfflineEval(every=0), checkpoint_every=100),
               tmp_path / dt, resume=False)
     a, b = _losses(tmp_path / "float32"), _losses(tmp_path / "bfloat16")
     assert sorted(a) == sorted(b) == list(range(1, 7))
@@ -834,11 +834,13 @@ def test_a_config_of_an_earlier_version_reads_in_todays_fields():
 
 
 def test_the_run_evaluates_what_its_config_names():
-    """One evaluator per evaluation entry whose `every` is set, at that period; none for `sim_eval.every=0`."""
+    """One evaluator per evaluation entry whose `every` is set, at that period; none for `every=0`."""
     from nomad_jax.training import evals
 
     cfg = get_train_config("tiny")
     got = evals.evaluators(evals.Trainer(cfg, None, {}, None))
     assert [every for every, _ in got] == [cfg.test_eval.every] and cfg.sim_eval.every == 0
+    never = get_train_config("tiny", **{"test_eval.every": 0})
+    assert evals.evaluators(evals.Trainer(never, None, {}, None)) == ()
     with pytest.raises(ValueError, match="sim_eval.episodes must be an integer >= 1, got 0"):
         get_train_config("tiny", **{"sim_eval.episodes": 0})

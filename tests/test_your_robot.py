@@ -51,9 +51,11 @@ def test_one_drive_is_split_by_time_and_says_so(tmp_path):
 def test_your_robot_from_bags_to_a_command(reference_dir, tmp_path):
     bags, _ = convert_drives(tmp_path, 2)
     run(tmp_path, "nomad_jax.convert", "torch", str(reference_dir / "nomad_random.pth"), "models/nomad")
-    # the fine-tune exactly as docs/data.md gives it, with a small batch and few steps for the test
+    # the fine-tune exactly as docs/data.md gives it, with a small batch and few steps for the test, and
+    # evaluated afterwards by the eval command only (`test_eval.every=0`; in-training evaluation is tested
+    # on the tiny model)
     ft = run(tmp_path, "nomad_jax.train", "--config", "finetune", "--init-from", "models/nomad", "--data",
-             "data/myrobot", "--workdir", "runs/myrobot", "--steps", "3", "batch_size=4")
+             "data/myrobot", "--workdir", "runs/myrobot", "--steps", "3", "batch_size=4", "test_eval.every=0")
     assert warnings_in(ft) == []
     assert "units: " in ft.stderr and "m per unit" in ft.stderr  # 0.05 m per unit there, the drives' here
     cfg = json.loads((tmp_path / "runs" / "myrobot" / "config.json").read_text())
@@ -67,9 +69,12 @@ def test_your_robot_from_bags_to_a_command(reference_dir, tmp_path):
     assert logged and all(r["lr"] > 0 for r in logged if "lr" in r)
     elsewhere = tmp_path / "elsewhere"
     elsewhere.mkdir()
+    # (the full model's pictures are drawn by tests/test_eval.py's converted-reference evaluation)
     ev = run(elsewhere, "nomad_jax.eval", "--checkpoint", str(tmp_path / "runs" / "myrobot"), "--out",
-             str(tmp_path / "eval"), "--num-batches", "1", "--batch-size", "4", "--pictures", "1")
-    assert warnings_in(ev) == [] and (tmp_path / "eval" / "report.json").is_file()
+             str(tmp_path / "eval"), "--num-batches", "1", "--batch-size", "4", "--pictures", "0")
+    assert warnings_in(ev) == []
+    report = json.loads((tmp_path / "eval" / "report.json").read_text())
+    assert set(report["offline"]) == {"ema", "raw"} and np.isfinite(report["offline"]["ema"]["gc_dist_loss"])
     run(tmp_path, "nomad_jax.data.topomap", "--bag", bags[0], "--image-topic", "/camera", "--every-s", "4.0",
         "--out", "maps/route")
     ex = run(tmp_path, "nomad_jax.export", "runs/myrobot", "--format", "stablehlo", "--out", "exports/myrobot",

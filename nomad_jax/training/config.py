@@ -54,9 +54,10 @@ class DaggerConfig(Corrections):
 @dataclasses.dataclass(frozen=True)
 class OfflineEval:
     """Test-split metrics with the reference's names on the EMA weights (`training.evals`; logged
-    suffixed " (test)"), every `every` steps and at the last one."""
+    suffixed " (test)"), every `every` steps and at the last one (0: never, e.g. a run evaluated afterwards
+    by `python -m nomad_jax.eval`)."""
 
-    every: int = setting(1000, POSITIVE_INT, "steps between evaluations")
+    every: int = setting(1000, NON_NEGATIVE_INT, "steps between evaluations (0: never)")
     batches: int = setting(4, POSITIVE_INT, "test batches per evaluation")
     sampling: bool = setting(True, SWITCH, "also the sampled-trajectory metrics (uc_/gc_*), as the reference "
                              "logs; single-process runs only")

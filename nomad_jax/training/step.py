@@ -186,14 +186,15 @@ class CompiledTrainStep:
         return None if any(m is None for m in mems) else max(m.temp_size_in_bytes for m in mems)
 
 
-def _compile(fn, *args, cache: bool = True):
-    """`fn` lowered and compiled; `cache=False` keeps the executable out of JAX's persistent cache (a
-    program compiled for devices this process does not have cannot be loaded back from it)."""
+def compile_program(fn, mesh, *args):
+    """`fn` (jitted) lowered and compiled for `args` on `mesh`'s devices; a program for another platform
+    than this process's is kept out of JAX's persistent cache (compiled for devices this process does not
+    have, it cannot be loaded back from it)."""
     lowered = fn.lower(*args)
     release_freed_memory()  # the tracer's garbage (~90 MB for `nomad`), else resident under the compile's peak
     min_s = jax.config.jax_persistent_cache_min_compile_time_secs
     try:
-        if not cache:
+        if mesh_platform(mesh) != jax.default_backend():
             jax.config.update("jax_persistent_cache_min_compile_time_secs", float("inf"))
         compiled = lowered.compile()
     finally:
@@ -228,7 +229,6 @@ def compile_train_step(cfg: TrainConfig, mesh, shardings: TrainState, state: Tra
     key = (objective, cfg.weight_decay, cfg.clip_norm, cfg.ema_power, cfg.ema_max_decay, mesh, treedef, tuple(leaves))
     if key not in _COMPILED:
         grads, update = train_programs(cfg, mesh, shardings)
-        here = mesh_platform(mesh) == jax.default_backend()
-        _COMPILED[key] = CompiledTrainStep(_compile(grads, state, batch, cache=here),
-                                           _compile(update, state, avals[0].params, jnp.float32(0), cache=here))
+        _COMPILED[key] = CompiledTrainStep(compile_program(grads, mesh, state, batch),
+                                           compile_program(update, mesh, state, avals[0].params, jnp.float32(0)))
     return _COMPILED[key]
