@@ -151,17 +151,34 @@ def read_model_json(directory: str | Path) -> tuple[ModelConfig, Normalization, 
 def load_model(directory: str | Path, use_ema: bool = True) -> tuple[ModelConfig, dict, Normalization]:
     """(config, {'params': numpy tree}, normalization) of a model directory or of a run directory (its
     latest checkpoint; the EMA weights unless `use_ema=False`)."""
-    return _load(directory, use_ema)[:3]
+    config, params, norm, _, _ = _load(directory, _variant(use_ema))
+    return config, {"params": params.popitem()[1]}, norm
+
+
+def load_variants(directory: str | Path) -> dict[str, tuple[ModelConfig, dict, Normalization]]:
+    """`load_model` of every set of weights `directory` holds, from one read: {'ema': ..., 'raw': ...} of a
+    run directory's latest checkpoint, {'model': ...} of a model directory."""
+    config, params, norm, _, _ = _load(directory, tuple(RUN_WEIGHTS))
+    return {k: (config, {"params": v}, norm) for k, v in params.items()}
 
 
 def load_deployable(directory: str | Path, use_ema: bool = True
                     ) -> tuple[ModelConfig, dict, Normalization, DeploymentConfig]:
     """`load_model`'s three and the deployment recorded with them, from one read (its files checked once)."""
-    config, variables, norm, meta, where = _load(directory, use_ema)
-    return config, variables, norm, read_deployment(directory, (meta, where))
+    config, params, norm, meta, where = _load(directory, _variant(use_ema))
+    return config, {"params": params.popitem()[1]}, norm, read_deployment(directory, (meta, where))
 
 
-def _load(directory, use_ema: bool):
+RUN_WEIGHTS = {"ema": "ema_params", "raw": "params"}  # a run's sets of weights: the state's key of each
+
+
+def _variant(use_ema: bool) -> tuple[str]:
+    return ("ema",) if use_ema else ("raw",)
+
+
+def _load(directory, variants: tuple[str, ...]):
+    """(config, {name: params}, normalization, meta, where the meta came from): the `variants` of a run
+    directory's latest checkpoint (RUN_WEIGHTS), or {'model': params} of a model directory; each checked."""
     import jax
     import orbax.checkpoint as ocp
 
@@ -169,15 +186,16 @@ def _load(directory, use_ema: bool):
     if not is_model_dir(directory) and is_run_dir(directory):
         state, meta = restore_numpy(directory)
         config = ModelConfig.from_dict(meta["model"])
-        params = state["ema_params" if use_ema else "params"]["params"]
+        params = {v: state[RUN_WEIGHTS[v]]["params"] for v in variants}
         norm = Normalization.from_dict(meta["normalization"])
         where = "the checkpoint's meta"
     else:
         config, norm, meta = read_model_json(directory)
-        params = jax.tree.map(np.asarray, ocp.StandardCheckpointer().restore(directory / "params")["params"])
+        params = {"model": jax.tree.map(np.asarray, ocp.StandardCheckpointer().restore(directory / "params")["params"])}
         where = MODEL_JSON
-    check_params(config, params, directory)
-    return config, {"params": params}, norm, meta, where
+    for tree in params.values():
+        check_params(config, tree, directory)
+    return config, params, norm, meta, where
 
 
 def read_meta(directory: str | Path) -> tuple[dict, str]:

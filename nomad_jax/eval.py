@@ -43,12 +43,11 @@ def parse_args(argv=None):
 
 
 def weights(checkpoint: Path) -> dict[str, tuple]:
-    """{'ema': (config, variables, norm), 'raw': ...} for a workdir; {'model': ...} for a model dir."""
-    from nomad_jax.artifacts import is_model_dir, is_run_dir, load_model
+    """{'ema': (config, variables, norm), 'raw': ...} for a workdir (one read of its checkpoint);
+    {'model': ...} for a model dir."""
+    from nomad_jax.artifacts import load_variants
 
-    if is_run_dir(checkpoint) and not is_model_dir(checkpoint):
-        return {"ema": load_model(checkpoint, use_ema=True), "raw": load_model(checkpoint, use_ema=False)}
-    return {"model": load_model(checkpoint)}
+    return load_variants(checkpoint)
 
 
 def eval_config(checkpoint: Path, model_cfg, datasets: list[str] | None):

@@ -64,8 +64,9 @@ def run(env, *args, timeout=600) -> subprocess.CompletedProcess:
 
 
 def train_args(data, workdir) -> list[str]:
+    """The run's command (evaluated afterwards by the eval command, from the bucket)."""
     return ["-m", "nomad_jax.train", "--config", "tiny", "--workdir", workdir, "--data", str(data),
-            "--steps", "8", "checkpoint_every=2", "log_every=1", "test_eval.every=1000"]
+            "--steps", "8", "checkpoint_every=2", "log_every=1", "test_eval.every=0"]
 
 
 @pytest.mark.slow

@@ -143,32 +143,25 @@ def test_a_configuration_that_cannot_fit_is_refused_with_its_numbers(capsys):
                      r"[\d.]+G of HBM", err[0]) and "--fsdp" in err[0] and "batch_size" in err[0]
 
 
-def test_the_per_chip_batch_sweep_names_the_fastest_that_fits(capsys):
-    """`--per-chip-batches`: each per-chip batch compiled, one that cannot fit reported as such (not an
-    error), and the best the highest estimated rate among those that fit. The run's own batch (8 per
-    chip) is one of them: its step is compiled once, for the report and its row."""
+def test_compile_only_prints_one_json_object_with_its_sweep_and_refuses_what_it_cannot_compile(capsys):
+    """One JSON object: the run's step compiled for a v6e-4 with its estimate, and its `--per-chip-batches`
+    row (the run's own batch, 4 per chip: its step compiled once, for the report and the row; a batch the
+    compiler refuses: the refusal test above, the sweep's row for it below). Then what is refused before
+    compiling."""
     from nomad_jax.train import main
 
-    assert main(["--config", "tiny", "--compile-only", "--topology", "v5e:2x2", "batch_size=32",
-                 "--per-chip-batches", "2,8,262144"]) == 0
-    sweep = json.loads(capsys.readouterr().out)["batch_sweep"]
-    rows = {r["per_chip"]: r for r in sweep["per_chip_batches"]}
-    assert set(rows) == {2, 8, 262144} and not rows[262144]["fits"] and "does not fit" in rows[262144]["why"]
-    fitting = {n: r["samples_per_s_per_chip"] for n, r in rows.items() if r["fits"]}
-    assert sweep["best_per_chip_batch"] == max(fitting, key=fitting.get) and sweep["best_global_batch"] == 4 * \
-        sweep["best_per_chip_batch"]
-    assert all(r["is_estimate"] for r in rows.values() if r["fits"])
-
-
-def test_compile_only_prints_one_json_object_and_refuses_what_it_cannot_compile(capsys):
-    from nomad_jax.train import main
-
-    assert main(["--config", "tiny", "--compile-only", "--topology", "v6e:2x2", "batch_size=16"]) == 0
+    assert main(["--config", "tiny", "--compile-only", "--topology", "v6e:2x2", "batch_size=16",
+                 "--per-chip-batches", "4"]) == 0
     report = json.loads(capsys.readouterr().out)
     est = report["estimate"]
     assert est["is_estimate"] and est["step_s"] > 0 and est["chip"]["source"].startswith("https://")
     assert est["samples_per_s_per_slice"] == pytest.approx(4 * est["samples_per_s_per_chip"])
     assert report["hbm_in_use_bytes"] < report["hbm_capacity_bytes"] and report["fits"]
+    sweep = report["batch_sweep"]
+    rows = {r["per_chip"]: r for r in sweep["per_chip_batches"]}
+    assert set(rows) == {4} and rows[4]["fits"] and rows[4]["is_estimate"]
+    assert rows[4]["samples_per_s_per_chip"] == est["samples_per_s_per_chip"]
+    assert (sweep["best_per_chip_batch"], sweep["best_global_batch"]) == (4, 16)
     for argv, says in ((["--topology", "v5e:3x3x3"], "v5e slice is named by 2"),
                        (["--topology", "tpu9:2x2"], "expected v4:AxBxC"),
                        (["--topology", "v5e:2x2", "batch_size=10"], "does not split over the 4 chips"),
@@ -176,6 +169,29 @@ def test_compile_only_prints_one_json_object_and_refuses_what_it_cannot_compile(
                        (["--topology", "v5e:2x2", "--workdir", "w"], "writes nothing")):
         assert main(["--config", "tiny", "--compile-only", *argv]) == 2
         assert says in capsys.readouterr().err
+
+
+def test_the_per_chip_batch_sweep_names_the_fastest_that_fits(monkeypatch):
+    """The best per-chip batch is the highest estimated rate among those that fit: neither the largest
+    that fits nor one the compiler refused, which is a row saying so, not an error (a report stands in
+    for each compile here, and `compile_check`'s own refusal, tested above, for the compiler's)."""
+    from nomad_jax.training import compile_check as C
+    from nomad_jax.training.config import get_train_config
+
+    rates = {2: 100.0, 4: 300.0, 8: 200.0}
+
+    def compiled(cfg, topology):
+        n = cfg.batch_size // 4
+        if n not in rates:
+            raise ValueError(f"--topology {topology}: the train step does not fit at {n} samples per chip")
+        return {"fits": True, "hbm_in_use_bytes": 1, "per_step_per_chip": {"bytes_accessed": 8.0},
+                "estimate": {"step_s": n / rates[n], "samples_per_s_per_chip": rates[n]}}
+
+    monkeypatch.setattr(C, "compile_check", compiled)
+    sweep = C.batch_sweep(get_train_config("tiny"), "v5e:2x2", (2, 4, 8, 16))
+    assert (sweep["best_per_chip_batch"], sweep["best_global_batch"]) == (4, 16)
+    assert [r["fits"] for r in sweep["per_chip_batches"]] == [True, True, True, False]
+    assert "does not fit at 16" in sweep["per_chip_batches"][3]["why"]
 
 
 def test_cpu_devices_chunk_per_shard_too(tmp_path):
