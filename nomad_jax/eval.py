@@ -42,14 +42,6 @@ def parse_args(argv=None):
     return ap.parse_args(argv)
 
 
-def weights(checkpoint: Path) -> dict[str, tuple]:
-    """{'ema': (config, variables, norm), 'raw': ...} for a workdir (one read of its checkpoint);
-    {'model': ...} for a model dir."""
-    from nomad_jax.artifacts import load_variants
-
-    return load_variants(checkpoint)
-
-
 def eval_config(checkpoint: Path, model_cfg, datasets: list[str] | None):
     """(TrainConfig, where it came from): a run's own saved config (its objective's goal_mask_prob and
     alpha, its data settings), or for a model directory its model config with the reference defaults."""
@@ -142,12 +134,14 @@ def learning_curve(checkpoint: Path, cfg, out: Path) -> None:
 
 @run
 def main(argv=None) -> int:
+    from nomad_jax.artifacts import load_variants
+
     args = parse_args(argv)
     ckpt, out = absolute(args.checkpoint, "--checkpoint"), as_path(args.out, "--out")
     if is_remote(out):
         raise ValueError(f"--out {args.out}: the report and its pictures are written to a local directory")
     try:
-        variants = weights(ckpt)
+        variants = load_variants(ckpt)  # {'ema', 'raw'} of a run, {'model'} of a model directory
         cfg, source = eval_config(ckpt, next(iter(variants.values()))[0], args.data)
     except (FileNotFoundError, ValueError) as e:
         raise ValueError(f"--checkpoint {ckpt}: {e}") from None
