@@ -151,8 +151,7 @@ def read_model_json(directory: str | Path) -> tuple[ModelConfig, Normalization, 
 def load_model(directory: str | Path, use_ema: bool = True) -> tuple[ModelConfig, dict, Normalization]:
     """(config, {'params': numpy tree}, normalization) of a model directory or of a run directory (its
     latest checkpoint; the EMA weights unless `use_ema=False`)."""
-    config, params, norm, _, _ = _load(directory, _variant(use_ema))
-    return config, {"params": params.popitem()[1]}, norm
+    return _load_one(directory, use_ema)[:3]
 
 
 def load_variants(directory: str | Path) -> dict[str, tuple[ModelConfig, dict, Normalization]]:
@@ -165,15 +164,17 @@ def load_variants(directory: str | Path) -> dict[str, tuple[ModelConfig, dict, N
 def load_deployable(directory: str | Path, use_ema: bool = True
                     ) -> tuple[ModelConfig, dict, Normalization, DeploymentConfig]:
     """`load_model`'s three and the deployment recorded with them, from one read (its files checked once)."""
-    config, params, norm, meta, where = _load(directory, _variant(use_ema))
-    return config, {"params": params.popitem()[1]}, norm, read_deployment(directory, (meta, where))
+    config, variables, norm, meta, where = _load_one(directory, use_ema)
+    return config, variables, norm, read_deployment(directory, (meta, where))
 
 
 RUN_WEIGHTS = {"ema": "ema_params", "raw": "params"}  # a run's sets of weights: the state's key of each
 
 
-def _variant(use_ema: bool) -> tuple[str]:
-    return ("ema",) if use_ema else ("raw",)
+def _load_one(directory, use_ema: bool):
+    """(config, {'params': params}, normalization, meta, where): `_load` of one set of weights."""
+    config, params, norm, meta, where = _load(directory, ("ema",) if use_ema else ("raw",))
+    return config, {"params": params.popitem()[1]}, norm, meta, where
 
 
 def _load(directory, variants: tuple[str, ...]):

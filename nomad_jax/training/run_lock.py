@@ -79,17 +79,21 @@ class RunLock:
         os.replace(tmp, self.path)
 
     def _other_holder(self) -> dict | None:
+        """The lock file's holder if it is another process (live or stale), else None; raises
+        `WorkdirInUse` naming a live one."""
         h = self.holder()
-        return h if h is not None and (h.get("host"), h.get("pid")) != (self.me["host"], self.me["pid"]) else None
+        if h is None or (h.get("host"), h.get("pid")) == (self.me["host"], self.me["pid"]):
+            return None
+        if not self.stale(h):
+            raise WorkdirInUse(f"--workdir {self.workdir} is in use by {_describe(h)}; wait for it to finish or "
+                               f"stop it (a holder that is gone is taken over {self.stale_s:.0f} s after its "
+                               "last heartbeat)")
+        return h
 
     def check(self) -> None:
         """Raises `WorkdirInUse` naming the live holder, if another process holds the lock; reads only, so a
         start refuses a run directory in use before it does any work (generating data, statistics)."""
-        h = self._other_holder()
-        if h is not None and not self.stale(h):
-            raise WorkdirInUse(f"--workdir {self.workdir} is in use by {_describe(h)}; wait for it to finish or "
-                               f"stop it (a holder that is gone is taken over {self.stale_s:.0f} s after its "
-                               "last heartbeat)")
+        self._other_holder()
 
     def acquire(self) -> "RunLock":
         """Takes the lock, or raises `WorkdirInUse` naming the live holder."""
@@ -99,15 +103,15 @@ class RunLock:
         if self.path.is_dir():
             raise ValueError(f"--workdir {self.workdir}: {self.path} is a directory, not the lock file this writes; "
                              "remove it")
-        self.check()
-        h = self._other_holder()
-        if h is not None:
+        stale = self._other_holder()
+        if stale is not None:
             log.warning("taking over the stale lock of %s on %s", self.workdir,
-                        "an unreadable lock file" if h.get("unreadable") else _describe(h))
+                        "an unreadable lock file" if stale.get("unreadable") else _describe(stale))
         self._write()
         time.sleep(0.05)  # another taker's write lands first or after: whoever the file names holds it
-        if (self.holder() or {}).get("pid") != self.me["pid"] or self.holder().get("host") != self.me["host"]:
-            raise WorkdirInUse(f"--workdir {self.workdir} was just taken by {_describe(self.holder() or {})}")
+        now = self.holder() or {}
+        if (now.get("host"), now.get("pid")) != (self.me["host"], self.me["pid"]):
+            raise WorkdirInUse(f"--workdir {self.workdir} was just taken by {_describe(now)}")
         self._thread = threading.Thread(target=self._beat, name="run-lock-heartbeat", daemon=True)
         self._thread.start()
         return self
